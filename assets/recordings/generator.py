@@ -1,0 +1,409 @@
+"""The built-in cross-embodiment dataset: scripted Drake experts with labelled defects, as MCAP.
+
+One episode = (robot, task family, index). Its random stream is seeded from
+``(seed, robot, family, index)`` alone, so any subset of episodes (one robot partition, one
+worker) regenerates byte-identical files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import tempfile
+import time
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+from PIL import Image
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+from assets.recordings import mcap_schema as S
+from assets.recordings.expert import Plan, UnreachableTargetError, evaluate_plan, plan_waypoints, tick_times
+from assets.recordings.profiles import DefectRates, Profile
+from assets.recordings.scene import CUBE_SIZE, TARGET_RADIUS, scene_for
+from assets.recordings.tasks import TASK_FAMILIES, Layout, sample_layout, waypoints_for
+from sim_eval.robots.descriptor import descriptor_for, intrinsic_matrix, look_at, pose_to_list
+from sim_eval.robots.plant import Robot, load_robot
+from sim_eval.robots.registry import get_spec, robot_names
+
+GENERATOR_VERSION = "1"
+MAX_LAYOUT_TRIES = 25
+EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z: recordings get absolute log times
+SUCCESS_TOLERANCE_M = 0.03
+JPEG_QUALITY = 90
+
+
+@dataclass
+class EpisodeLabels:
+    """Ground truth for one episode. Written to the labels record and ``labels.jsonl`` only."""
+
+    episode_id: str
+    robot: str
+    task_family: str
+    instruction: str
+    success: bool
+    failure: str | None  # missed_grasp | wrong_place | stall
+    defects: list[str]  # every injected defect, failures included
+    details: dict = field(default_factory=dict)
+
+
+@dataclass
+class Episode:
+    episode_id: str
+    robot: str
+    family: str
+    layout: Layout
+    t: np.ndarray  # control ticks [s]
+    q: np.ndarray  # recorded joint positions (NaN where corrupted)
+    qd: np.ndarray
+    gripper: np.ndarray
+    ee: list[RigidTransform]
+    action: np.ndarray
+    objects: list[dict[str, list[float]]]  # per tick: name -> [x y z qw qx qy qz]
+    attached: list[str | None]
+    frame_times: np.ndarray  # camera times [s] (after dropped frames)
+    frames: list[np.ndarray]
+    frame_index: np.ndarray  # index of each kept frame in the camera's own sequence
+    tick_offset_ns: np.ndarray  # per tick clock offset (clock-jump defect), added to log times
+    frame_offset_ns: np.ndarray
+    X_BC_true: RigidTransform
+    X_BC_recorded: RigidTransform
+    labels: EpisodeLabels
+    truncate_fraction: float | None = None
+    n_frames_expected: int = 0
+    render_seconds: float = 0.0
+
+
+def episode_id(robot: str, family: str, index: int) -> str:
+    return f"{robot}-{family}-{index:04d}"
+
+
+def _rng(seed: int, robot: str, family: str, index: int) -> np.random.Generator:
+    r = robot_names().index(robot)
+    f = TASK_FAMILIES.index(family)
+    return np.random.default_rng([seed, r, f, index])
+
+
+def _center_angle(robot: Robot) -> float:
+    # A right arm works on its right side; the others straight ahead.
+    return -0.35 if robot.name == "pepper_arm" else 0.0
+
+
+def _hover(reach: float) -> float:
+    return float(np.clip(0.18 * reach, 0.06, 0.15))
+
+
+def _plan_episode(robot: Robot, family: str, rng: np.random.Generator, rates: DefectRates):
+    """Sample a layout the expert can execute; resample unreachable ones."""
+    desc = descriptor_for(robot.name)
+    reach = desc.workspace["p95_reach"]
+    hover = _hover(reach)
+    last_error: UnreachableTargetError | None = None
+    for _ in range(MAX_LAYOUT_TRIES):
+        layout = sample_layout(family, rng, reach, _center_angle(robot))
+        failure = None
+        if rng.random() < rates.task_failure:
+            options = ["stall", "wrong_place"] + (["missed_grasp"] if family in ("pick_place", "relocate", "tool_use") else [])
+            failure = str(rng.choice(options))
+        grasp_offset = None
+        expert_layout = layout
+        if failure == "missed_grasp":
+            a = rng.uniform(0, 2 * np.pi)
+            grasp_offset = (CUBE_SIZE / 2 + rng.uniform(0.025, 0.04)) * np.array([np.cos(a), np.sin(a)])
+        elif failure == "wrong_place":
+            a = rng.uniform(0, 2 * np.pi)
+            wrong = layout.goal_xy + rng.uniform(0.08, 0.12) * np.array([np.cos(a), np.sin(a)])
+            expert_layout = dataclasses.replace(layout, goal_xy=wrong)
+        try:
+            wps = waypoints_for(expert_layout, hover, grasp_offset if family != "tool_use" else None)
+            if family == "tool_use":
+                # Waypoints hold the tool's grasp point; the missed-grasp offset applies to the tool.
+                if grasp_offset is not None:
+                    for w in wps[:2]:
+                        w.position[:2] += grasp_offset
+            plan = plan_waypoints(robot, wps, robot.home)
+        except UnreachableTargetError as exc:
+            last_error = exc
+            continue
+        return layout, expert_layout, plan, failure, grasp_offset
+    assert last_error is not None
+    raise last_error
+
+
+def _object_tracks(robot: Robot, plan: Plan, times: np.ndarray, layout: Layout, stall_at: float | None):
+    """Kinematic object motion: attached objects follow the tool, pushed ones slide on the table."""
+    eval_t = times if stall_at is None else np.minimum(times, stall_at)
+    roll = evaluate_plan(plan, eval_t)
+    tcp = np.array([robot.fk_position(q) for q in roll.q])
+    pos: dict[str, np.ndarray] = {layout.obj: np.array([*layout.obj_xy, CUBE_SIZE / 2])}
+    if layout.target:
+        pos[layout.target] = np.array([*layout.goal_xy, 0.002])
+    if layout.tool_xy is not None:
+        pos["tool"] = np.array([*layout.tool_xy, 0.01])
+    attached: str | None = None
+    attach_offset = np.zeros(3)
+    pushed: str | None = None
+    push_offset = np.zeros(2)
+    prev_seg = -1
+    out_pos, out_att = [], []
+    segs = plan.segments
+    for k in range(len(times)):
+        seg = int(roll.segment[k])
+        if seg != prev_seg:
+            # Events at the end of the segments we just left.
+            for i in range(max(prev_seg, 0), seg):
+                if i >= len(segs) or prev_seg < 0:
+                    break
+                s = segs[i]
+                dwell = np.array_equal(s.q0, s.q1)
+                if dwell and s.waypoint.attach and attached is None:
+                    name = s.waypoint.attach
+                    if name in pos and np.linalg.norm(pos[name][:2] - tcp[k][:2]) < CUBE_SIZE * 0.6:
+                        attached, attach_offset = name, pos[name] - tcp[k]
+                if dwell and s.waypoint.detach and attached is not None:
+                    pos[attached][2] = CUBE_SIZE / 2 if attached.startswith("cube") else 0.01
+                    attached = None
+                if s.waypoint.push and pushed == s.waypoint.push:
+                    pushed = None
+            if seg < len(segs) and segs[seg].waypoint.push and not np.array_equal(segs[seg].q0, segs[seg].q1):
+                name = segs[seg].waypoint.push
+                # Only an object in reach of the tool (or the held stick) is pushed.
+                contact = tcp[k][:2] if attached != "tool" else pos["tool"][:2]
+                reach = 0.08 if attached != "tool" else 0.2
+                if name in pos and np.linalg.norm(pos[name][:2] - contact) < reach:
+                    pushed, push_offset = name, pos[name][:2] - tcp[k][:2]
+            prev_seg = seg
+        if attached is not None:
+            pos[attached] = tcp[k] + attach_offset
+        if pushed is not None:
+            pos[pushed][:2] = tcp[k][:2] + push_offset
+        out_pos.append({n: [*map(float, p.round(6)), 1.0, 0.0, 0.0, 0.0] for n, p in pos.items()})
+        out_att.append(attached)
+    return roll, tcp, out_pos, out_att
+
+
+def _ee_actions(robot: Robot, q: np.ndarray, g: np.ndarray, convention: str) -> tuple[np.ndarray, list[RigidTransform]]:
+    poses = [robot.fk(qk) for qk in q]
+    nxt = np.vstack([q[1:], q[-1:]])
+    g_next = np.concatenate([g[1:], g[-1:]])
+    if convention == "joint_position":
+        return np.column_stack([nxt, g_next]), poses
+    rows = []
+    for k in range(len(poses)):
+        a, b = poses[k], poses[min(k + 1, len(poses) - 1)]
+        dp = b.translation() - a.translation()
+        dR = b.rotation().multiply(a.rotation().inverse())
+        aa = dR.ToAngleAxis()
+        rows.append([*dp, *(aa.axis() * aa.angle()), g_next[k]])
+    return np.asarray(rows), poses
+
+
+def generate_episode(robot_name: str, family: str, index: int, profile: Profile) -> Episode:
+    spec = get_spec(robot_name)
+    robot = load_robot(robot_name)
+    rates = profile.defects
+    rng = _rng(profile.seed, robot_name, family, index)
+    layout, expert_layout, plan, failure, grasp_offset = _plan_episode(robot, family, rng, rates)
+    true_goal = layout.goal_xy
+    defects: list[str] = [failure] if failure else []
+    details: dict = {}
+
+    t = tick_times(plan, spec.control_rate_hz)
+    T_end = float(t[-1])
+    n_cam = int(np.floor(T_end * spec.camera.rate_hz)) + 1
+    cam_t = np.arange(n_cam) / spec.camera.rate_hz
+    stall_at = None
+    if failure == "stall":
+        stall_at = float(rng.uniform(0.35, 0.6) * plan.duration)
+        details["stall_at_s"] = round(stall_at, 4)
+    if failure == "wrong_place":
+        details["placed_at_xy"] = expert_layout.goal_xy.round(4).tolist()
+    if failure == "missed_grasp":
+        details["grasp_offset_xy"] = grasp_offset.round(4).tolist()
+
+    all_t = np.union1d(t, cam_t)
+    roll, tcp, obj_all, att_all = _object_tracks(robot, plan, all_t, layout, stall_at)
+    tick_i = np.searchsorted(all_t, t)
+    cam_i = np.searchsorted(all_t, cam_t)
+    q, qd, g = roll.q[tick_i], roll.qd[tick_i], roll.gripper[tick_i]
+    if stall_at is not None:
+        qd = np.where((t >= stall_at)[:, None], 0.0, qd)
+    action, ee = _ee_actions(robot, q, g, spec.action_convention)
+    final_obj = np.array(obj_all[-1][layout.obj][:2])
+    success = failure is None and np.linalg.norm(final_obj - true_goal) < SUCCESS_TOLERANCE_M + (
+        TARGET_RADIUS if layout.target else 0.0)
+    details["final_object_xy"] = final_obj.round(4).tolist()
+    details["goal_xy"] = np.asarray(true_goal).round(4).tolist()
+
+    # --- camera -----------------------------------------------------------------------------
+    X_BC = look_at(np.array(spec.camera.eye), np.array(spec.camera.target))
+    X_rec = X_BC
+    if rng.random() < rates.miscalibration:
+        rpy = rng.uniform(2.0, 5.0, 3) * rng.choice([-1, 1], 3) * np.pi / 180
+        dxyz = rng.uniform(0.02, 0.05, 3) * rng.choice([-1, 1], 3)
+        X_rec = X_BC @ RigidTransform(RollPitchYaw(rpy), dxyz)
+        defects.append("miscalibration")
+        details["calibration_offset"] = {"rpy_rad": rpy.round(5).tolist(), "xyz_m": dxyz.round(5).tolist()}
+    scene = scene_for(robot_name)
+    frames = []
+    t_render = time.perf_counter()
+    for i in cam_i:
+        poses = {n: RigidTransform(np.asarray(v[:3])) for n, v in obj_all[i].items()}
+        frames.append(scene.render(roll.q[i], roll.gripper[i], poses))
+    render_seconds = time.perf_counter() - t_render
+    frame_index = np.arange(n_cam)
+
+    # --- recording defects ----------------------------------------------------------------------
+    q_rec = q.copy()
+    if rng.random() < rates.nan_state:
+        start = int(rng.integers(len(t) // 4, max(len(t) // 4 + 1, len(t) - 8)))
+        span = int(rng.integers(3, 9))
+        q_rec[start : start + span, : max(1, spec.dof // 2)] = np.nan
+        defects.append("nan_state")
+        details["nan_ticks"] = [start, min(start + span, len(t))]
+    if rng.random() < rates.dropped_frames and n_cam > 6:
+        start = int(rng.integers(1, n_cam // 2))
+        span = int(max(2, rng.uniform(0.2, 0.4) * n_cam))
+        keep = np.ones(n_cam, bool)
+        keep[start : start + span] = False
+        frames = [f for f, k in zip(frames, keep) if k]
+        frame_index = frame_index[keep]
+        defects.append("dropped_frames")
+        details["dropped_frames"] = [start, min(start + span, n_cam)]
+    tick_off = np.zeros(len(t), dtype=np.int64)
+    frame_off = np.zeros(len(frame_index), dtype=np.int64)
+    if rng.random() < rates.clock_jump:
+        jump_t = float(rng.uniform(0.3, 0.7) * T_end)
+        jump_ns = int(rng.uniform(0.5, 3.0) * 1e9)
+        tick_off[t >= jump_t] = jump_ns
+        frame_off[cam_t[frame_index] >= jump_t] = jump_ns
+        defects.append("clock_jump")
+        details["clock_jump"] = {"at_s": round(jump_t, 4), "jump_ns": jump_ns}
+    truncate = None
+    if rng.random() < rates.truncated:
+        truncate = float(rng.uniform(0.4, 0.8))
+        defects.append("truncated")
+        details["truncated_fraction"] = round(truncate, 4)
+
+    eid = episode_id(robot_name, family, index)
+    labels = EpisodeLabels(eid, robot_name, family, layout.instruction, bool(success), failure, defects, details)
+    return Episode(
+        episode_id=eid, robot=robot_name, family=family, layout=layout, t=t, q=q_rec, qd=qd, gripper=g, ee=ee,
+        action=action, objects=[obj_all[i] for i in tick_i], attached=[att_all[i] for i in tick_i],
+        frame_times=cam_t[frame_index], frames=frames, frame_index=frame_index, tick_offset_ns=tick_off,
+        frame_offset_ns=frame_off, X_BC_true=X_BC, X_BC_recorded=X_rec, labels=labels, truncate_fraction=truncate,
+        n_frames_expected=n_cam, render_seconds=render_seconds,
+    )
+
+
+def _jpeg(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=JPEG_QUALITY)
+    return buf.getvalue()
+
+
+def _f(x) -> list:
+    return [None if not np.isfinite(v) else round(float(v), 7) for v in np.asarray(x, dtype=float)]
+
+
+def episode_to_mcap(ep: Episode, profile: Profile) -> bytes:
+    """Serialize an episode to MCAP bytes (zstd chunks, the schema of ``mcap_schema``)."""
+    spec = get_spec(ep.robot)
+    desc = descriptor_for(ep.robot)
+    buf = io.BytesIO()
+    w = Writer(buf, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
+    w.start(profile=S.PROFILE, library=f"xembody-generator/{GENERATOR_VERSION}")
+    schema_ids = {
+        name: w.register_schema(name=name, encoding="jsonschema", data=json.dumps(body).encode())
+        for name, body in S.SCHEMAS.items()
+    }
+    ch = {topic: w.register_channel(topic=topic, message_encoding="json", schema_id=schema_ids[sname])
+          for topic, sname in S.TOPIC_SCHEMAS.items()}
+    cam_schema = w.register_schema(name="xembody.JpegFrame", encoding="", data=b"")
+    ch[S.TOPIC_CAMERA] = w.register_channel(
+        topic=S.TOPIC_CAMERA, message_encoding=S.JPEG_ENCODING, schema_id=cam_schema,
+        metadata={"rate_hz": str(spec.camera.rate_hz), "width": str(spec.camera.width),
+                  "height": str(spec.camera.height)},
+    )
+    base = EPOCH_NS + int(zlib.crc32(ep.episode_id.encode())) * 1_000_000_000
+
+    def ns(t: float) -> int:
+        return base + int(round(t * 1e9))
+
+    w.add_metadata(S.METADATA_EPISODE, {
+        "schema": S.SCHEMA_VERSION, "episode_id": ep.episode_id, "robot": ep.robot, "task_family": ep.family,
+        "profile": profile.name, "seed": str(profile.seed), "generator_version": GENERATOR_VERSION,
+        "control_rate_hz": str(spec.control_rate_hz), "camera_rate_hz": str(spec.camera.rate_hz),
+        "n_ticks": str(len(ep.t)), "n_frames": str(ep.n_frames_expected),
+        "action_convention": spec.action_convention, "action_dim": str(spec.action_dim),
+        "start_ns": str(base),
+    })
+    labels = asdict(ep.labels)
+    w.add_metadata(S.METADATA_LABELS, {k: json.dumps(v) for k, v in labels.items()})
+    t0 = ns(0.0)
+    K = intrinsic_matrix(spec.camera)
+    w.add_message(ch[S.TOPIC_EMBODIMENT], log_time=t0, publish_time=t0, data=desc.to_json().encode())
+    w.add_message(ch[S.TOPIC_INSTRUCTION], log_time=t0, publish_time=t0, data=S.encode_json(
+        {"text": ep.layout.instruction, "task_family": ep.family}))
+    w.add_message(ch[S.TOPIC_CALIBRATION], log_time=t0, publish_time=t0, data=S.encode_json({
+        "width": spec.camera.width, "height": spec.camera.height, "K": K.round(6).tolist(),
+        "X_BC": [round(v, 7) for v in pose_to_list(ep.X_BC_recorded)],
+        "convention": "drake camera: +z forward, +x right, +y down",
+    }))
+    # Interleave by time so the file is in log-time order.
+    events = [(float(tk), 0, k) for k, tk in enumerate(ep.t)] + [
+        (float(tf), 1, j) for j, tf in enumerate(ep.frame_times)]
+    events.sort()
+    for tk, kind, i in events:
+        if kind == 0:
+            stamp = ns(tk) + int(ep.tick_offset_ns[i])
+            X = ep.ee[i]
+            quat = X.rotation().ToQuaternion()
+            w.add_message(ch[S.TOPIC_JOINT_STATE], log_time=stamp, publish_time=stamp, sequence=i, data=S.encode_json({
+                "tick": i, "stamp_ns": stamp, "position": _f(ep.q[i]), "velocity": _f(ep.qd[i]),
+                "gripper": round(float(ep.gripper[i]), 6)}))
+            w.add_message(ch[S.TOPIC_EE_POSE], log_time=stamp, publish_time=stamp, sequence=i, data=S.encode_json({
+                "tick": i, "stamp_ns": stamp, "position": _f(X.translation()),
+                "quaternion_wxyz": _f([quat.w(), quat.x(), quat.y(), quat.z()])}))
+            w.add_message(ch[S.TOPIC_OBJECTS], log_time=stamp, publish_time=stamp, sequence=i, data=S.encode_json({
+                "tick": i, "stamp_ns": stamp, "objects": ep.objects[i], "attached": ep.attached[i]}))
+            w.add_message(ch[S.TOPIC_ACTION], log_time=stamp, publish_time=stamp, sequence=i, data=S.encode_json({
+                "tick": i, "stamp_ns": stamp, "convention": spec.action_convention, "action": _f(ep.action[i])}))
+        else:
+            stamp = ns(tk) + int(ep.frame_offset_ns[i])
+            fi = int(ep.frame_index[i])
+            img = ep.frames[i]
+            header = {"frame_index": fi, "stamp_ns": stamp, "width": int(img.shape[1]), "height": int(img.shape[0]),
+                      "format": "jpeg"}
+            w.add_message(ch[S.TOPIC_CAMERA], log_time=stamp, publish_time=stamp, sequence=fi,
+                          data=S.encode_frame(header, _jpeg(img)))
+    w.finish()
+    data = buf.getvalue()
+    if ep.truncate_fraction is not None:
+        data = data[: int(len(data) * ep.truncate_fraction)]  # a logger that died mid-write
+    return data
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()

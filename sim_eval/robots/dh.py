@@ -1,0 +1,103 @@
+"""A serial arm from a Denavit–Hartenberg table, emitted as URDF for Drake.
+
+Convention (standard D–H): the transform from frame i-1 to frame i is
+``Rz(theta_i) · Tz(d_i) · Tx(a_i) · Rx(alpha_i)`` with ``theta_i = q_i + offset_i``.
+In URDF terms, joint i rotates about z of frame i-1; the constant part of the previous row
+(``Tz Tx Rx``) becomes the origin of the next joint.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+
+
+@dataclass(frozen=True)
+class DHRow:
+    name: str
+    d: float  # joint offset along z_{i-1} [m]
+    a: float  # link length along x_i [m]
+    alpha: float  # link twist about x_i [rad]
+    offset: float  # theta_i = q_i + offset [rad]
+    lower: float
+    upper: float
+    velocity: float  # [rad/s]
+
+
+def _row_constant(row: DHRow) -> RigidTransform:
+    return RigidTransform([0.0, 0.0, row.d]) @ RigidTransform([row.a, 0.0, 0.0]) @ RigidTransform(
+        RotationMatrix.MakeXRotation(row.alpha)
+    )
+
+
+def _origin(tf: RigidTransform) -> str:
+    xyz = " ".join(f"{v:.6f}" for v in tf.translation())
+    rpy = " ".join(f"{v:.6f}" for v in RollPitchYaw(tf.rotation()).vector())
+    return f'<origin xyz="{xyz}" rpy="{rpy}"/>'
+
+
+def _cylinder_between(p: np.ndarray, radius: float, rgba: str) -> str:
+    length = float(np.linalg.norm(p))
+    if length < 1e-6:
+        return ""
+    z = p / length
+    # Rotation taking +z to the segment direction.
+    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(ref, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    tf = RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p / 2.0)
+    geom = f'<geometry><cylinder radius="{radius}" length="{length:.6f}"/></geometry>'
+    return (
+        f"<visual>{_origin(tf)}{geom}<material name=\"dh\"><color rgba=\"{rgba}\"/></material></visual>"
+        f"<collision>{_origin(tf)}{geom}</collision>"
+    )
+
+
+def dh_to_urdf(
+    name: str,
+    rows: list[DHRow],
+    base_to_frame0: RigidTransform,
+    link_radius: float = 0.03,
+    rgba: str = "0.85 0.85 0.9 1",
+) -> str:
+    """Build a URDF string whose link ``link{i}`` carries D–H frame i; ``tool`` sits at frame n."""
+    inertial = (
+        '<inertial><mass value="0.5"/><inertia ixx="1e-3" ixy="0" ixz="0" iyy="1e-3" iyz="0" izz="1e-3"/></inertial>'
+    )
+    parts = [f'<robot name="{name}">']
+    base_geom = _cylinder_between(np.array([0.0, 0.0, base_to_frame0.translation()[2]]), 0.05, rgba)
+    parts.append(f'<link name="base_link">{inertial}{base_geom}</link>')
+    parent_tf = base_to_frame0
+    parent = "base_link"
+    for i, row in enumerate(rows, start=1):
+        origin = parent_tf @ RigidTransform(RotationMatrix.MakeZRotation(row.offset))
+        const = _row_constant(row)
+        seg = _cylinder_between(const.translation(), link_radius, rgba)
+        parts.append(f'<link name="link{i}">{inertial}{seg}</link>')
+        parts.append(
+            f'<joint name="{row.name}" type="revolute"><parent link="{parent}"/><child link="link{i}"/>'
+            f'{_origin(origin)}<axis xyz="0 0 1"/>'
+            f'<limit lower="{row.lower}" upper="{row.upper}" velocity="{row.velocity}" effort="10"/></joint>'
+        )
+        parent, parent_tf = f"link{i}", const
+    hand = '<geometry><box size="0.05 0.05 0.03"/></geometry>'
+    parts.append(
+        f'<link name="tool">{inertial}<visual>{hand}<material name="hand"><color rgba="0.3 0.3 0.3 1"/>'
+        f"</material></visual><collision>{hand}</collision></link>"
+    )
+    parts.append(
+        f'<joint name="tool_fixed" type="fixed"><parent link="{parent}"/><child link="tool"/>{_origin(parent_tf)}</joint>'
+    )
+    parts.append("</robot>")
+    return "".join(parts)
+
+
+def dh_forward(rows: list[DHRow], q: np.ndarray, base_to_frame0: RigidTransform) -> RigidTransform:
+    """Closed-form D–H forward kinematics (used to cross-check Drake's FK)."""
+    tf = base_to_frame0
+    for row, qi in zip(rows, q, strict=True):
+        tf = tf @ RigidTransform(RotationMatrix.MakeZRotation(qi + row.offset)) @ _row_constant(row)
+    return tf
