@@ -79,6 +79,25 @@ def _up_to_date(folder: Path, fingerprint: str) -> dict | None:
     return manifest
 
 
+def verify_manifest(folder: Path) -> tuple[int, list[str]]:
+    """(files checked, problems) for a robot folder: missing manifest, missing or altered files."""
+    mf = Path(folder) / "manifest.json"
+    if not mf.is_file():
+        return 0, [f"{folder}: no manifest.json"]
+    try:
+        episodes = json.loads(mf.read_text())["episodes"]
+    except (json.JSONDecodeError, KeyError) as exc:
+        return 0, [f"{mf}: unreadable manifest ({exc})"]
+    bad = []
+    for e in episodes:
+        p = mf.parent / e["file"]
+        if not p.is_file():
+            bad.append(f"{e['file']}: missing")
+        elif _sha256_file(p) != e["sha256"]:
+            bad.append(f"{e['file']}: sha256 differs from the manifest")
+    return len(episodes), bad
+
+
 def generate_robot(profile: Profile, robot: str, out_dir: Path, progress: Progress | None = None,
                    force: bool = False) -> RobotResult:
     """Generate (or confirm up to date) every episode of ``profile`` for one robot."""

@@ -8,6 +8,7 @@ the scripted expert decides where objects are (attached to the gripper while gra
 from __future__ import annotations
 
 import functools
+import os
 import logging
 
 import numpy as np
@@ -82,7 +83,7 @@ class SceneRenderer:
             plant.RegisterVisualGeometry(body, RigidTransform(), shape, name, np.array(color))
             self.bodies[name] = body
         plant.Finalize()
-        scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams()))
+        scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend=os.environ.get("XEMBODY_VTK_BACKEND", "EGL"))))
         cam = spec.camera
         core = RenderCameraCore(
             RENDERER, CameraInfo(cam.width, cam.height, np.radians(cam.fov_y_deg)), ClippingRange(0.01, 10.0),

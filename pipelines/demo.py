@@ -1,0 +1,59 @@
+"""`xembody demo`: run the main job for every robot partition on a persistent Dagster instance."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from dagster import DagsterInstance
+
+from assets.recordings.profiles import get_profile
+from sim_eval.robots.registry import get_spec
+
+
+def dagster_home(data_dir: Path) -> Path:
+    home = Path(os.environ.get("DAGSTER_HOME") or (data_dir.parent / ".xembody" / "dagster"))
+    home.mkdir(parents=True, exist_ok=True)
+    os.environ["DAGSTER_HOME"] = str(home)
+    return home
+
+
+def run_demo(profile: str = "small", data_dir: str | None = None, robots: list[str] | None = None) -> int:
+    prof = get_profile(profile)  # fail early with a clear message
+    data = Path(data_dir or os.environ.get("XEMBODY_DATA") or Path.cwd() / "data").resolve()
+    os.environ["XEMBODY_DATA"] = str(data)
+    os.environ["XEMBODY_PROFILE"] = profile
+    home = dagster_home(data)
+    from pipelines.definitions import MAIN_JOB, defs, robot_partitions
+
+    job = defs.resolve_job_def(MAIN_JOB)
+    keys = robots or [k for k in robot_partitions.get_partition_keys() if k in prof.robots]
+    for k in keys:
+        get_spec(k)
+    print(f"xembody demo: profile '{profile}', data in {data}, Dagster instance in {home}")
+    t0 = time.perf_counter()
+    failed = []
+    with DagsterInstance.get() as instance:
+        for key in keys:
+            t = time.perf_counter()
+            result = job.execute_in_process(
+                partition_key=key, instance=instance, raise_on_error=False,
+                run_config={"loggers": {"console": {"config": {"log_level": "INFO"}}}},
+            )
+            mats = [e for e in result.all_events if e.event_type_value == "ASSET_MATERIALIZATION"]
+            checks = [e for e in result.all_events if e.event_type_value == "ASSET_CHECK_EVALUATION"]
+            passed = all(e.event_specific_data.passed for e in checks)
+            print(f"  [{key}] run {result.run_id[:8]}: {'ok' if result.success else 'FAILED'}, "
+                  f"{len(mats)} asset(s) materialized, {len(checks)} check(s) {'passed' if passed else 'FAILED'}"
+                  f" ({time.perf_counter() - t:.1f}s)")
+            for m in mats:
+                md = m.event_specific_data.materialization.metadata
+                if "episodes" in md:
+                    print(f"      {m.asset_key.to_user_string()}: {md['episodes'].value} episodes, "
+                          f"{md.get('frames').value if 'frames' in md else 0} frames, defects {md['by_defect'].value if 'by_defect' in md else {}}")
+            if not (result.success and passed):
+                failed.append(key)
+    print(f"xembody demo: {len(keys) - len(failed)}/{len(keys)} partitions ok in {time.perf_counter() - t0:.1f}s. "
+          "Browse them with: uv run dagster dev -h 127.0.0.1 (DAGSTER_HOME as above)")
+    return 1 if failed else 0

@@ -1,0 +1,34 @@
+"""Dagster resources: where the project keeps its data, and which dataset profile it builds."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from dagster import ConfigurableResource
+
+from assets.recordings.profiles import Profile, get_profile
+
+
+def default_data_dir() -> str:
+    return os.environ.get("XEMBODY_DATA", str(Path.cwd() / "data"))
+
+
+class StorageResource(ConfigurableResource):
+    """Root of the project's data (a local folder; an object-store URI is the scale-out seam)."""
+
+    root: str = ""
+
+    def path(self, *parts: str) -> Path:
+        base = Path(self.root or default_data_dir())
+        return base.joinpath(*parts)
+
+
+class DatasetResource(ConfigurableResource):
+    """The built-in dataset profile (tiny / small / paper) and its seed."""
+
+    profile: str = os.environ.get("XEMBODY_PROFILE", "small")
+    seed: int = 0
+
+    def get(self) -> Profile:
+        return get_profile(self.profile).with_overrides(seed=self.seed)

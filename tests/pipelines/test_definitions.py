@@ -1,0 +1,74 @@
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from dagster import DagsterInstance, Definitions, materialize
+
+from assets.recordings.build import verify_manifest
+from pipelines.definitions import MAIN_JOB, defs
+from pipelines.recordings import raw_recordings, recordings_match_manifest, robot_partitions
+from pipelines.resources import DatasetResource, StorageResource
+from sim_eval.robots.registry import robot_names
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_definitions_load_and_validate():
+    Definitions.validate_loadable(defs)
+    repo = defs.get_repository_def()
+    keys = {k.to_user_string() for k in repo.asset_graph.get_all_asset_keys()}
+    assert "raw_recordings" in keys
+    assert set(robot_partitions.get_partition_keys()) == set(robot_names())
+    assert defs.resolve_job_def(MAIN_JOB) is not None
+
+
+def test_raw_recordings_partition_materializes_with_counts(tmp_path):
+    resources = {"storage": StorageResource(root=str(tmp_path)), "dataset": DatasetResource(profile="tiny")}
+    with DagsterInstance.ephemeral() as instance:
+        result = materialize([raw_recordings, recordings_match_manifest], partition_key="pepper_arm",
+                             resources=resources, instance=instance)
+        assert result.success
+        md = result.asset_materializations_for_node("raw_recordings")[0].metadata
+        assert md["episodes"].value == 5
+        assert md["by_task"].value == {f: 1 for f in ("pick_place", "relocate", "push", "pull", "tool_use")}
+        assert sum(md["by_defect"].value.values()) >= 5
+        checks = result.get_asset_check_evaluations()
+        assert checks and all(c.passed for c in checks)
+        # Re-materializing unchanged inputs does no work.
+        again = materialize([raw_recordings], partition_key="pepper_arm", resources=resources, instance=instance)
+        assert again.asset_materializations_for_node("raw_recordings")[0].metadata["up_to_date"].value is True
+    # What the blocking check computes: a tampered file is reported by name.
+    folder = tmp_path / "recordings/tiny/pepper_arm"
+    victim = sorted(folder.glob("*.mcap"))[0]
+    victim.write_bytes(b"x")
+    n, problems = verify_manifest(folder)
+    assert n == 5 and problems == [f"{victim.name}: sha256 differs from the manifest"]
+
+
+def _xembody() -> list[str]:
+    exe = shutil.which("xembody", path=str(Path(sys.executable).parent))
+    return [exe] if exe else [sys.executable, "-m", "pipelines.cli"]
+
+
+def test_cli_generate_tiny(tmp_path):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
+    out = subprocess.run(_xembody() + ["generate", "--profile", "tiny", "--out", str(tmp_path), "--robots",
+                                       "pepper_arm", "--quiet"], capture_output=True, text=True, env=env,
+                         cwd=REPO, timeout=300)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["episodes"] == 5 and summary["robots"]["pepper_arm"]["episodes"] == 5
+    assert len(list((tmp_path / "tiny/pepper_arm").glob("*.mcap"))) == 5
+
+
+def test_cli_errors_are_clear(tmp_path):
+    for args, needle in [(["generate", "--profile", "huge"], "unknown profile 'huge'"),
+                         (["generate", "--robots", "robby"], "unknown robot 'robby'"),
+                         (["generate", "--profile", "tiny", "--robots", "panda"], "robot 'panda' is not part of profile 'tiny'")]:
+        out = subprocess.run(_xembody() + args + ["--out", str(tmp_path)], capture_output=True, text=True,
+                             cwd=REPO, timeout=120)
+        assert out.returncode == 2
+        assert needle in out.stderr and "Traceback" not in out.stderr
