@@ -31,13 +31,16 @@ Violation kinds (``KINDS``):
     ``collision_filter_pairs``), so every robot's home configuration is collision-free.
 ``workspace``
     the commanded tool point (FK of the joint target, or the integrated ee target) lies
-    outside the embodiment descriptor's workspace box widened by ``workspace_margin``.
+    outside the embodiment descriptor's workspace box widened by ``workspace_margin`` (5 cm
+    by default: the box is a Monte Carlo estimate that falls a few cm short of the true reach).
 
-Repair: joint targets are clipped to the joint limits; ee targets are projected through IK
-(the closest configuration IK reaches, within limits); then the joint path is rate-limited to
-``velocity_safety`` times the velocity limits at the control rate, by scaling each tick's joint
-step uniformly (the direction of motion is kept). ``q_path`` is that repaired, executed path;
-collision, clearance and the repaired ee deltas are computed along it.
+Repair: joint targets are clipped to the joint limits; ee targets are clamped into the
+workspace box (widened by the margin) and projected through IK (the closest configuration IK
+reaches, within limits); then the joint path is rate-limited to ``VELOCITY_SAFETY`` (95 %) of
+the velocity limits at the control rate, by scaling each tick's joint step uniformly (the
+direction of motion is kept). ``q_path`` is that repaired, executed path;
+collision, clearance and the repaired ee deltas are computed along it. Collisions, and tool
+points of joint targets outside the workspace, are reported but not repaired.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.geometry import CollisionFilterDeclaration, GeometrySet, Role
+from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
 from pydrake.math import RotationMatrix
 from pydrake.multibody.tree import BodyIndex, JacobianWrtVariable
 
@@ -59,7 +62,9 @@ KINDS = ("joint_position", "joint_velocity", "unreachable", "self_collision", "m
 EE_DELTA_COLUMNS = ("dx", "dy", "dz", "rx", "ry", "rz", "gripper")
 
 DEFAULT_CLEARANCE_M = 0.005
-DEFAULT_WORKSPACE_MARGIN_M = 0.02
+# The descriptor's box comes from 10,000 random configurations and so falls short of the true
+# extremes of reach, by up to 4.6 cm (UR5, measured by maximising each axis with IK).
+DEFAULT_WORKSPACE_MARGIN_M = 0.05
 DEFAULT_POSITION_TOLERANCE_M = 1e-3
 DEFAULT_ROTATION_TOLERANCE_RAD = 1e-2
 VELOCITY_SAFETY = 0.95  # repaired paths move at most this fraction of the velocity limit
@@ -178,7 +183,8 @@ class RobotKinematics:
     """Validation-side view of a loaded robot, built once per robot (``kinematics_for``).
 
     It owns a diagram context separate from ``Robot.context`` so that its collision filters and
-    positions never leak into other users of the shared ``Robot``.
+    positions never leak into other users of the shared ``Robot``. Not thread-safe: the context
+    is mutated by every query (use one process per worker, as Dagster's multiprocess executor does).
     """
 
     def __init__(self, robot: Robot):
@@ -691,7 +697,12 @@ def validate_chunk(
 
     lo_ws, hi_ws = kin.workspace if workspace is None else (
         np.asarray(workspace["lower"], float), np.asarray(workspace["upper"], float))
-    violations += check_workspace(targets, lo_ws, hi_ws, workspace_margin)
+    ws_violations = check_workspace(targets, lo_ws, hi_ws, workspace_margin)
+    violations += ws_violations
+    if ws_violations and spec.action_convention == "ee_delta":
+        # Repair: ee targets outside the box are clamped into it and solved again.
+        P_in = np.clip(P, lo_ws - workspace_margin, hi_ws + workspace_margin)
+        q_ideal, _ = solve_ik_chain(kin, P_in, Rs, q0, True, position_tolerance, rotation_tolerance)
 
     q_path = rate_limit(q_ideal, q0, kin.velocity, rate)
     closest = math.inf
