@@ -1,23 +1,43 @@
 """The Dagster code location of xembody (loaded by workspace.yaml and `dagster dev`)."""
 
-from __future__ import annotations
+from dagster import AssetSelection, Definitions, ScheduleDefinition, define_asset_job
 
-from dagster import AssetSelection, Definitions, define_asset_job
-
-from pipelines.recordings import raw_recordings, recordings_match_manifest, robot_partitions  # noqa: F401
+from pipelines.prepare import (
+    PrepareResource,
+    dataset_splits,
+    episode_windows,
+    normalization_stats,
+    splits_disjoint,
+    stats_from_train_only,
+    synced_conservation,
+    synced_episodes,
+    windows_normalize_finite,
+)
+from pipelines.recordings import raw_recordings, recordings_match_manifest, robot_partitions
 from pipelines.resources import DatasetResource, StorageResource
 
+RECORDINGS_JOB = "xembody_recordings"
 MAIN_JOB = "xembody_main"
 
+recordings_job = define_asset_job(
+    RECORDINGS_JOB,
+    selection=AssetSelection.assets(raw_recordings),
+    description="Generate the built-in recordings for one robot partition.",
+)
 main_job = define_asset_job(
     MAIN_JOB,
-    selection=AssetSelection.all(),
-    description="The whole xembody DAG for one robot partition (run every partition for the full dataset).",
+    selection=AssetSelection.all() - AssetSelection.assets(raw_recordings),
+    description="Everything downstream of the recordings (ingestion, preparation, ...), for all robots at once.",
 )
+weekly_rebuild = ScheduleDefinition(job=main_job, cron_schedule="0 3 * * 1", name="weekly_rebuild")
 
 defs = Definitions(
-    assets=[raw_recordings],
-    asset_checks=[recordings_match_manifest],
-    jobs=[main_job],
-    resources={"storage": StorageResource(), "dataset": DatasetResource()},
+    assets=[raw_recordings, synced_episodes, dataset_splits, normalization_stats, episode_windows],
+    asset_checks=[recordings_match_manifest, synced_conservation, splits_disjoint, stats_from_train_only,
+                  windows_normalize_finite],
+    jobs=[recordings_job, main_job],
+    schedules=[weekly_rebuild],
+    resources={"storage": StorageResource(), "dataset": DatasetResource(), "prepare": PrepareResource()},
 )
+
+__all__ = ["MAIN_JOB", "RECORDINGS_JOB", "defs", "robot_partitions"]

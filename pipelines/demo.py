@@ -25,35 +25,39 @@ def run_demo(profile: str = "small", data_dir: str | None = None, robots: list[s
     os.environ["XEMBODY_DATA"] = str(data)
     os.environ["XEMBODY_PROFILE"] = profile
     home = dagster_home(data)
-    from pipelines.definitions import MAIN_JOB, defs, robot_partitions
+    from pipelines.definitions import MAIN_JOB, RECORDINGS_JOB, defs, robot_partitions
 
-    job = defs.resolve_job_def(MAIN_JOB)
+    rec_job = defs.resolve_job_def(RECORDINGS_JOB)
+    main_job = defs.resolve_job_def(MAIN_JOB)
     keys = robots or [k for k in robot_partitions.get_partition_keys() if k in prof.robots]
     for k in keys:
         get_spec(k)
     print(f"xembody demo: profile '{profile}', data in {data}, Dagster instance in {home}")
     t0 = time.perf_counter()
     failed = []
+    log_cfg = {"loggers": {"console": {"config": {"log_level": "INFO"}}}}
     with DagsterInstance.get() as instance:
-        for key in keys:
+        runs = [(f"recordings[{key}]", rec_job, key) for key in keys] + [("main", main_job, None)]
+        for label, job, key in runs:
             t = time.perf_counter()
-            result = job.execute_in_process(
-                partition_key=key, instance=instance, raise_on_error=False,
-                run_config={"loggers": {"console": {"config": {"log_level": "INFO"}}}},
-            )
+            result = job.execute_in_process(partition_key=key, instance=instance, raise_on_error=False,
+                                            run_config=log_cfg)
             mats = [e for e in result.all_events if e.event_type_value == "ASSET_MATERIALIZATION"]
             checks = [e for e in result.all_events if e.event_type_value == "ASSET_CHECK_EVALUATION"]
             passed = all(e.event_specific_data.passed for e in checks)
-            print(f"  [{key}] run {result.run_id[:8]}: {'ok' if result.success else 'FAILED'}, "
+            print(f"  [{label}] run {result.run_id[:8]}: {'ok' if result.success else 'FAILED'}, "
                   f"{len(mats)} asset(s) materialized, {len(checks)} check(s) {'passed' if passed else 'FAILED'}"
                   f" ({time.perf_counter() - t:.1f}s)")
             for m in mats:
                 md = m.event_specific_data.materialization.metadata
-                if "episodes" in md:
-                    print(f"      {m.asset_key.to_user_string()}: {md['episodes'].value} episodes, "
-                          f"{md.get('frames').value if 'frames' in md else 0} frames, defects {md['by_defect'].value if 'by_defect' in md else {}}")
+                shown = {k: v.value for k, v in md.items() if k in SHOWN}
+                print(f"      {m.asset_key.to_user_string()}: {shown}")
             if not (result.success and passed):
-                failed.append(key)
-    print(f"xembody demo: {len(keys) - len(failed)}/{len(keys)} partitions ok in {time.perf_counter() - t0:.1f}s. "
+                failed.append(label)
+    print(f"xembody demo: {len(runs) - len(failed)}/{len(runs)} runs ok in {time.perf_counter() - t0:.1f}s. "
           "Browse them with: uv run dagster dev -h 127.0.0.1 (DAGSTER_HOME as above)")
     return 1 if failed else 0
+
+
+SHOWN = ("episodes", "frames", "by_defect", "inputs", "kept", "quarantined", "quarantine_reasons", "counts",
+         "groups", "windows", "by_split")

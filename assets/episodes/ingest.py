@@ -1,0 +1,216 @@
+"""Raw logs -> synced, quality-gated LeRobot v3.0 datasets (one per robot), with a JSON report.
+
+Every input episode ends in exactly one place: kept (written to a dataset) or quarantined
+(with a reason and a message naming the file). A file that cannot be read at all counts as
+one quarantined input. Re-running on unchanged inputs with the same settings is a no-op.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from assets.episodes.lerobot_writer import FrameDecodeError, write_robot_dataset
+from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode
+from assets.episodes.types import RawEpisode
+from assets.recordings.generator import atomic_write_bytes
+from sim_eval.robots.registry import robot_names
+
+INGEST_VERSION = "1"
+REPORT_FILE = "ingest_report.json"
+
+
+@dataclass
+class IngestConfig:
+    tolerance_s: float | None = None  # None: half a period of each stream
+    use_videos: bool = True
+    mapping: str | None = None  # ROS 2 topic mapping (YAML)
+
+    def key(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class IngestReport:
+    inputs: list[str]
+    episodes_in: int = 0
+    kept: list[dict] = field(default_factory=list)  # source, episode, robot, frames
+    quarantined: list[dict] = field(default_factory=list)  # source, episode, reason, detail
+    frames: int = 0
+    datasets: dict[str, dict] = field(default_factory=dict)
+    fingerprint: str = ""
+    seconds: float = 0.0
+    skipped: bool = False
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["quarantine_reasons"] = dict(Counter(q["reason"] for q in self.quarantined))
+        d["episodes_kept"] = len(self.kept)
+        d["episodes_quarantined"] = len(self.quarantined)
+        return d
+
+    @property
+    def conserved(self) -> bool:
+        return len(self.kept) + len(self.quarantined) == self.episodes_in
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def expand_sources(sources: Iterable[str | Path]) -> list[Path]:
+    """Files and dataset folders to read. A folder with meta/info.json is one LeRobot dataset;
+    another folder contributes its *.mcap and *.tfrecord* files (recursively)."""
+    out: list[Path] = []
+    for s in sources:
+        p = Path(s)
+        if p.is_dir() and not (p / "meta" / "info.json").is_file():
+            out.extend(sorted(q for q in p.rglob("*") if q.is_file() and (q.suffix == ".mcap" or ".tfrecord" in q.name)))
+        else:
+            out.append(p)
+    return out
+
+
+def fingerprint_inputs(paths: list[Path], cfg: IngestConfig) -> str:
+    h = hashlib.sha256(json.dumps({"v": INGEST_VERSION, "cfg": cfg.key()}, sort_keys=True).encode())
+    for p in sorted(paths):
+        h.update(str(p.name).encode())
+        if p.is_file():
+            h.update(_sha256_file(p).encode())
+        elif p.is_dir():
+            for q in sorted(x for x in p.rglob("*") if x.is_file()):
+                h.update(str(q.relative_to(p)).encode())
+                h.update(_sha256_file(q).encode())
+        else:
+            h.update(b"missing")
+    return h.hexdigest()[:20]
+
+
+def _requires_registry(raw: RawEpisode) -> bool:
+    # Our own recordings and mapped ROS 2 bags name registry robots; foreign datasets keep theirs.
+    return raw.source.suffix == ".mcap"
+
+
+def gate_and_sync(raws: list[RawEpisode], cfg: IngestConfig) -> tuple[list[SyncedEpisode], list[Quarantine]]:
+    known = set(robot_names())
+    kept, quarantined = [], []
+    for raw in raws:
+        issues = quality_issues(raw, known if _requires_registry(raw) else None)
+        if issues:
+            reason, detail = issues[0]
+            quarantined.append(Quarantine(str(raw.source), raw.episode_key, reason,
+                                          detail + (f" (+{len(issues) - 1} more)" if len(issues) > 1 else "")))
+            continue
+        ep = sync_episode(raw, cfg.tolerance_s)
+        post = post_sync_issues(ep)
+        if post:
+            quarantined.append(Quarantine(str(raw.source), raw.episode_key, post[0][0], post[0][1]))
+            continue
+        ep.flags.extend(joint_limit_flags(ep))
+        kept.append(ep)
+    return kept, quarantined
+
+
+def joint_limit_flags(ep: SyncedEpisode) -> list[str]:
+    """Flag (not quarantine) recorded joint positions outside the registry robot's limits."""
+    if ep.raw.robot not in set(robot_names()) or ep.raw.embodiment is None:
+        return []
+    import numpy as np
+
+    lo = np.asarray(ep.raw.embodiment["joint_lower"])
+    hi = np.asarray(ep.raw.embodiment["joint_upper"])
+    if ep.state.shape[1] != lo.size:
+        return [f"state width {ep.state.shape[1]} differs from the robot's {lo.size} joints"]
+    bad = (ep.state < lo - 1e-6) | (ep.state > hi + 1e-6)
+    if bad.any():
+        k, j = map(int, np.argwhere(bad)[0])
+        return [f"joint_limit: {int(bad.sum())} samples outside limits (first: tick {k}, joint {j})"]
+    return []
+
+
+def ingest(
+    sources: Iterable[str | Path],
+    out_dir: str | Path,
+    cfg: IngestConfig | None = None,
+    progress: Callable[[str], None] | None = None,
+    force: bool = False,
+) -> IngestReport:
+    from assets.recordings.readers import read_source
+
+    cfg = cfg or IngestConfig()
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    paths = expand_sources(sources)
+    fp = fingerprint_inputs(paths, cfg)
+    report_path = out_dir / REPORT_FILE
+    if not force and report_path.is_file():
+        old = json.loads(report_path.read_text())
+        if old.get("fingerprint") == fp and all(Path(d["path"]).is_dir() for d in old.get("datasets", {}).values()):
+            if progress:
+                progress(f"ingest: inputs unchanged ({fp}); {old['episodes_kept']} episodes already written")
+            rep = IngestReport(inputs=old["inputs"], episodes_in=old["episodes_in"], kept=old["kept"],
+                               quarantined=old["quarantined"], frames=old["frames"], datasets=old["datasets"],
+                               fingerprint=fp, skipped=True)
+            rep.seconds = time.perf_counter() - t0
+            return rep
+
+    report = IngestReport(inputs=[str(p) for p in paths], fingerprint=fp)
+    by_robot: dict[str, list[SyncedEpisode]] = {}
+    for i, path in enumerate(paths):
+        result = read_source(path, mapping=cfg.mapping)
+        # A file with no readable episode is one quarantined input.
+        for prob in result.problems:
+            report.episodes_in += 1
+            report.quarantined.append({"source": str(prob.source), "episode": prob.episode_key,
+                                       "reason": prob.reason, "detail": prob.detail})
+        report.episodes_in += len(result.episodes)
+        kept, quarantined = gate_and_sync(result.episodes, cfg)
+        for q in quarantined:
+            report.quarantined.append({"source": q.source, "episode": q.episode_key, "reason": q.reason,
+                                       "detail": q.detail})
+        for ep in kept:
+            by_robot.setdefault(ep.raw.robot or "unknown", []).append(ep)
+        if progress and (i % 10 == 0 or i == len(paths) - 1):
+            progress(f"ingest: read {i + 1}/{len(paths)} sources, {sum(map(len, by_robot.values()))} kept, "
+                     f"{len(report.quarantined)} quarantined")
+    datasets_root = out_dir / "lerobot"
+    for robot, eps in sorted(by_robot.items()):
+        eps.sort(key=lambda e: (str(e.raw.source), e.raw.episode_key))
+        try:
+            info = write_robot_dataset(eps, datasets_root, robot, use_videos=cfg.use_videos, progress=progress)
+        except FrameDecodeError as exc:
+            # One bad frame must not sink the robot: quarantine episodes one by one, then retry.
+            good = []
+            for ep in eps:
+                try:
+                    from assets.episodes.lerobot_writer import _decode_frames
+
+                    for cam in ep.image_index:
+                        _decode_frames(ep.raw.images[cam], str(ep.raw.source))
+                    good.append(ep)
+                except FrameDecodeError as e2:
+                    report.quarantined.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key,
+                                               "reason": "undecodable_image", "detail": str(e2)})
+            if progress:
+                progress(f"ingest: {robot}: {exc}; retrying without undecodable episodes")
+            eps = good
+            if not eps:
+                continue
+            info = write_robot_dataset(eps, datasets_root, robot, use_videos=cfg.use_videos, progress=progress)
+        report.datasets[robot] = info
+        for n, ep in enumerate(eps):
+            report.kept.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key, "robot": robot,
+                                "episode_index": n, "frames": ep.n_ticks, "flags": ep.flags})
+            report.frames += ep.n_ticks
+    report.seconds = round(time.perf_counter() - t0, 3)
+    atomic_write_bytes(report_path, json.dumps(report.to_dict(), indent=1, sort_keys=True).encode())
+    return report

@@ -1,0 +1,113 @@
+"""From the synced LeRobot datasets to splits, normalization statistics and the window index.
+
+Reads LeRobot v3.0 parquet files directly with pyarrow (no torch, no video decoding): the
+windowing and statistics stages need only the numeric columns.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from assets.episodes.lerobot_writer import read_episode_meta
+from assets.windows.splits import SplitConfig, assign_splits
+from assets.windows.stats import FeatureSketch, Normalizer, merge_all
+from assets.windows.windowing import WindowConfig, window_starts
+
+STAT_FEATURES = ("observation.state", "action", "action.ee_delta")
+
+
+@dataclass
+class EpisodeArrays:
+    uid: str  # "<robot>/<episode_key>"
+    robot: str
+    episode_index: int
+    convention: str
+    features: dict[str, np.ndarray]  # name -> (T, D)
+
+    @property
+    def n_ticks(self) -> int:
+        return int(next(iter(self.features.values())).shape[0])
+
+
+def load_episodes(dataset_dir: Path) -> list[EpisodeArrays]:
+    """Numeric columns of every episode in one robot's LeRobot dataset."""
+    dataset_dir = Path(dataset_dir)
+    meta = {m["episode_index"]: m for m in read_episode_meta(dataset_dir)}
+    files = sorted((dataset_dir / "data").rglob("*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{dataset_dir}: no parquet data files")
+    table = pa.concat_tables([pq.read_table(f) for f in files])
+    cols = [c for c in STAT_FEATURES if c in table.column_names]
+    out = []
+    ep_col = table.column("episode_index")
+    for idx in sorted(meta):
+        sub = table.filter(pc.equal(ep_col, idx))
+        order = np.argsort(sub.column("frame_index").to_numpy())
+        feats = {c: np.stack(sub.column(c).to_numpy(zero_copy_only=False))[order].astype(float) for c in cols}
+        m = meta[idx]
+        out.append(EpisodeArrays(uid=f"{m['robot']}/{m['episode_key']}", robot=m["robot"], episode_index=idx,
+                                 convention=m.get("action_convention") or "unknown", features=feats))
+    return out
+
+
+def build_splits(episodes: list[EpisodeArrays], cfg: SplitConfig) -> dict[str, dict[str, str]]:
+    return assign_splits([(e.robot, e.uid) for e in episodes], cfg)
+
+
+def episode_sketches(episodes: list[EpisodeArrays]) -> dict[str, dict[str, list]]:
+    """Per-episode sketches (the mergeable unit), keyed by episode uid then feature."""
+    return {e.uid: {f: FeatureSketch.of(v).to_dict() for f, v in e.features.items()} for e in episodes}
+
+
+def build_stats(episodes: list[EpisodeArrays], splits: dict[str, dict[str, str]], version: str) -> dict:
+    """Statistics per (robot, action convention, feature) from the train split only."""
+    per_ep = episode_sketches(episodes)
+    groups: dict[str, dict] = {}
+    for e in episodes:
+        if splits[e.uid]["split"] != "train":
+            continue
+        key = f"{e.robot}|{e.convention}"
+        g = groups.setdefault(key, {"robot": e.robot, "action_convention": e.convention, "episodes": [],
+                                    "features": {}})
+        g["episodes"].append(e.uid)
+    for key, g in groups.items():
+        for feat in STAT_FEATURES:
+            sks = [FeatureSketch.from_dict(per_ep[u][feat]) for u in g["episodes"] if feat in per_ep[u]]
+            if sks:
+                merged = merge_all(sks)
+                g["features"][feat] = {"summary": merged.summary(), "sketch": merged.to_dict()}
+    return {"version": version, "source_split": "train", "groups": groups, "episode_sketches": per_ep}
+
+
+def normalizer(stats: dict, robot: str, convention: str, feature: str) -> Normalizer:
+    try:
+        g = stats["groups"][f"{robot}|{convention}"]
+        return Normalizer.from_sketch(FeatureSketch.from_dict(g["features"][feature]["sketch"]))
+    except KeyError:
+        raise KeyError(f"no normalization stats for robot '{robot}', convention '{convention}', feature '{feature}'") from None
+
+
+def build_window_index(episodes: list[EpisodeArrays], splits: dict[str, dict[str, str]], cfg: WindowConfig) -> pa.Table:
+    rows: dict[str, list] = {k: [] for k in ("robot", "uid", "episode_index", "start", "n_ticks", "valid_actions",
+                                             "split", "platform")}
+    for e in episodes:
+        T = e.n_ticks
+        s = splits[e.uid]
+        for start in window_starts(T, cfg):
+            rows["robot"].append(e.robot)
+            rows["uid"].append(e.uid)
+            rows["episode_index"].append(e.episode_index)
+            rows["start"].append(int(start))
+            rows["n_ticks"].append(T)
+            rows["valid_actions"].append(int(min(cfg.chunk_size, T - start)))
+            rows["split"].append(s["split"])
+            rows["platform"].append(s["platform"])
+    table = pa.table(rows)
+    return table.replace_schema_metadata({"window_config": json.dumps(asdict(cfg))})

@@ -1,0 +1,53 @@
+"""Trajectory-level splits (70/15/15, seeded) and the source / held-out target platform split."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+SPLITS = ("train", "val", "test")
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    fractions: tuple[float, float, float] = (0.70, 0.15, 0.15)
+    seed: int = 0
+    target_robots: tuple[str, ...] = ("pepper_arm", "so101")
+
+    def __post_init__(self) -> None:
+        if len(self.fractions) != 3 or abs(sum(self.fractions) - 1.0) > 1e-9 or min(self.fractions) < 0:
+            raise ValueError(f"split fractions must be three non-negative numbers summing to 1, got {self.fractions}")
+
+
+def _stable_int(text: str) -> int:
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
+
+
+def assign_splits(episodes: list[tuple[str, str]], cfg: SplitConfig) -> dict[str, dict[str, str]]:
+    """episodes: (robot, episode_uid) pairs -> {uid: {"split", "platform", "robot"}}.
+
+    Each robot's episodes are shuffled by a seeded permutation of their sorted uids and cut
+    70/15/15, so every robot is represented in every split and the assignment of an episode
+    does not depend on the order the episodes were read in.
+    """
+    by_robot: dict[str, list[str]] = {}
+    for robot, uid in episodes:
+        by_robot.setdefault(robot, []).append(uid)
+    out: dict[str, dict[str, str]] = {}
+    for robot, uids in sorted(by_robot.items()):
+        uids = sorted(set(uids))
+        rng = np.random.default_rng([cfg.seed, _stable_int(robot) % (2**32)])
+        order = rng.permutation(len(uids))
+        n = len(uids)
+        n_train = int(round(cfg.fractions[0] * n))
+        n_val = int(round(cfg.fractions[1] * n))
+        if n >= 3:  # keep val and test non-empty when there is anything to split
+            n_val = max(n_val, 1)
+            n_train = min(n_train, n - n_val - 1)
+        platform = "target" if robot in cfg.target_robots else "source"
+        for rank, i in enumerate(order):
+            split = "train" if rank < n_train else "val" if rank < n_train + n_val else "test"
+            out[uids[i]] = {"split": split, "platform": platform, "robot": robot}
+    return out

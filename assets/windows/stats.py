@@ -1,0 +1,181 @@
+"""Exact, mergeable normalization statistics.
+
+Per (robot, action convention, feature) and per dimension we keep, for every episode:
+exact moments (count, sum, sum of squares, min, max) and a DDSketch-style log-bucket histogram
+(relative accuracy ``ALPHA``). Both merge by addition, so the statistics of any subset of
+episodes (after a filter, a merge of datasets, a new split) are recomputed from the
+per-episode pieces without touching the data, and merging two halves gives exactly the
+statistics of the whole. Quantiles are accurate to ``ALPHA`` relative error — unlike an
+envelope of per-dataset quantiles, which is not a quantile of anything.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ALPHA = 0.005  # relative accuracy of quantiles
+GAMMA = (1 + ALPHA) / (1 - ALPHA)
+LOG_GAMMA = math.log(GAMMA)
+MIN_ABS = 1e-9  # |x| below this counts as zero
+Q_LOW, Q_HIGH = 0.01, 0.99
+
+
+@dataclass
+class DimSketch:
+    count: int = 0
+    total: float = 0.0
+    total_sq: float = 0.0
+    min: float = math.inf
+    max: float = -math.inf
+    zeros: int = 0
+    pos: dict[int, int] = field(default_factory=dict)
+    neg: dict[int, int] = field(default_factory=dict)
+
+    def add(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=float)
+        x = x[np.isfinite(x)]
+        if x.size == 0:
+            return
+        self.count += int(x.size)
+        self.total += float(x.sum())
+        self.total_sq += float((x * x).sum())
+        self.min = min(self.min, float(x.min()))
+        self.max = max(self.max, float(x.max()))
+        small = np.abs(x) < MIN_ABS
+        self.zeros += int(small.sum())
+        for store, vals in ((self.pos, x[(x > 0) & ~small]), (self.neg, -x[(x < 0) & ~small])):
+            if vals.size:
+                keys, counts = np.unique(np.ceil(np.log(vals) / LOG_GAMMA).astype(np.int64), return_counts=True)
+                for k, c in zip(keys.tolist(), counts.tolist()):
+                    store[k] = store.get(k, 0) + c
+
+    def merge(self, other: "DimSketch") -> "DimSketch":
+        out = DimSketch(self.count + other.count, self.total + other.total, self.total_sq + other.total_sq,
+                        min(self.min, other.min), max(self.max, other.max), self.zeros + other.zeros,
+                        dict(self.pos), dict(self.neg))
+        for mine, theirs in ((out.pos, other.pos), (out.neg, other.neg)):
+            for k, c in theirs.items():
+                mine[k] = mine.get(k, 0) + c
+        return out
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.count if self.count else math.nan
+
+    @property
+    def std(self) -> float:
+        if not self.count:
+            return math.nan
+        return math.sqrt(max(self.total_sq / self.count - self.mean**2, 0.0))
+
+    def quantile(self, q: float) -> float:
+        if not self.count:
+            return math.nan
+        rank = q * (self.count - 1)
+        # Ascending order: most negative (largest key in neg) ... zeros ... positive keys ascending.
+        seen = 0
+        for k in sorted(self.neg, reverse=True):
+            seen += self.neg[k]
+            if seen > rank:
+                return float(np.clip(-2 * GAMMA**k / (GAMMA + 1), self.min, self.max))
+        seen += self.zeros
+        if seen > rank:
+            return 0.0
+        for k in sorted(self.pos):
+            seen += self.pos[k]
+            if seen > rank:
+                return float(np.clip(2 * GAMMA**k / (GAMMA + 1), self.min, self.max))
+        return self.max
+
+    def to_dict(self) -> dict:
+        return {"count": self.count, "sum": self.total, "sum_sq": self.total_sq, "min": self.min, "max": self.max,
+                "zeros": self.zeros, "pos": {str(k): v for k, v in sorted(self.pos.items())},
+                "neg": {str(k): v for k, v in sorted(self.neg.items())}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DimSketch":
+        return cls(d["count"], d["sum"], d["sum_sq"], d["min"], d["max"], d["zeros"],
+                   {int(k): v for k, v in d["pos"].items()}, {int(k): v for k, v in d["neg"].items()})
+
+    def __eq__(self, other) -> bool:  # float sums may differ in the last bits after reordering
+        return (isinstance(other, DimSketch) and self.count == other.count and self.zeros == other.zeros
+                and self.pos == other.pos and self.neg == other.neg and self.min == other.min
+                and self.max == other.max and math.isclose(self.total, other.total, rel_tol=1e-9, abs_tol=1e-9)
+                and math.isclose(self.total_sq, other.total_sq, rel_tol=1e-9, abs_tol=1e-9))
+
+
+@dataclass
+class FeatureSketch:
+    dims: list[DimSketch]
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> "FeatureSketch":
+        values = np.atleast_2d(np.asarray(values, dtype=float))
+        sk = cls([DimSketch() for _ in range(values.shape[1])])
+        for j, d in enumerate(sk.dims):
+            d.add(values[:, j])
+        return sk
+
+    def merge(self, other: "FeatureSketch") -> "FeatureSketch":
+        if len(self.dims) != len(other.dims):
+            raise ValueError(f"cannot merge sketches of width {len(self.dims)} and {len(other.dims)}")
+        return FeatureSketch([a.merge(b) for a, b in zip(self.dims, other.dims)])
+
+    def to_dict(self) -> list:
+        return [d.to_dict() for d in self.dims]
+
+    @classmethod
+    def from_dict(cls, d: list) -> "FeatureSketch":
+        return cls([DimSketch.from_dict(x) for x in d])
+
+    def summary(self) -> dict[str, list[float]]:
+        return {
+            "count": [d.count for d in self.dims],
+            "mean": [d.mean for d in self.dims],
+            "std": [d.std for d in self.dims],
+            "min": [d.min for d in self.dims],
+            "max": [d.max for d in self.dims],
+            "q01": [d.quantile(Q_LOW) for d in self.dims],
+            "q99": [d.quantile(Q_HIGH) for d in self.dims],
+        }
+
+
+def merge_all(sketches: list[FeatureSketch]) -> FeatureSketch:
+    if not sketches:
+        raise ValueError("no sketches to merge")
+    out = sketches[0]
+    for s in sketches[1:]:
+        out = out.merge(s)
+    return out
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Maps a feature to [-1, 1] by its q01 / q99 (clipped), and back."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+    @classmethod
+    def from_sketch(cls, sk: FeatureSketch) -> "Normalizer":
+        s = sk.summary()
+        return cls(np.asarray(s["q01"], float), np.asarray(s["q99"], float))
+
+    @property
+    def span(self) -> np.ndarray:
+        return self.high - self.low
+
+    def normalize(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        span = self.span
+        safe = np.where(span > 1e-12, span, 1.0)
+        y = 2.0 * (x - self.low) / safe - 1.0
+        y = np.where(span > 1e-12, y, 0.0)  # a constant dimension carries no information
+        return np.clip(y, -1.0, 1.0)
+
+    def unnormalize(self, y: np.ndarray) -> np.ndarray:
+        y = np.clip(np.asarray(y, dtype=float), -1.0, 1.0)
+        return (y + 1.0) / 2.0 * self.span + self.low
