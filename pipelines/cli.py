@@ -10,10 +10,12 @@ import time
 from pathlib import Path
 
 from assets.recordings.expert import UnreachableTargetError
+from sim_eval.validation import InvalidActionError
 from assets.recordings.profiles import PROFILES, UnknownProfileError, get_profile
 from sim_eval.robots.registry import UnknownRobotError, get_spec
 
-EXPECTED_ERRORS = (UnknownRobotError, UnknownProfileError, UnreachableTargetError, ValueError, FileNotFoundError)
+EXPECTED_ERRORS = (UnknownRobotError, UnknownProfileError, UnreachableTargetError, InvalidActionError, ValueError,
+                   FileNotFoundError, KeyError)
 
 
 def _setup_env() -> None:
@@ -73,6 +75,58 @@ def cmd_robots(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_ingest(args: argparse.Namespace) -> int:
+    from assets.episodes.ingest import IngestConfig, ingest
+
+    cfg = IngestConfig(tolerance_s=args.tolerance, use_videos=not args.images, mapping=args.mapping)
+    report = ingest(args.sources, args.out, cfg, progress=None if args.quiet else (lambda m: print(m, file=sys.stderr)),
+                    force=args.force)
+    d = report.to_dict()
+    if args.report:
+        Path(args.report).write_text(json.dumps(d, indent=1, sort_keys=True))
+    print(json.dumps({k: d[k] for k in ("episodes_in", "episodes_kept", "episodes_quarantined", "frames",
+                                         "quarantine_reasons", "fingerprint", "skipped")}, indent=1))
+    return 0 if report.conserved else 1
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from sim_eval.validation import validate_chunk
+
+    path = Path(args.actions)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    if path.suffix == ".npz":
+        data = np.load(path)
+        actions = data["actions"]
+        q_start = data["q_start"] if "q_start" in data else None
+    elif path.suffix == ".npy":
+        actions, q_start = np.load(path), None
+    else:
+        doc = json.loads(path.read_text())
+        actions, q_start = np.asarray(doc["actions"], float), doc.get("q_start")
+    chunks = actions if actions.ndim == 3 else actions[None]
+    results = []
+    for i, chunk in enumerate(chunks):
+        qs = None if q_start is None else np.asarray(q_start, float)
+        qs = qs[i] if qs is not None and qs.ndim == 2 else qs
+        r = validate_chunk(args.robot, chunk, qs)
+        results.append({"chunk": i, "executable": r.executable, "counts": r.counts, "repair_size": r.repair_size,
+                        "violations": [{"kind": v.kind, "step": v.step, "joint": v.joint, "detail": v.detail}
+                                       for v in r.violations[:50]]})
+    rate = sum(r["executable"] for r in results) / len(results)
+    print(json.dumps({"robot": args.robot, "chunks": len(results), "executable_rate": rate, "results": results},
+                     indent=1, default=float))
+    return 0 if rate == 1.0 else 1
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from pipelines.compare import run_compare
+
+    return run_compare(experiment=args.experiment, out=args.out, tracking=args.tracking)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="xembody", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -90,6 +144,25 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--data", default=None, help="data folder (default ./data or $XEMBODY_DATA)")
     d.add_argument("--robots", nargs="*", help="only these robot partitions")
     d.set_defaults(func=cmd_demo)
+    i = sub.add_parser("ingest", help="read raw logs (MCAP, ROS 2 MCAP, LeRobot, RLDS) into synced LeRobot v3 datasets")
+    i.add_argument("sources", nargs="+", help="files or folders")
+    i.add_argument("--out", required=True)
+    i.add_argument("--mapping", help="YAML topic mapping for ROS 2 MCAP files")
+    i.add_argument("--report", help="write the JSON ingest report here")
+    i.add_argument("--tolerance", type=float, default=None, help="sync tolerance [s] (default: half a period)")
+    i.add_argument("--images", action="store_true", help="store frames as PNG images instead of video")
+    i.add_argument("--force", action="store_true")
+    i.add_argument("--quiet", action="store_true")
+    i.set_defaults(func=cmd_ingest)
+    v = sub.add_parser("validate", help="check action chunks on a robot with Drake (limits, IK, collisions)")
+    v.add_argument("robot")
+    v.add_argument("actions", help=".npz (actions[, q_start]), .npy or .json {actions, q_start}")
+    v.set_defaults(func=cmd_validate)
+    c = sub.add_parser("compare", help="print the comparison tables from MLflow and write the plots")
+    c.add_argument("--experiment", default="xembody")
+    c.add_argument("--out", default="reports", help="folder for tables and plots")
+    c.add_argument("--tracking", default=None, help="MLflow folder (default data/mlflow or $XEMBODY_MLFLOW)")
+    c.set_defaults(func=cmd_compare)
     r = sub.add_parser("robots", help="list the embodiment registry")
     r.add_argument("names", nargs="*")
     r.add_argument("--json", action="store_true")

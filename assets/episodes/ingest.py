@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -211,6 +212,11 @@ def ingest(
             report.kept.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key, "robot": robot,
                                 "episode_index": n, "frames": ep.n_ticks, "flags": ep.flags})
             report.frames += ep.n_ticks
+    # Datasets of robots that no longer have kept episodes would be read as current: remove them.
+    if datasets_root.is_dir():
+        for d in datasets_root.iterdir():
+            if d.is_dir() and d.name not in report.datasets and (d / "meta" / "xembody_episodes.jsonl").is_file():
+                shutil.rmtree(d)
     report.seconds = round(time.perf_counter() - t0, 3)
     atomic_write_bytes(report_path, json.dumps(report.to_dict(), indent=1, sort_keys=True).encode())
     return report

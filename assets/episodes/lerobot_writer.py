@@ -119,6 +119,10 @@ def write_robot_dataset(
     progress: Callable[[str], None] | None = None,
 ) -> dict:
     """Write one robot's kept episodes as a LeRobot v3.0 dataset at ``root/robot``."""
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole config at info level per video
+    import av
+
+    av.logging.set_level(av.logging.ERROR)
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if not episodes:
@@ -135,7 +139,7 @@ def write_robot_dataset(
     features = dataset_features(first, shapes, use_videos)
     try:
         ds = LeRobotDataset.create(repo_id=f"xembody/{robot}", fps=int(round(fps)), features=features, root=tmp,
-                                   robot_type=robot, use_videos=use_videos)
+                                   robot_type=robot, use_videos=use_videos, video_backend="pyav")
         ep_lines, label_lines = [], []
         frames_total = 0
         for n, ep in enumerate(episodes):

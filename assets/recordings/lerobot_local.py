@@ -1,0 +1,544 @@
+"""Reader for local LeRobot dataset folders (codebase v2.0, v2.1 and v3.0), with pyarrow only.
+
+Layouts read (``meta/info.json`` says which):
+
+- v2.0 / v2.1: ``meta/episodes.jsonl`` (``episode_index``, ``tasks``, ``length``),
+  ``meta/tasks.jsonl`` (``task_index``, ``task``), one parquet file per episode at
+  ``info["data_path"]`` and one mp4 per (episode, video key) at ``info["video_path"]``
+  (templates over ``episode_chunk``, ``episode_index``, ``video_key``).
+- v3.0: ``meta/episodes/chunk-*/file-*.parquet`` (per episode: ``data/chunk_index``,
+  ``data/file_index``, ``dataset_from_index``, ``dataset_to_index``, and per video key
+  ``videos/<key>/chunk_index``, ``file_index``, ``from_timestamp``, ``to_timestamp``),
+  ``meta/tasks.parquet``, data files holding many episodes and mp4 files holding many
+  episodes back to back.
+
+Videos are not decoded. Each camera becomes ``TimedImages(encoding="video:<mp4 path>")`` whose
+``frames[i]`` is the time (seconds, float) of row ``i`` inside that mp4 (v3: the episode's
+``from_timestamp`` plus the row's ``timestamp``, as LeRobot queries it) and whose
+``frame_indices[i]`` is the frame number inside the mp4 (``round(time * fps)``). The mp4 is
+probed (container metadata and packet timestamps, no decoding) so that a missing file, a frame
+count that differs from the rows, or an offset between row and video timestamps is reported.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+
+SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+# Bookkeeping columns: not signals.
+INDEX_COLUMNS = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+
+
+class LeRobotFolderError(ValueError):
+    """A LeRobot folder cannot be read at all; names the folder and the problem."""
+
+    def __init__(self, root: Path | str, problem: str, reason: str = "bad_metadata"):
+        self.root, self.problem, self.reason = Path(root), problem, reason
+        super().__init__(f"{root}: {problem}")
+
+
+def is_lerobot_folder(path: Path | str) -> bool:
+    return (Path(path) / "meta" / "info.json").is_file()
+
+
+# ---------------------------------------------------------------------------------------------
+# metadata
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    rows = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                raise LeRobotFolderError(path.parents[1], f"{path.name} line {n} is not JSON ({exc})") from exc
+    return rows
+
+
+def _info(root: Path) -> dict:
+    p = root / "meta" / "info.json"
+    if not p.is_file():
+        raise LeRobotFolderError(root, "no meta/info.json (not a LeRobot dataset folder)", "unknown_format")
+    try:
+        info = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise LeRobotFolderError(root, f"meta/info.json is not JSON ({exc})") from exc
+    for key in ("codebase_version", "fps", "features"):
+        if key not in info:
+            raise LeRobotFolderError(root, f"meta/info.json has no '{key}'")
+    if info["codebase_version"] not in SUPPORTED_VERSIONS:
+        raise LeRobotFolderError(
+            root, f"unsupported codebase_version '{info['codebase_version']}' (supported: {', '.join(SUPPORTED_VERSIONS)})",
+            "unsupported_version")
+    return info
+
+
+def _tasks(root: Path, version: str) -> dict[int, str]:
+    if version == "v3.0":
+        p = root / "meta" / "tasks.parquet"
+        if not p.is_file():
+            raise LeRobotFolderError(root, "no meta/tasks.parquet")
+        t = pq.read_table(p)
+        cols = t.column_names
+        # LeRobot writes the task text as the pandas index: a column named "task" (or
+        # "__index_level_0__" when the index was unnamed).
+        text_col = next((c for c in ("task", "__index_level_0__") if c in cols), None)
+        if text_col is None or "task_index" not in cols:
+            raise LeRobotFolderError(root, f"meta/tasks.parquet has columns {cols}, expected 'task' and 'task_index'")
+        return {int(i): str(s) for i, s in zip(t["task_index"].to_pylist(), t[text_col].to_pylist())}
+    p = root / "meta" / "tasks.jsonl"
+    if not p.is_file():
+        raise LeRobotFolderError(root, "no meta/tasks.jsonl")
+    return {int(r["task_index"]): str(r["task"]) for r in _read_jsonl(p)}
+
+
+def _episodes_v2(root: Path) -> list[dict]:
+    p = root / "meta" / "episodes.jsonl"
+    if not p.is_file():
+        raise LeRobotFolderError(root, "no meta/episodes.jsonl")
+    return _read_jsonl(p)
+
+
+def _episodes_v3(root: Path) -> list[dict]:
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise LeRobotFolderError(root, "no meta/episodes/chunk-*/file-*.parquet")
+    rows = []
+    for f in files:
+        t = pq.read_table(f)
+        t = t.select([c for c in t.column_names if not c.startswith("stats/")])
+        rows.extend(t.to_pylist())
+    return sorted(rows, key=lambda r: int(r["episode_index"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# hashing
+
+
+@lru_cache(maxsize=1024)
+def _sha256_cached(path: str, _size: int, _mtime: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _sha256(path: Path) -> str:
+    st = path.stat()
+    return _sha256_cached(str(path), st.st_size, st.st_mtime_ns)
+
+
+def _episode_digest(root: Path, files: list[Path]) -> str:
+    """sha256 over the dataset's meta files and the files holding this episode (path + content hash)."""
+    meta = sorted(p for p in (root / "meta").rglob("*") if p.is_file())
+    h = hashlib.sha256()
+    for p in meta + sorted(set(files)):
+        if p.is_file():
+            h.update(f"{p.relative_to(root)}:{_sha256(p)}\n".encode())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# video probing (no decoding)
+
+
+def probe_video(path: Path) -> dict:
+    """Frame count, first/last packet time (s), fps, size of an mp4 — from its packets, not decoded."""
+    import av
+
+    with av.open(str(path)) as c:
+        if not c.streams.video:
+            raise ValueError("no video stream")
+        s = c.streams.video[0]
+        pts = sorted(p.pts for p in c.demux(s) if p.pts is not None)
+        tb = float(s.time_base)
+        return {
+            "n_frames": len(pts), "first_s": pts[0] * tb if pts else None, "last_s": pts[-1] * tb if pts else None,
+            "fps": float(s.average_rate) if s.average_rate else None, "width": s.codec_context.width,
+            "height": s.codec_context.height, "codec": s.codec_context.name,
+        }
+
+
+# ---------------------------------------------------------------------------------------------
+# reading
+
+
+def _format_path(template: str, **kw) -> str:
+    class _Keep(dict):
+        def __missing__(self, key):  # leave unknown fields visible in the error
+            return "{" + key + "}"
+
+    return template.format_map(_Keep(**kw))
+
+
+def _column_array(table: pa.Table, name: str) -> np.ndarray:
+    col = table[name].combine_chunks()
+    if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type):
+        lengths = set(col.value_lengths().to_pylist()) if not pa.types.is_fixed_size_list(col.type) else {col.type.list_size}
+        if len(lengths) > 1:
+            width = max(v for v in lengths if v is not None)
+            rows = [np.asarray(r, dtype=float) if r is not None else np.zeros(0) for r in col.to_pylist()]
+            out = np.full((len(rows), width), np.nan)
+            for i, r in enumerate(rows):
+                out[i, : r.size] = r
+            return out
+        flat = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64)
+        return flat.reshape(len(col), -1)
+    return col.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(col), -1)
+
+
+def _names(feature: dict | None) -> list[str] | None:
+    if not feature:
+        return None
+    names = feature.get("names")
+    if isinstance(names, list) and names and all(isinstance(n, str) for n in names):
+        return list(names)
+    if isinstance(names, dict):  # e.g. {"motors": [...]}
+        for v in names.values():
+            if isinstance(v, list) and all(isinstance(n, str) for n in v):
+                return list(v)
+    return None
+
+
+def read_lerobot(root: str | Path, probe_videos: bool = True) -> ReadResult:
+    """Read a local LeRobot dataset folder: one ``RawEpisode`` per episode.
+
+    Args:
+        root: the dataset folder (the one holding ``meta/info.json``).
+        probe_videos: open each mp4 (packets only) to check its frame count and timing.
+
+    Returns:
+        ``ReadResult``; unreadable metadata gives one ``SourceProblem`` for the folder, an
+        episode whose data cannot be read gives one for that episode.
+    """
+    root = Path(root)
+    result = ReadResult()
+    try:
+        info = _info(root)
+        version = info["codebase_version"]
+        tasks = _tasks(root, version)
+        episodes = _episodes_v3(root) if version == "v3.0" else _episodes_v2(root)
+    except LeRobotFolderError as exc:
+        result.problems.append(SourceProblem(root, None, exc.reason, str(exc)))
+        return result
+    except (OSError, pa.ArrowException, KeyError, ValueError, TypeError) as exc:
+        result.problems.append(SourceProblem(root, None, "bad_metadata", f"{root}: unreadable metadata ({type(exc).__name__}: {exc})"))
+        return result
+
+    fps = float(info["fps"])
+    features = info["features"]
+    video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
+    image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
+    folder_notes = _folder_notes(root, info, version, episodes, video_keys)
+    data_cache: dict[Path, pa.Table] = {}
+    probe_cache: dict[Path, dict | Exception] = {}
+
+    for ep in episodes:
+        idx = int(ep["episode_index"])
+        key = f"episode_{idx:06d}"
+        try:
+            raw = _read_episode(root, info, version, fps, tasks, ep, video_keys, image_keys, list(folder_notes),
+                                data_cache, probe_cache, probe_videos)
+        except _EpisodeError as exc:
+            result.problems.append(SourceProblem(root, key, exc.reason, f"{root} [{key}]: {exc}"))
+            continue
+        except (OSError, pa.ArrowException, KeyError, ValueError, TypeError, IndexError) as exc:
+            result.problems.append(SourceProblem(root, key, "bad_episode",
+                                                 f"{root} [{key}]: unreadable ({type(exc).__name__}: {exc})"))
+            continue
+        result.episodes.append(raw)
+    declared = info.get("total_episodes")
+    if declared is not None and int(declared) != len(episodes):
+        result.problems.append(SourceProblem(root, None, "count_mismatch",
+                                             f"{root}: info.json declares {declared} episodes, the episode index lists {len(episodes)}"))
+    return result
+
+
+class _EpisodeError(ValueError):
+    def __init__(self, reason: str, message: str):
+        self.reason = reason
+        super().__init__(message)
+
+
+def _folder_notes(root: Path, info: dict, version: str, episodes: list[dict], video_keys: list[str]) -> list[str]:
+    """Dataset-level quirks, repeated in every episode's ``problems``."""
+    notes = []
+    videos_dir = root / "videos"
+    for vk in video_keys:
+        pattern = f"{vk}/**/*.mp4" if version == "v3.0" else f"**/{vk}/*.mp4"
+        if not (videos_dir.is_dir() and any(videos_dir.glob(pattern))):
+            notes.append(f"declared video key {vk} has no files")
+    if version != "v3.0":
+        expected_chunks = -(-len(episodes) // int(info.get("chunks_size") or 1000)) if episodes else 0
+        if "total_chunks" in info and int(info["total_chunks"]) != expected_chunks:
+            notes.append(f"info.json declares total_chunks={info['total_chunks']} for {len(episodes)} episodes "
+                         f"(expected {expected_chunks})")
+        if "total_videos" in info:
+            n_mp4 = sum(1 for _ in videos_dir.glob("**/*.mp4")) if videos_dir.is_dir() else 0
+            if int(info["total_videos"]) != n_mp4:
+                notes.append(f"info.json declares total_videos={info['total_videos']}; the folder has {n_mp4} mp4 files")
+    return notes
+
+
+def _data_file_v2(root: Path, info: dict, idx: int, notes: list[str]) -> Path:
+    chunks_size = int(info.get("chunks_size") or 1000)
+    template = info.get("data_path", "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
+    p = root / _format_path(template, episode_chunk=idx // chunks_size, episode_index=idx)
+    if p.is_file():
+        return p
+    # Some published datasets put {episode_index} where {episode_chunk} belongs (the GR1 sample:
+    # "data/chunk-{episode_index:03d}/..."); the file then sits in chunk idx // chunks_size.
+    fixed = re.sub(r"chunk-\{episode_index(:[^}]*)?\}", lambda m: "chunk-{episode_chunk" + (m.group(1) or "") + "}", template)
+    alt = root / _format_path(fixed, episode_chunk=idx // chunks_size, episode_index=idx)
+    if alt.is_file():
+        notes.append(f"info.json data_path '{template}' does not resolve for episode {idx}; read {alt.relative_to(root)}")
+        return alt
+    found = sorted((root / "data").glob(f"**/episode_{idx:06d}.parquet"))
+    if found:
+        notes.append(f"info.json data_path '{template}' does not resolve for episode {idx}; found {found[0].relative_to(root)}")
+        return found[0]
+    raise _EpisodeError("missing_file", f"data file {p.relative_to(root)} not found")
+
+
+def _video_file_v2(root: Path, info: dict, idx: int, vk: str, notes: list[str]) -> Path | None:
+    chunks_size = int(info.get("chunks_size") or 1000)
+    template = info.get("video_path") or "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    p = root / _format_path(template, episode_chunk=idx // chunks_size, episode_index=idx, video_key=vk)
+    if p.is_file():
+        return p
+    fixed = re.sub(r"chunk-\{episode_index(:[^}]*)?\}", lambda m: "chunk-{episode_chunk" + (m.group(1) or "") + "}", template)
+    alt = root / _format_path(fixed, episode_chunk=idx // chunks_size, episode_index=idx, video_key=vk)
+    if alt.is_file():
+        notes.append(f"info.json video_path '{template}' does not resolve for episode {idx}; read {alt.relative_to(root)}")
+        return alt
+    found = sorted((root / "videos").glob(f"**/{vk}/episode_{idx:06d}.mp4")) if (root / "videos").is_dir() else []
+    if found:
+        notes.append(f"info.json video_path does not resolve for {vk} episode {idx}; found {found[0].relative_to(root)}")
+        return found[0]
+    return None
+
+
+def _read_episode(root, info, version, fps, tasks, ep, video_keys, image_keys, notes, data_cache, probe_cache,
+                  probe_videos) -> RawEpisode:
+    idx = int(ep["episode_index"])
+    key = f"episode_{idx:06d}"
+    features = info["features"]
+    files: list[Path] = []
+    if version == "v3.0":
+        template = info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
+        data_path = root / _format_path(template, chunk_index=int(ep["data/chunk_index"]),
+                                        file_index=int(ep["data/file_index"]))
+        if not data_path.is_file():
+            raise _EpisodeError("missing_file", f"data file {data_path.relative_to(root)} not found")
+    else:
+        data_path = _data_file_v2(root, info, idx, notes)
+    files.append(data_path)
+    if data_path not in data_cache:
+        data_cache.clear()  # one data file at a time: v3 episodes are sorted, so they come in file order
+        data_cache[data_path] = pq.read_table(data_path)
+    table = data_cache[data_path]
+    if "episode_index" in table.column_names:
+        ep_col = table["episode_index"].to_numpy()
+        rows = np.where(ep_col == idx)[0]
+        if version == "v3.0" and "index" in table.column_names and "dataset_from_index" in ep:
+            gidx = table["index"].to_numpy()
+            want = (gidx >= int(ep["dataset_from_index"])) & (gidx < int(ep["dataset_to_index"]))
+            if not np.array_equal(np.where(want)[0], rows):
+                notes.append("rows selected by episode_index differ from dataset_from_index..dataset_to_index; "
+                             "episode_index used")
+        if rows.size == 0:
+            raise _EpisodeError("missing_rows", f"{data_path.relative_to(root)} has no rows with episode_index {idx}")
+        if rows.size != table.num_rows or rows[0] != 0:
+            table = table.take(pa.array(rows))
+    elif version == "v3.0":
+        raise _EpisodeError("bad_episode", f"{data_path.relative_to(root)} has no episode_index column")
+    n = table.num_rows
+    if n == 0:
+        raise _EpisodeError("empty_episode", f"{data_path.relative_to(root)} has no rows")
+
+    # Time base.
+    if "timestamp" in table.column_names:
+        ts = table["timestamp"].to_numpy().astype(np.float64)
+    else:
+        ts = np.arange(n) / fps
+        notes.append(f"no timestamp column: synthesized from the row index at {fps:g} fps")
+    t_ns = np.round(ts * 1e9).astype(np.int64)
+    if n > 1:
+        d = np.diff(ts)
+        if np.any(d <= 0):
+            notes.append(f"timestamps are not increasing at {int((d <= 0).sum())} rows")
+        med = float(np.median(d)) if d.size else 0.0
+        if med > 0 and abs(med * fps - 1.0) > 0.05:
+            notes.append(f"median timestamp step {med:.4f}s does not match fps {fps:g}")
+    if abs(ts[0]) > 0.5 / fps:
+        notes.append(f"first timestamp is {ts[0]:.4f}s, not 0")
+    if "frame_index" not in table.column_names:
+        notes.append("no frame_index column")
+    elif not np.array_equal(table["frame_index"].to_numpy(), np.arange(n)):
+        notes.append("frame_index is not 0..n-1")
+
+    state = action = None
+    if STATE_KEY in table.column_names:
+        state = TimedArray(t_ns.copy(), _column_array(table, STATE_KEY), _names(features.get(STATE_KEY)))
+    else:
+        notes.append(f"no {STATE_KEY} column")
+    if ACTION_KEY in table.column_names:
+        action = TimedArray(t_ns.copy(), _column_array(table, ACTION_KEY), _names(features.get(ACTION_KEY)))
+    else:
+        notes.append(f"no {ACTION_KEY} column")
+
+    extras: dict[str, TimedArray] = {}
+    for col in table.column_names:
+        if col in (STATE_KEY, ACTION_KEY) or col in INDEX_COLUMNS or col in image_keys or col in video_keys:
+            continue
+        typ = table.schema.field(col).type
+        if not (pa.types.is_integer(typ) or pa.types.is_floating(typ) or pa.types.is_boolean(typ)
+                or pa.types.is_list(typ) or pa.types.is_fixed_size_list(typ)):
+            continue
+        try:
+            extras[col] = TimedArray(t_ns.copy(), _column_array(table, col), _names(features.get(col)))
+        except (pa.ArrowException, ValueError, TypeError) as exc:
+            notes.append(f"column {col} skipped ({type(exc).__name__}: {exc})")
+
+    # Instruction: the task of the rows (task_index), else the episode's first task.
+    instruction = ""
+    ep_tasks = list(ep.get("tasks") or [])
+    if "task_index" in table.column_names:
+        tix = np.unique(table["task_index"].to_numpy())
+        texts = [tasks.get(int(i)) for i in tix]
+        if any(t is None for t in texts):
+            notes.append(f"task_index {[int(i) for i, t in zip(tix, texts) if t is None]} not in the tasks table")
+        texts = [t for t in texts if t is not None]
+        if texts:
+            instruction = texts[0]
+        if len(texts) > 1:
+            notes.append(f"{len(texts)} tasks within the episode; the first is used")
+    elif ep_tasks:
+        instruction = str(ep_tasks[0])
+    if ep_tasks and instruction and instruction not in ep_tasks:
+        notes.append(f"row task '{instruction}' is not among the episode's tasks {ep_tasks}")
+    extra_tasks = [t for t in ep_tasks if t != instruction]
+    if extra_tasks:
+        notes.append(f"episode also lists tasks {extra_tasks} (not used as the instruction)")
+
+    # Cameras.
+    images: dict[str, TimedImages] = {}
+    for vk in video_keys:
+        ft = features[vk]
+        shape = ft.get("shape") or [None, None, None]
+        vfps = float((ft.get("video_info") or ft.get("info") or {}).get("video.fps", fps))
+        if version == "v3.0":
+            ck = f"videos/{vk}/chunk_index"
+            if ep.get(ck) is None:
+                notes.append(f"declared video key {vk} has no entry in the episode index")
+                continue
+            template = info.get("video_path") or "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+            vpath = root / _format_path(template, video_key=vk, chunk_index=int(ep[ck]),
+                                        file_index=int(ep[f"videos/{vk}/file_index"]))
+            from_ts = float(ep.get(f"videos/{vk}/from_timestamp") or 0.0)
+            to_ts = ep.get(f"videos/{vk}/to_timestamp")
+            if not vpath.is_file():
+                notes.append(f"video file {vpath.relative_to(root)} for {vk} not found")
+                continue
+        else:
+            vpath = _video_file_v2(root, info, idx, vk, notes)
+            from_ts, to_ts = 0.0, None
+            if vpath is None:
+                if not any(n == f"declared video key {vk} has no files" for n in notes):
+                    notes.append(f"video file for {vk} episode {idx} not found")
+                continue
+        files.append(vpath)
+        # LeRobot's convention: row i shows the frame at time from_timestamp + timestamp[i].
+        video_ts = from_ts + ts
+        frame_idx = np.round(video_ts * vfps).astype(np.int64)
+        height, width = shape[0], shape[1]
+        if probe_videos:
+            if vpath not in probe_cache:
+                try:
+                    probe_cache[vpath] = probe_video(vpath)
+                except Exception as exc:  # av raises its own error tree for corrupt files
+                    probe_cache[vpath] = exc
+            pr = probe_cache[vpath]
+            if isinstance(pr, Exception):
+                notes.append(f"video {vpath.relative_to(root)} cannot be opened ({type(pr).__name__}: {pr}); {vk} not kept")
+                continue
+            height, width = pr["height"] or height, pr["width"] or width
+            video_ts, frame_idx = _video_notes(vk, vpath.relative_to(root), pr, video_ts, frame_idx, vfps, from_ts,
+                                               to_ts, version, notes)
+            if (shape[0], shape[1]) != (None, None) and (pr["height"], pr["width"]) != (shape[0], shape[1]):
+                notes.append(f"{vk}: info.json declares {shape[0]}x{shape[1]}, the video is {pr['height']}x{pr['width']}")
+        images[vk] = TimedImages(t_ns=t_ns.copy(), frames=[float(v) for v in video_ts], encoding=f"video:{vpath}",
+                                 height=height, width=width, frame_indices=frame_idx)
+    for ik in image_keys:
+        if ik in table.column_names:
+            col = table[ik].to_pylist()
+            frames = [c.get("bytes") if isinstance(c, dict) else c for c in col]
+            if all(isinstance(f, (bytes, bytearray)) for f in frames):
+                enc = "png" if frames and bytes(frames[0][:4]) == b"\x89PNG" else "jpeg"
+                shape = features[ik].get("shape") or [None, None]
+                images[ik] = TimedImages(t_ns.copy(), [bytes(f) for f in frames], enc, shape[0], shape[1],
+                                         np.arange(n, dtype=np.int64))
+            else:
+                notes.append(f"image column {ik} holds no embedded bytes (paths to image files); not kept")
+        else:
+            notes.append(f"declared image key {ik} has no column in the data")
+
+    declared = {"n_ticks": int(ep["length"])} if "length" in ep else {}
+    if images and "length" in ep:
+        declared["n_frames"] = int(ep["length"])
+    return RawEpisode(
+        source=root, source_sha256=_episode_digest(root, files), episode_key=key,
+        robot=info.get("robot_type"), control_rate_hz=fps, instruction=instruction, state=state, action=action,
+        images=images, extras=extras, declared=declared, embodiment=None, labels=None, action_convention=None,
+        problems=notes,
+    )
+
+
+def _video_notes(vk, rel, pr, video_ts, frame_idx, vfps, from_ts, to_ts, version, notes):
+    """Compare rows with the probed mp4; returns the (video times, frame numbers) to keep.
+
+    When a v2 episode's mp4 has exactly one frame per row but the row timestamps are offset
+    from the frames' times (the GR1 sample: rows at 0.05 s .. 20.80 s, frames at 0.00 s ..
+    20.75 s), rows are paired with frames by index, and the offset is reported.
+    """
+    n = len(video_ts)
+    if version == "v3.0":
+        first = int(round(from_ts * vfps))
+        last = int(round(to_ts * vfps)) if to_ts is not None else first + n
+        if last > pr["n_frames"]:
+            notes.append(f"{vk}: {rel} has {pr['n_frames']} frames, the episode needs frames {first}..{last - 1}")
+        if to_ts is not None and last - first != n:
+            notes.append(f"{vk}: episode spans {last - first} frames in {rel} for {n} rows")
+        return video_ts, frame_idx
+    if pr["n_frames"] != n:
+        notes.append(f"{vk}: {rel} has {pr['n_frames']} frames for {n} rows")
+    if pr["first_s"] is not None and n:
+        offset = float(video_ts[0]) - pr["first_s"]
+        if abs(offset) > 0.5 / vfps:
+            past = video_ts[-1] > pr["last_s"] + 0.5 / vfps
+            msg = (f"{vk}: row timestamps start at {video_ts[0]:.4f}s but the video's first frame is at "
+                   f"{pr['first_s']:.4f}s (offset {offset:+.4f}s = {offset * vfps:+.2f} frames); the last row "
+                   f"({video_ts[-1]:.4f}s) {'lies past' if past else 'is within'} the last frame ({pr['last_s']:.4f}s)")
+            if pr["n_frames"] == n:
+                notes.append(msg + "; the video has one frame per row, so rows are paired with frames by index")
+                frame_idx = np.arange(n, dtype=np.int64)
+                video_ts = pr["first_s"] + frame_idx / vfps
+            else:
+                notes.append(msg)
+    if frame_idx.size and frame_idx.max() >= pr["n_frames"]:
+        notes.append(f"{vk}: {int((frame_idx >= pr['n_frames']).sum())} rows map past the video's last frame")
+    return video_ts, frame_idx

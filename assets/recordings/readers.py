@@ -1,0 +1,262 @@
+"""One entry for every source format: ``read_source(path) -> ReadResult``.
+
+Detection, in order:
+
+- a folder with ``meta/info.json``: a LeRobot dataset (``lerobot_local.read_lerobot``);
+- a file whose name contains ``.tfrecord``: an RLDS / TFDS shard (``rlds.read_rlds``);
+- an MCAP file (``.mcap`` or MCAP magic): the project's own schema when the header profile is
+  ``xembody`` (``own_mcap.read_recording``, converted here), else ROS 2 through ``mapping``
+  (``ros2_mcap.read_ros2_mcap``);
+- a folder of such files (an RLDS dataset folder, a rosbag2 folder, a folder of recordings):
+  each file in name order.
+
+Every failure is a ``SourceProblem`` (file, reason kind, a message naming the file); no
+exception escapes from inside a library.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.recordings import mcap_schema as S
+from assets.recordings.lerobot_local import is_lerobot_folder, read_lerobot
+from assets.recordings.own_mcap import Recording, RecordingError, read_recording
+from assets.recordings.rlds import read_rlds
+from assets.recordings.ros2_mcap import MCAP_MAGIC, MappingError, Ros2Mapping, as_mapping, read_ros2_mcap
+
+MCAP_SUFFIX = ".mcap"
+
+
+def detect_format(path: str | Path) -> str | None:
+    """'lerobot' | 'rlds' | 'xembody_mcap' | 'ros2_mcap' | 'mcap' (other profile) | 'folder' | None."""
+    path = Path(path)
+    if path.is_dir():
+        return "lerobot" if is_lerobot_folder(path) else "folder"
+    if not path.is_file():
+        return None
+    if ".tfrecord" in path.name:
+        return "rlds"
+    try:
+        with open(path, "rb") as f:
+            magic = f.read(len(MCAP_MAGIC))
+    except OSError:
+        return None
+    if magic == MCAP_MAGIC or path.suffix == MCAP_SUFFIX:
+        profile = _mcap_profile(path)
+        if profile == S.PROFILE:
+            return "xembody_mcap"
+        return "ros2_mcap" if profile in ("ros2", None) else "mcap"
+    return None
+
+
+def _mcap_profile(path: Path) -> str | None:
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_header().profile
+    except Exception:  # unreadable header: the reader that follows reports the file
+        return None
+
+
+def read_source(path: str | Path, mapping: Ros2Mapping | dict | str | Path | None = None) -> ReadResult:
+    """Read any supported source into ``RawEpisode`` records.
+
+    Args:
+        path: a file or a dataset folder.
+        mapping: the ROS 2 topic mapping (``Ros2Mapping``, dict or YAML path); used for ROS 2
+            MCAP files only.
+
+    Returns:
+        ``ReadResult``: episodes plus a ``SourceProblem`` for every file or episode that could
+        not be read (missing, empty, unknown format, corrupt, ...).
+    """
+    path = Path(path)
+    try:
+        return _read(path, mapping)
+    except Exception as exc:  # the last line of defence: report, never raise from deep inside a library
+        return ReadResult(problems=[SourceProblem(path, None, "reader_error",
+                                                  f"{path}: reader failed ({type(exc).__name__}: {exc})")])
+
+
+def _problem(path: Path, reason: str, detail: str) -> ReadResult:
+    return ReadResult(problems=[SourceProblem(path, None, reason, detail)])
+
+
+def _read(path: Path, mapping) -> ReadResult:
+    if not path.exists():
+        return _problem(path, "missing_file", f"{path}: file not found")
+    if path.is_dir():
+        if is_lerobot_folder(path):
+            return read_lerobot(path)
+        return _read_folder(path, mapping)
+    if path.stat().st_size == 0:
+        return _problem(path, "empty_file", f"{path}: empty file")
+    fmt = detect_format(path)
+    if fmt == "rlds":
+        return read_rlds(path)
+    if fmt == "xembody_mcap":
+        return read_own_mcap(path)
+    if fmt == "ros2_mcap":
+        try:
+            mp = as_mapping(mapping)
+        except MappingError as exc:
+            return _problem(path, "bad_mapping", f"{path}: {exc}")
+        return read_ros2_mcap(path, mp)
+    if fmt == "mcap":
+        return _problem(path, "unknown_format", f"{path}: MCAP with profile '{_mcap_profile(path)}' "
+                                                f"(supported: '{S.PROFILE}', 'ros2')")
+    return _problem(path, "unknown_format", f"{path}: unknown format (not a LeRobot folder, an RLDS "
+                                            "*.tfrecord* shard or an MCAP file)")
+
+
+def _read_folder(path: Path, mapping) -> ReadResult:
+    files = sorted(p for p in path.rglob("*") if p.is_file()
+                   and (".tfrecord" in p.name or p.suffix == MCAP_SUFFIX))
+    if not files:
+        return _problem(path, "unknown_format", f"{path}: folder holds no LeRobot meta/info.json, "
+                                                "*.tfrecord* or *.mcap files")
+    result = ReadResult()
+    for f in files:
+        result.extend(read_source(f, mapping))
+    note_duplicates(result.episodes)
+    return result
+
+
+def note_duplicates(episodes: list[RawEpisode]) -> None:
+    """Add a note to every episode whose state and action equal an earlier one's (e.g. Bridge's
+    train and val shards hold the same 25 episodes in another order). Nothing is dropped."""
+    seen: dict[str, RawEpisode] = {}
+    for ep in episodes:
+        if ep.state is None or ep.action is None:
+            continue
+        h = hashlib.sha256()
+        for arr in (ep.state.values, ep.action.values):
+            h.update(str(arr.shape).encode())
+            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        key = h.hexdigest()
+        first = seen.setdefault(key, ep)
+        if first is not ep:
+            ep.problems.append(f"same state and action as {first.source} [{first.episode_key}]: likely a duplicate episode")
+
+
+# ---------------------------------------------------------------------------------------------
+# own schema -> RawEpisode
+
+
+def _reason_for(exc: RecordingError, path: Path) -> str:
+    p = exc.problem
+    if p == "file not found":
+        return "missing_file"
+    if p == "empty file":
+        return "empty_file"
+    if p.startswith("unknown MCAP profile"):
+        return "unknown_format"
+    if p.startswith("missing topic"):
+        return "missing_topic"
+    if p.startswith("missing '") and "metadata" in p:
+        return "missing_metadata"
+    if "undecodable camera image" in p:
+        return "undecodable_image"
+    if "CRCValidationError" in p or "crc validation failed" in p.lower():
+        return "bad_crc"
+    if p.startswith("corrupt or truncated"):
+        try:
+            with open(path, "rb") as f:
+                f.seek(-len(MCAP_MAGIC), 2)
+                if f.read() != MCAP_MAGIC:
+                    return "truncated_mcap"
+        except OSError:
+            pass
+        return "corrupt_mcap"
+    return "bad_recording"
+
+
+def read_own_mcap(path: str | Path) -> ReadResult:
+    """Read one xembody MCAP (``own_mcap``) and convert it to a ``RawEpisode``."""
+    path = Path(path)
+    try:
+        rec = read_recording(path)
+    except RecordingError as exc:
+        return _problem(path, _reason_for(exc, path), str(exc))
+    try:
+        return ReadResult(episodes=[recording_to_raw(rec)])
+    except RecordingError as exc:
+        return _problem(path, _reason_for(exc, path), str(exc))
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        return _problem(path, "bad_recording", f"{path}: cannot convert to an episode ({type(exc).__name__}: {exc})")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def recording_to_raw(rec: Recording) -> RawEpisode:
+    """``own_mcap.Recording`` -> ``RawEpisode`` (state, action, camera, ee_pose, gripper, labels)."""
+    path = rec.path
+    md = rec.episode
+    notes: list[str] = []
+    js = rec.stream(S.TOPIC_JOINT_STATE)
+    names = (rec.embodiment or {}).get("joint_names")
+    q = rec.array(S.TOPIC_JOINT_STATE, "position")
+    state = TimedArray(js.log_time_ns.copy(), q, list(names) if names and len(names) == q.shape[1] else None)
+    act = rec.stream(S.TOPIC_ACTION)
+    action = TimedArray(act.log_time_ns.copy(), rec.array(S.TOPIC_ACTION, "action"))
+    conventions = {m.get("convention") for m in act.messages}
+    convention = md.get("action_convention")
+    if len(conventions - {None}) > 1:
+        notes.append(f"/action carries several conventions {sorted(conventions - {None})}")
+    if convention and conventions - {None} and convention not in conventions:
+        notes.append(f"metadata says action convention '{convention}', /action says {sorted(conventions - {None})}")
+    convention = convention or next(iter(conventions - {None}), None)
+
+    extras: dict[str, TimedArray] = {}
+    grip = [m.get("gripper") for m in js.messages]
+    extras["gripper"] = TimedArray(js.log_time_ns.copy(),
+                                   np.array([[np.nan if g is None else g] for g in grip], dtype=float), ["gripper"])
+    if S.TOPIC_EE_POSE in rec.streams:
+        ee = rec.stream(S.TOPIC_EE_POSE)
+        pos = rec.array(S.TOPIC_EE_POSE, "position")
+        quat = rec.array(S.TOPIC_EE_POSE, "quaternion_wxyz")
+        extras["ee_pose"] = TimedArray(ee.log_time_ns.copy(), np.hstack([pos, quat]),
+                                       ["x", "y", "z", "qw", "qx", "qy", "qz"])
+    else:
+        notes.append(f"no {S.TOPIC_EE_POSE} topic")
+
+    images: dict[str, TimedImages] = {}
+    if S.TOPIC_CAMERA in rec.streams:
+        cam = rec.stream(S.TOPIC_CAMERA)
+        headers = [h for h, _ in cam.messages]
+        frames = [jpeg for _, jpeg in cam.messages]
+        cm = rec.channel_metadata.get(S.TOPIC_CAMERA, {})
+        h = headers[0].get("height") if headers else cm.get("height")
+        w = headers[0].get("width") if headers else cm.get("width")
+        images["rgb"] = TimedImages(
+            t_ns=cam.log_time_ns.copy(), frames=frames, encoding="jpeg",
+            height=int(h) if h is not None else None, width=int(w) if w is not None else None,
+            frame_indices=np.array([hd.get("frame_index", i) for i, hd in enumerate(headers)], dtype=np.int64),
+        )
+    else:
+        notes.append(f"no {S.TOPIC_CAMERA} topic")
+
+    declared = {}
+    for k in ("n_ticks", "n_frames"):
+        if k in md:
+            declared[k] = int(md[k])
+    rate = md.get("control_rate_hz")
+    return RawEpisode(
+        source=path, source_sha256=_sha256(path), episode_key=md.get("episode_id", path.stem),
+        robot=md.get("robot") or (rec.embodiment or {}).get("robot"),
+        control_rate_hz=float(rate) if rate is not None else None,
+        instruction=str(rec.instruction.get("text", "")), state=state, action=action, images=images, extras=extras,
+        declared=declared, embodiment=rec.embodiment, labels=rec.labels, action_convention=convention,
+        problems=notes,
+    )

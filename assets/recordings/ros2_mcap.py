@@ -1,0 +1,759 @@
+"""Reader for ROS 2 MCAP files (CDR, ``ros2msg`` schemas) through a YAML topic mapping.
+
+ROS 2 bags carry no notion of "state" or "action": a mapping says which topic is which::
+
+    robot: panda                 # optional: registry name or the source's robot type
+    control_rate_hz: 15          # optional
+    instruction: "pick up the red cube"   # optional; a topic mapped to `instruction` wins
+    action_convention: joint_position     # optional: joint_position | ee_delta
+    topics:
+      /joint_states:
+        feature: observation.state   # observation.state | action | observation.images.<cam>
+        fields: [position]           #   | ee_pose | gripper | instruction | extras.<name>
+        joints: [j1, j2, j3]         # optional (JointState): pick and order columns by joint name
+      /arm/command:
+        feature: action
+        fields: [position]
+      /wrist/image/compressed:
+        feature: observation.images.wrist
+      /tf:
+        feature: ee_pose
+        child_frame: tool0           # required for tf2_msgs/msg/TFMessage
+      /gripper/state:
+        feature: gripper
+        fields: [position[0]]        # field paths: a.b.c, list[i], list[a:b]
+        stamp: log_time              # auto (header.stamp when set, else log time) | header | log_time
+
+Without ``fields``, standard messages get defaults: ``JointState`` → ``position``;
+``PoseStamped`` → ``pose.position.{x,y,z}``, ``pose.orientation.{w,x,y,z}``; ``TFMessage`` /
+``TransformStamped`` → ``transform.translation.{x,y,z}``, ``transform.rotation.{w,x,y,z}``;
+``std_msgs/String`` → ``data``. Poses are ``[x y z qw qx qy qz]`` as in the project's own
+schema. ``sensor_msgs/Image`` frames are decoded to RGB arrays (``rgb8``); ``CompressedImage``
+frames stay JPEG/PNG bytes (their magic bytes are checked, and fully decoded with
+``verify_images=True``).
+
+Every file that opens gives one ``RawEpisode`` (keyed by the file stem) whose ``declared``
+holds the per-topic message counts of the file's statistics record; decoder failures, CRC
+errors and truncation become ``SourceProblem`` records naming the file, topic and schema.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import re
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+FEATURES = ("observation.state", "action", "ee_pose", "gripper", "instruction")
+FEATURE_PREFIXES = ("observation.images.", "extras.")
+STAMP_MODES = ("auto", "header", "log_time")
+ACTION_CONVENTIONS = ("joint_position", "ee_delta")
+_PATH_RE = re.compile(r"^[A-Za-z_]\w*(\[-?\d*(:-?\d*)?\])*(\.[A-Za-z_]\w*(\[-?\d*(:-?\d*)?\])*)*$")
+_TOKEN_RE = re.compile(r"([A-Za-z_]\w*)|\[(-?\d*)(?::(-?\d*))?\]")
+
+POSE_FIELDS = ("position.x", "position.y", "position.z", "orientation.w", "orientation.x", "orientation.y",
+               "orientation.z")
+TRANSFORM_FIELDS = ("transform.translation.x", "transform.translation.y", "transform.translation.z",
+                    "transform.rotation.w", "transform.rotation.x", "transform.rotation.y", "transform.rotation.z")
+POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")
+
+
+# ---------------------------------------------------------------------------------------------
+# mapping
+
+
+class MappingError(ValueError):
+    """A topic mapping is malformed; names the file (or origin), the key and the problem."""
+
+    def __init__(self, origin: Path | str, problem: str):
+        self.origin, self.problem = origin, problem
+        super().__init__(f"{origin}: {problem}")
+
+
+@dataclass(frozen=True)
+class TopicMapping:
+    topic: str
+    feature: str
+    fields: tuple[str, ...] = ()
+    names: tuple[str, ...] | None = None  # column names (override)
+    joints: tuple[str, ...] | None = None  # JointState: select / order columns by joint name
+    child_frame: str | None = None  # TFMessage: the transform to take
+    parent_frame: str | None = None
+    stamp: str = "auto"
+
+
+@dataclass(frozen=True)
+class Ros2Mapping:
+    topics: tuple[TopicMapping, ...] = ()
+    robot: str | None = None
+    control_rate_hz: float | None = None
+    instruction: str | None = None
+    action_convention: str | None = None
+
+    def for_feature(self, feature: str) -> list[TopicMapping]:
+        return [t for t in self.topics if t.feature == feature]
+
+
+EMPTY_MAPPING = Ros2Mapping()
+_TOP_KEYS = {"topics", "robot", "control_rate_hz", "instruction", "action_convention"}
+_TOPIC_KEYS = {"feature", "fields", "names", "joints", "child_frame", "parent_frame", "stamp"}
+
+
+def load_mapping(path: str | Path) -> Ros2Mapping:
+    """Load a YAML topic mapping; raises ``MappingError`` naming the file and the bad key."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise MappingError(path, "mapping file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise MappingError(path, f"not valid YAML{where} ({getattr(exc, 'problem', exc)})") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MappingError(path, f"cannot read the mapping ({exc})") from exc
+    return parse_mapping(data, origin=path)
+
+
+def parse_mapping(data, origin: Path | str = "<mapping>") -> Ros2Mapping:
+    """Validate a mapping given as a dict (the YAML document); see the module docstring."""
+    if data is None:
+        return EMPTY_MAPPING
+    if not isinstance(data, dict):
+        raise MappingError(origin, f"the mapping must be a YAML mapping (key: value), got {type(data).__name__}")
+    unknown = sorted(set(map(str, data)) - _TOP_KEYS)
+    if unknown:
+        raise MappingError(origin, f"unknown top-level key(s) {unknown}; expected some of {sorted(_TOP_KEYS)}")
+    robot = data.get("robot")
+    if robot is not None and not isinstance(robot, str):
+        raise MappingError(origin, f"'robot' must be a string, got {robot!r}")
+    rate = data.get("control_rate_hz")
+    if rate is not None:
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
+            raise MappingError(origin, f"'control_rate_hz' must be a positive number, got {rate!r}")
+        rate = float(rate)
+    instruction = data.get("instruction")
+    if instruction is not None and not isinstance(instruction, str):
+        raise MappingError(origin, f"'instruction' must be a string, got {instruction!r}")
+    conv = data.get("action_convention")
+    if conv is not None and conv not in ACTION_CONVENTIONS:
+        raise MappingError(origin, f"'action_convention' must be one of {list(ACTION_CONVENTIONS)}, got {conv!r}")
+    topics_raw = data.get("topics") or {}
+    if not isinstance(topics_raw, dict):
+        raise MappingError(origin, f"'topics' must map topic names to settings, got {type(topics_raw).__name__}")
+    topics = []
+    for topic, spec in topics_raw.items():
+        topics.append(_parse_topic(origin, str(topic), spec))
+    for feat in ("observation.state", "action", "ee_pose", "gripper", "instruction"):
+        claimed = [t.topic for t in topics if t.feature == feat]
+        if len(claimed) > 1:
+            raise MappingError(origin, f"feature '{feat}' is mapped from several topics {claimed}; map it from one")
+    cams = [t.feature for t in topics if t.feature.startswith("observation.images.")]
+    if len(cams) != len(set(cams)):
+        raise MappingError(origin, f"a camera feature is mapped from several topics: {sorted(cams)}")
+    return Ros2Mapping(tuple(topics), robot, rate, instruction, conv)
+
+
+def _str_list(origin, topic: str, key: str, value) -> tuple[str, ...]:
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise MappingError(origin, f"topic '{topic}': '{key}' must be a list of strings, got {value!r}")
+    return tuple(value)
+
+
+def _parse_topic(origin, topic: str, spec) -> TopicMapping:
+    if isinstance(spec, str):
+        spec = {"feature": spec}
+    if not isinstance(spec, dict):
+        raise MappingError(origin, f"topic '{topic}': settings must be a mapping with at least 'feature', got {spec!r}")
+    unknown = sorted(set(map(str, spec)) - _TOPIC_KEYS)
+    if unknown:
+        raise MappingError(origin, f"topic '{topic}': unknown key(s) {unknown}; expected some of {sorted(_TOPIC_KEYS)}")
+    feat = spec.get("feature")
+    if not isinstance(feat, str) or not (feat in FEATURES or (feat.startswith(FEATURE_PREFIXES)
+                                                               and len(feat.split(".")[-1]) > 0
+                                                               and feat not in FEATURE_PREFIXES)):
+        raise MappingError(origin, f"topic '{topic}': 'feature' must be one of {list(FEATURES)} or start with "
+                                   f"{list(FEATURE_PREFIXES)}, got {feat!r}")
+    fields = _str_list(origin, topic, "fields", spec["fields"]) if spec.get("fields") is not None else ()
+    for fp in fields:
+        if not _PATH_RE.match(fp):
+            raise MappingError(origin, f"topic '{topic}': field path '{fp}' is not of the form a.b[0].c or a[0:3]")
+    names = _str_list(origin, topic, "names", spec["names"]) if spec.get("names") is not None else None
+    joints = _str_list(origin, topic, "joints", spec["joints"]) if spec.get("joints") is not None else None
+    stamp = spec.get("stamp", "auto")
+    if stamp not in STAMP_MODES:
+        raise MappingError(origin, f"topic '{topic}': 'stamp' must be one of {list(STAMP_MODES)}, got {stamp!r}")
+    for k in ("child_frame", "parent_frame"):
+        if spec.get(k) is not None and not isinstance(spec[k], str):
+            raise MappingError(origin, f"topic '{topic}': '{k}' must be a string, got {spec[k]!r}")
+    return TopicMapping(topic, feat, fields, names, joints, spec.get("child_frame"), spec.get("parent_frame"), stamp)
+
+
+# ---------------------------------------------------------------------------------------------
+# message definitions for writing standard messages (tests, fixtures, exporters)
+
+_SEP = "=" * 80
+_TIME = "int32 sec\nuint32 nanosec"
+_HEADER = "builtin_interfaces/Time stamp\nstring frame_id"
+
+
+def _msgdef(main: str, *deps: tuple[str, str]) -> str:
+    return main + "".join(f"\n{_SEP}\nMSG: {name}\n{text}" for name, text in deps)
+
+
+_DEP_HEADER = (("std_msgs/Header", _HEADER), ("builtin_interfaces/Time", _TIME))
+_DEP_POSE = (("geometry_msgs/Pose", "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation"),
+             ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z"),
+             ("geometry_msgs/Quaternion", "float64 x\nfloat64 y\nfloat64 z\nfloat64 w"))
+_DEP_TRANSFORM = (("geometry_msgs/Transform", "geometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation"),
+                  ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z"),
+                  ("geometry_msgs/Quaternion", "float64 x\nfloat64 y\nfloat64 z\nfloat64 w"))
+_TRANSFORM_STAMPED = "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform"
+
+STANDARD_MSGDEFS: dict[str, str] = {
+    "sensor_msgs/msg/JointState": _msgdef(
+        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort", *_DEP_HEADER),
+    "sensor_msgs/msg/CompressedImage": _msgdef("std_msgs/Header header\nstring format\nuint8[] data", *_DEP_HEADER),
+    "sensor_msgs/msg/Image": _msgdef(
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\n"
+        "uint8[] data", *_DEP_HEADER),
+    "geometry_msgs/msg/PoseStamped": _msgdef("std_msgs/Header header\ngeometry_msgs/Pose pose", *_DEP_HEADER,
+                                             *_DEP_POSE),
+    "geometry_msgs/msg/TransformStamped": _msgdef(_TRANSFORM_STAMPED, *_DEP_HEADER, *_DEP_TRANSFORM),
+    "tf2_msgs/msg/TFMessage": _msgdef("geometry_msgs/TransformStamped[] transforms",
+                                      ("geometry_msgs/TransformStamped", _TRANSFORM_STAMPED), *_DEP_HEADER,
+                                      *_DEP_TRANSFORM),
+    "std_msgs/msg/String": "string data",
+    "std_msgs/msg/Float64MultiArray": _msgdef(
+        "std_msgs/MultiArrayLayout layout\nfloat64[] data",
+        ("std_msgs/MultiArrayLayout", "std_msgs/MultiArrayDimension[] dim\nuint32 data_offset"),
+        ("std_msgs/MultiArrayDimension", "string label\nuint32 size\nuint32 stride")),
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# field access
+
+
+def _short_type(schema_name: str) -> str:
+    """'sensor_msgs/msg/JointState' and 'sensor_msgs/JointState' -> 'sensor_msgs/JointState'."""
+    parts = schema_name.split("/")
+    return f"{parts[0]}/{parts[-1]}" if len(parts) >= 2 else schema_name
+
+
+def _get(obj, name: str):
+    if isinstance(obj, dict):
+        return obj[name]
+    if not hasattr(obj, name):
+        raise KeyError(name)
+    return getattr(obj, name)
+
+
+def resolve_path(msg, path: str):
+    """Follow a field path (``pose.position.x``, ``transforms[0].transform``, ``position[0:7]``)."""
+    obj = msg
+    for m in _TOKEN_RE.finditer(path):
+        name, a, b = m.group(1), m.group(2), m.group(3)
+        if name is not None:
+            obj = _get(obj, name)
+        elif b is None and ":" not in m.group(0):
+            obj = obj[int(a)]
+        else:
+            obj = obj[slice(int(a) if a else None, int(b) if b else None)]
+    return obj
+
+
+def _numeric(value) -> np.ndarray:
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return np.frombuffer(bytes(value), dtype=np.uint8).astype(np.float64)
+    if isinstance(value, str):
+        raise TypeError(f"string value {value[:40]!r} where a number was expected")
+    arr = np.asarray(value, dtype=np.float64)
+    return arr.ravel()
+
+
+def _stamp_ns(msg) -> int | None:
+    try:
+        st = msg.header.stamp if not isinstance(msg, dict) else msg["header"]["stamp"]
+        sec, nsec = _get(st, "sec"), _get(st, "nanosec")
+    except (AttributeError, KeyError, TypeError):
+        return None
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+# ---------------------------------------------------------------------------------------------
+# reading
+
+
+@dataclass
+class _Topic:
+    """Messages of one channel, raw until decoded."""
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    message_encoding: str
+    log_ns: list[int] = field(default_factory=list)
+    data: list[bytes] = field(default_factory=list)
+    n: int = 0
+
+
+def _sha256(path: Path) -> str:
+    st = path.stat()
+    return _sha256_cached(str(path), st.st_size, st.st_mtime_ns)
+
+
+@lru_cache(maxsize=256)
+def _sha256_cached(path: str, _size: int, _mtime: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def mcap_profile(path: str | Path) -> str | None:
+    """The MCAP header's profile ('ros2', 'xembody', ...), or None when the file is no MCAP."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                return None
+            f.seek(0)
+            return make_reader(f).get_header().profile
+    except Exception:  # a header too broken to parse: the caller reports the file
+        return None
+
+
+def read_ros2_mcap(
+    path: str | Path,
+    mapping: Ros2Mapping | dict | str | Path | None = None,
+    verify_images: bool = False,
+) -> ReadResult:
+    """Read one ROS 2 MCAP file into a ``RawEpisode`` through a topic mapping.
+
+    Args:
+        path: the ``.mcap`` file.
+        mapping: a ``Ros2Mapping``, a mapping dict, or a YAML path (``load_mapping``); ``None``
+            maps nothing (the file is opened, validated and its topics counted).
+        verify_images: fully decode every ``CompressedImage`` (default: check magic bytes).
+
+    Returns:
+        ``ReadResult`` with one episode per file that opens; CRC errors, truncation and
+        undecodable schemas become ``SourceProblem`` records.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Header, Message, Schema, Statistics
+    from mcap.stream_reader import CRCValidationError, StreamReader
+
+    path = Path(path)
+    result = ReadResult()
+
+    def problem(reason: str, detail: str) -> ReadResult:
+        result.problems.append(SourceProblem(path, None, reason, detail))
+        return result
+
+    try:
+        mp = as_mapping(mapping)
+    except MappingError as exc:
+        return problem("bad_mapping", f"{path}: {exc}")
+    if not path.is_file():
+        return problem("missing_file", f"{path}: file not found")
+    size = path.stat().st_size
+    if size == 0:
+        return problem("empty_file", f"{path}: empty file")
+    with open(path, "rb") as f:
+        head = f.read(len(MCAP_MAGIC))
+        f.seek(max(0, size - len(MCAP_MAGIC)))
+        tail = f.read(len(MCAP_MAGIC))
+    if head != MCAP_MAGIC:
+        return problem("not_mcap", f"{path}: not an MCAP file (no MCAP magic at the start)")
+    if tail != MCAP_MAGIC:
+        return problem("truncated_mcap", f"{path}: truncated MCAP (no closing magic: the file was cut at {size} bytes)")
+
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    topics: dict[int, _Topic] = {}
+    stats: Statistics | None = None
+    profile = None
+    wanted = {t.topic for t in mp.topics}
+    try:
+        with open(path, "rb") as f:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Message):
+                    ch = channels.get(rec.channel_id)
+                    if ch is None:
+                        return problem("corrupt_mcap", f"{path}: message on channel id {rec.channel_id} "
+                                                       "before (or without) its channel record")
+                    tp = topics.get(ch.id)
+                    if tp is None:
+                        sc = schemas.get(ch.schema_id)
+                        tp = topics[ch.id] = _Topic(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
+                                                    ch.message_encoding)
+                    tp.n += 1
+                    # Keep every message of a mapped topic; only the first of the others (to probe it).
+                    if ch.topic in wanted or tp.n == 1:
+                        tp.log_ns.append(int(rec.log_time))
+                        tp.data.append(bytes(rec.data))
+                elif isinstance(rec, Statistics):
+                    stats = rec
+                elif isinstance(rec, Header):
+                    profile = rec.profile
+    except CRCValidationError as exc:
+        return problem("bad_crc", f"{path}: CRC check failed ({exc})")
+    except (McapError, EOFError, OSError, ValueError, KeyError, IndexError) as exc:
+        return problem("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})")
+    except Exception as exc:  # zstd / lz4 decompression errors come from their own libraries
+        return problem("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})")
+
+    notes: list[str] = []
+    if profile not in ("ros2", None):
+        notes.append(f"MCAP profile is '{profile}', not 'ros2'")
+    counts = {}
+    for cid, ch in sorted(channels.items()):
+        counts[ch.topic] = counts.get(ch.topic, 0) + (topics[cid].n if cid in topics else 0)
+    declared_counts = ({channels[c].topic: int(n) for c, n in stats.channel_message_counts.items() if c in channels}
+                       if stats is not None else None)
+    summary = ", ".join(f"{ch.topic} ({schemas[ch.schema_id].name if ch.schema_id in schemas else 'no schema'}): "
+                        f"{counts[ch.topic]}" for ch in channels.values())
+    notes.append(f"topics: {summary or 'none'}")
+    if declared_counts is not None:
+        for t, n in declared_counts.items():
+            if counts.get(t, 0) != n:
+                notes.append(f"statistics record declares {n} messages on {t}, the file holds {counts.get(t, 0)}")
+
+    # Decode: every message of a mapped topic, the first message of the others.
+    from mcap_ros2.decoder import DecoderFactory
+
+    factory = DecoderFactory()
+    decoded: dict[str, tuple[_Topic, list]] = {}
+    for cid, tp in topics.items():
+        ch = channels[cid]
+        sc = schemas.get(ch.schema_id)
+        where = f"{path}: topic {tp.topic} (schema {tp.schema_name or 'none'}, {tp.schema_encoding or 'no'} encoding)"
+        err = io.StringIO()
+        try:
+            with contextlib.redirect_stderr(err):
+                dec = factory.decoder_for(ch.message_encoding, sc)
+        except Exception as exc:  # the vendored rosidl parser raises its own exception types
+            said = err.getvalue().strip().replace("\n", " ")
+            result.problems.append(SourceProblem(path, path.stem, "undecodable_schema",
+                                                 f"{where}: the ROS 2 decoder rejects the schema "
+                                                 f"({type(exc).__name__}: {exc}{'; ' + said if said else ''}); "
+                                                 f"its {tp.n} messages are not read"))
+            continue
+        if dec is None:
+            if tp.topic in wanted:
+                result.problems.append(SourceProblem(path, path.stem, "undecodable_schema",
+                                                     f"{where}: no ROS 2 decoder for message encoding "
+                                                     f"'{ch.message_encoding}'; its {tp.n} messages are not read"))
+            else:
+                notes.append(f"topic {tp.topic}: message encoding '{ch.message_encoding}' is not CDR (not decoded)")
+            continue
+        msgs, bad, first_err = [], [], None
+        for i, data in enumerate(tp.data):
+            try:
+                msgs.append(dec(data))
+            except Exception as exc:  # CDR reader raises struct / index / unicode errors on bad bytes
+                msgs.append(None)
+                bad.append(i)
+                first_err = first_err or f"{type(exc).__name__}: {exc}"
+        if bad:
+            result.problems.append(SourceProblem(path, path.stem, "undecodable_message",
+                                                 f"{where}: {len(bad)} of {len(tp.data)} messages do not decode "
+                                                 f"(first at #{bad[0]}: {first_err}); they are dropped"))
+        if tp.topic in wanted:
+            decoded[tp.topic] = (tp, msgs)
+
+    ep = RawEpisode(
+        source=path, source_sha256=_sha256(path), episode_key=path.stem, robot=mp.robot,
+        control_rate_hz=mp.control_rate_hz, instruction=mp.instruction or "", state=None, action=None,
+        declared={"message_counts": declared_counts if declared_counts is not None else counts},
+        action_convention=mp.action_convention, problems=notes,
+    )
+    for tm in mp.topics:
+        if tm.topic not in counts:
+            notes.append(f"mapped topic {tm.topic} ({tm.feature}) is not in the file")
+            continue
+        if tm.topic not in decoded:
+            continue  # reported above as a SourceProblem
+        tp, msgs = decoded[tm.topic]
+        try:
+            _apply(ep, tm, tp, msgs, verify_images, notes)
+        except _MapError as exc:
+            result.problems.append(SourceProblem(path, path.stem, "bad_field",
+                                                 f"{path}: topic {tm.topic} (schema {tp.schema_name}): {exc}"))
+    for feat in ("observation.state", "action"):
+        if not mp.for_feature(feat):
+            notes.append(f"no topic mapped to {feat}")
+    if declared_counts is not None:
+        st = mp.for_feature("observation.state")
+        if st and st[0].topic in declared_counts:
+            ep.declared["n_ticks"] = declared_counts[st[0].topic]
+        cams = [t for t in mp.topics if t.feature.startswith("observation.images.")]
+        if len(cams) == 1 and cams[0].topic in declared_counts:
+            ep.declared["n_frames"] = declared_counts[cams[0].topic]
+    result.episodes.append(ep)
+    return result
+
+
+class _MapError(ValueError):
+    pass
+
+
+def as_mapping(mapping) -> Ros2Mapping:
+    if mapping is None:
+        return EMPTY_MAPPING
+    if isinstance(mapping, Ros2Mapping):
+        return mapping
+    if isinstance(mapping, dict):
+        return parse_mapping(mapping)
+    if isinstance(mapping, (str, Path)):
+        return load_mapping(mapping)
+    raise MappingError("<mapping>", f"expected a Ros2Mapping, dict or YAML path, got {type(mapping).__name__}")
+
+
+def _default_fields(short: str, feature: str) -> tuple[str, ...]:
+    if short == "sensor_msgs/JointState":
+        return ("position",)
+    if short == "geometry_msgs/PoseStamped":
+        return tuple(f"pose.{f}" for f in POSE_FIELDS)
+    if short == "geometry_msgs/Pose":
+        return POSE_FIELDS
+    if short in ("geometry_msgs/TransformStamped", "tf2_msgs/TFMessage"):
+        return TRANSFORM_FIELDS
+    if short in ("std_msgs/String",) and feature == "instruction":
+        return ("data",)
+    if short.startswith("std_msgs/") and short.endswith("MultiArray"):
+        return ("data",)
+    if short.startswith("std_msgs/") and short.split("/")[-1] in ("Float64", "Float32", "Int32", "Int64", "Bool"):
+        return ("data",)
+    raise _MapError(f"no default fields for {short}; give 'fields' in the mapping")
+
+
+def _apply(ep: RawEpisode, tm: TopicMapping, tp: _Topic, msgs: list, verify_images: bool, notes: list[str]) -> None:
+    short = _short_type(tp.schema_name)
+    pairs = [(t, m) for t, m in zip(tp.log_ns, msgs) if m is not None]
+    if tm.feature.startswith("observation.images."):
+        cam = tm.feature[len("observation.images."):]
+        imgs = _images(tm, short, pairs, verify_images, notes)
+        if imgs is not None:
+            ep.images[cam] = imgs
+        return
+    if tm.feature == "instruction":
+        fp = tm.fields[0] if tm.fields else "data"
+        texts = []
+        for _, m in pairs:
+            try:
+                texts.append(str(resolve_path(m, fp)))
+            except (KeyError, IndexError, TypeError, AttributeError) as exc:
+                raise _MapError(f"field '{fp}' not found ({type(exc).__name__}: {exc})") from exc
+        if texts:
+            if ep.instruction and ep.instruction != texts[0]:
+                notes.append(f"instruction from {tm.topic} ('{texts[0]}') replaces the mapping's ('{ep.instruction}')")
+            ep.instruction = texts[0]
+            if len(set(texts)) > 1:
+                notes.append(f"{tm.topic} carries {len(set(texts))} different instructions; the first is used")
+        return
+    if short == "tf2_msgs/TFMessage":
+        pairs = _tf_pairs(tm, pairs, notes)
+    arr = _numeric_stream(tm, short, pairs, notes)
+    if arr is None:
+        return
+    if tm.feature == "observation.state":
+        ep.state = arr
+    elif tm.feature == "action":
+        ep.action = arr
+    elif tm.feature.startswith("extras."):
+        ep.extras[tm.feature[len("extras."):]] = arr
+    else:  # ee_pose, gripper
+        ep.extras[tm.feature] = arr
+
+
+def _tf_pairs(tm: TopicMapping, pairs: list, notes: list[str]) -> list:
+    """Turn TFMessages into (time, TransformStamped) of the mapped child frame."""
+    if not tm.child_frame:
+        raise _MapError("a tf2_msgs/msg/TFMessage topic needs 'child_frame' in the mapping")
+    out, seen = [], set()
+    for t, m in pairs:
+        for tr in m.transforms:
+            seen.add(tr.child_frame_id)
+            if tr.child_frame_id == tm.child_frame and (tm.parent_frame is None or tr.header.frame_id == tm.parent_frame):
+                out.append((t, tr))
+    if not out:
+        notes.append(f"{tm.topic}: no transform to child frame '{tm.child_frame}' "
+                     f"(child frames present: {sorted(seen) or 'none'})")
+    return out
+
+
+def _numeric_stream(tm: TopicMapping, short: str, pairs: list, notes: list[str]) -> TimedArray | None:
+    if not pairs:
+        notes.append(f"{tm.topic} ({tm.feature}): no decodable messages")
+        return None
+    fields = tm.fields or _default_fields(short, tm.feature)
+    is_joint = short == "sensor_msgs/JointState"
+    ref_names: list[str] | None = list(tm.joints) if tm.joints else None
+    rows, times, reordered, header_stamps = [], [], 0, []
+    for t, m in pairs:
+        parts = []
+        for fp in fields:
+            try:
+                val = resolve_path(m, fp)
+                vec = _numeric(val)
+            except (KeyError, IndexError, AttributeError) as exc:
+                raise _MapError(f"field '{fp}' not found in the message ({type(exc).__name__}: {exc})") from exc
+            except (TypeError, ValueError) as exc:
+                raise _MapError(f"field '{fp}' is not numeric ({exc})") from exc
+            if is_joint and fp in ("position", "velocity", "effort"):
+                names = list(m.name)
+                if ref_names is None:
+                    ref_names = names
+                if names != ref_names:
+                    reordered += 1
+                    lookup = dict(zip(names, vec)) if len(names) == vec.size else {}
+                    vec = np.array([lookup.get(n, np.nan) for n in ref_names], dtype=np.float64)
+            parts.append(vec)
+        rows.append(np.concatenate(parts) if parts else np.zeros(0))
+        times.append(t)
+        header_stamps.append(_stamp_ns(m))
+    if reordered:
+        notes.append(f"{tm.topic}: joint names differ from the reference order in {reordered} messages "
+                     "(columns matched by name; missing joints are NaN)")
+    widths = {r.size for r in rows}
+    width = max(widths)
+    if len(widths) > 1:
+        notes.append(f"{tm.topic}: messages have {sorted(widths)} values; short rows padded with NaN")
+    values = np.full((len(rows), width), np.nan)
+    for i, r in enumerate(rows):
+        values[i, : r.size] = r
+    t_ns = _times(tm, np.asarray(times, dtype=np.int64), header_stamps, notes)
+    order = np.argsort(t_ns, kind="stable")
+    if not np.array_equal(order, np.arange(order.size)):
+        notes.append(f"{tm.topic}: messages are not in time order; sorted")
+    names = list(tm.names) if tm.names else _column_names(fields, is_joint, ref_names, short, width)
+    if names is not None and len(names) != width:
+        notes.append(f"{tm.topic}: {len(names)} names for {width} columns; names dropped")
+        names = None
+    return TimedArray(t_ns[order], values[order], names)
+
+
+def _column_names(fields, is_joint, joint_names, short, width) -> list[str] | None:
+    if is_joint and joint_names:
+        if tuple(fields) == ("position",):
+            return list(joint_names)
+        if all(f in ("position", "velocity", "effort") for f in fields):
+            return [f"{j}.{f}" for f in fields for j in joint_names]
+    if tuple(fields) in (POSE_FIELDS, tuple(f"pose.{f}" for f in POSE_FIELDS), TRANSFORM_FIELDS):
+        return list(POSE_NAMES)
+    if len(fields) == width:
+        return list(fields)
+    return None
+
+
+def _times(tm: TopicMapping, log_ns: np.ndarray, header_ns: list, notes: list[str]) -> np.ndarray:
+    if tm.stamp == "log_time":
+        return log_ns
+    have = [h is not None and h > 0 for h in header_ns]
+    if all(have) and header_ns:
+        return np.asarray(header_ns, dtype=np.int64)
+    if tm.stamp == "header":
+        missing = len(have) - sum(have)
+        notes.append(f"{tm.topic}: {missing} messages have no header stamp; log times used for the topic")
+    elif any(have):
+        notes.append(f"{tm.topic}: header stamps are zero in some messages; log times used for the topic")
+    return log_ns
+
+
+_MAGIC = {"jpeg": b"\xff\xd8\xff", "png": b"\x89PNG\r\n\x1a\n"}
+
+
+def _compressed_encoding(fmt: str, data: bytes) -> str | None:
+    for enc, magic in _MAGIC.items():
+        if data[: len(magic)] == magic:
+            return enc
+    f = fmt.lower()
+    return "png" if "png" in f else ("jpeg" if ("jpeg" in f or "jpg" in f) else None)
+
+
+def _images(tm: TopicMapping, short: str, pairs: list, verify: bool, notes: list[str]) -> TimedImages | None:
+    from PIL import Image
+
+    if short not in ("sensor_msgs/CompressedImage", "sensor_msgs/Image"):
+        raise _MapError(f"camera features need sensor_msgs/msg/Image or CompressedImage, got {short}")
+    times, frames, index, header_stamps, dropped = [], [], [], [], []
+    enc0, hw = None, (None, None)
+    for i, (t, m) in enumerate(pairs):
+        try:
+            if short == "sensor_msgs/CompressedImage":
+                data = bytes(m.data)
+                enc = _compressed_encoding(m.format, data)
+                if enc is None or data[: len(_MAGIC[enc])] != _MAGIC[enc]:
+                    raise ValueError(f"bytes are not {enc or m.format or 'a known image format'} (format '{m.format}')")
+                if enc0 is None:
+                    enc0 = enc
+                elif enc != enc0:
+                    raise ValueError(f"{enc} frame in a {enc0} stream")
+                if verify or hw == (None, None):
+                    with Image.open(io.BytesIO(data)) as im:
+                        if verify:
+                            im.load()
+                        hw = hw if hw != (None, None) else (im.height, im.width)
+                frame = data
+            else:
+                frame = _raw_image(m)
+                enc0 = "rgb8"
+                hw = (frame.shape[0], frame.shape[1])
+        except Exception as exc:  # PIL and numpy raise several types on corrupt frames
+            dropped.append((i, f"{type(exc).__name__}: {exc}"))
+            continue
+        times.append(t)
+        frames.append(frame)
+        index.append(i)
+        header_stamps.append(_stamp_ns(m))
+    if dropped:
+        notes.append(f"{tm.topic}: {len(dropped)} of {len(pairs)} frames undecodable and dropped "
+                     f"(first: frame {dropped[0][0]}, {dropped[0][1]})")
+    if not frames:
+        notes.append(f"{tm.topic} ({tm.feature}): no decodable frames")
+        return None
+    t_ns = _times(tm, np.asarray(times, dtype=np.int64), header_stamps, notes)
+    order = np.argsort(t_ns, kind="stable")
+    return TimedImages(t_ns[order], [frames[i] for i in order], enc0 or "jpeg", hw[0], hw[1],
+                       np.asarray(index, dtype=np.int64)[order])
+
+
+def _raw_image(m) -> np.ndarray:
+    """sensor_msgs/Image (8-bit encodings) -> (H, W, 3) uint8 RGB."""
+    enc = m.encoding.lower()
+    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1}.get(enc)
+    if channels is None:
+        raise ValueError(f"unsupported image encoding '{m.encoding}' (8-bit rgb/bgr/rgba/bgra/mono only)")
+    h, w, step = int(m.height), int(m.width), int(m.step)
+    data = np.frombuffer(bytes(m.data), dtype=np.uint8)
+    if step < w * channels or data.size < h * step:
+        raise ValueError(f"{data.size} bytes for {h}x{w} {m.encoding} with step {step}")
+    img = data[: h * step].reshape(h, step)[:, : w * channels].reshape(h, w, channels)
+    if enc in ("bgr8", "bgra8"):
+        img = img[..., [2, 1, 0]]
+    elif channels == 4:
+        img = img[..., :3]
+    elif channels == 1:
+        img = np.repeat(img, 3, axis=2)
+    return np.ascontiguousarray(img)

@@ -1,0 +1,164 @@
+"""MLflow tracking for xembody: a local sqlite store, validation metrics, and the `champion` alias.
+
+Everything here talks to a real MLflow tracking store (``sqlite:///...`` with a local artifact
+folder). The Dagster layer wraps it in a resource; notebooks and the CLI call it directly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_EXPERIMENT = "xembody"
+CHAMPION = "champion"
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    root: Path  # holds mlflow.db and artifacts/
+
+    @property
+    def tracking_uri(self) -> str:
+        return f"sqlite:///{(self.root / 'mlflow.db').resolve()}"
+
+    @property
+    def artifact_root(self) -> str:
+        return (self.root / "artifacts").resolve().as_uri()
+
+
+def default_tracking_root() -> Path:
+    return Path(os.environ.get("XEMBODY_MLFLOW", Path(os.environ.get("XEMBODY_DATA", "data")) / "mlflow"))
+
+
+def client(cfg: TrackingConfig):
+    """An MlflowClient on the sqlite store; creates the database once (before any parallel step)."""
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    cfg.root.mkdir(parents=True, exist_ok=True)
+    (cfg.root / "artifacts").mkdir(exist_ok=True)
+    mlflow.set_tracking_uri(cfg.tracking_uri)
+    mlflow.set_registry_uri(cfg.tracking_uri)
+    return MlflowClient(tracking_uri=cfg.tracking_uri, registry_uri=cfg.tracking_uri)
+
+
+def experiment_id(cl, name: str, cfg: TrackingConfig) -> str:
+    exp = cl.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    return cl.create_experiment(name, artifact_location=f"{cfg.artifact_root}/{name}")
+
+
+def log_json_artifact(cl, run_id: str, obj, name: str, artifact_path: str | None = None) -> None:
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / name
+        p.write_text(json.dumps(obj, indent=1, sort_keys=True, default=_jsonable))
+        cl.log_artifact(run_id, str(p), artifact_path)
+
+
+def _jsonable(x):
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x))
+
+
+def log_figure(cl, run_id: str, fig, name: str) -> None:
+    import matplotlib.pyplot as plt
+
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / name
+        fig.savefig(p, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        cl.log_artifact(run_id, str(p), "plots")
+
+
+@dataclass
+class PromotionDecision:
+    promoted: bool
+    reason: str
+    version: str | None = None
+    previous: str | None = None
+
+
+def register_version(cl, model_name: str, run_id: str, artifact_path: str = "policy") -> str:
+    from mlflow.exceptions import MlflowException
+
+    try:
+        cl.get_registered_model(model_name)
+    except MlflowException:
+        cl.create_registered_model(model_name)
+    run = cl.get_run(run_id)
+    mv = cl.create_model_version(model_name, source=f"{run.info.artifact_uri}/{artifact_path}", run_id=run_id)
+    return mv.version
+
+
+def promote_if_better(
+    cl,
+    model_name: str,
+    run_id: str,
+    executable_rate: float,
+    min_executable_rate: float,
+    metric: str = "target/ape",
+    lower_is_better: bool = True,
+    artifact_path: str = "policy",
+) -> PromotionDecision:
+    """Give ``run_id`` the `champion` alias only if its actions are executable enough on the target
+    robot *and* its target metric beats the current champion's. The alias never moves otherwise."""
+    from mlflow.exceptions import MlflowException
+
+    if not np.isfinite(executable_rate) or executable_rate < min_executable_rate:
+        return PromotionDecision(False, f"drake/executable_rate {executable_rate:.3f} < required {min_executable_rate:.3f}")
+    mine = cl.get_run(run_id).data.metrics.get(metric)
+    if mine is None or not np.isfinite(mine):
+        return PromotionDecision(False, f"run {run_id} has no finite '{metric}' metric")
+    current = None
+    try:
+        current = cl.get_model_version_by_alias(model_name, CHAMPION)
+    except MlflowException:
+        current = None
+    if current is not None:
+        theirs = cl.get_run(current.run_id).data.metrics.get(metric)
+        if theirs is not None:
+            better = mine < theirs if lower_is_better else mine > theirs
+            if not better:
+                return PromotionDecision(False, f"{metric} {mine:.4f} does not beat champion v{current.version} "
+                                                f"({theirs:.4f})", previous=current.version)
+    version = register_version(cl, model_name, run_id, artifact_path)
+    cl.set_registered_model_alias(model_name, CHAMPION, version)
+    return PromotionDecision(True, f"{metric} {mine:.4f}, executable rate {executable_rate:.3f}", version,
+                             current.version if current is not None else None)
+
+
+POLICY_TAG = "xembody.kind"
+METHOD_TAG = "xembody.method"
+TABLE_TAG = "xembody.table"  # "baselines" | "ablations" | "both"
+SEED_TAG = "xembody.seed"
+PROPOSED = "Proposed Method"
+
+
+def policy_metric_values(cl, experiment: str, metrics: list[str]) -> dict[str, dict]:
+    """{table: {method: {metric: {seed: value}}}} from the policy runs of an experiment."""
+    exp = cl.get_experiment_by_name(experiment)
+    if exp is None:
+        raise KeyError(f"no MLflow experiment named '{experiment}'")
+    runs = cl.search_runs([exp.experiment_id], filter_string=f"tags.`{POLICY_TAG}` = 'policy'", max_results=5000)
+    out: dict[str, dict] = {"baselines": {}, "ablations": {}}
+    for r in runs:
+        method = r.data.tags.get(METHOD_TAG)
+        seed = r.data.tags.get(SEED_TAG)
+        if method is None or seed is None:
+            continue
+        tables = {"baselines", "ablations"} if r.data.tags.get(TABLE_TAG) == "both" else {r.data.tags.get(TABLE_TAG, "baselines")}
+        for t in tables:
+            row = out.setdefault(t, {}).setdefault(method, {})
+            for m in metrics:
+                if m in r.data.metrics:
+                    row.setdefault(m, {})[int(seed)] = float(r.data.metrics[m])
+    return out
