@@ -178,26 +178,28 @@ def masked_crc32c(data: bytes | bytearray | memoryview) -> int:
 def iter_tfrecord(path: Path | str, check_crc: bool = True) -> Iterator[tuple[int, bytes]]:
     """Yield ``(byte offset, payload)`` per record; raises ``TFRecordError`` naming the file."""
     path = Path(path)
-    data = path.read_bytes()
-    pos, n = 0, len(data)
-    while pos < n:
-        if n - pos < 12:
-            raise TFRecordError(path, f"truncated record header ({n - pos} of 12 bytes)", "truncated_tfrecord", pos)
-        header = data[pos:pos + 8]
-        (length,) = struct.unpack("<Q", header)
-        (len_crc,) = struct.unpack_from("<I", data, pos + 8)
-        if check_crc and masked_crc32c(header) != len_crc:
-            raise TFRecordError(path, "bad CRC32C of the record length", "bad_crc", pos)
-        start, end = pos + 12, pos + 12 + length
-        if end + 4 > n:
-            raise TFRecordError(path, f"truncated record: length {length} runs past the end of the file ({n} bytes)",
-                                "truncated_tfrecord", pos)
-        payload = data[start:end]
-        (data_crc,) = struct.unpack_from("<I", data, end)
-        if check_crc and masked_crc32c(payload) != data_crc:
-            raise TFRecordError(path, "bad CRC32C of the record payload", "bad_crc", pos)
-        yield pos, payload
-        pos = end + 4
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        pos = 0
+        while pos < size:
+            head = f.read(12)
+            if len(head) < 12:
+                raise TFRecordError(path, f"truncated record header ({len(head)} of 12 bytes)", "truncated_tfrecord", pos)
+            (length,) = struct.unpack_from("<Q", head)
+            (len_crc,) = struct.unpack_from("<I", head, 8)
+            if check_crc and masked_crc32c(head[:8]) != len_crc:
+                raise TFRecordError(path, "bad CRC32C of the record length", "bad_crc", pos)
+            if pos + 12 + length + 4 > size:
+                raise TFRecordError(path, f"truncated record: length {length} runs past the end of the file "
+                                          f"({size} bytes)", "truncated_tfrecord", pos)
+            payload = f.read(length)
+            tail = f.read(4)
+            if len(payload) != length or len(tail) != 4:
+                raise TFRecordError(path, "file ended inside a record", "truncated_tfrecord", pos)
+            if check_crc and masked_crc32c(payload) != struct.unpack("<I", tail)[0]:
+                raise TFRecordError(path, "bad CRC32C of the record payload", "bad_crc", pos)
+            yield pos, payload
+            pos += 12 + length + 4
 
 
 def write_tfrecord(path: Path | str, payloads: list[bytes]) -> None:

@@ -500,6 +500,10 @@ def read_ros2_mcap(
         except _MapError as exc:
             result.problems.append(SourceProblem(path, path.stem, "bad_field",
                                                  f"{path}: topic {tm.topic} (schema {tp.schema_name}): {exc}"))
+        except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:  # a message unlike its type
+            result.problems.append(SourceProblem(path, path.stem, "bad_field",
+                                                 f"{path}: topic {tm.topic} (schema {tp.schema_name}): messages do "
+                                                 f"not have the fields of a {tp.schema_name} ({type(exc).__name__}: {exc})"))
     for feat in ("observation.state", "action"):
         if not mp.for_feature(feat):
             notes.append(f"no topic mapped to {feat}")
@@ -610,7 +614,7 @@ def _numeric_stream(tm: TopicMapping, short: str, pairs: list, notes: list[str])
     fields = tm.fields or _default_fields(short, tm.feature)
     is_joint = short == "sensor_msgs/JointState"
     ref_names: list[str] | None = list(tm.joints) if tm.joints else None
-    rows, times, reordered, header_stamps = [], [], 0, []
+    rows, times, reordered, header_stamps, missing = [], [], 0, [], 0
     for t, m in pairs:
         parts = []
         for fp in fields:
@@ -628,14 +632,17 @@ def _numeric_stream(tm: TopicMapping, short: str, pairs: list, notes: list[str])
                 if names != ref_names:
                     reordered += 1
                     lookup = dict(zip(names, vec)) if len(names) == vec.size else {}
+                    missing += sum(1 for n in ref_names if n not in lookup)
                     vec = np.array([lookup.get(n, np.nan) for n in ref_names], dtype=np.float64)
             parts.append(vec)
         rows.append(np.concatenate(parts) if parts else np.zeros(0))
         times.append(t)
         header_stamps.append(_stamp_ns(m))
-    if reordered:
-        notes.append(f"{tm.topic}: joint names differ from the reference order in {reordered} messages "
-                     "(columns matched by name; missing joints are NaN)")
+    if reordered and not tm.joints:
+        notes.append(f"{tm.topic}: joint names differ from the first message's in {reordered} messages "
+                     "(columns matched by name)")
+    if missing:
+        notes.append(f"{tm.topic}: {missing} joint values missing (NaN) when matching columns by name")
     widths = {r.size for r in rows}
     width = max(widths)
     if len(widths) > 1:

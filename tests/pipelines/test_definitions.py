@@ -72,3 +72,37 @@ def test_cli_errors_are_clear(tmp_path):
                              cwd=REPO, timeout=120)
         assert out.returncode == 2
         assert needle in out.stderr and "Traceback" not in out.stderr
+
+
+def test_main_job_on_tiny_profile_end_to_end(tmp_path):
+    from pipelines.prepare import (
+        PrepareResource, dataset_splits, episode_windows, normalization_stats, splits_disjoint,
+        stats_from_train_only, synced_conservation, synced_episodes, windows_normalize_finite,
+    )
+
+    resources = {"storage": StorageResource(root=str(tmp_path)), "dataset": DatasetResource(profile="tiny"),
+                 "prepare": PrepareResource(use_videos=False)}
+    main = [synced_episodes, dataset_splits, normalization_stats, episode_windows, synced_conservation,
+            splits_disjoint, stats_from_train_only, windows_normalize_finite]
+    with DagsterInstance.ephemeral() as instance:
+        for robot in ("pepper_arm", "xarm7", "ur5"):
+            assert materialize([raw_recordings], partition_key=robot, resources=resources, instance=instance).success
+        first = materialize(main, resources=resources, instance=instance)
+        assert first.success
+        checks = first.get_asset_check_evaluations()
+        assert len(checks) == 4 and all(c.passed for c in checks)
+        md = {n: first.asset_materializations_for_node(n)[0].metadata
+              for n in ("synced_episodes", "dataset_splits", "normalization_stats", "episode_windows")}
+        assert md["synced_episodes"]["inputs"].value == 15
+        assert md["synced_episodes"]["kept"].value + md["synced_episodes"]["quarantined"].value == 15
+        assert md["episode_windows"]["windows"].value > 0
+        second = materialize(main, resources=resources, instance=instance)
+        md2 = {n: second.asset_materializations_for_node(n)[0].metadata
+               for n in ("dataset_splits", "normalization_stats", "episode_windows")}
+        assert second.asset_materializations_for_node("synced_episodes")[0].metadata["up_to_date"].value is True
+        for n in md2:  # unchanged inputs -> identical outputs
+            assert md2[n]["sha"].value == md[n]["sha"].value
+    stats = json.loads((tmp_path / "prepared/tiny/normalization_stats.json").read_text())
+    splits = json.loads((tmp_path / "prepared/tiny/splits.json").read_text())["episodes"]
+    for g in stats["groups"].values():
+        assert all(splits[u]["split"] == "train" for u in g["episodes"])

@@ -399,13 +399,14 @@ def test_lerobot_v30_written_by_lerobot(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {"observation.state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-                "action": {"dtype": "float32", "shape": (2,), "names": None}}
+                "action": {"dtype": "float32", "shape": (2,), "names": None},
+                "observation.images.cam": {"dtype": "image", "shape": (8, 8, 3), "names": ["height", "width", "channel"]}}
     ds = LeRobotDataset.create(repo_id="local/test", root=tmp_path / "lr", fps=10, features=features,
                                use_videos=False)
     for ep, n in enumerate((6, 9)):
         for i in range(n):
             ds.add_frame({"observation.state": np.full(3, i, np.float32), "action": np.full(2, ep, np.float32),
-                          "task": f"task {ep}"})
+                          "observation.images.cam": np.full((8, 8, 3), 10 * i, np.uint8), "task": f"task {ep}"})
         ds.save_episode()
     ds.finalize()
     res = read_lerobot(tmp_path / "lr")
@@ -415,6 +416,9 @@ def test_lerobot_v30_written_by_lerobot(tmp_path):
     np.testing.assert_array_equal(res.episodes[1].state.values[:, 0], np.arange(9))
     np.testing.assert_array_equal(res.episodes[1].action.values, 1.0)
     assert res.episodes[0].declared["n_ticks"] == 6
+    cam = res.episodes[1].images["observation.images.cam"]  # images embedded in the parquet
+    assert cam.encoding == "png" and len(cam.frames) == 9
+    assert np.asarray(Image.open(io.BytesIO(cam.frames[3])))[0, 0, 0] == 30
 
 
 def test_gr1_lerobot_v2_real_folder():
@@ -714,6 +718,13 @@ def test_own_mcap_bad_inputs(own_mcap, tmp_path):
     (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
     res = read_source(tmp_path / "cut.mcap")
     assert _reasons(res) == ["truncated_mcap"] and "cut.mcap" in res.problems[0].detail
+    raw = bytearray(data)
+    for k in range(len(raw) // 3, len(raw) // 3 + 64):  # damage the middle of the (zstd) data section
+        raw[k] ^= 0x5A
+    (tmp_path / "damaged.mcap").write_bytes(bytes(raw))
+    res = read_source(tmp_path / "damaged.mcap")
+    assert res.episodes == [] and _reasons(res)[0] in ("bad_crc", "corrupt_mcap")
+    assert "damaged.mcap" in res.problems[0].detail
 
 
 def test_read_source_unknown_missing_and_empty(tmp_path):

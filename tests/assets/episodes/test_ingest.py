@@ -1,0 +1,159 @@
+"""End to end: built-in MCAP recordings -> quality gate -> LeRobot v3.0 datasets, for real."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from assets.episodes import ingest as ingest_mod
+from assets.episodes.ingest import IngestConfig, ingest
+from assets.recordings.generator import episode_to_mcap, generate_episode
+from assets.recordings.profiles import DefectRates, Profile
+
+CLEAN = DefectRates(0, 0, 0, 0, 0, 0)
+
+
+@pytest.fixture(scope="module")
+def ingested(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ingest")
+    rep = ingest([tiny_dataset], out)
+    return tiny_dataset, out, rep
+
+
+def _labels(root: Path) -> dict:
+    out = {}
+    for f in root.glob("*/labels.jsonl"):
+        for line in f.read_text().splitlines():
+            d = json.loads(line)
+            out[d["episode_id"]] = d
+    return out
+
+
+def test_every_input_episode_is_kept_or_quarantined_with_the_right_reason(ingested):
+    src, out, rep = ingested
+    assert rep.episodes_in == 15 and rep.conserved
+    labels = _labels(src)
+    quarantined = {Path(q["source"]).stem: q for q in rep.quarantined}
+    kept = {k["episode"] for k in rep.kept}
+    assert len(kept) + len(quarantined) == 15 and not kept & set(quarantined)
+    for eid, lab in labels.items():
+        d = set(lab["defects"])
+        if "truncated" in d:
+            assert quarantined[eid]["reason"] == "truncated_mcap"
+            assert eid in quarantined[eid]["detail"]
+        elif d & {"nan_state", "clock_jump", "dropped_frames"}:
+            assert quarantined[eid]["reason"] in {"nan_state", "clock_jump", "count_mismatch"}, (eid, d)
+        else:  # task failures and miscalibration are semantic: the gate keeps them
+            assert eid in kept, (eid, d, quarantined.get(eid))
+    report = json.loads((out / "ingest_report.json").read_text())
+    assert report["episodes_kept"] == len(kept) and report["frames"] == rep.frames
+
+
+def test_datasets_load_unmodified_in_lerobot(ingested):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    _, out, rep = ingested
+    for robot, info in rep.datasets.items():
+        ds = LeRobotDataset(f"xembody/{robot}", root=info["path"], video_backend="pyav")
+        assert ds.meta.info.codebase_version == "v3.0"
+        assert ds.meta.total_episodes == info["episodes"] and len(ds) == info["frames"]
+        item = ds[len(ds) // 2]
+        assert tuple(item["observation.images.rgb"].shape)[0] == 3
+        assert item["action"].shape[0] == json.loads((Path(info["path"]) / "meta/info.json").read_text())[
+            "features"]["action"]["shape"][0]
+        meta = [json.loads(x) for x in (Path(info["path"]) / "meta/xembody_episodes.jsonl").read_text().splitlines()]
+        assert all(len(m["source_sha256"]) == 64 and m["embodiment"]["robot"] == robot for m in meta)
+        labels = (Path(info["path"]) / "meta/xembody_labels.jsonl").read_text()
+        assert "defects" in labels and "defects" not in (Path(info["path"]) / "meta/info.json").read_text()
+
+
+def test_reingest_is_idempotent_and_skips_work(ingested):
+    src, out, rep = ingested
+    again = ingest([src], out)
+    assert again.skipped and again.fingerprint == rep.fingerprint
+    assert again.kept == rep.kept
+
+
+def test_killed_write_leaves_no_partial_dataset(tiny_dataset, tmp_path, monkeypatch):
+    from assets.episodes import lerobot_writer
+
+    calls = {"n": 0}
+    real = lerobot_writer._publish
+
+    def dying_publish(tmp, final):
+        calls["n"] += 1
+        raise KeyboardInterrupt("killed mid-write")
+
+    monkeypatch.setattr(lerobot_writer, "_publish", dying_publish)
+    with pytest.raises(KeyboardInterrupt):
+        ingest([tiny_dataset / "ur5"], tmp_path)
+    assert calls["n"] == 1
+    root = tmp_path / "lerobot"
+    assert not (root / "ur5").exists() and not list(root.glob(".*"))  # temp folders are cleaned up
+    assert not (tmp_path / "ingest_report.json").exists()
+    monkeypatch.setattr(lerobot_writer, "_publish", real)
+    rep = ingest([tiny_dataset / "ur5"], tmp_path)
+    assert (root / "ur5" / "meta" / "info.json").is_file() and rep.conserved
+
+
+def _write_episode(path: Path, mutate=None, robot="xarm7", family="push"):
+    prof = Profile("bad", (robot,), (family,), 1, seed=2, defects=CLEAN)
+    ep = generate_episode(robot, family, 0, prof)
+    if mutate:
+        mutate(ep)
+    path.write_bytes(episode_to_mcap(ep, prof))
+    return path
+
+
+def test_bad_inputs_get_named_reasons(tmp_path, monkeypatch):
+    d = tmp_path / "in"
+    d.mkdir()
+    good = _write_episode(d / "good.mcap")
+    (d / "empty.mcap").write_bytes(b"")
+    (d / "notmcap.mcap").write_bytes(b"this is not an mcap file at all" * 10)
+    data = bytearray(good.read_bytes())
+    (d / "truncated.mcap").write_bytes(bytes(data[: len(data) // 2]))
+    flipped = bytearray(data)
+    flipped[len(data) // 3] ^= 0xFF
+    (d / "badcrc.mcap").write_bytes(bytes(flipped))
+
+    def const_state(ep):
+        ep.q[:] = ep.q[0]
+        ep.action[:] = ep.action[0]
+    _write_episode(d / "constant.mcap", const_state)
+    rep = ingest([d], tmp_path / "out")
+    reasons = {Path(q["source"]).name: q["reason"] for q in rep.quarantined}
+    assert reasons["empty.mcap"] == "empty_file"
+    assert reasons["truncated.mcap"] in {"truncated_mcap", "bad_crc"}
+    assert reasons["badcrc.mcap"] in {"bad_crc", "truncated_mcap"}
+    assert reasons["notmcap.mcap"] in {"not_mcap", "unknown_format"}
+    assert reasons["constant.mcap"] in {"constant_state", "constant_action"}
+    assert {k["source"] for k in rep.kept} == {str(good)}
+    for q in rep.quarantined:
+        assert Path(q["source"]).name in q["detail"]  # every message names its file
+    assert rep.conserved
+
+
+def test_undecodable_frames_are_quarantined_not_crashed_on(tmp_path, monkeypatch):
+    d = tmp_path / "in"
+    d.mkdir()
+    _write_episode(d / "a.mcap")
+    _write_episode(d / "b.mcap", family="pull")
+    from assets.recordings import readers
+
+    real = readers.read_source
+
+    def corrupt(path, mapping=None):
+        res = real(path, mapping)
+        if Path(path).name == "b.mcap":
+            for ep in res.episodes:
+                ep.images["rgb"].frames[3] = b"\xff\xd8garbage"
+        return res
+
+    monkeypatch.setattr(readers, "read_source", corrupt)
+    rep = ingest([d], tmp_path / "out")
+    assert [q["reason"] for q in rep.quarantined] == ["undecodable_image"]
+    assert "b.mcap" in rep.quarantined[0]["detail"] and "frame 3" in rep.quarantined[0]["detail"]
+    assert len(rep.kept) == 1 and rep.conserved
