@@ -16,8 +16,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from assets.episodes.lerobot_writer import FrameDecodeError, write_robot_dataset
-from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode
+from assets.episodes.lerobot_writer import FrameDecodeError, RobotDatasetWriter
+from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode  # noqa: F401
 from assets.episodes.types import RawEpisode
 from assets.recordings.generator import atomic_write_bytes
 from sim_eval.robots.registry import robot_names
@@ -165,53 +165,47 @@ def ingest(
             return rep
 
     report = IngestReport(inputs=[str(p) for p in paths], fingerprint=fp)
-    by_robot: dict[str, list[SyncedEpisode]] = {}
-    for i, path in enumerate(paths):
-        result = read_source(path, mapping=cfg.mapping)
-        # A file with no readable episode is one quarantined input.
-        for prob in result.problems:
-            report.episodes_in += 1
-            report.quarantined.append({"source": str(prob.source), "episode": prob.episode_key,
-                                       "reason": prob.reason, "detail": prob.detail})
-        report.episodes_in += len(result.episodes)
-        kept, quarantined = gate_and_sync(result.episodes, cfg)
-        for q in quarantined:
-            report.quarantined.append({"source": q.source, "episode": q.episode_key, "reason": q.reason,
-                                       "detail": q.detail})
-        for ep in kept:
-            by_robot.setdefault(ep.raw.robot or "unknown", []).append(ep)
-        if progress and (i % 10 == 0 or i == len(paths) - 1):
-            progress(f"ingest: read {i + 1}/{len(paths)} sources, {sum(map(len, by_robot.values()))} kept, "
-                     f"{len(report.quarantined)} quarantined")
     datasets_root = out_dir / "lerobot"
-    for robot, eps in sorted(by_robot.items()):
-        eps.sort(key=lambda e: (str(e.raw.source), e.raw.episode_key))
-        try:
-            info = write_robot_dataset(eps, datasets_root, robot, use_videos=cfg.use_videos, progress=progress)
-        except FrameDecodeError as exc:
-            # One bad frame must not sink the robot: quarantine episodes one by one, then retry.
-            good = []
-            for ep in eps:
+    writers: dict[str, RobotDatasetWriter] = {}
+    try:
+        for i, path in enumerate(paths):
+            result = read_source(path, mapping=cfg.mapping)
+            # A file with no readable episode is one quarantined input.
+            for prob in result.problems:
+                report.episodes_in += 1
+                report.quarantined.append({"source": str(prob.source), "episode": prob.episode_key,
+                                           "reason": prob.reason, "detail": prob.detail})
+            report.episodes_in += len(result.episodes)
+            kept, quarantined = gate_and_sync(result.episodes, cfg)
+            for q in quarantined:
+                report.quarantined.append({"source": q.source, "episode": q.episode_key, "reason": q.reason,
+                                           "detail": q.detail})
+            for ep in kept:
+                robot = ep.raw.robot or "unknown"
+                w = writers.get(robot)
+                if w is None:
+                    w = writers[robot] = RobotDatasetWriter(datasets_root, robot, cfg.use_videos, progress)
                 try:
-                    from assets.episodes.lerobot_writer import _decode_frames
-
-                    for cam in ep.image_index:
-                        _decode_frames(ep.raw.images[cam], str(ep.raw.source))
-                    good.append(ep)
-                except FrameDecodeError as e2:
+                    n = w.add(ep)
+                except (FrameDecodeError, ValueError) as exc:
+                    reason = "undecodable_image" if isinstance(exc, FrameDecodeError) else "layout_mismatch"
                     report.quarantined.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key,
-                                               "reason": "undecodable_image", "detail": str(e2)})
-            if progress:
-                progress(f"ingest: {robot}: {exc}; retrying without undecodable episodes")
-            eps = good
-            if not eps:
-                continue
-            info = write_robot_dataset(eps, datasets_root, robot, use_videos=cfg.use_videos, progress=progress)
-        report.datasets[robot] = info
-        for n, ep in enumerate(eps):
-            report.kept.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key, "robot": robot,
-                                "episode_index": n, "frames": ep.n_ticks, "flags": ep.flags})
-            report.frames += ep.n_ticks
+                                               "reason": reason, "detail": str(exc)})
+                    continue
+                report.kept.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key, "robot": robot,
+                                    "episode_index": n, "frames": ep.n_ticks, "flags": ep.flags})
+                report.frames += ep.n_ticks
+            if progress and (i % 10 == 0 or i == len(paths) - 1):
+                progress(f"ingest: read {i + 1}/{len(paths)} sources, {len(report.kept)} kept, "
+                         f"{len(report.quarantined)} quarantined")
+        for robot, w in sorted(writers.items()):
+            info = w.close()
+            if info["episodes"]:
+                report.datasets[robot] = info
+    except BaseException:
+        for w in writers.values():
+            w.abort()
+        raise
     # Datasets of robots that no longer have kept episodes would be read as current: remove them.
     if datasets_root.is_dir():
         for d in datasets_root.iterdir():

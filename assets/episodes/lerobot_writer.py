@@ -111,84 +111,124 @@ def _publish(tmp: Path, final: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def write_robot_dataset(
-    episodes: list[SyncedEpisode],
-    root: Path,
-    robot: str,
-    use_videos: bool = True,
-    progress: Callable[[str], None] | None = None,
-) -> dict:
-    """Write one robot's kept episodes as a LeRobot v3.0 dataset at ``root/robot``."""
-    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole config at info level per video
-    import av
+class RobotDatasetWriter:
+    """Streams one robot's episodes into a LeRobot v3.0 dataset; ``close()`` publishes it atomically.
 
-    av.logging.set_level(av.logging.ERROR)
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    Episodes are added one at a time and their frames are released after ``save_episode``, so
+    memory stays flat however many episodes a robot has.
+    """
 
+    def __init__(self, root: Path, robot: str, use_videos: bool = True,
+                 progress: Callable[[str], None] | None = None):
+        os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole config at info level per video
+        import av
+
+        av.logging.set_level(av.logging.ERROR)
+        self.root, self.robot, self.use_videos, self.progress = Path(root), robot, use_videos, progress
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.final = self.root / robot
+        self._tmp_parent = Path(tempfile.mkdtemp(prefix=f".{robot}.tmp-", dir=self.root))
+        self._tmp = self._tmp_parent / robot
+        self._ds = None
+        self._features: dict = {}
+        self._shapes: dict[str, tuple[int, int, int]] = {}
+        self._fps = 0
+        self._ep_lines: list[str] = []
+        self._label_lines: list[str] = []
+        self.frames = 0
+
+    @property
+    def episodes(self) -> int:
+        return len(self._ep_lines)
+
+    def _open(self, ep: SyncedEpisode, decoded: dict[str, list[np.ndarray]]) -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        self._fps = int(round(ep.raw.control_rate_hz or 1.0 / np.median(np.diff(ep.t))))
+        self._shapes = {cam: tuple(int(s) for s in frames[0].shape) for cam, frames in decoded.items() if frames}
+        self._features = dataset_features(ep, self._shapes, self.use_videos)
+        self._ds = LeRobotDataset.create(repo_id=f"xembody/{self.robot}", fps=self._fps, features=self._features,
+                                         root=self._tmp, robot_type=self.robot, use_videos=self.use_videos,
+                                         video_backend="pyav")
+
+    def add(self, ep: SyncedEpisode) -> int:
+        """Append one episode (decoding its frames first: a bad frame raises before anything is
+        written). Returns the episode's index in the dataset."""
+        decoded = {cam: _decode_frames(ep.raw.images[cam], str(ep.raw.source)) for cam in ep.image_index}
+        if self._ds is None:
+            self._open(ep, decoded)
+        features, shapes = self._features, self._shapes
+        if set(decoded) != set(shapes) or ep.state.shape[1] != features["observation.state"]["shape"][0]:
+            raise ValueError(f"{ep.raw.source}: episode layout (cameras {sorted(decoded)}, state width "
+                             f"{ep.state.shape[1]}) differs from the {self.robot} dataset's")
+        ee_delta = (_canonical_ee_delta(ep.extras["ee_pose"], ep.extras.get("gripper"))
+                    if "ee_pose" in ep.extras and "action.ee_delta" in features else None)
+        held = {}
+        for cam in shapes:  # ticks before the first valid frame show the first frame, masked invalid
+            valid = np.where(ep.image_index[cam] >= 0)[0]
+            held[cam] = decoded[cam][ep.image_index[cam][valid[0]]] if valid.size else np.zeros(shapes[cam], np.uint8)
+        task = ep.raw.instruction or "unspecified task"
+        for k in range(ep.n_ticks):
+            frame = {"observation.state": ep.state[k].astype(np.float32), "action": ep.action[k].astype(np.float32),
+                     "task": task}
+            if "observation.gripper" in features:
+                frame["observation.gripper"] = ep.extras["gripper"][k, :1].astype(np.float32)
+            if ee_delta is not None:
+                frame["observation.ee_pose"] = ep.extras["ee_pose"][k].astype(np.float32)
+                frame["action.ee_delta"] = ee_delta[k].astype(np.float32)
+            for cam in shapes:
+                j = int(ep.image_index[cam][k])
+                if j >= 0:
+                    held[cam] = decoded[cam][j]
+                frame[f"{IMAGE_PREFIX}{cam}"] = held[cam]
+                frame[f"observation.frame_valid.{cam}"] = np.array([1.0 if j >= 0 else 0.0], np.float32)
+            self._ds.add_frame(frame)
+        self._ds.save_episode()
+        n = self.episodes
+        self.frames += ep.n_ticks
+        self._ep_lines.append(json.dumps({
+            "episode_index": n, "episode_key": ep.raw.episode_key, "source": str(ep.raw.source),
+            "source_sha256": ep.raw.source_sha256, "robot": self.robot, "instruction": ep.raw.instruction,
+            "control_rate_hz": ep.raw.control_rate_hz, "action_convention": ep.raw.action_convention,
+            "embodiment": ep.raw.embodiment, "counts": ep.counts, "flags": ep.flags, "reader_notes": ep.raw.problems,
+        }, sort_keys=True))
+        self._label_lines.append(json.dumps({"episode_index": n, "episode_key": ep.raw.episode_key,
+                                             "labels": ep.raw.labels}, sort_keys=True))
+        if self.progress:
+            self.progress(f"{self.robot}: wrote episode {n + 1} ({ep.n_ticks} frames)")
+        return n
+
+    def close(self) -> dict:
+        """Finalize and publish; returns a summary. Without episodes nothing is published."""
+        try:
+            if self._ds is None:
+                return {"robot": self.robot, "episodes": 0, "frames": 0, "path": None}
+            self._ds.finalize()
+            (self._tmp / EPISODES_FILE).write_text("\n".join(self._ep_lines) + "\n")
+            (self._tmp / LABELS_FILE).write_text("\n".join(self._label_lines) + "\n")
+            _publish(self._tmp, self.final)
+            return {"robot": self.robot, "episodes": self.episodes, "frames": self.frames, "fps": self._fps,
+                    "path": str(self.final), "features": sorted(self._features)}
+        finally:
+            self.abort()
+
+    def abort(self) -> None:
+        shutil.rmtree(self._tmp_parent, ignore_errors=True)
+
+
+def write_robot_dataset(episodes: list[SyncedEpisode], root: Path, robot: str, use_videos: bool = True,
+                        progress: Callable[[str], None] | None = None) -> dict:
+    """Write one robot's episodes as a LeRobot v3.0 dataset at ``root/robot`` (all or nothing)."""
     if not episodes:
         raise ValueError(f"robot '{robot}': no episodes to write")
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / robot
-    tmp_parent = Path(tempfile.mkdtemp(prefix=f".{robot}.tmp-", dir=root))
-    tmp = tmp_parent / robot
-    first = episodes[0]
-    fps = first.raw.control_rate_hz or round(1.0 / np.median(np.diff(first.t)))
-    decoded0 = {cam: _decode_frames(first.raw.images[cam], str(first.raw.source)) for cam in first.image_index}
-    shapes = {cam: tuple(int(s) for s in frames[0].shape) for cam, frames in decoded0.items() if frames}
-    features = dataset_features(first, shapes, use_videos)
+    w = RobotDatasetWriter(root, robot, use_videos, progress)
     try:
-        ds = LeRobotDataset.create(repo_id=f"xembody/{robot}", fps=int(round(fps)), features=features, root=tmp,
-                                   robot_type=robot, use_videos=use_videos, video_backend="pyav")
-        ep_lines, label_lines = [], []
-        frames_total = 0
-        for n, ep in enumerate(episodes):
-            decoded = decoded0 if n == 0 else {
-                cam: _decode_frames(ep.raw.images[cam], str(ep.raw.source)) for cam in ep.image_index}
-            ee_delta = (_canonical_ee_delta(ep.extras["ee_pose"], ep.extras.get("gripper"))
-                        if "ee_pose" in ep.extras else None)
-            held = {cam: None for cam in shapes}
-            # Ticks before the first valid frame show the first frame (masked as invalid).
-            for cam in shapes:
-                valid = np.where(ep.image_index[cam] >= 0)[0]
-                held[cam] = decoded[cam][ep.image_index[cam][valid[0]]] if valid.size else np.zeros(shapes[cam], np.uint8)
-            task = ep.raw.instruction or "unspecified task"
-            for k in range(ep.n_ticks):
-                frame = {"observation.state": ep.state[k].astype(np.float32),
-                         "action": ep.action[k].astype(np.float32), "task": task}
-                if "observation.gripper" in features:
-                    frame["observation.gripper"] = ep.extras["gripper"][k, :1].astype(np.float32)
-                if ee_delta is not None:
-                    frame["observation.ee_pose"] = ep.extras["ee_pose"][k].astype(np.float32)
-                    frame["action.ee_delta"] = ee_delta[k].astype(np.float32)
-                for cam in shapes:
-                    j = int(ep.image_index[cam][k])
-                    if j >= 0:
-                        held[cam] = decoded[cam][j]
-                    frame[f"{IMAGE_PREFIX}{cam}"] = held[cam]
-                    frame[f"observation.frame_valid.{cam}"] = np.array([1.0 if j >= 0 else 0.0], np.float32)
-                ds.add_frame(frame)
-            ds.save_episode()
-            frames_total += ep.n_ticks
-            ep_lines.append(json.dumps({
-                "episode_index": n, "episode_key": ep.raw.episode_key, "source": str(ep.raw.source),
-                "source_sha256": ep.raw.source_sha256, "robot": robot, "instruction": ep.raw.instruction,
-                "control_rate_hz": ep.raw.control_rate_hz, "action_convention": ep.raw.action_convention,
-                "embodiment": ep.raw.embodiment, "counts": ep.counts, "flags": ep.flags,
-                "reader_notes": ep.raw.problems,
-            }, sort_keys=True))
-            label_lines.append(json.dumps({"episode_index": n, "episode_key": ep.raw.episode_key,
-                                           "labels": ep.raw.labels}, sort_keys=True))
-            if progress:
-                progress(f"{robot}: wrote episode {n + 1}/{len(episodes)} ({ep.n_ticks} frames)")
-        ds.finalize()
-        (tmp / EPISODES_FILE).write_text("\n".join(ep_lines) + "\n")
-        (tmp / LABELS_FILE).write_text("\n".join(label_lines) + "\n")
-        _publish(tmp, final)
-    finally:
-        shutil.rmtree(tmp_parent, ignore_errors=True)
-    return {"robot": robot, "episodes": len(episodes), "frames": frames_total, "fps": int(round(fps)),
-            "path": str(final), "features": sorted(features)}
+        for ep in episodes:
+            w.add(ep)
+    except BaseException:
+        w.abort()
+        raise
+    return w.close()
 
 
 def read_episode_meta(dataset_dir: Path) -> list[dict]:

@@ -26,7 +26,7 @@ from assets.recordings import mcap_schema as S
 from assets.recordings.lerobot_local import is_lerobot_folder, read_lerobot
 from assets.recordings.own_mcap import Recording, RecordingError, read_recording
 from assets.recordings.rlds import read_rlds
-from assets.recordings.ros2_mcap import MCAP_MAGIC, MappingError, Ros2Mapping, as_mapping, read_ros2_mcap
+from assets.recordings.ros2_mcap import MCAP_MAGIC, MappingError, Ros2Mapping, as_mapping, mcap_profile, read_ros2_mcap
 
 MCAP_SUFFIX = ".mcap"
 
@@ -46,21 +46,11 @@ def detect_format(path: str | Path) -> str | None:
     except OSError:
         return None
     if magic == MCAP_MAGIC or path.suffix == MCAP_SUFFIX:
-        profile = _mcap_profile(path)
+        profile = mcap_profile(path)
         if profile == S.PROFILE:
             return "xembody_mcap"
         return "ros2_mcap" if profile in ("ros2", None) else "mcap"
     return None
-
-
-def _mcap_profile(path: Path) -> str | None:
-    from mcap.reader import make_reader
-
-    try:
-        with open(path, "rb") as f:
-            return make_reader(f).get_header().profile
-    except Exception:  # unreadable header: the reader that follows reports the file
-        return None
 
 
 def read_source(path: str | Path, mapping: Ros2Mapping | dict | str | Path | None = None) -> ReadResult:
@@ -108,7 +98,7 @@ def _read(path: Path, mapping) -> ReadResult:
             return _problem(path, "bad_mapping", f"{path}: {exc}")
         return read_ros2_mcap(path, mp)
     if fmt == "mcap":
-        return _problem(path, "unknown_format", f"{path}: MCAP with profile '{_mcap_profile(path)}' "
+        return _problem(path, "unknown_format", f"{path}: MCAP with profile '{mcap_profile(path)}' "
                                                 f"(supported: '{S.PROFILE}', 'ros2')")
     return _problem(path, "unknown_format", f"{path}: unknown format (not a LeRobot folder, an RLDS "
                                             "*.tfrecord* shard or an MCAP file)")

@@ -458,9 +458,10 @@ def read_rlds(
     try:
         features = _load_json(path.parent / "features.json")
         info = _load_json(path.parent / "dataset_info.json") or {}
-    except (json.JSONDecodeError, OSError, UnicodeDecodeError) as exc:
-        return problem("bad_metadata", f"{path}: unreadable features.json / dataset_info.json beside it ({exc})")
-    shapes = step_shapes(features) if features else {}
+        shapes = step_shapes(features) if features else {}
+    except (json.JSONDecodeError, OSError, UnicodeDecodeError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        return problem("bad_metadata", f"{path}: unreadable features.json / dataset_info.json beside it "
+                                       f"({type(exc).__name__}: {exc})")
     name = str(info.get("name", ""))
     known = KNOWN_DATASETS.get(name)
     notes: list[str] = []

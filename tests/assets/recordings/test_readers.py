@@ -183,6 +183,7 @@ def test_rlds_bad_crc_truncation_and_empty_file(rlds_file, tmp_path):
     assert _reasons(read_source(empty)) == ["empty_file"]
 
 
+@pytest.mark.shared
 def test_bridge_rlds_real_file():
     path = shared("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
     res = read_source(path)
@@ -203,6 +204,7 @@ def test_bridge_rlds_real_file():
     assert "5 Hz" in notes and "is_last is never set" in notes and "no success label" in notes
 
 
+@pytest.mark.shared
 def test_bridge_example_decoder_agrees_with_protobuf():
     pytest.importorskip("google.protobuf")
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -242,6 +244,7 @@ def test_bridge_example_decoder_agrees_with_protobuf():
                 assert list(mine[k]) == list(f.int64_list.value)
 
 
+@pytest.mark.shared
 def test_bridge_folder_reads_both_shards_and_notes_the_duplicates():
     folder = shared("bridge_widowx_rlds")
     res = read_source(folder)
@@ -395,6 +398,7 @@ def test_lerobot_v30_synthetic_folder(tmp_path):
     assert not any("frames" in p for e in res.episodes for p in e.problems), res.episodes[0].problems
 
 
+@pytest.mark.slow
 def test_lerobot_v30_written_by_lerobot(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -421,6 +425,7 @@ def test_lerobot_v30_written_by_lerobot(tmp_path):
     assert np.asarray(Image.open(io.BytesIO(cam.frames[3])))[0, 0, 0] == 30
 
 
+@pytest.mark.shared
 def test_gr1_lerobot_v2_real_folder():
     root = shared("gr1_sim_picknplace_lerobot_v2")
     res = read_source(root)
@@ -638,6 +643,7 @@ def test_load_mapping_errors_name_the_file_and_the_key(tmp_path):
     assert _reasons(res) == ["missing_file"]
 
 
+@pytest.mark.shared
 def test_ros2_real_samples_open_and_report_topic_counts():
     root = shared("rosbag2_mcap_samples")
     talker = read_source(root / "rosbag2_py/test/resources/mcap/talker/talker.mcap")
@@ -653,6 +659,7 @@ def test_ros2_real_samples_open_and_report_topic_counts():
         assert e.state is None and "no topic mapped to observation.state" in e.problems
 
 
+@pytest.mark.shared
 def test_ros2_real_sample_through_a_generic_mapping():
     path = shared("rosbag2_mcap_samples", "rosbag2_tests/resources/mcap/cdr_test/cdr_test_0.mcap")
     mapping = {"control_rate_hz": 20, "topics": {
@@ -671,6 +678,7 @@ def test_ros2_real_sample_through_a_generic_mapping():
     assert any("10 different instructions" in p for p in e.problems)
 
 
+@pytest.mark.shared
 def test_ros2_service_event_schema_is_a_source_problem_not_a_crash():
     path = shared("rosbag2_mcap_samples", "rosbag2_cpp/test/rosbag2_cpp/bags/topics_and_services.mcap")
     res = read_source(path)
