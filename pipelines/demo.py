@@ -52,6 +52,11 @@ def run_demo(profile: str = "small", data_dir: str | None = None, robots: list[s
                 md = m.event_specific_data.materialization.metadata
                 shown = {k: v.value for k, v in md.items() if k in SHOWN}
                 print(f"      {m.asset_key.to_user_string()}: {shown}")
+            for c in checks:
+                d = c.event_specific_data
+                if "decision" in d.metadata:
+                    print(f"      check {d.check_name}: {'passed' if d.passed else 'FAILED'}; champion: "
+                          f"{d.metadata['decision'].value}")
             if not (result.success and passed):
                 failed.append(label)
     print(f"xembody demo: {len(runs) - len(failed)}/{len(runs)} runs ok in {time.perf_counter() - t0:.1f}s. "
@@ -60,4 +65,4 @@ def run_demo(profile: str = "small", data_dir: str | None = None, robots: list[s
 
 
 SHOWN = ("episodes", "frames", "by_defect", "inputs", "kept", "quarantined", "quarantine_reasons", "counts",
-         "groups", "windows", "by_split")
+         "groups", "windows", "by_split", "executable_rate", "per_robot", "runs", "target_ape", "files")

@@ -32,3 +32,25 @@ class DatasetResource(ConfigurableResource):
 
     def get(self) -> Profile:
         return get_profile(self.profile).with_overrides(seed=self.seed)
+
+
+class MlflowResource(ConfigurableResource):
+    """The MLflow tracking store: sqlite database and local artifacts under ``<data>/mlflow``."""
+
+    root: str = ""
+    experiment: str = "xembody"
+
+    def config(self):
+        from sim_eval.tracking import TrackingConfig, default_tracking_root
+
+        return TrackingConfig(Path(self.root) if self.root else default_tracking_root())
+
+    def client(self):
+        from sim_eval.tracking import client
+
+        return client(self.config())
+
+    def experiment_id(self, cl) -> str:
+        from sim_eval.tracking import experiment_id
+
+        return experiment_id(cl, self.experiment, self.config())

@@ -78,6 +78,7 @@ class Cell:
         return s
 
 
+LABELS = {"ape": "APE", "ceg": "CEG", "rcs": "RCS", "executable_rate": "Drake exec. rate"}
 LOWER_IS_BETTER = {"ape": True, "ceg": True, "rcs": False, "executable_rate": False}
 
 
@@ -112,7 +113,8 @@ def comparison_table(
             if reference is not None and row != reference and m in values.get(reference, {}):
                 cell.p = paired_p(seeds, values[reference][m])
             cells[row][m] = cell
-    header = ["Method"] + [f"{m.upper()} {'↓' if LOWER_IS_BETTER.get(m.split('/')[-1], True) else '↑'}" for m in metrics]
+    header = ["Method"] + [f"{LABELS.get(m.split('/')[-1], m)} {'↓' if LOWER_IS_BETTER.get(m.split('/')[-1], True) else '↑'}"
+                           for m in metrics]
     rows = [[row] + [cells[row][m].text() for m in metrics] for row in values]
     return header, rows, cells
 

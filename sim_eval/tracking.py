@@ -143,12 +143,23 @@ SEED_TAG = "xembody.seed"
 PROPOSED = "Proposed Method"
 
 
-def policy_metric_values(cl, experiment: str, metrics: list[str]) -> dict[str, dict]:
-    """{table: {method: {metric: {seed: value}}}} from the policy runs of an experiment."""
+def policy_runs(cl, experiment: str, run_ids: list[str] | None = None):
     exp = cl.get_experiment_by_name(experiment)
     if exp is None:
         raise KeyError(f"no MLflow experiment named '{experiment}'")
     runs = cl.search_runs([exp.experiment_id], filter_string=f"tags.`{POLICY_TAG}` = 'policy'", max_results=5000)
+    if run_ids is not None:
+        wanted = set(run_ids)
+        runs = [r for r in runs if r.info.run_id in wanted]
+    elif runs:  # default: the latest materialization (one parent run) only
+        latest = max(runs, key=lambda r: r.info.start_time).data.tags.get("mlflow.parentRunId")
+        runs = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == latest]
+    return runs
+
+
+def policy_metric_values(cl, experiment: str, metrics: list[str], run_ids: list[str] | None = None) -> dict[str, dict]:
+    """{table: {method: {metric: {seed: value}}}} from the policy runs of an experiment."""
+    runs = policy_runs(cl, experiment, run_ids)
     out: dict[str, dict] = {"baselines": {}, "ablations": {}}
     for r in runs:
         method = r.data.tags.get(METHOD_TAG)

@@ -32,7 +32,7 @@ from sim_eval.robots.descriptor import descriptor_for, intrinsic_matrix, look_at
 from sim_eval.robots.plant import Robot, load_robot
 from sim_eval.robots.registry import get_spec, robot_names
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 MAX_LAYOUT_TRIES = 25
 EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z: recordings get absolute log times
 SUCCESS_TOLERANCE_M = 0.03
@@ -131,9 +131,23 @@ def _plan_episode(robot: Robot, family: str, rng: np.random.Generator, rates: De
         except UnreachableTargetError as exc:
             last_error = exc
             continue
+        hit = _self_collision(robot, plan)
+        if hit is not None:  # an expert never drives the arm through itself: resample
+            last_error = UnreachableTargetError(robot.name, layout.obj_xy.tolist() + [0.0],
+                                                what=f"object without self-collision ({hit})")
+            continue
         return layout, expert_layout, plan, failure, grasp_offset
     assert last_error is not None
     raise last_error
+
+
+def _self_collision(robot: Robot, plan: Plan) -> str | None:
+    """The first colliding link pair along the plan (sampled at the control rate), or None."""
+    from sim_eval.validation import check_collisions, kinematics_for
+
+    roll = evaluate_plan(plan, tick_times(plan, robot.spec.control_rate_hz))
+    hits, _ = check_collisions(kinematics_for(robot.name), roll.q, roll.gripper, 0.0)
+    return f"{hits[0].detail} at tick {hits[0].step}" if hits else None
 
 
 def _object_tracks(robot: Robot, plan: Plan, times: np.ndarray, layout: Layout, stall_at: float | None):

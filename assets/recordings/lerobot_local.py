@@ -232,23 +232,30 @@ def read_lerobot(root: str | Path, probe_videos: bool = True) -> ReadResult:
         version = info["codebase_version"]
         tasks = _tasks(root, version)
         episodes = _episodes_v3(root) if version == "v3.0" else _episodes_v2(root)
+        fps = float(info["fps"])
+        features = info["features"]
+        video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
+        image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
+        folder_notes = _folder_notes(root, info, version, episodes, video_keys)
+        if not fps > 0:
+            raise LeRobotFolderError(root, f"meta/info.json: fps must be positive, got {info['fps']!r}")
     except LeRobotFolderError as exc:
         result.problems.append(SourceProblem(root, None, exc.reason, str(exc)))
         return result
-    except (OSError, pa.ArrowException, KeyError, ValueError, TypeError) as exc:
-        result.problems.append(SourceProblem(root, None, "bad_metadata", f"{root}: unreadable metadata ({type(exc).__name__}: {exc})"))
+    except (OSError, pa.ArrowException, KeyError, ValueError, TypeError, AttributeError) as exc:
+        result.problems.append(SourceProblem(root, None, "bad_metadata",
+                                             f"{root}: unreadable metadata ({type(exc).__name__}: {exc})"))
         return result
 
-    fps = float(info["fps"])
-    features = info["features"]
-    video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
-    image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
-    folder_notes = _folder_notes(root, info, version, episodes, video_keys)
     data_cache: dict[Path, pa.Table] = {}
     probe_cache: dict[Path, dict | Exception] = {}
-
-    for ep in episodes:
-        idx = int(ep["episode_index"])
+    for n, ep in enumerate(episodes):
+        try:
+            idx = int(ep["episode_index"])
+        except (KeyError, TypeError, ValueError):
+            result.problems.append(SourceProblem(root, None, "bad_metadata",
+                                                 f"{root}: episode record #{n} has no valid episode_index ({ep!r:.80})"))
+            continue
         key = f"episode_{idx:06d}"
         try:
             raw = _read_episode(root, info, version, fps, tasks, ep, video_keys, image_keys, list(folder_notes),

@@ -21,6 +21,7 @@ from assets.windows.stats import FeatureSketch, Normalizer, merge_all
 from assets.windows.windowing import WindowConfig, window_starts
 
 STAT_FEATURES = ("observation.state", "action", "action.ee_delta")
+LOADED_FEATURES = STAT_FEATURES + ("observation.ee_pose",)
 
 
 @dataclass
@@ -44,7 +45,7 @@ def load_episodes(dataset_dir: Path) -> list[EpisodeArrays]:
     if not files:
         raise FileNotFoundError(f"{dataset_dir}: no parquet data files")
     table = pa.concat_tables([pq.read_table(f) for f in files])
-    cols = [c for c in STAT_FEATURES if c in table.column_names]
+    cols = [c for c in LOADED_FEATURES if c in table.column_names]
     out = []
     ep_col = table.column("episode_index")
     for idx in sorted(meta):
@@ -54,6 +55,25 @@ def load_episodes(dataset_dir: Path) -> list[EpisodeArrays]:
         m = meta[idx]
         out.append(EpisodeArrays(uid=f"{m['robot']}/{m['episode_key']}", robot=m["robot"], episode_index=idx,
                                  convention=m.get("action_convention") or "unknown", features=feats))
+    return out
+
+
+def load_episode_info(dataset_dir: Path) -> dict[str, dict]:
+    """uid -> instruction and (ground-truth, evaluation-only) task family of each episode."""
+    from assets.episodes.lerobot_writer import LABELS_FILE
+
+    dataset_dir = Path(dataset_dir)
+    labels = {}
+    lp = dataset_dir / LABELS_FILE
+    if lp.is_file():
+        for line in lp.read_text().splitlines():
+            d = json.loads(line)
+            labels[d["episode_index"]] = d.get("labels") or {}
+    out = {}
+    for m in read_episode_meta(dataset_dir):
+        lab = labels.get(m["episode_index"], {})
+        out[f"{m['robot']}/{m['episode_key']}"] = {"instruction": m["instruction"], "task": lab.get("task_family"),
+                                                    "robot": m["robot"]}
     return out
 
 
@@ -68,7 +88,7 @@ def episode_sketches(episodes: list[EpisodeArrays]) -> dict[str, dict[str, list]
 
 def build_stats(episodes: list[EpisodeArrays], splits: dict[str, dict[str, str]], version: str) -> dict:
     """Statistics per (robot, action convention, feature) from the train split only."""
-    per_ep = episode_sketches(episodes)
+    per_ep = episode_sketches(episodes)  # includes observation.ee_pose: cheap, and useful for retrieval
     groups: dict[str, dict] = {}
     for e in episodes:
         if splits[e.uid]["split"] != "train":

@@ -38,7 +38,9 @@ def _origin(tf: RigidTransform) -> str:
     return f'<origin xyz="{xyz}" rpy="{rpy}"/>'
 
 
-def _cylinder_between(p: np.ndarray, radius: float, rgba: str) -> str:
+def _cylinder_between(p: np.ndarray, radius: float, rgba: str, start: np.ndarray | None = None) -> str:
+    """A cylinder from ``start`` (default the frame origin) along the vector ``p``."""
+    start = np.zeros(3) if start is None else np.asarray(start, float)
     length = float(np.linalg.norm(p))
     if length < 1e-6:
         return ""
@@ -48,7 +50,7 @@ def _cylinder_between(p: np.ndarray, radius: float, rgba: str) -> str:
     x = np.cross(ref, z)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
-    tf = RigidTransform(RotationMatrix(np.column_stack([x, y, z])), p / 2.0)
+    tf = RigidTransform(RotationMatrix(np.column_stack([x, y, z])), start + p / 2.0)
     geom = f'<geometry><cylinder radius="{radius}" length="{length:.6f}"/></geometry>'
     return (
         f"<visual>{_origin(tf)}{geom}<material name=\"dh\"><color rgba=\"{rgba}\"/></material></visual>"
@@ -62,13 +64,19 @@ def dh_to_urdf(
     base_to_frame0: RigidTransform,
     link_radius: float = 0.03,
     rgba: str = "0.85 0.85 0.9 1",
+    torso_offset: tuple[float, float] = (0.0, 0.0),
 ) -> str:
     """Build a URDF string whose link ``link{i}`` carries D–H frame i; ``tool`` sits at frame n."""
     inertial = (
         '<inertial><mass value="0.5"/><inertia ixx="1e-3" ixy="0" ixz="0" iyy="1e-3" iyz="0" izz="1e-3"/></inertial>'
     )
     parts = [f'<robot name="{name}">']
-    base_geom = _cylinder_between(np.array([0.0, 0.0, base_to_frame0.translation()[2]]), 0.05, rgba)
+    # The torso: a pillar at ``torso_offset`` (x, y) up to shoulder height, and a bar to the shoulder.
+    h = base_to_frame0.translation()[2]
+    torso = np.array([torso_offset[0], torso_offset[1], 0.0])
+    base_geom = _cylinder_between(np.array([0.0, 0.0, h]), 0.05, rgba, start=torso)
+    base_geom += _cylinder_between(np.array([-torso[0], -torso[1], 0.0]), link_radius, rgba,
+                                   start=torso + np.array([0.0, 0.0, h]))
     parts.append(f'<link name="base_link">{inertial}{base_geom}</link>')
     parent_tf = base_to_frame0
     parent = "base_link"

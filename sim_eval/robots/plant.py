@@ -21,7 +21,7 @@ from pydrake.solvers import Solve
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 
 from sim_eval.robots.dh import dh_to_urdf
-from sim_eval.robots.registry import PEPPER_BASE_TO_FRAME0, RobotSpec, example_robot_data_dir, get_spec
+from sim_eval.robots.registry import PEPPER_BASE_TO_FRAME0, PEPPER_TORSO_OFFSET, RobotSpec, example_robot_data_dir, get_spec
 from sim_eval.robots.urdf import prepare_urdf
 
 UNBOUNDED_JOINT_LIMIT = 2.0 * math.pi  # continuous joints are sampled and described within ±2π
@@ -34,7 +34,7 @@ class RobotModelError(RuntimeError):
 def robot_urdf(spec: RobotSpec) -> str:
     """Self-contained URDF text for a registry robot."""
     if spec.source == "dh":
-        return dh_to_urdf(spec.name, list(spec.dh_rows), PEPPER_BASE_TO_FRAME0)
+        return dh_to_urdf(spec.name, list(spec.dh_rows), PEPPER_BASE_TO_FRAME0, torso_offset=PEPPER_TORSO_OFFSET)
     share = example_robot_data_dir()
     return prepare_urdf(share / spec.urdf, {"example-robot-data": share}, link_color=spec.rgba)
 

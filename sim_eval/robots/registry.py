@@ -114,6 +114,9 @@ PEPPER_DH: tuple[DHRow, ...] = (
 )
 # Shoulder 0.35 m above the table; frame 0 has z0 (shoulder pitch axis) along the base y axis.
 PEPPER_BASE_TO_FRAME0 = RigidTransform(RotationMatrix.MakeXRotation(-math.pi / 2), [0.0, 0.0, 0.35])
+# Pepper's right shoulder sits about 0.15 m right of the torso's axis: the torso pillar is drawn
+# there (+y, the robot's left) so the arm can work in front of and beside it.
+PEPPER_TORSO_OFFSET = (0.0, 0.15)
 
 
 def _cam(w: int, h: int, fov: float, rate: float, eye, target) -> CameraSpec:
