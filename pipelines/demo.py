@@ -34,6 +34,16 @@ def run_demo(profile: str = "small", data_dir: str | None = None, robots: list[s
         get_spec(k)
     print(f"xembody demo: profile '{profile}', data in {data}, Dagster instance in {home}")
     t0 = time.perf_counter()
+    # The robot partitions are independent: generate them on every core first (the same library call
+    # the asset makes); the Dagster runs below then find them up to date, verify and record them.
+    from assets.recordings.build import generate_profile
+    from pipelines.resources import StorageResource
+
+    workers = min(2, os.cpu_count() or 1)
+    print(f"  generating {prof.n_episodes} episodes with {workers} worker processes ...")
+    gen = generate_profile(prof, StorageResource().path("recordings"), keys, workers=workers,
+                           progress=lambda m: print(f"    {m}"))
+    print(f"  generated in {time.perf_counter() - t0:.1f}s ({sum(r.frames for r in gen)} frames)")
     failed = []
     log_cfg = {"loggers": {"console": {"config": {"log_level": "INFO"}}}}
     with DagsterInstance.get() as instance:

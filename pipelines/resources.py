@@ -27,11 +27,11 @@ class StorageResource(ConfigurableResource):
 class DatasetResource(ConfigurableResource):
     """The built-in dataset profile (tiny / small / paper) and its seed."""
 
-    profile: str = os.environ.get("XEMBODY_PROFILE", "small")
+    profile: str = ""  # empty: $XEMBODY_PROFILE, else "small"
     seed: int = 0
 
     def get(self) -> Profile:
-        return get_profile(self.profile).with_overrides(seed=self.seed)
+        return get_profile(self.profile or os.environ.get("XEMBODY_PROFILE", "small")).with_overrides(seed=self.seed)
 
 
 class MlflowResource(ConfigurableResource):

@@ -68,7 +68,7 @@ def recorded_validation(context: AssetExecutionContext, storage: StorageResource
     metrics = validation_metrics(results)
     cl = mlflow.client()
     run = cl.create_run(mlflow.experiment_id(cl), run_name=f"recorded-data/{dataset.get().name}", tags={
-        T.POLICY_TAG: "recorded_validation", "dagster.run_id": context.run_id, "xembody.dataset_version": rep["fingerprint"]})
+        T.POLICY_TAG: "recorded_validation", "dagster.run_id": context.run.run_id, "xembody.dataset_version": rep["fingerprint"]})
     rid = run.info.run_id
     for k, v in metrics.items():
         cl.log_metric(rid, k, v)
@@ -121,7 +121,7 @@ def policies(context: AssetExecutionContext, storage: StorageResource, dataset: 
     wcfg = WindowConfig(prepare.n_obs_steps, prepare.chunk_size)
     cl = mlflow.client()
     exp = mlflow.experiment_id(cl)
-    tags = {"dagster.run_id": context.run_id, "xembody.dataset_version": rep["fingerprint"]}
+    tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": rep["fingerprint"]}
     parent = cl.create_run(exp, run_name=f"policies/{dataset.get().name}", tags={**tags, T.POLICY_TAG: "parent"})
     runs = []
     for method, (table, overrides) in METHODS.items():

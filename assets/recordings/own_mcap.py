@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from zstandard import ZstdError
 
 from assets.recordings import mcap_schema as S
 
@@ -79,7 +80,7 @@ def read_recording(path: str | Path, decode_images: bool = False, validate_crcs:
                     raise RecordingError(path, f"topic {topic}: unknown message encoding '{channel.message_encoding}'")
     except RecordingError:
         raise
-    except (McapError, EOFError, OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+    except (McapError, EOFError, OSError, ValueError, KeyError, json.JSONDecodeError, ZstdError) as exc:
         raise RecordingError(path, f"corrupt or truncated MCAP ({type(exc).__name__}: {exc})") from exc
     if S.METADATA_EPISODE not in metadata:
         raise RecordingError(path, f"missing '{S.METADATA_EPISODE}' metadata record")
@@ -111,51 +112,3 @@ def _decode_jpeg(path: Path, data: bytes) -> np.ndarray:
     except (UnidentifiedImageError, OSError) as exc:
         raise RecordingError(path, f"undecodable camera image ({exc})") from exc
 
-
-def read_raw(path: str | Path) -> "ReadResult":
-    """An xembody MCAP as a format-neutral ``RawEpisode`` (or a ``SourceProblem``)."""
-    import hashlib
-
-    from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
-
-    path = Path(path)
-    try:
-        rec = read_recording(path)
-    except RecordingError as exc:
-        reason = ("empty_file" if "empty file" in exc.problem else "missing_file" if "not found" in exc.problem
-                  else "bad_crc" if "crc" in exc.problem.lower() else "unknown_schema" if "profile" in exc.problem
-                  else "missing_topic" if "missing" in exc.problem else "truncated_mcap")
-        return ReadResult(problems=[SourceProblem(path, None, reason, str(exc))])
-    ep = rec.episode
-    js = rec.stream(S.TOPIC_JOINT_STATE)
-    act = rec.stream(S.TOPIC_ACTION)
-    names = rec.embodiment.get("joint_names")
-    raw = RawEpisode(
-        source=path,
-        source_sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
-        episode_key=ep.get("episode_id", path.stem),
-        robot=ep.get("robot"),
-        control_rate_hz=float(ep["control_rate_hz"]) if "control_rate_hz" in ep else None,
-        instruction=rec.instruction.get("text", ""),
-        state=TimedArray(js.log_time_ns, rec.array(S.TOPIC_JOINT_STATE, "position"), names),
-        action=TimedArray(act.log_time_ns, rec.array(S.TOPIC_ACTION, "action")),
-        declared={"n_ticks": int(ep["n_ticks"]), "n_frames": int(ep["n_frames"])},
-        embodiment=rec.embodiment,
-        labels=rec.labels or None,
-        action_convention=ep.get("action_convention"),
-    )
-    raw.extras["gripper"] = TimedArray(js.log_time_ns, rec.array(S.TOPIC_JOINT_STATE, "gripper"))
-    if S.TOPIC_EE_POSE in rec.streams:
-        ee = rec.stream(S.TOPIC_EE_POSE)
-        pos = rec.array(S.TOPIC_EE_POSE, "position")
-        quat = rec.array(S.TOPIC_EE_POSE, "quaternion_wxyz")
-        raw.extras["ee_pose"] = TimedArray(ee.log_time_ns, np.hstack([pos, quat]))
-    if S.TOPIC_CAMERA in rec.streams:
-        cam = rec.stream(S.TOPIC_CAMERA)
-        hdrs = [h for h, _ in cam.messages]
-        raw.images["rgb"] = TimedImages(
-            t_ns=cam.log_time_ns, frames=[b for _, b in cam.messages], encoding="jpeg",
-            height=hdrs[0]["height"] if hdrs else None, width=hdrs[0]["width"] if hdrs else None,
-            frame_indices=np.array([h["frame_index"] for h in hdrs], dtype=np.int64),
-        )
-    return ReadResult(episodes=[raw])

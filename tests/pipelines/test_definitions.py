@@ -80,23 +80,43 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path):
         stats_from_train_only, synced_conservation, synced_episodes, windows_normalize_finite,
     )
 
+    from pipelines.resources import MlflowResource
+    from pipelines.validation import (
+        PolicyResource, experiment_report, kinematic_validation, policies, recorded_validation,
+    )
+
     resources = {"storage": StorageResource(root=str(tmp_path)), "dataset": DatasetResource(profile="tiny"),
-                 "prepare": PrepareResource(use_videos=False)}
+                 "prepare": PrepareResource(use_videos=False), "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
+                 "policy": PolicyResource(seeds=[0, 1], min_executable_rate=0.0)}
     main = [synced_episodes, dataset_splits, normalization_stats, episode_windows, synced_conservation,
-            splits_disjoint, stats_from_train_only, windows_normalize_finite]
+            splits_disjoint, stats_from_train_only, windows_normalize_finite, recorded_validation, policies,
+            kinematic_validation, experiment_report]
     with DagsterInstance.ephemeral() as instance:
         for robot in ("pepper_arm", "xarm7", "ur5"):
             assert materialize([raw_recordings], partition_key=robot, resources=resources, instance=instance).success
         first = materialize(main, resources=resources, instance=instance)
         assert first.success
         checks = first.get_asset_check_evaluations()
-        assert len(checks) == 4 and all(c.passed for c in checks)
+        assert len(checks) == 5 and all(c.passed for c in checks)
         md = {n: first.asset_materializations_for_node(n)[0].metadata
               for n in ("synced_episodes", "dataset_splits", "normalization_stats", "episode_windows")}
         assert md["synced_episodes"]["inputs"].value == 15
         assert md["synced_episodes"]["kept"].value + md["synced_episodes"]["quarantined"].value == 15
         assert md["episode_windows"]["windows"].value > 0
-        second = materialize(main, resources=resources, instance=instance)
+        rv = first.asset_materializations_for_node("recorded_validation")[0].metadata
+        assert 0.0 <= rv["executable_rate"].value <= 1.0 and rv["chunks"].value > 0
+        assert first.asset_materializations_for_node("policies")[0].metadata["runs"].value == 6  # 3 methods x 2 seeds
+        kv = [c for c in checks if c.check_name == "kinematic_validation"][0]
+        assert kv.metadata["champion_moved"].value is True
+        assert (tmp_path / "reports/tiny/baselines.txt").read_text().count("±") >= 3
+        assert (tmp_path / "reports/tiny/ape_per_target_robot.png").stat().st_size > 1000
+        from sim_eval.tracking import TrackingConfig, client
+
+        cl = client(TrackingConfig(tmp_path / "mlflow"))
+        champ = cl.get_model_version_by_alias("xembody-policy", "champion")
+        m = cl.get_run(champ.run_id).data.metrics
+        assert "drake/executable_rate" in m and "target/ape" in m and "drake/pepper_arm/executable_rate" in m
+        second = materialize(main[:8], resources=resources, instance=instance)
         md2 = {n: second.asset_materializations_for_node(n)[0].metadata
                for n in ("dataset_splits", "normalization_stats", "episode_windows")}
         assert second.asset_materializations_for_node("synced_episodes")[0].metadata["up_to_date"].value is True
@@ -106,3 +126,29 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path):
     splits = json.loads((tmp_path / "prepared/tiny/splits.json").read_text())["episodes"]
     for g in stats["groups"].values():
         assert all(splits[u]["split"] == "train" for u in g["episodes"])
+
+
+def test_cli_validate_reports_violations_and_bad_input(tmp_path):
+    import numpy as np
+
+    from sim_eval.robots.plant import load_robot
+
+    robot = load_robot("xarm7")
+    ok = np.column_stack([np.tile(robot.home, (8, 1)), np.ones(8)])
+    bad = ok.copy()
+    bad[5, 1] = robot.limits.upper[1] + 0.3  # joint 2 past its upper limit at step 5
+    np.savez(tmp_path / "chunks.npz", actions=np.stack([ok, bad]), q_start=np.stack([robot.home, robot.home]))
+    out = subprocess.run(_xembody() + ["validate", "xarm7", str(tmp_path / "chunks.npz")], capture_output=True,
+                         text=True, cwd=REPO, timeout=120)
+    assert out.returncode == 1, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["executable_rate"] == 0.5 and doc["results"][0]["executable"]
+    kinds = {(v["kind"], v["step"]) for v in doc["results"][1]["violations"]}
+    assert ("joint_position", 5) in kinds
+    np.save(tmp_path / "wide.npy", np.zeros((4, 3)))
+    out = subprocess.run(_xembody() + ["validate", "xarm7", str(tmp_path / "wide.npy")], capture_output=True,
+                         text=True, cwd=REPO, timeout=120)
+    assert out.returncode == 2 and "xarm7" in out.stderr and "8" in out.stderr and "Traceback" not in out.stderr
+    out = subprocess.run(_xembody() + ["validate", "robby", str(tmp_path / "wide.npy")], capture_output=True,
+                         text=True, cwd=REPO, timeout=120)
+    assert out.returncode == 2 and "unknown robot 'robby'" in out.stderr
