@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -119,7 +118,6 @@ def main() -> None:
             eps = len(list(s.rglob("*.mcap")))
             base = base or mib
             print(f"peak RSS ingesting '{prof}' ({eps} files): {mib:.0f} MiB (x{mib / base:.2f} of '{args.memory[0]}')")
-    del resource
 
 
 if __name__ == "__main__":

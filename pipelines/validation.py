@@ -23,7 +23,6 @@ from pipelines.prepare import (
     PrepareResource,
     _all_episodes,
     _prepared,
-    _report,
     _splits,
     dataset_splits,
     normalization_stats,
@@ -227,5 +226,4 @@ def experiment_report(context: AssetExecutionContext, storage: StorageResource, 
                                        "table_1": MetadataValue.md(f"```\n{text}\n```")})
 
 
-__all__ = ["PolicyResource", "experiment_report", "kinematic_validation", "policies", "recorded_validation",
-           "_report"]
+__all__ = ["PolicyResource", "experiment_report", "kinematic_validation", "policies", "recorded_validation"]

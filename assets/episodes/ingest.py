@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from assets.hashing import sha256_file
 from assets.episodes.lerobot_writer import FrameDecodeError, RobotDatasetWriter
 from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode  # noqa: F401
 from assets.episodes.types import RawEpisode
@@ -60,12 +61,6 @@ class IngestReport:
         return len(self.kept) + len(self.quarantined) == self.episodes_in
 
 
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def expand_sources(sources: Iterable[str | Path]) -> list[Path]:
@@ -86,11 +81,11 @@ def fingerprint_inputs(paths: list[Path], cfg: IngestConfig) -> str:
     for p in sorted(paths):
         h.update(str(p.name).encode())
         if p.is_file():
-            h.update(_sha256_file(p).encode())
+            h.update(sha256_file(p).encode())
         elif p.is_dir():
             for q in sorted(x for x in p.rglob("*") if x.is_file()):
                 h.update(str(q.relative_to(p)).encode())
-                h.update(_sha256_file(q).encode())
+                h.update(sha256_file(q).encode())
         else:
             h.update(b"missing")
     return h.hexdigest()[:20]

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import CompressionType, Writer
 from PIL import Image
-from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
+from pydrake.math import RigidTransform, RollPitchYaw
 
 from assets.recordings import mcap_schema as S
 from assets.recordings.expert import Plan, UnreachableTargetError, evaluate_plan, plan_waypoints, tick_times

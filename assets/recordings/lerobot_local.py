@@ -25,13 +25,13 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from assets.hashing import sha256_file
 from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
@@ -128,18 +128,8 @@ def _episodes_v3(root: Path) -> list[dict]:
 # hashing
 
 
-@lru_cache(maxsize=1024)
-def _sha256_cached(path: str, _size: int, _mtime: int) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
-def _sha256(path: Path) -> str:
-    st = path.stat()
-    return _sha256_cached(str(path), st.st_size, st.st_mtime_ns)
 
 
 def _episode_digest(root: Path, files: list[Path]) -> str:
@@ -148,7 +138,7 @@ def _episode_digest(root: Path, files: list[Path]) -> str:
     h = hashlib.sha256()
     for p in meta + sorted(set(files)):
         if p.is_file():
-            h.update(f"{p.relative_to(root)}:{_sha256(p)}\n".encode())
+            h.update(f"{p.relative_to(root)}:{sha256_file(p)}\n".encode())
     return h.hexdigest()
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from assets.hashing import sha256_file
 from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 from assets.recordings import mcap_schema as S
 from assets.recordings.lerobot_local import is_lerobot_folder, read_lerobot
@@ -183,12 +184,6 @@ def read_own_mcap(path: str | Path) -> ReadResult:
         return _problem(path, "bad_recording", f"{path}: cannot convert to an episode ({type(exc).__name__}: {exc})")
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def recording_to_raw(rec: Recording) -> RawEpisode:
@@ -245,7 +240,7 @@ def recording_to_raw(rec: Recording) -> RawEpisode:
             declared[k] = int(md[k])
     rate = md.get("control_rate_hz")
     return RawEpisode(
-        source=path, source_sha256=_sha256(path), episode_key=md.get("episode_id", path.stem),
+        source=path, source_sha256=sha256_file(path), episode_key=md.get("episode_id", path.stem),
         robot=md.get("robot") or (rec.embodiment or {}).get("robot"),
         control_rate_hz=float(rate) if rate is not None else None,
         instruction=str(rec.instruction.get("text", "")), state=state, action=action, images=images, extras=extras,

@@ -21,7 +21,6 @@ rate (``KNOWN_DATASETS``; BridgeData V2 is recorded at 5 Hz), and every episode 
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import struct
@@ -32,6 +31,7 @@ from typing import Iterator
 
 import numpy as np
 
+from assets.hashing import sha256_file
 from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 
 STEPS = "steps/"
@@ -396,18 +396,8 @@ def step_shapes(features_json: dict) -> dict[str, dict]:
 # Episodes
 
 
-def _sha256(path: Path) -> str:
-    st = path.stat()
-    return _sha256_cached(str(path), st.st_size, st.st_mtime_ns)
 
 
-@lru_cache(maxsize=256)
-def _sha256_cached(path: str, _size: int, _mtime: int) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _load_json(path: Path) -> dict | None:
@@ -477,7 +467,7 @@ def read_rlds(
         why = known.note if (known and not control_rate_hz) else "rate given by the caller"
         notes.append(f"RLDS carries no timestamps: synthesized from the step index at {rate:g} Hz ({why})")
     robot = robot or (known.robot if known else None)
-    sha = _sha256(path)
+    sha = sha256_file(path)
 
     try:
         for index, (offset, payload) in enumerate(iter_tfrecord(path, check_crc=check_crc)):

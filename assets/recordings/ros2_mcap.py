@@ -40,15 +40,14 @@ errors and truncation become ``SourceProblem`` records naming the file, topic an
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import io
 import re
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from assets.hashing import sha256_file
 from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -310,18 +309,8 @@ class _Topic:
     n: int = 0
 
 
-def _sha256(path: Path) -> str:
-    st = path.stat()
-    return _sha256_cached(str(path), st.st_size, st.st_mtime_ns)
 
 
-@lru_cache(maxsize=256)
-def _sha256_cached(path: str, _size: int, _mtime: int) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def mcap_profile(path: str | Path) -> str | None:
@@ -483,7 +472,7 @@ def read_ros2_mcap(
             decoded[tp.topic] = (tp, msgs)
 
     ep = RawEpisode(
-        source=path, source_sha256=_sha256(path), episode_key=path.stem, robot=mp.robot,
+        source=path, source_sha256=sha256_file(path), episode_key=path.stem, robot=mp.robot,
         control_rate_hz=mp.control_rate_hz, instruction=mp.instruction or "", state=None, action=None,
         declared={"message_counts": declared_counts if declared_counts is not None else counts},
         action_convention=mp.action_convention, problems=notes,

@@ -1,14 +1,11 @@
 """End to end: built-in MCAP recordings -> quality gate -> LeRobot v3.0 datasets, for real."""
 
 import json
-import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from assets.episodes import ingest as ingest_mod
-from assets.episodes.ingest import IngestConfig, ingest
+from assets.episodes.ingest import ingest
 from assets.recordings.generator import episode_to_mcap, generate_episode
 from assets.recordings.profiles import DefectRates, Profile
 

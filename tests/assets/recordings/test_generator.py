@@ -6,7 +6,7 @@ import pytest
 from mcap.reader import make_reader
 
 from assets.recordings import mcap_schema as S
-from assets.recordings.build import generate_profile, generate_robot
+from assets.recordings.build import generate_robot
 from assets.recordings.expert import UnreachableTargetError, plan_waypoints, Waypoint
 from assets.recordings.generator import episode_to_mcap, generate_episode
 from assets.recordings.own_mcap import RecordingError, read_recording
@@ -123,7 +123,6 @@ def defect_profile():
 
 
 def test_labels_match_injected_defects(defect_profile):
-    robot = load_robot("pepper_arm")
     seen_failures = set()
     for family in defect_profile.families:
         for i in range(defect_profile.episodes_per_pair):
@@ -191,7 +190,7 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
     mb = json.loads((tmp_path / "b/det/pepper_arm/manifest.json").read_text())
     assert [e["sha256"] for e in ma["episodes"]] == [e["sha256"] for e in mb["episodes"]]
     assert a.fingerprint == b.fingerprint
-    c = generate_robot(prof.with_overrides(seed=12), "pepper_arm", tmp_path / "c")
+    generate_robot(prof.with_overrides(seed=12), "pepper_arm", tmp_path / "c")
     mc = json.loads((tmp_path / "c/det/pepper_arm/manifest.json").read_text())
     assert [e["sha256"] for e in mc["episodes"]] != [e["sha256"] for e in ma["episodes"]]
     # Re-running is idempotent: nothing regenerated, files untouched.
