@@ -23,7 +23,7 @@ def build_tables(cl, experiment: str, run_ids: list[str] | None = None) -> dict[
     values = policy_metric_values(cl, experiment, METRICS, run_ids)
     out = {}
     for table, title in (("baselines", "Table 1. Comparison across baselines, mean ± SD over seeds"),
-                         ("ablations", "Table 2. Ablations of the proposed method, mean ± SD over seeds")):
+                         ("ablations", "Table 2. Ablations, mean ± SD over seeds")):
         rows = values.get(table, {})
         if not rows:
             continue

@@ -146,8 +146,9 @@ def policies(context: AssetExecutionContext, storage: StorageResource, dataset: 
     cl.set_terminated(parent.info.run_id)
     doc = {"parent_run": parent.info.run_id, "runs": runs, "dataset_version": rep["fingerprint"]}
     atomic_write_bytes(_prepared(storage, dataset) / "policies.json", json.dumps(doc, indent=1).encode())
+    mean_ape = {m: float(np.mean([r["ape"] for r in runs if r["method"] == m])) for m in METHODS}
     return MaterializeResult(metadata={"runs": len(runs), "parent_run": parent.info.run_id,
-                                       "target_ape": MetadataValue.json({r["method"]: r["ape"] for r in runs})})
+                                       "target_ape": MetadataValue.json(mean_ape)})
 
 
 def _log_decoded(cl, run_id: str, decoded: dict, q0: dict) -> None:

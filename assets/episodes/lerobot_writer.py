@@ -81,6 +81,21 @@ def _canonical_ee_delta(ee_pose: np.ndarray, gripper: np.ndarray | None) -> np.n
     return np.column_stack([dp, drot, g])
 
 
+def camera_key(cam: str) -> str:
+    """LeRobot feature key of a camera (readers may name it either way)."""
+    return cam if cam.startswith(IMAGE_PREFIX) else f"{IMAGE_PREFIX}{cam}"
+
+
+def camera_short(cam: str) -> str:
+    return cam[len(IMAGE_PREFIX):] if cam.startswith(IMAGE_PREFIX) else cam
+
+
+def valid_key(cam: str) -> str:
+    """Key of a camera's per-tick validity mask. LeRobot treats every feature whose name contains
+    "image" as an image when it aggregates statistics, so the word is replaced."""
+    return f"observation.frame_valid.{camera_short(cam).replace('image', 'cam')}"
+
+
 def dataset_features(ep: SyncedEpisode, frame_shapes: dict[str, tuple[int, int, int]], use_videos: bool) -> dict:
     f: dict[str, dict] = {
         "observation.state": {"dtype": "float32", "shape": (ep.state.shape[1],),
@@ -95,9 +110,9 @@ def dataset_features(ep: SyncedEpisode, frame_shapes: dict[str, tuple[int, int, 
         f["action.ee_delta"] = {"dtype": "float32", "shape": (7,),
                                 "names": ["dx", "dy", "dz", "rx", "ry", "rz", "gripper"]}
     for cam, shape in frame_shapes.items():
-        f[f"{IMAGE_PREFIX}{cam}"] = {"dtype": "video" if use_videos else "image", "shape": shape,
-                                     "names": ["height", "width", "channel"]}
-        f[f"observation.frame_valid.{cam}"] = {"dtype": "float32", "shape": (1,), "names": None}
+        f[camera_key(cam)] = {"dtype": "video" if use_videos else "image", "shape": shape,
+                              "names": ["height", "width", "channel"]}
+        f[valid_key(cam)] = {"dtype": "float32", "shape": (1,), "names": None}
     return f
 
 
@@ -168,6 +183,16 @@ class RobotDatasetWriter:
             valid = np.where(ep.image_index[cam] >= 0)[0]
             held[cam] = decoded[cam][ep.image_index[cam][valid[0]]] if valid.size else np.zeros(shapes[cam], np.uint8)
         task = ep.raw.instruction or "unspecified task"
+        try:
+            self._add_frames(ep, decoded, held, ee_delta, task)
+            self._ds.save_episode()
+        except BaseException:
+            self._ds.clear_episode_buffer()  # leave the writer ready for the next episode
+            raise
+        return self._record(ep)
+
+    def _add_frames(self, ep: SyncedEpisode, decoded, held, ee_delta, task: str) -> None:
+        features, shapes = self._features, self._shapes
         for k in range(ep.n_ticks):
             frame = {"observation.state": ep.state[k].astype(np.float32), "action": ep.action[k].astype(np.float32),
                      "task": task}
@@ -180,10 +205,11 @@ class RobotDatasetWriter:
                 j = int(ep.image_index[cam][k])
                 if j >= 0:
                     held[cam] = decoded[cam][j]
-                frame[f"{IMAGE_PREFIX}{cam}"] = held[cam]
-                frame[f"observation.frame_valid.{cam}"] = np.array([1.0 if j >= 0 else 0.0], np.float32)
+                frame[camera_key(cam)] = held[cam]
+                frame[valid_key(cam)] = np.array([1.0 if j >= 0 else 0.0], np.float32)
             self._ds.add_frame(frame)
-        self._ds.save_episode()
+
+    def _record(self, ep: SyncedEpisode) -> int:
         n = self.episodes
         self.frames += ep.n_ticks
         self._ep_lines.append(json.dumps({

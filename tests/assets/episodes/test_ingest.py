@@ -154,3 +154,32 @@ def test_undecodable_frames_are_quarantined_not_crashed_on(tmp_path, monkeypatch
     assert [q["reason"] for q in rep.quarantined] == ["undecodable_image"]
     assert "b.mcap" in rep.quarantined[0]["detail"] and "frame 3" in rep.quarantined[0]["detail"]
     assert len(rep.kept) == 1 and rep.conserved
+
+
+SHARED = Path(__file__).resolve().parents[3].parent / "shared"
+
+
+@pytest.mark.shared
+def test_real_bridge_rlds_ingests_to_lerobot_and_lerobot_edits_it(tmp_path):
+    import subprocess
+    import sys
+
+    src = SHARED / "data/bridge_widowx_rlds/bridge_dataset-train.tfrecord-00000-of-00001"
+    if not src.is_file():
+        pytest.skip("needs ../shared/data/bridge_widowx_rlds (not present in this checkout)")
+    rep = ingest([src], tmp_path / "out")
+    assert rep.episodes_in == 25 and len(rep.kept) == 25 and rep.frames == 250
+    info = rep.datasets["widowx_250"]
+    meta = json.loads((Path(info["path"]) / "meta/info.json").read_text())
+    assert meta["codebase_version"] == "v3.0" and meta["total_episodes"] == 25 and meta["fps"] == 5
+    assert sum(k.startswith("observation.images.") for k in meta["features"]) == 4
+    # LeRobot's own editing tool accepts the dataset unmodified.
+    exe = Path(sys.executable).parent / "lerobot-edit-dataset"
+    out = subprocess.run([str(exe), "--repo_id", "xembody/widowx_250", "--root", info["path"],
+                          "--new_repo_id", "xembody/widowx_250_edit", "--new_root", str(tmp_path / "edited"),
+                          "--operation.type", "delete_episodes", "--operation.episode_indices", "[0, 2]"],
+                         capture_output=True, text=True, timeout=300, env={**__import__("os").environ,
+                                                                            "HF_HUB_OFFLINE": "1"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    edited = json.loads((tmp_path / "edited/meta/info.json").read_text())
+    assert edited["total_episodes"] == 23 and edited["total_frames"] == 230
