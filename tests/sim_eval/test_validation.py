@@ -143,14 +143,14 @@ def test_pure_check_functions():
 
 
 # --- collisions, clearance, workspace -------------------------------------------------------
-Q_PEPPER_FOLDED = np.array([1.2, -0.6, -0.6, 1.4, 1.2])  # hand pressed into the torso
+Q_PEPPER_FOLDED = np.array([1.44, -0.28, -0.11, 1.15, -0.04])  # hand pressed ~4 cm into the torso
 
 
 def test_self_collision_flagged_at_the_right_step():
     kin = kinematics_for("pepper_arm")
     home = kin.home
-    q_free = home + 0.7 * (Q_PEPPER_FOLDED - home)  # ~2.4 cm clear of the torso
-    q_hit = home + 0.825 * (Q_PEPPER_FOLDED - home)  # ~2 cm into it, one feasible tick further
+    q_free = home + 0.75 * (Q_PEPPER_FOLDED - home)  # ~3.7 cm clear of the torso
+    q_hit = home + 0.9 * (Q_PEPPER_FOLDED - home)  # ~2 cm into it, one feasible tick further
     ramp = home + np.linspace(0.0, 1.0, 9)[1:, None] * (q_free - home)
     q = np.vstack([ramp, np.tile(q_hit, (8, 1))])
     res = validate_chunk("pepper_arm", np.column_stack([q, np.ones(T)]), home)
@@ -165,7 +165,7 @@ def test_self_collision_flagged_at_the_right_step():
 
     direct, _ = check_collisions(kin, np.vstack([np.tile(home, (3, 1)), Q_PEPPER_FOLDED]), np.ones(4), 0.0)
     assert [(v.kind, v.step) for v in direct] == [("self_collision", 3)]
-    assert direct[0].value < -0.05
+    assert direct[0].value < -0.035
 
 
 def test_min_distance_uses_the_clearance():
