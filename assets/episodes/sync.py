@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from assets.episodes.types import RawEpisode, TimedArray, TimedImages
+from assets.episodes.types import RawEpisode, TimedArray
 
 CLOCK_JUMP_FACTOR = 5.0  # a step > 5x the median period (or <= 0) is a clock jump
 MIN_TICKS = 10
@@ -159,6 +159,3 @@ def post_sync_issues(ep: SyncedEpisode, max_missing_share: float = 0.2) -> list[
             out.append(("dropped_frames", f"{src}: camera {cam} has no frame within tolerance at {miss}/{ep.n_ticks} ticks"))
     return out
 
-
-def images_of(ep: SyncedEpisode, cam: str) -> TimedImages:
-    return ep.raw.images[cam]

@@ -128,11 +128,10 @@ def waypoints_for(layout: Layout, hover: float, grasp_offset: np.ndarray | None 
     if f in ("push", "pull"):
         d = g - o
         u = d / max(np.linalg.norm(d), 1e-9)
+        # Contact on the side facing away from the motion: behind the object for a push, on its far
+        # side (away from the base) for a pull, which drags it back toward the robot.
         behind = o - u * (CUBE_SIZE / 2 + 0.02)
         end = g - u * (CUBE_SIZE / 2 + 0.02)
-        if f == "pull":  # reach over the far side of the object and drag it back
-            behind = o - u * (CUBE_SIZE / 2 + 0.02)
-            end = g - u * (CUBE_SIZE / 2 + 0.02)
         z = 0.02
         return [
             Waypoint(p(behind, hover), 0.0, "pre_contact"),
