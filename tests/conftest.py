@@ -28,3 +28,16 @@ def tiny_dataset(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("recordings")
     generate_profile(get_profile("tiny"), out, workers=1)
     return out / "tiny"
+
+
+@pytest.fixture(scope="session")
+def tiny_labels(tiny_dataset) -> dict:
+    """Ground-truth labels of the tiny dataset, by episode id."""
+    import json
+
+    out = {}
+    for f in tiny_dataset.glob("*/labels.jsonl"):
+        for line in f.read_text().splitlines():
+            d = json.loads(line)
+            out[d["episode_id"]] = d
+    return out

@@ -19,19 +19,10 @@ def ingested(tiny_dataset, tmp_path_factory):
     return tiny_dataset, out, rep
 
 
-def _labels(root: Path) -> dict:
-    out = {}
-    for f in root.glob("*/labels.jsonl"):
-        for line in f.read_text().splitlines():
-            d = json.loads(line)
-            out[d["episode_id"]] = d
-    return out
-
-
-def test_every_input_episode_is_kept_or_quarantined_with_the_right_reason(ingested):
+def test_every_input_episode_is_kept_or_quarantined_with_the_right_reason(ingested, tiny_labels):
     src, out, rep = ingested
     assert rep.episodes_in == 15 and rep.conserved
-    labels = _labels(src)
+    labels = tiny_labels
     quarantined = {Path(q["source"]).stem: q for q in rep.quarantined}
     kept = {k["episode"] for k in rep.kept}
     assert len(kept) + len(quarantined) == 15 and not kept & set(quarantined)

@@ -24,27 +24,18 @@ def _files(root: Path):
     return sorted(root.glob("*/*.mcap"))
 
 
-def _labels(root: Path) -> dict:
-    out = {}
-    for f in root.glob("*/labels.jsonl"):
-        for line in f.read_text().splitlines():
-            d = json.loads(line)
-            out[d["episode_id"]] = d
-    return out
-
-
-def test_tiny_profile_covers_every_task_family(tiny_dataset):
+def test_tiny_profile_covers_every_task_family(tiny_dataset, tiny_labels):
     files = _files(tiny_dataset)
     prof = get_profile("tiny")
     assert len(files) == prof.n_episodes == 15
-    labels = _labels(tiny_dataset)
+    labels = tiny_labels
     assert {v["task_family"] for v in labels.values()} == set(TASK_FAMILIES)
     manifest = json.loads((tiny_dataset / "ur5" / "manifest.json").read_text())
     assert manifest["summary"]["by_task"] == {f: 1 for f in TASK_FAMILIES}
 
 
-def test_files_open_with_mcap_reader_and_have_documented_topics_at_their_rates(tiny_dataset):
-    labels = _labels(tiny_dataset)
+def test_files_open_with_mcap_reader_and_have_documented_topics_at_their_rates(tiny_dataset, tiny_labels):
+    labels = tiny_labels
     checked = 0
     for path in _files(tiny_dataset):
         lab = labels[path.stem]
