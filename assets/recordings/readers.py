@@ -174,7 +174,7 @@ def read_own_mcap(path: str | Path) -> ReadResult:
         rec = read_recording(path)
     except RecordingError as exc:
         return _problem(path, _reason_for(exc, path), str(exc))
-    except Exception as exc:  # e.g. zstd's ZstdError on a damaged chunk, which own_mcap does not wrap
+    except Exception as exc:  # last line of defence: anything own_mcap did not turn into a RecordingError
         return _problem(path, "corrupt_mcap", f"{path}: corrupt or truncated MCAP ({type(exc).__name__}: {exc})")
     try:
         return ReadResult(episodes=[recording_to_raw(rec)])
