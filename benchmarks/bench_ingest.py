@@ -3,11 +3,16 @@
     uv run python benchmarks/bench_ingest.py --profile small
     uv run python benchmarks/bench_ingest.py --profile tiny --memory tiny small
 
-Prints, measured in this command:
+Prints, measured in this command (imports are warmed first, so neither side pays them):
   * ingest frames/s (read MCAP, gate, sync, decode JPEG, LeRobot v3 write incl. AV1 video),
-  * bare encode frames/s: the same synced frames, already decoded in memory, encoded with the
-    same codec settings as LeRobot (libsvtav1, yuv420p, g=2, crf=30) through PyAV,
-  * their ratio (goal >= 0.7),
+    for the default streaming writer and, with --reference, for LeRobot's own
+    ``LeRobotDataset.save_episode`` writer;
+  * bare encode frames/s: the same synced frames, already decoded in memory, encoded through
+    PyAV with LeRobot's codec settings (``rgb_encoder_defaults()``: libsvtav1, yuv420p, g=2,
+    crf=30) in the layout the writer produces: one stream per robot camera, a keyframe at
+    each episode start. For context it also times the per-episode-file layout of LeRobot's
+    own writer (an encoder started per episode);
+  * ingest / bare encode of the same layout (goal >= 0.7).
   * with --memory, the peak RSS of a fresh ingest process for each profile (it must stream:
     peak memory should not grow with the number of episodes).
 Recordings are generated into benchmarks/results/recordings if missing.
@@ -30,7 +35,6 @@ os.environ.setdefault("SVT_LOG", "1")
 import numpy as np  # noqa: E402
 
 from assets.episodes.ingest import IngestConfig, gate_and_sync, ingest  # noqa: E402
-from assets.episodes.lerobot_writer import _decode_frames  # noqa: E402
 from assets.recordings.build import generate_profile  # noqa: E402
 from assets.recordings.profiles import get_profile  # noqa: E402
 from assets.recordings.readers import read_source  # noqa: E402
@@ -44,39 +48,70 @@ def recordings(profile: str) -> Path:
     return out / profile
 
 
-def bare_encode(frames_per_episode: list[tuple[list[np.ndarray], int]]) -> float:
+def _encode(streams: list[tuple[list[list[np.ndarray]], int]], d: str) -> float:
+    """Encode each stream (a list of episodes' frames) into one file; returns seconds."""
     import av
-    from lerobot.configs.video import LIBSVTAV1_DEFAULT_PRESET
+    from lerobot.configs.video import rgb_encoder_defaults
 
-    av.logging.set_level(av.logging.ERROR)
+    enc = rgb_encoder_defaults()
+    opts = enc.get_codec_options(None, as_strings=True)
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as d:
-        for i, (frames, fps) in enumerate(frames_per_episode):
-            with av.open(str(Path(d) / f"{i}.mp4"), "w") as out:
-                s = out.add_stream("libsvtav1", rate=fps)
-                s.width, s.height, s.pix_fmt = frames[0].shape[1], frames[0].shape[0], "yuv420p"
-                s.options = {"g": "2", "crf": "30", "preset": str(LIBSVTAV1_DEFAULT_PRESET)}
-                for f in frames:
-                    for pkt in s.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+    for i, (episodes, fps) in enumerate(streams):
+        with av.open(str(Path(d) / f"{i}.mp4"), "w") as out:
+            s = out.add_stream(enc.vcodec, fps, options=opts)
+            s.pix_fmt = enc.pix_fmt
+            s.height, s.width = episodes[0][0].shape[:2]
+            for frames in episodes:
+                for j, f in enumerate(frames):
+                    vf = av.VideoFrame.from_ndarray(f, format="rgb24")
+                    if j == 0:
+                        vf.pict_type = av.video.frame.PictureType.I
+                    for pkt in s.encode(vf):
                         out.mux(pkt)
-                for pkt in s.encode():
-                    out.mux(pkt)
+            for pkt in s.encode():
+                out.mux(pkt)
     return time.perf_counter() - t0
 
 
-def synced_frames(src: Path) -> list[tuple[list[np.ndarray], int]]:
-    out = []
+def bare_encode(by_stream: dict[tuple[str, str], tuple[list[list[np.ndarray]], int]]) -> tuple[float, float]:
+    """Seconds to encode the frames as one stream per robot camera, and as one file per episode."""
+    import av
+
+    av.logging.set_level(av.logging.ERROR)
+    with tempfile.TemporaryDirectory() as d:
+        t_stream = _encode(list(by_stream.values()), d)
+    with tempfile.TemporaryDirectory() as d:
+        t_files = _encode([([ep], fps) for eps, fps in by_stream.values() for ep in eps], d)
+    return t_stream, t_files
+
+
+def synced_frames(src: Path) -> dict[tuple[str, str], tuple[list[list[np.ndarray]], int]]:
+    """Per (robot, camera): every kept episode's frames at control ticks, decoded, in file order."""
+    from assets.episodes.lerobot_writer import decode_episode_frames, tick_frames
+
+    out: dict = {}
     for p in sorted(src.rglob("*.mcap")):
         kept, _ = gate_and_sync(read_source(p).episodes, IngestConfig())
         for ep in kept:
-            for cam, idx in ep.image_index.items():
-                dec = _decode_frames(ep.raw.images[cam], str(p))
-                held, frames = dec[0], []
-                for j in idx:
-                    held = dec[j] if j >= 0 else held
-                    frames.append(held)
-                out.append((frames, int(round(ep.raw.control_rate_hz))))
+            for cam, frames in decode_episode_frames(ep).items():
+                ticks = tick_frames(ep.image_index[cam])
+                eps, _ = out.setdefault((ep.raw.robot, cam), ([], int(round(ep.raw.control_rate_hz))))
+                eps.append([frames[j] for j in ticks])
     return out
+
+
+def warm_imports() -> None:
+    import av  # noqa: F401
+    import cv2  # noqa: F401
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata  # noqa: F401
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: F401
+
+
+def timed_ingest(src: Path, writer: str):
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        rep = ingest([src], d, IngestConfig(writer=writer))
+        return rep, time.perf_counter() - t0
 
 
 def peak_rss_of_ingest(src: Path) -> float:
@@ -93,23 +128,29 @@ def peak_rss_of_ingest(src: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--profile", default="small")
+    ap.add_argument("--reference", action="store_true", help="also time LeRobot's own save_episode writer")
     ap.add_argument("--memory", nargs="*", default=[], help="profiles whose peak ingest memory to compare")
     args = ap.parse_args()
 
     src = recordings(args.profile)
-    with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
-        rep = ingest([src], d)
-        t_ingest = time.perf_counter() - t0
+    warm_imports()
+    rep, t_ingest = timed_ingest(src, "stream")
     frames = synced_frames(src)
-    n = sum(len(f) for f, _ in frames)
-    t_enc = bare_encode(frames)
-    fps_ingest, fps_enc = rep.frames / t_ingest, n / t_enc
+    n = sum(len(ep) for eps, _ in frames.values() for ep in eps)
+    n_eps = sum(len(eps) for eps, _ in frames.values())
+    t_stream, t_files = bare_encode(frames)
+    fps_ingest, fps_stream, fps_files = rep.frames / t_ingest, n / t_stream, n / t_files
     print(json.dumps({"profile": args.profile, "episodes_in": rep.episodes_in, "kept": len(rep.kept),
-                      "frames": rep.frames}))
-    print(f"ingest: {rep.frames} frames in {t_ingest:.1f}s -> {fps_ingest:.1f} frames/s")
-    print(f"bare AV1 encode of the same {n} frames: {t_enc:.1f}s -> {fps_enc:.1f} frames/s")
-    print(f"ingest / bare encode throughput ratio = {fps_ingest / fps_enc:.2f} (goal >= 0.70)")
+                      "frames": rep.frames, "cameras": len(frames)}))
+    print(f"ingest (streaming writer): {rep.frames} frames in {t_ingest:.2f}s -> {fps_ingest:.1f} frames/s")
+    print(f"bare AV1 encode, one stream per robot camera: {n} frames in {t_stream:.2f}s -> {fps_stream:.1f} frames/s")
+    print(f"bare AV1 encode, one file per episode ({n_eps} files): {t_files:.2f}s -> {fps_files:.1f} frames/s")
+    print(f"ingest / bare encode (same layout) = {fps_ingest / fps_stream:.2f} (goal >= 0.70)")
+    print(f"ingest / bare encode (one file per episode) = {fps_ingest / fps_files:.2f}")
+    if args.reference:
+        ref, t_ref = timed_ingest(src, "lerobot")
+        print(f"ingest (LeRobotDataset.save_episode writer): {ref.frames} frames in {t_ref:.2f}s -> "
+              f"{ref.frames / t_ref:.1f} frames/s; streaming writer is x{t_ref / t_ingest:.1f} faster")
     if args.memory:
         base = None
         for prof in args.memory:

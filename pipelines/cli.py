@@ -78,7 +78,8 @@ def cmd_robots(args: argparse.Namespace) -> int:
 def cmd_ingest(args: argparse.Namespace) -> int:
     from assets.episodes.ingest import IngestConfig, ingest
 
-    cfg = IngestConfig(tolerance_s=args.tolerance, use_videos=not args.images, mapping=args.mapping)
+    cfg = IngestConfig(tolerance_s=args.tolerance, use_videos=not args.images, mapping=args.mapping,
+                       writer=args.writer)
     report = ingest(args.sources, args.out, cfg, progress=None if args.quiet else (lambda m: print(m, file=sys.stderr)),
                     force=args.force)
     d = report.to_dict()
@@ -151,6 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--report", help="write the JSON ingest report here")
     i.add_argument("--tolerance", type=float, default=None, help="sync tolerance [s] (default: half a period)")
     i.add_argument("--images", action="store_true", help="store frames as PNG images instead of video")
+    i.add_argument("--writer", choices=["stream", "lerobot"], default="stream",
+                   help="dataset writer: 'stream' (fast, default) or 'lerobot' (LeRobotDataset.save_episode)")
     i.add_argument("--force", action="store_true")
     i.add_argument("--quiet", action="store_true")
     i.set_defaults(func=cmd_ingest)

@@ -17,13 +17,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from assets.hashing import sha256_file
-from assets.episodes.lerobot_writer import FrameDecodeError, RobotDatasetWriter
+from assets.episodes.lerobot_writer import WRITERS, FrameDecodeError, decode_episode_frames, make_writer
 from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode  # noqa: F401
 from assets.episodes.types import RawEpisode
 from assets.recordings.generator import atomic_write_bytes
 from sim_eval.robots.registry import robot_names
 
-INGEST_VERSION = "1"
+INGEST_VERSION = "2"
 REPORT_FILE = "ingest_report.json"
 
 
@@ -32,6 +32,11 @@ class IngestConfig:
     tolerance_s: float | None = None  # None: half a period of each stream
     use_videos: bool = True
     mapping: str | None = None  # ROS 2 topic mapping (YAML)
+    writer: str = "stream"  # "stream" (fast, videos) or "lerobot" (LeRobotDataset.save_episode, the reference)
+
+    def __post_init__(self) -> None:
+        if self.writer not in WRITERS:
+            raise ValueError(f"unknown dataset writer '{self.writer}' (choose from {', '.join(WRITERS)})")
 
     def key(self) -> dict:
         return asdict(self)
@@ -116,6 +121,22 @@ def gate_and_sync(raws: list[RawEpisode], cfg: IngestConfig) -> tuple[list[Synce
     return kept, quarantined
 
 
+def _load(path: Path, cfg: IngestConfig):
+    """Read one source, gate and sync its episodes, decode the kept ones' frames (a frame that
+    will not decode is returned in place of that episode's frames, to be quarantined)."""
+    from assets.recordings.readers import read_source
+
+    result = read_source(path, mapping=cfg.mapping)
+    kept, quarantined = gate_and_sync(result.episodes, cfg)
+    frames: list = []
+    for ep in kept:
+        try:
+            frames.append(decode_episode_frames(ep))
+        except FrameDecodeError as exc:
+            frames.append(exc)
+    return result, kept, quarantined, frames
+
+
 def joint_limit_flags(ep: SyncedEpisode) -> list[str]:
     """Flag (not quarantine) recorded joint positions outside the registry robot's limits."""
     if ep.raw.robot not in set(robot_names()) or ep.raw.embodiment is None:
@@ -140,8 +161,6 @@ def ingest(
     progress: Callable[[str], None] | None = None,
     force: bool = False,
 ) -> IngestReport:
-    from assets.recordings.readers import read_source
-
     cfg = cfg or IngestConfig()
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -161,27 +180,30 @@ def ingest(
 
     report = IngestReport(inputs=[str(p) for p in paths], fingerprint=fp)
     datasets_root = out_dir / "lerobot"
-    writers: dict[str, RobotDatasetWriter] = {}
+    writers: dict = {}
+    # Reading the next source on a thread while this one is written measured no faster on two
+    # cores (SVT-AV1 already keeps both busy; the reader is GIL-bound Python).
     try:
         for i, path in enumerate(paths):
-            result = read_source(path, mapping=cfg.mapping)
+            result, kept, quarantined, frames = _load(path, cfg)
             # A file with no readable episode is one quarantined input.
             for prob in result.problems:
                 report.episodes_in += 1
                 report.quarantined.append({"source": str(prob.source), "episode": prob.episode_key,
                                            "reason": prob.reason, "detail": prob.detail})
             report.episodes_in += len(result.episodes)
-            kept, quarantined = gate_and_sync(result.episodes, cfg)
             for q in quarantined:
                 report.quarantined.append({"source": q.source, "episode": q.episode_key, "reason": q.reason,
                                            "detail": q.detail})
-            for ep in kept:
+            for ep, decoded in zip(kept, frames, strict=True):
                 robot = ep.raw.robot or "unknown"
                 w = writers.get(robot)
                 if w is None:
-                    w = writers[robot] = RobotDatasetWriter(datasets_root, robot, cfg.use_videos, progress)
+                    w = writers[robot] = make_writer(datasets_root, robot, cfg.use_videos, cfg.writer, progress)
                 try:
-                    n = w.add(ep)
+                    if isinstance(decoded, FrameDecodeError):
+                        raise decoded
+                    n = w.add(ep, decoded)
                 except (FrameDecodeError, ValueError) as exc:
                     reason = "undecodable_image" if isinstance(exc, FrameDecodeError) else "layout_mismatch"
                     report.quarantined.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key,
