@@ -186,3 +186,16 @@ def test_image_datasets_and_the_reference_go_through_lerobots_writer(tmp_path):
     assert isinstance(make_writer(tmp_path, "c"), RobotDatasetWriter)
     with pytest.raises(ValueError, match="unknown dataset writer"):
         IngestConfig(writer="fast")
+
+
+def test_rewriting_the_same_episodes_gives_the_same_bytes(episodes, both, tmp_path):
+    import hashlib
+
+    robot, eps = episodes
+    write_robot_dataset(eps, tmp_path, robot)
+
+    def digest(root: Path) -> dict:
+        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+                for p in sorted(root.rglob("*")) if p.is_file()}
+
+    assert digest(tmp_path / robot) == digest(both[2]["stream"])
