@@ -7,6 +7,8 @@ one quarantined input. Re-running on unchanged inputs with the same settings is 
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import shutil
@@ -25,6 +27,7 @@ from sim_eval.robots.registry import robot_names
 
 INGEST_VERSION = "2"
 REPORT_FILE = "ingest_report.json"
+LOCK_FILE = ".ingest.lock"
 
 
 @dataclass
@@ -162,8 +165,44 @@ def ingest(
     force: bool = False,
 ) -> IngestReport:
     cfg = cfg or IngestConfig()
-    t0 = time.perf_counter()
     out_dir = Path(out_dir)
+    with _exclusive(out_dir):
+        return _ingest(sources, out_dir, cfg, progress, force)
+
+
+class IngestBusyError(RuntimeError):
+    """Another ingest is writing to the same output folder."""
+
+
+@contextlib.contextmanager
+def _exclusive(out_dir: Path):
+    """Hold an exclusive lock on ``out_dir`` (one ingest per output folder at a time). The OS
+    drops it when the process dies, so a killed run never blocks the next."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / LOCK_FILE, "a+") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise IngestBusyError(f"{out_dir}: another ingest is writing here (lock {LOCK_FILE} is held)") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def remove_stale_builds(datasets_root: Path) -> list[str]:
+    """Delete hidden build folders a killed run left behind (safe: we hold the folder's lock)."""
+    removed = []
+    if datasets_root.is_dir():
+        for d in sorted(datasets_root.glob(".*.tmp-*")) + sorted(datasets_root.glob(".*.old-*")):
+            if d.is_dir():
+                shutil.rmtree(d, ignore_errors=True)
+                removed.append(d.name)
+    return removed
+
+
+def _ingest(sources, out_dir: Path, cfg: IngestConfig, progress, force: bool) -> IngestReport:
+    t0 = time.perf_counter()
     paths = expand_sources(sources)
     fp = fingerprint_inputs(paths, cfg)
     report_path = out_dir / REPORT_FILE
@@ -180,6 +219,9 @@ def ingest(
 
     report = IngestReport(inputs=[str(p) for p in paths], fingerprint=fp)
     datasets_root = out_dir / "lerobot"
+    stale = remove_stale_builds(datasets_root)
+    if stale and progress:
+        progress(f"ingest: removed {len(stale)} unfinished build folder(s) of an interrupted run: {', '.join(stale)}")
     writers: dict = {}
     # Reading the next source on a thread while this one is written measured no faster on two
     # cores (SVT-AV1 already keeps both busy; the reader is GIL-bound Python).

@@ -174,3 +174,51 @@ def test_real_bridge_rlds_ingests_to_lerobot_and_lerobot_edits_it(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     edited = json.loads((tmp_path / "edited/meta/info.json").read_text())
     assert edited["total_episodes"] == 23 and edited["total_frames"] == 230
+
+
+def test_a_real_kill_mid_write_leaves_nothing_visible_and_the_next_run_completes(tiny_dataset, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    code = ("import sys; from assets.episodes.ingest import ingest; "
+            f"ingest([{str(tiny_dataset)!r}], {str(out)!r}, progress=lambda m: print(m, flush=True))")
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[3],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    try:
+        for line in proc.stdout:  # kill it once it has written an episode, i.e. mid-dataset
+            if ": wrote episode" in line:
+                break
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    root = out / "lerobot"
+    assert proc.returncode == -signal.SIGKILL
+    assert list(root.glob(".*.tmp-*")), "the kill should have left an unfinished build folder"
+    assert not [d for d in root.iterdir() if not d.name.startswith(".")]  # no dataset visible
+    assert not (out / "ingest_report.json").exists()
+    t0 = time.perf_counter()
+    rep = ingest([tiny_dataset], out)
+    assert rep.conserved and not rep.skipped and rep.datasets and time.perf_counter() - t0 < 300
+    assert not list(root.glob(".*.tmp-*"))  # the interrupted run's leftovers are gone
+    for info in rep.datasets.values():
+        assert (Path(info["path"]) / "meta" / "info.json").is_file()
+
+
+def test_two_ingests_into_one_folder_do_not_interleave(tiny_dataset, tmp_path):
+    import fcntl
+
+    from assets.episodes.ingest import LOCK_FILE, IngestBusyError
+
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / LOCK_FILE, "a+") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)  # as another process's ingest would hold it
+        with pytest.raises(IngestBusyError, match="another ingest"):
+            ingest([tiny_dataset / "ur5"], out)
