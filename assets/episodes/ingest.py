@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from assets.hashing import sha256_file
-from assets.episodes.lerobot_writer import WRITERS, FrameDecodeError, decode_episode_frames, make_writer
+from assets.episodes.lerobot_writer import WRITERS, FrameDecodeError, make_writer
 from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode  # noqa: F401
 from assets.episodes.types import RawEpisode
 from assets.recordings.generator import atomic_write_bytes
@@ -124,22 +124,6 @@ def gate_and_sync(raws: list[RawEpisode], cfg: IngestConfig) -> tuple[list[Synce
     return kept, quarantined
 
 
-def _load(path: Path, cfg: IngestConfig):
-    """Read one source, gate and sync its episodes, decode the kept ones' frames (a frame that
-    will not decode is returned in place of that episode's frames, to be quarantined)."""
-    from assets.recordings.readers import read_source
-
-    result = read_source(path, mapping=cfg.mapping)
-    kept, quarantined = gate_and_sync(result.episodes, cfg)
-    frames: list = []
-    for ep in kept:
-        try:
-            frames.append(decode_episode_frames(ep))
-        except FrameDecodeError as exc:
-            frames.append(exc)
-    return result, kept, quarantined, frames
-
-
 def joint_limit_flags(ep: SyncedEpisode) -> list[str]:
     """Flag (not quarantine) recorded joint positions outside the registry robot's limits."""
     if ep.raw.robot not in set(robot_names()) or ep.raw.embodiment is None:
@@ -202,6 +186,8 @@ def remove_stale_builds(datasets_root: Path) -> list[str]:
 
 
 def _ingest(sources, out_dir: Path, cfg: IngestConfig, progress, force: bool) -> IngestReport:
+    from assets.recordings.readers import read_source
+
     t0 = time.perf_counter()
     paths = expand_sources(sources)
     fp = fingerprint_inputs(paths, cfg)
@@ -223,11 +209,13 @@ def _ingest(sources, out_dir: Path, cfg: IngestConfig, progress, force: bool) ->
     if stale and progress:
         progress(f"ingest: removed {len(stale)} unfinished build folder(s) of an interrupted run: {', '.join(stale)}")
     writers: dict = {}
-    # Reading the next source on a thread while this one is written measured no faster on two
-    # cores (SVT-AV1 already keeps both busy; the reader is GIL-bound Python).
+    # One source at a time, each episode's frames decoded only when it is written, so memory
+    # does not grow with a source's episodes. (Reading the next source on a thread while this
+    # one is written measured no faster on two cores: SVT-AV1 already keeps both busy.)
     try:
         for i, path in enumerate(paths):
-            result, kept, quarantined, frames = _load(path, cfg)
+            result = read_source(path, mapping=cfg.mapping)
+            kept, quarantined = gate_and_sync(result.episodes, cfg)
             # A file with no readable episode is one quarantined input.
             for prob in result.problems:
                 report.episodes_in += 1
@@ -237,15 +225,13 @@ def _ingest(sources, out_dir: Path, cfg: IngestConfig, progress, force: bool) ->
             for q in quarantined:
                 report.quarantined.append({"source": q.source, "episode": q.episode_key, "reason": q.reason,
                                            "detail": q.detail})
-            for ep, decoded in zip(kept, frames, strict=True):
+            for ep in kept:
                 robot = ep.raw.robot or "unknown"
                 w = writers.get(robot)
                 if w is None:
                     w = writers[robot] = make_writer(datasets_root, robot, cfg.use_videos, cfg.writer, progress)
                 try:
-                    if isinstance(decoded, FrameDecodeError):
-                        raise decoded
-                    n = w.add(ep, decoded)
+                    n = w.add(ep)
                 except (FrameDecodeError, ValueError) as exc:
                     reason = "undecodable_image" if isinstance(exc, FrameDecodeError) else "layout_mismatch"
                     report.quarantined.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key,

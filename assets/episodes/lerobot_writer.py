@@ -58,6 +58,42 @@ class DatasetWriteError(RuntimeError):
     """Writing a dataset failed part-way; it is abandoned (never published half-written)."""
 
 
+def _decode_video_frames(path: Path, frame_indices) -> list[np.ndarray]:
+    """Frames ``frame_indices`` (numbered from the video's first frame; all if None) of an mp4,
+    decoding only the span they cover: seek to the keyframe before the first, stop after the
+    last. An episode inside a LeRobot v3 file that holds many costs its own frames, not the file."""
+    import av
+
+    got: dict[int, np.ndarray] = {}
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            if frame_indices is None:
+                return [f.to_ndarray(format="rgb24") for f in container.decode(stream)]
+            idx = np.asarray(frame_indices, dtype=int)
+            if idx.size == 0:
+                return []
+            wanted, lo, hi = set(idx.tolist()), int(idx.min()), int(idx.max())
+            fps = float(stream.average_rate or stream.guessed_rate or 0)
+            t0 = float(stream.start_time * stream.time_base) if stream.start_time is not None else 0.0
+            seek = fps > 0 and lo > 0
+            if seek:
+                container.seek(int((t0 + lo / fps) / stream.time_base), stream=stream, backward=True)
+            for n, f in enumerate(container.decode(stream)):
+                k = int(round((f.time - t0) * fps)) if seek and f.time is not None else n
+                if k > hi:
+                    break
+                if k in wanted:
+                    got[k] = f.to_ndarray(format="rgb24")
+    except (av.error.FFmpegError, OSError, IndexError) as exc:
+        raise FrameDecodeError(f"{path}: cannot decode video ({exc})") from exc
+    missing = sorted(wanted - set(got))
+    if missing:
+        raise FrameDecodeError(f"{path}: needs frame {missing[0]}, the video has none such "
+                               f"({len(missing)} of {len(wanted)} frames missing)")
+    return [got[int(i)] for i in idx]
+
+
 def _decode_frames(images: TimedImages, source: str) -> list[np.ndarray]:
     from PIL import Image, UnidentifiedImageError
 
@@ -78,20 +114,7 @@ def _decode_frames(images: TimedImages, source: str) -> list[np.ndarray]:
     if images.encoding == "rgb8":
         return [np.asarray(f, dtype=np.uint8) for f in images.frames]
     if images.encoding.startswith("video:"):
-        import av
-
-        path = images.encoding[len("video:"):]
-        try:
-            with av.open(path) as container:
-                frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
-        except (av.error.FFmpegError, OSError) as exc:
-            raise FrameDecodeError(f"{path}: cannot decode video ({exc})") from exc
-        if images.frame_indices is not None:
-            idx = np.asarray(images.frame_indices, dtype=int)
-            if idx.size and idx.max() >= len(frames):
-                raise FrameDecodeError(f"{path}: needs frame {int(idx.max())}, video has {len(frames)}")
-            return [frames[i] for i in idx]
-        return frames
+        return _decode_video_frames(Path(images.encoding[len("video:"):]), images.frame_indices)
     raise FrameDecodeError(f"{source}: unknown image encoding '{images.encoding}'")
 
 

@@ -199,3 +199,26 @@ def test_rewriting_the_same_episodes_gives_the_same_bytes(episodes, both, tmp_pa
                 for p in sorted(root.rglob("*")) if p.is_file()}
 
     assert digest(tmp_path / robot) == digest(both[2]["stream"])
+
+
+def test_decoding_one_episode_of_a_shared_video_file_seeks_to_it(both):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from assets.episodes.lerobot_writer import FrameDecodeError, _decode_video_frames
+
+    robot, eps, d = both
+    root = d["stream"]
+    rows = pq.read_table(next((root / "meta/episodes").rglob("*.parquet"))).to_pylist()
+    last = rows[-1]
+    video = next((root / "videos").rglob("*.mp4"))
+    fps = json.loads((root / "meta/info.json").read_text())["fps"]
+    first = int(round(last["videos/observation.images.rgb/from_timestamp"] * fps))
+    idx = list(range(first, first + last["length"]))
+    frames = _decode_video_frames(video, idx)
+    assert len(frames) == last["length"] and frames[0].shape[2] == 3
+    ds = LeRobotDataset(f"xembody/{robot}", root=root, video_backend="pyav")
+    for j in (0, last["length"] - 1):
+        ref = (ds[last["dataset_from_index"] + j]["observation.images.rgb"].numpy().transpose(1, 2, 0) * 255)
+        assert np.abs(frames[j].astype(float) - ref).mean() < 1.0  # the same decoded frame
+    with pytest.raises(FrameDecodeError, match="needs frame"):
+        _decode_video_frames(video, [idx[-1] + 5])
