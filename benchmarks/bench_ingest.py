@@ -2,9 +2,11 @@
 
     uv run python benchmarks/bench_ingest.py --profile small
     uv run python benchmarks/bench_ingest.py --profile tiny --memory tiny small
+    uv run python benchmarks/bench_ingest.py --source ../shared/data/bridge_widowx_rlds/<file>.tfrecord-...
 
 Prints, measured in this command (imports are warmed first, so neither side pays them):
-  * ingest frames/s (read MCAP, gate, sync, decode JPEG, LeRobot v3 write incl. AV1 video),
+  * ingest video frames/s (control ticks x cameras; read, gate, sync, decode, LeRobot v3 write
+    incl. AV1 video),
     for the default streaming writer and, with --reference, for LeRobot's own
     ``LeRobotDataset.save_episode`` writer;
   * bare encode frames/s: the same synced frames, already decoded in memory, encoded through
@@ -89,8 +91,10 @@ def synced_frames(src: Path) -> dict[tuple[str, str], tuple[list[list[np.ndarray
     """Per (robot, camera): every kept episode's frames at control ticks, decoded, in file order."""
     from assets.episodes.lerobot_writer import decode_episode_frames, tick_frames
 
+    from assets.episodes.ingest import expand_sources
+
     out: dict = {}
-    for p in sorted(src.rglob("*.mcap")):
+    for p in expand_sources([src]):
         kept, _ = gate_and_sync(read_source(p).episodes, IngestConfig())
         for ep in kept:
             for cam, frames in decode_episode_frames(ep).items():
@@ -128,29 +132,32 @@ def peak_rss_of_ingest(src: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--profile", default="small")
+    ap.add_argument("--source", help="measure on this source (file or folder) instead of a generated profile")
     ap.add_argument("--reference", action="store_true", help="also time LeRobot's own save_episode writer")
     ap.add_argument("--memory", nargs="*", default=[], help="profiles whose peak ingest memory to compare")
     args = ap.parse_args()
 
-    src = recordings(args.profile)
+    src = Path(args.source) if args.source else recordings(args.profile)
     warm_imports()
     rep, t_ingest = timed_ingest(src, "stream")
     frames = synced_frames(src)
     n = sum(len(ep) for eps, _ in frames.values() for ep in eps)
     n_eps = sum(len(eps) for eps, _ in frames.values())
     t_stream, t_files = bare_encode(frames)
-    fps_ingest, fps_stream, fps_files = rep.frames / t_ingest, n / t_stream, n / t_files
-    print(json.dumps({"profile": args.profile, "episodes_in": rep.episodes_in, "kept": len(rep.kept),
+    # Both sides count video frames (control ticks x cameras): the same frames encoded.
+    fps_ingest, fps_stream, fps_files = n / t_ingest, n / t_stream, n / t_files
+    print(json.dumps({"source": str(src) if args.source else args.profile, "episodes_in": rep.episodes_in, "kept": len(rep.kept),
                       "frames": rep.frames, "cameras": len(frames)}))
-    print(f"ingest (streaming writer): {rep.frames} frames in {t_ingest:.2f}s -> {fps_ingest:.1f} frames/s")
+    print(f"ingest (streaming writer): {rep.frames} ticks, {n} video frames in {t_ingest:.2f}s -> "
+          f"{fps_ingest:.1f} video frames/s")
     print(f"bare AV1 encode, one stream per robot camera: {n} frames in {t_stream:.2f}s -> {fps_stream:.1f} frames/s")
     print(f"bare AV1 encode, one file per episode ({n_eps} files): {t_files:.2f}s -> {fps_files:.1f} frames/s")
     print(f"ingest / bare encode (same layout) = {fps_ingest / fps_stream:.2f} (goal >= 0.70)")
     print(f"ingest / bare encode (one file per episode) = {fps_ingest / fps_files:.2f}")
     if args.reference:
         ref, t_ref = timed_ingest(src, "lerobot")
-        print(f"ingest (LeRobotDataset.save_episode writer): {ref.frames} frames in {t_ref:.2f}s -> "
-              f"{ref.frames / t_ref:.1f} frames/s; streaming writer is x{t_ref / t_ingest:.1f} faster")
+        print(f"ingest (LeRobotDataset.save_episode writer): {n} video frames in {t_ref:.2f}s -> "
+              f"{n / t_ref:.1f} video frames/s; streaming writer is x{t_ref / t_ingest:.1f} faster")
     if args.memory:
         base = None
         for prof in args.memory:

@@ -27,7 +27,6 @@ Besides LeRobot's own files, ``meta/xembody_episodes.jsonl`` holds per-episode p
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import logging
 import os
@@ -42,6 +41,7 @@ from assets.episodes.episode_stats import camera_stats, vector_stats
 from assets.episodes.sync import SyncedEpisode
 from assets.episodes.types import TimedImages
 from assets.episodes.video_stream import VideoStreamWriter
+from assets.recordings.image_codec import decode_rgb
 
 log = logging.getLogger(__name__)
 
@@ -95,19 +95,13 @@ def _decode_video_frames(path: Path, frame_indices) -> list[np.ndarray]:
 
 
 def _decode_frames(images: TimedImages, source: str) -> list[np.ndarray]:
-    from PIL import Image, UnidentifiedImageError
+    from PIL import UnidentifiedImageError
 
     if images.encoding in ("jpeg", "png"):
-        import cv2
-
         out = []
         for i, data in enumerate(images.frames):
-            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
-            if bgr is not None:  # OpenCV decodes ~2x faster than PIL; PIL names what is wrong otherwise
-                out.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-                continue
             try:
-                out.append(np.asarray(Image.open(io.BytesIO(data)).convert("RGB")))
+                out.append(decode_rgb(data))
             except (UnidentifiedImageError, OSError) as exc:
                 raise FrameDecodeError(f"{source}: camera frame {i} is not a decodable {images.encoding} ({exc})") from exc
         return out

@@ -103,12 +103,12 @@ def read_recording(path: str | Path, decode_images: bool = False, validate_crcs:
 
 
 def _decode_jpeg(path: Path, data: bytes) -> np.ndarray:
-    import io
+    from PIL import UnidentifiedImageError
 
-    from PIL import Image, UnidentifiedImageError
+    from assets.recordings.image_codec import decode_rgb
 
     try:
-        return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        return decode_rgb(data)
     except (UnidentifiedImageError, OSError) as exc:
         raise RecordingError(path, f"undecodable camera image ({exc})") from exc
 

@@ -21,7 +21,6 @@ rate (``KNOWN_DATASETS``; BridgeData V2 is recorded at 5 Hz), and every episode 
 
 from __future__ import annotations
 
-import io
 import json
 import struct
 from dataclasses import dataclass
@@ -407,10 +406,9 @@ def _load_json(path: Path) -> dict | None:
 
 
 def _decode_image(data: bytes) -> np.ndarray:
-    from PIL import Image
+    from assets.recordings.image_codec import decode_rgb
 
-    with Image.open(io.BytesIO(data)) as im:
-        return np.asarray(im.convert("RGB"))
+    return decode_rgb(data)
 
 
 def read_rlds(
