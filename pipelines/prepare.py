@@ -39,9 +39,11 @@ class PrepareResource(ConfigurableResource):
     n_obs_steps: int = 2
     chunk_size: int = 16
     use_videos: bool = True
+    writer: str = "stream"  # "stream" (fast) or "lerobot" (LeRobotDataset.save_episode)
 
     def ingest_config(self) -> IngestConfig:
-        return IngestConfig(tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s, use_videos=self.use_videos)
+        return IngestConfig(tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s, use_videos=self.use_videos,
+                            writer=self.writer)
 
     def split_config(self) -> SplitConfig:
         return SplitConfig(seed=self.split_seed, target_robots=tuple(self.target_robots))

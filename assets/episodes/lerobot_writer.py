@@ -10,7 +10,7 @@ compares them column by column):
   (``video_stream.VideoStreamWriter``) with exact per-episode statistics
   (``episode_stats``). It avoids the fixed per-episode costs of ``LeRobotDataset.save_episode``
   (an HF ``datasets`` map per episode, PNG staging of every frame, an encoder start and a
-  remux of the growing file per episode), which made ingestion of short episodes ~10x slower
+  remux of the growing file per episode), which made ingestion of short episodes 7-9x slower
   than encoding their video.
 * ``LeRobotApiWriter`` goes through ``LeRobotDataset.add_frame``/``save_episode``; it is the
   reference, and the writer for image (not video) datasets.
