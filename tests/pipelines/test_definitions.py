@@ -86,7 +86,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path):
     )
 
     resources = {"storage": StorageResource(root=str(tmp_path)), "dataset": DatasetResource(profile="tiny"),
-                 "prepare": PrepareResource(use_videos=False), "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
+                 "prepare": PrepareResource(), "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
                  "policy": PolicyResource(seeds=[0, 1], min_executable_rate=0.0)}
     main = [synced_episodes, dataset_splits, normalization_stats, episode_windows, synced_conservation,
             splits_disjoint, stats_from_train_only, windows_normalize_finite, recorded_validation, policies,
@@ -101,6 +101,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path):
         md = {n: first.asset_materializations_for_node(n)[0].metadata
               for n in ("synced_episodes", "dataset_splits", "normalization_stats", "episode_windows")}
         assert md["synced_episodes"]["inputs"].value == 15
+        assert list(tmp_path.rglob("observation.images.rgb/chunk-000/file-000.mp4"))  # the streaming video writer
         assert md["synced_episodes"]["kept"].value + md["synced_episodes"]["quarantined"].value == 15
         assert md["episode_windows"]["windows"].value > 0
         rv = first.asset_materializations_for_node("recorded_validation")[0].metadata
