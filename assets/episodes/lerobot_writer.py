@@ -26,6 +26,7 @@ Besides LeRobot's own files, ``meta/xembody_episodes.jsonl`` holds per-episode p
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import json
 import logging
@@ -189,7 +190,7 @@ def tick_frames(index: np.ndarray) -> np.ndarray | None:
     return index[pos]
 
 
-class _WriterBase:
+class _WriterBase(abc.ABC):
     """What both writers share: the hidden build folder, provenance sidecars, atomic publish."""
 
     def __init__(self, root: Path, robot: str, progress: Callable[[str], None] | None = None):
@@ -214,15 +215,18 @@ class _WriterBase:
     def episodes(self) -> int:
         return len(self._ep_lines)
 
+    @abc.abstractmethod
     def _open(self, ep: SyncedEpisode) -> None:
-        raise NotImplementedError
+        """Create the dataset from its first episode (features, fps, shapes are set)."""
 
-    def _write(self, ep: SyncedEpisode, frames: dict[str, list[np.ndarray]], ticks: dict[str, np.ndarray | None],
+    @abc.abstractmethod
+    def _write(self, ep: SyncedEpisode, frames: dict[str, list[np.ndarray]], ticks: dict[str, np.ndarray],
                ee_delta: np.ndarray | None, task: str) -> None:
-        raise NotImplementedError
+        """Write one episode whose tick ``k`` of camera ``c`` shows ``frames[c][ticks[c][k]]``."""
 
+    @abc.abstractmethod
     def _finish(self) -> None:
-        raise NotImplementedError
+        """Flush and close everything; the folder is then complete."""
 
     def _release(self) -> None:
         """Drop open handles (after a failure); the folder is removed by abort()."""
