@@ -146,8 +146,8 @@ def main() -> None:
     t_stream, t_files = bare_encode(frames)
     # Both sides count video frames (control ticks x cameras): the same frames encoded.
     fps_ingest, fps_stream, fps_files = n / t_ingest, n / t_stream, n / t_files
-    print(json.dumps({"source": str(src) if args.source else args.profile, "episodes_in": rep.episodes_in, "kept": len(rep.kept),
-                      "frames": rep.frames, "cameras": len(frames)}))
+    print(json.dumps({"source": str(src) if args.source else args.profile, "episodes_in": rep.episodes_in,
+                      "kept": len(rep.kept), "frames": rep.frames, "cameras": len(frames)}))
     print(f"ingest (streaming writer): {rep.frames} ticks, {n} video frames in {t_ingest:.2f}s -> "
           f"{fps_ingest:.1f} video frames/s")
     print(f"bare AV1 encode, one stream per robot camera: {n} frames in {t_stream:.2f}s -> {fps_stream:.1f} frames/s")
