@@ -20,6 +20,12 @@ def shared_path(*parts: str) -> Path:
     return p
 
 
+@pytest.fixture
+def shared_data():
+    """``shared_data(*parts)``: a path under ../shared/data, or skip the test."""
+    return lambda *parts: shared_path("data", *parts)
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
     from assets.recordings.build import generate_profile

@@ -147,17 +147,12 @@ def test_undecodable_frames_are_quarantined_not_crashed_on(tmp_path, monkeypatch
     assert len(rep.kept) == 1 and rep.conserved
 
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared"
-
-
 @pytest.mark.shared
-def test_real_bridge_rlds_ingests_to_lerobot_and_lerobot_edits_it(tmp_path):
+def test_real_bridge_rlds_ingests_to_lerobot_and_lerobot_edits_it(tmp_path, shared_data):
     import subprocess
     import sys
 
-    src = SHARED / "data/bridge_widowx_rlds/bridge_dataset-train.tfrecord-00000-of-00001"
-    if not src.is_file():
-        pytest.skip("needs ../shared/data/bridge_widowx_rlds (not present in this checkout)")
+    src = shared_data("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
     rep = ingest([src], tmp_path / "out")
     assert rep.episodes_in == 25 and len(rep.kept) == 25 and rep.frames == 250
     info = rep.datasets["widowx_250"]

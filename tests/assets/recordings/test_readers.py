@@ -22,15 +22,8 @@ from assets.recordings.ros2_mcap import STANDARD_MSGDEFS, MappingError, load_map
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-SHARED = Path(__file__).resolve().parents[3].parent / "shared"
-DATA = SHARED / "data"
 
 
-def shared(*parts: str) -> Path:
-    p = DATA.joinpath(*parts)
-    if not p.exists():
-        pytest.skip(f"needs ../shared/data/{'/'.join(parts)} (not present in this checkout)")
-    return p
 
 
 def _jpeg(value: int | np.ndarray, size: int = 16) -> bytes:
@@ -184,8 +177,8 @@ def test_rlds_bad_crc_truncation_and_empty_file(rlds_file, tmp_path):
 
 
 @pytest.mark.shared
-def test_bridge_rlds_real_file():
-    path = shared("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
+def test_bridge_rlds_real_file(shared_data):
+    path = shared_data("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
     res = read_source(path)
     assert res.problems == []
     assert len(res.episodes) == 25
@@ -205,11 +198,11 @@ def test_bridge_rlds_real_file():
 
 
 @pytest.mark.shared
-def test_bridge_example_decoder_agrees_with_protobuf():
+def test_bridge_example_decoder_agrees_with_protobuf(shared_data):
     pytest.importorskip("google.protobuf")
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-    path = shared("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
+    path = shared_data("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
     F = descriptor_pb2.FieldDescriptorProto
     fdp = descriptor_pb2.FileDescriptorProto(name="example_test.proto", package="tft", syntax="proto3")
     for name, typ in (("BytesList", F.TYPE_BYTES), ("FloatList", F.TYPE_FLOAT), ("Int64List", F.TYPE_INT64)):
@@ -245,8 +238,8 @@ def test_bridge_example_decoder_agrees_with_protobuf():
 
 
 @pytest.mark.shared
-def test_bridge_folder_reads_both_shards_and_notes_the_duplicates():
-    folder = shared("bridge_widowx_rlds")
+def test_bridge_folder_reads_both_shards_and_notes_the_duplicates(shared_data):
+    folder = shared_data("bridge_widowx_rlds")
     res = read_source(folder)
     assert res.problems == [] and len(res.episodes) == 50
     val = [e for e in res.episodes if "-val." in e.source.name]
@@ -426,8 +419,8 @@ def test_lerobot_v30_written_by_lerobot(tmp_path):
 
 
 @pytest.mark.shared
-def test_gr1_lerobot_v2_real_folder():
-    root = shared("gr1_sim_picknplace_lerobot_v2")
+def test_gr1_lerobot_v2_real_folder(shared_data):
+    root = shared_data("gr1_sim_picknplace_lerobot_v2")
     res = read_source(root)
     assert res.problems == []
     assert len(res.episodes) == 5
@@ -644,8 +637,8 @@ def test_load_mapping_errors_name_the_file_and_the_key(tmp_path):
 
 
 @pytest.mark.shared
-def test_ros2_real_samples_open_and_report_topic_counts():
-    root = shared("rosbag2_mcap_samples")
+def test_ros2_real_samples_open_and_report_topic_counts(shared_data):
+    root = shared_data("rosbag2_mcap_samples")
     talker = read_source(root / "rosbag2_py/test/resources/mcap/talker/talker.mcap")
     assert talker.problems == []
     assert talker.episodes[0].declared["message_counts"] == {"/rosout": 10, "/topic": 10}
@@ -660,8 +653,8 @@ def test_ros2_real_samples_open_and_report_topic_counts():
 
 
 @pytest.mark.shared
-def test_ros2_real_sample_through_a_generic_mapping():
-    path = shared("rosbag2_mcap_samples", "rosbag2_tests/resources/mcap/cdr_test/cdr_test_0.mcap")
+def test_ros2_real_sample_through_a_generic_mapping(shared_data):
+    path = shared_data("rosbag2_mcap_samples", "rosbag2_tests/resources/mcap/cdr_test/cdr_test_0.mcap")
     mapping = {"control_rate_hz": 20, "topics": {
         "/array_topic": {"feature": "observation.state", "fields": ["float64_values", "int32_values[0:2]"]},
         "/test_topic": {"feature": "action", "fields": ["int32_value", "float64_value", "bool_value"]}}}
@@ -672,15 +665,15 @@ def test_ros2_real_sample_through_a_generic_mapping():
     assert e.state.names is None and e.action.names == ["int32_value", "float64_value", "bool_value"]
     np.testing.assert_array_equal(e.action.values[:, 0], 123)
     assert e.declared["n_ticks"] == 4
-    talker = shared("rosbag2_mcap_samples", "rosbag2_py/test/resources/mcap/talker/talker.mcap")
+    talker = shared_data("rosbag2_mcap_samples", "rosbag2_py/test/resources/mcap/talker/talker.mcap")
     e = read_source(talker, {"topics": {"/topic": {"feature": "instruction"}}}).episodes[0]
     assert e.instruction == "Hello, world! 0"
     assert any("10 different instructions" in p for p in e.problems)
 
 
 @pytest.mark.shared
-def test_ros2_service_event_schema_is_a_source_problem_not_a_crash():
-    path = shared("rosbag2_mcap_samples", "rosbag2_cpp/test/rosbag2_cpp/bags/topics_and_services.mcap")
+def test_ros2_service_event_schema_is_a_source_problem_not_a_crash(shared_data):
+    path = shared_data("rosbag2_mcap_samples", "rosbag2_cpp/test/rosbag2_cpp/bags/topics_and_services.mcap")
     res = read_source(path)
     assert _reasons(res) == ["undecodable_schema"]
     detail = res.problems[0].detail
