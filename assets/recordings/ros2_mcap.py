@@ -130,9 +130,7 @@ def parse_mapping(data, origin: Path | str = "<mapping>") -> Ros2Mapping:
         return EMPTY_MAPPING
     if not isinstance(data, dict):
         raise MappingError(origin, f"the mapping must be a YAML mapping (key: value), got {type(data).__name__}")
-    unknown = sorted(set(map(str, data)) - _TOP_KEYS)
-    if unknown:
-        raise MappingError(origin, f"unknown top-level key(s) {unknown}; expected some of {sorted(_TOP_KEYS)}")
+    _reject_unknown_keys(origin, "", data, _TOP_KEYS, "top-level ")
     robot = data.get("robot")
     if robot is not None and not isinstance(robot, str):
         raise MappingError(origin, f"'robot' must be a string, got {robot!r}")
@@ -163,6 +161,12 @@ def parse_mapping(data, origin: Path | str = "<mapping>") -> Ros2Mapping:
     return Ros2Mapping(tuple(topics), robot, rate, instruction, conv)
 
 
+def _reject_unknown_keys(origin, where: str, data: dict, allowed: frozenset | set, kind: str = "") -> None:
+    unknown = sorted(set(map(str, data)) - allowed)
+    if unknown:
+        raise MappingError(origin, f"{where}unknown {kind}key(s) {unknown}; expected some of {sorted(allowed)}")
+
+
 def _str_list(origin, topic: str, key: str, value) -> tuple[str, ...]:
     if isinstance(value, str):
         value = [value]
@@ -176,9 +180,7 @@ def _parse_topic(origin, topic: str, spec) -> TopicMapping:
         spec = {"feature": spec}
     if not isinstance(spec, dict):
         raise MappingError(origin, f"topic '{topic}': settings must be a mapping with at least 'feature', got {spec!r}")
-    unknown = sorted(set(map(str, spec)) - _TOPIC_KEYS)
-    if unknown:
-        raise MappingError(origin, f"topic '{topic}': unknown key(s) {unknown}; expected some of {sorted(_TOPIC_KEYS)}")
+    _reject_unknown_keys(origin, f"topic '{topic}': ", spec, _TOPIC_KEYS)
     feat = spec.get("feature")
     if not isinstance(feat, str) or not (feat in FEATURES or (feat.startswith(FEATURE_PREFIXES)
                                                                and len(feat.split(".")[-1]) > 0
