@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from assets.recordings.build import generate_profile
-from assets.recordings.generator import episode_to_mcap, generate_episode
-from assets.recordings.profiles import Profile, get_profile
-from assets.recordings.scene import scene_for
-from assets.recordings.tasks import TASK_FAMILIES
+from assets.generator.build import generate_profile
+from assets.generator.generator import episode_to_mcap, generate_episode
+from assets.generator.profiles import Profile, get_profile
+from assets.generator.scene import scene_for
+from assets.generator.tasks import TASK_FAMILIES
 from sim_eval.robots.plant import load_robot
 
 SMALL_BUDGET_S = 300.0

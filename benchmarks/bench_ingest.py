@@ -37,9 +37,9 @@ os.environ.setdefault("SVT_LOG", "1")
 import numpy as np  # noqa: E402
 
 from assets.episodes.ingest import IngestConfig, gate_and_sync, ingest  # noqa: E402
-from assets.recordings.build import generate_profile  # noqa: E402
-from assets.recordings.profiles import get_profile  # noqa: E402
-from assets.recordings.readers import read_source  # noqa: E402
+from assets.generator.build import generate_profile  # noqa: E402
+from assets.generator.profiles import get_profile  # noqa: E402
+from assets.readers.sources import read_source  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

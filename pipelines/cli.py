@@ -9,9 +9,9 @@ import sys
 import time
 from pathlib import Path
 
-from assets.recordings.expert import UnreachableTargetError
+from assets.generator.expert import UnreachableTargetError
 from sim_eval.validation import InvalidActionError
-from assets.recordings.profiles import PROFILES, UnknownProfileError, get_profile
+from assets.generator.profiles import PROFILES, UnknownProfileError, get_profile
 from sim_eval.robots.registry import UnknownRobotError, get_spec
 
 EXPECTED_ERRORS = (UnknownRobotError, UnknownProfileError, UnreachableTargetError, InvalidActionError, ValueError,
@@ -26,7 +26,7 @@ def _setup_env() -> None:
 def cmd_generate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from assets.recordings.build import generate_profile
+    from assets.generator.build import generate_profile
 
     profile = get_profile(args.profile).with_overrides(seed=args.seed)
     robots = args.robots or list(profile.robots)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from dagster import DagsterInstance
 
-from assets.recordings.profiles import get_profile
+from assets.generator.profiles import get_profile
 from sim_eval.robots.registry import get_spec
 
 
@@ -36,7 +36,7 @@ def run_demo(profile: str = "small", data_dir: str | None = None, robots: list[s
     t0 = time.perf_counter()
     # The robot partitions are independent: generate them on every core first (the same library call
     # the asset makes); the Dagster runs below then find them up to date, verify and record them.
-    from assets.recordings.build import generate_profile
+    from assets.generator.build import generate_profile
     from pipelines.resources import StorageResource
 
     workers = min(2, os.cpu_count() or 1)

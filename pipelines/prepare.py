@@ -22,7 +22,7 @@ from dagster import (
 )
 
 from assets.episodes.ingest import REPORT_FILE, IngestConfig, ingest
-from assets.recordings.generator import atomic_write_bytes
+from assets.core.files import atomic_write_bytes
 from assets.windows.prepare import build_splits, build_stats, build_window_index, load_episodes, normalizer
 from assets.windows.splits import SplitConfig
 from assets.windows.windowing import WindowConfig, gather, window_indices

@@ -12,7 +12,7 @@ from dagster import (
     asset_check,
 )
 
-from assets.recordings.build import generate_robot, robot_dir, verify_manifest
+from assets.generator.build import generate_robot, robot_dir, verify_manifest
 from pipelines.resources import DatasetResource, StorageResource
 from sim_eval.robots.registry import robot_names
 

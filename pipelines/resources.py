@@ -7,7 +7,7 @@ from pathlib import Path
 
 from dagster import ConfigurableResource
 
-from assets.recordings.profiles import Profile, get_profile
+from assets.generator.profiles import Profile, get_profile
 
 
 def default_data_dir() -> str:

@@ -16,7 +16,7 @@ from dagster import (
     asset_check,
 )
 
-from assets.recordings.generator import atomic_write_bytes
+from assets.core.files import atomic_write_bytes
 from assets.windows.prepare import load_episode_info
 from assets.windows.windowing import WindowConfig
 from pipelines.prepare import (

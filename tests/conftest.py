@@ -28,8 +28,8 @@ def shared_data():
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
-    from assets.recordings.build import generate_profile
-    from assets.recordings.profiles import get_profile
+    from assets.generator.build import generate_profile
+    from assets.generator.profiles import get_profile
 
     out = tmp_path_factory.mktemp("recordings")
     generate_profile(get_profile("tiny"), out, workers=1)

@@ -18,11 +18,11 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from assets.hashing import sha256_file
+from assets.core.files import sha256_file
 from assets.episodes.lerobot_writer import WRITERS, FrameDecodeError, make_writer
 from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode  # noqa: F401
-from assets.episodes.types import RawEpisode
-from assets.recordings.generator import atomic_write_bytes
+from assets.core.types import RawEpisode
+from assets.core.files import atomic_write_bytes
 from sim_eval.robots.registry import robot_names
 
 INGEST_VERSION = "2"
@@ -186,7 +186,7 @@ def remove_stale_builds(datasets_root: Path) -> list[str]:
 
 
 def _ingest(sources, out_dir: Path, cfg: IngestConfig, progress, force: bool) -> IngestReport:
-    from assets.recordings.readers import read_source
+    from assets.readers.sources import read_source
 
     t0 = time.perf_counter()
     paths = expand_sources(sources)

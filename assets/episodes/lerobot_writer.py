@@ -40,9 +40,9 @@ import numpy as np
 
 from assets.episodes.episode_stats import camera_stats, vector_stats
 from assets.episodes.sync import SyncedEpisode
-from assets.episodes.types import TimedImages
+from assets.core.types import TimedImages
 from assets.episodes.video_stream import VideoStreamWriter
-from assets.recordings.image_codec import decode_rgb
+from assets.core.image_codec import decode_rgb
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from assets.episodes.types import RawEpisode, TimedArray
+from assets.core.types import RawEpisode, TimedArray
 
 CLOCK_JUMP_FACTOR = 5.0  # a step > 5x the median period (or <= 0) is a clock jump
 MIN_TICKS = 10

@@ -8,22 +8,17 @@ In URDF terms, joint i rotates about z of frame i-1; the constant part of the pr
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from pydrake.math import RigidTransform, RollPitchYaw, RotationMatrix
 
+from sim_eval.robots.registry import DHRow, Pose
 
-@dataclass(frozen=True)
-class DHRow:
-    name: str
-    d: float  # joint offset along z_{i-1} [m]
-    a: float  # link length along x_i [m]
-    alpha: float  # link twist about x_i [rad]
-    offset: float  # theta_i = q_i + offset [rad]
-    lower: float
-    upper: float
-    velocity: float  # [rad/s]
+
+def pose_transform(pose: Pose | RigidTransform) -> RigidTransform:
+    """The Drake transform of a registry ``Pose`` (a ``RigidTransform`` passes through)."""
+    if isinstance(pose, RigidTransform):
+        return pose
+    return RigidTransform(RollPitchYaw(*pose.rpy), list(pose.xyz))
 
 
 def _row_constant(row: DHRow) -> RigidTransform:
@@ -61,7 +56,7 @@ def _cylinder_between(p: np.ndarray, radius: float, rgba: str, start: np.ndarray
 def dh_to_urdf(
     name: str,
     rows: list[DHRow],
-    base_to_frame0: RigidTransform,
+    base_to_frame0: Pose | RigidTransform,
     link_radius: float = 0.03,
     rgba: str = "0.85 0.85 0.9 1",
     torso_offset: tuple[float, float] = (0.0, 0.0),
@@ -72,6 +67,7 @@ def dh_to_urdf(
     )
     parts = [f'<robot name="{name}">']
     # The torso: a pillar at ``torso_offset`` (x, y) up to shoulder height, and a bar to the shoulder.
+    base_to_frame0 = pose_transform(base_to_frame0)
     h = base_to_frame0.translation()[2]
     torso = np.array([torso_offset[0], torso_offset[1], 0.0])
     base_geom = _cylinder_between(np.array([0.0, 0.0, h]), 0.05, rgba, start=torso)
@@ -103,9 +99,9 @@ def dh_to_urdf(
     return "".join(parts)
 
 
-def dh_forward(rows: list[DHRow], q: np.ndarray, base_to_frame0: RigidTransform) -> RigidTransform:
+def dh_forward(rows: list[DHRow], q: np.ndarray, base_to_frame0: Pose | RigidTransform) -> RigidTransform:
     """Closed-form D–H forward kinematics (used to cross-check Drake's FK)."""
-    tf = base_to_frame0
+    tf = pose_transform(base_to_frame0)
     for row, qi in zip(rows, q, strict=True):
         tf = tf @ RigidTransform(RotationMatrix.MakeZRotation(qi + row.offset)) @ _row_constant(row)
     return tf

@@ -12,12 +12,31 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydrake.math import RigidTransform, RotationMatrix
-
-from sim_eval.robots.dh import DHRow
 
 ActionConvention = Literal["joint_position", "ee_delta"]
 GripperType = Literal["parallel", "jaw", "hand"]
+
+
+@dataclass(frozen=True)
+class DHRow:
+    """One row of a standard Denavit–Hartenberg table (``sim_eval.robots.dh`` builds the arm)."""
+
+    name: str
+    d: float  # joint offset along z_{i-1} [m]
+    a: float  # link length along x_i [m]
+    alpha: float  # link twist about x_i [rad]
+    offset: float  # theta_i = q_i + offset [rad]
+    lower: float
+    upper: float
+    velocity: float  # [rad/s]
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid pose as plain numbers: roll-pitch-yaw [rad] then translation [m]."""
+
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class UnknownRobotError(KeyError):
@@ -113,7 +132,7 @@ PEPPER_DH: tuple[DHRow, ...] = (
     DHRow("RWristYaw", d=0.2195, a=0.0, alpha=0.0, offset=0.0, lower=-1.8239, upper=1.8239, velocity=2.0),
 )
 # Shoulder 0.35 m above the table; frame 0 has z0 (shoulder pitch axis) along the base y axis.
-PEPPER_BASE_TO_FRAME0 = RigidTransform(RotationMatrix.MakeXRotation(-math.pi / 2), [0.0, 0.0, 0.35])
+PEPPER_BASE_TO_FRAME0 = Pose(rpy=(-math.pi / 2, 0.0, 0.0), xyz=(0.0, 0.0, 0.35))
 # Pepper's right shoulder sits about 0.15 m right of the torso's axis: the torso pillar is drawn
 # there (+y, the robot's left) so the arm can work in front of and beside it.
 PEPPER_TORSO_OFFSET = (0.0, 0.15)

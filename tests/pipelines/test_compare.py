@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
-from assets.recordings.ros2_mcap import load_mapping
+from assets.readers.ros2_mcap import load_mapping
 from pipelines.compare import run_compare
 from sim_eval import tracking as T
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from dagster import DagsterInstance, Definitions, materialize
 
-from assets.recordings.build import verify_manifest
+from assets.generator.build import verify_manifest
 from pipelines.definitions import MAIN_JOB, defs
 from pipelines.recordings import raw_recordings, recordings_match_manifest, robot_partitions
 from pipelines.resources import DatasetResource, StorageResource

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 
 from assets.episodes.ingest import ingest
-from assets.recordings.generator import episode_to_mcap, generate_episode
-from assets.recordings.profiles import DefectRates, Profile
+from assets.generator.generator import episode_to_mcap, generate_episode
+from assets.generator.profiles import DefectRates, Profile
 
 CLEAN = DefectRates(0, 0, 0, 0, 0, 0)
 
@@ -129,7 +129,7 @@ def test_undecodable_frames_are_quarantined_not_crashed_on(tmp_path, monkeypatch
     d.mkdir()
     _write_episode(d / "a.mcap")
     _write_episode(d / "b.mcap", family="pull")
-    from assets.recordings import readers
+    from assets.readers import sources as readers
 
     real = readers.read_source
 

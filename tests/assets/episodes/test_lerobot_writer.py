@@ -16,7 +16,7 @@ from assets.episodes.lerobot_writer import (
     tick_frames,
     write_robot_dataset,
 )
-from assets.recordings.readers import read_source
+from assets.readers.sources import read_source
 
 
 @pytest.fixture(scope="module")

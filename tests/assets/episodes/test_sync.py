@@ -3,7 +3,7 @@ from pathlib import Path
 import numpy as np
 
 from assets.episodes.sync import find_clock_jumps, nearest_within, quality_issues, sync_episode
-from assets.episodes.types import RawEpisode, TimedArray, TimedImages
+from assets.core.types import RawEpisode, TimedArray, TimedImages
 
 RATE = 10.0
 

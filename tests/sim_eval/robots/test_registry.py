@@ -71,7 +71,7 @@ def test_dh_arm_limits_and_fk_match_the_table():
         closed_form = dh_forward(list(PEPPER_DH), q, PEPPER_BASE_TO_FRAME0).translation()
         np.testing.assert_allclose(robot.fk_position(q), closed_form, atol=1e-5)  # URDF origins carry 6 decimals
     # Straight arm: the tool sits upper arm + forearm = 0.4007 m from the shoulder.
-    shoulder = PEPPER_BASE_TO_FRAME0.translation()
+    shoulder = np.asarray(PEPPER_BASE_TO_FRAME0.xyz)
     q0 = np.array([0.0, 0.0, 0.0, 0.0087, 0.0])
     assert np.linalg.norm(robot.fk_position(q0) - shoulder) == pytest.approx(0.1812 + 0.2195, abs=2e-3)
 

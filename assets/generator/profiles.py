@@ -6,7 +6,7 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass, field, replace
 
-from assets.recordings.tasks import TASK_FAMILIES
+from assets.generator.tasks import TASK_FAMILIES
 from sim_eval.robots.registry import get_spec, robot_names
 
 

@@ -21,13 +21,13 @@ from pathlib import Path
 
 import numpy as np
 
-from assets.hashing import sha256_file
-from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
-from assets.recordings import mcap_schema as S
-from assets.recordings.lerobot_local import is_lerobot_folder, read_lerobot
-from assets.recordings.own_mcap import Recording, RecordingError, read_recording
-from assets.recordings.rlds import read_rlds
-from assets.recordings.ros2_mcap import MCAP_MAGIC, MappingError, Ros2Mapping, as_mapping, mcap_profile, read_ros2_mcap
+from assets.core.files import sha256_file
+from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.core import mcap_schema as S
+from assets.readers.lerobot_local import is_lerobot_folder, read_lerobot
+from assets.readers.own_mcap import Recording, RecordingError, read_recording
+from assets.readers.rlds import read_rlds
+from assets.readers.ros2_mcap import MCAP_MAGIC, MappingError, Ros2Mapping, as_mapping, mcap_profile, read_ros2_mcap
 
 MCAP_SUFFIX = ".mcap"
 

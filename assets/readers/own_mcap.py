@@ -11,7 +11,7 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from zstandard import ZstdError
 
-from assets.recordings import mcap_schema as S
+from assets.core import mcap_schema as S
 
 
 class RecordingError(ValueError):
@@ -105,7 +105,7 @@ def read_recording(path: str | Path, decode_images: bool = False, validate_crcs:
 def _decode_jpeg(path: Path, data: bytes) -> np.ndarray:
     from PIL import UnidentifiedImageError
 
-    from assets.recordings.image_codec import decode_rgb
+    from assets.core.image_codec import decode_rgb
 
     try:
         return decode_rgb(data)

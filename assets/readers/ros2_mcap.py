@@ -47,8 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from assets.hashing import sha256_file
-from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.core.files import sha256_file
+from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 FEATURES = ("observation.state", "action", "ee_pose", "gripper", "instruction")

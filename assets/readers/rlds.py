@@ -30,8 +30,8 @@ from typing import Iterator
 
 import numpy as np
 
-from assets.hashing import sha256_file
-from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.core.files import sha256_file
+from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 
 STEPS = "steps/"
 STATE_KEY = "steps/observation/state"
@@ -406,7 +406,7 @@ def _load_json(path: Path) -> dict | None:
 
 
 def _decode_image(data: bytes) -> np.ndarray:
-    from assets.recordings.image_codec import decode_rgb
+    from assets.core.image_codec import decode_rgb
 
     return decode_rgb(data)
 

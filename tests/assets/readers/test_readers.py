@@ -14,11 +14,11 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from assets.episodes.types import ReadResult
-from assets.recordings import rlds
-from assets.recordings.lerobot_local import read_lerobot
-from assets.recordings.readers import detect_format, read_source
-from assets.recordings.ros2_mcap import STANDARD_MSGDEFS, MappingError, load_mapping, parse_mapping, read_ros2_mcap
+from assets.core.types import ReadResult
+from assets.readers import rlds
+from assets.readers.lerobot_local import read_lerobot
+from assets.readers.sources import detect_format, read_source
+from assets.readers.ros2_mcap import STANDARD_MSGDEFS, MappingError, load_mapping, parse_mapping, read_ros2_mcap
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -689,8 +689,8 @@ def test_ros2_service_event_schema_is_a_source_problem_not_a_crash(shared_data):
 
 @pytest.fixture(scope="module")
 def own_mcap(tmp_path_factory) -> Path:
-    from assets.recordings.generator import episode_to_mcap, generate_episode
-    from assets.recordings.profiles import DefectRates, Profile
+    from assets.generator.generator import episode_to_mcap, generate_episode
+    from assets.generator.profiles import DefectRates, Profile
 
     prof = Profile("readers", ("pepper_arm",), ("push",), 1, seed=3, defects=DefectRates(0, 0, 0, 0, 0, 0))
     path = tmp_path_factory.mktemp("own") / "ep.mcap"

@@ -21,14 +21,9 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from assets.recordings.generator import (
-    GENERATOR_VERSION,
-    atomic_write_bytes,
-    episode_to_mcap,
-    generate_episode,
-    sha256_bytes,
-)
-from assets.recordings.profiles import Profile
+from assets.core.files import atomic_write_bytes, sha256_bytes, sha256_file
+from assets.generator.generator import GENERATOR_VERSION, episode_to_mcap, generate_episode
+from assets.generator.profiles import Profile
 from sim_eval.robots.registry import get_spec
 
 Progress = Callable[[str], None]
@@ -54,10 +49,6 @@ class RobotResult:
         return asdict(self)
 
 
-def _sha256_file(path: Path) -> str:
-    return sha256_bytes(path.read_bytes())
-
-
 def robot_dir(out_dir: Path, profile: Profile, robot: str) -> Path:
     return Path(out_dir) / profile.name / robot
 
@@ -74,7 +65,7 @@ def _up_to_date(folder: Path, fingerprint: str) -> dict | None:
         return None
     for e in manifest.get("episodes", []):
         p = folder / e["file"]
-        if not p.is_file() or p.stat().st_size != e["bytes"] or _sha256_file(p) != e["sha256"]:
+        if not p.is_file() or p.stat().st_size != e["bytes"] or sha256_file(p) != e["sha256"]:
             return None
     return manifest
 
@@ -93,7 +84,7 @@ def verify_manifest(folder: Path) -> tuple[int, list[str]]:
         p = mf.parent / e["file"]
         if not p.is_file():
             bad.append(f"{e['file']}: missing")
-        elif _sha256_file(p) != e["sha256"]:
+        elif sha256_file(p) != e["sha256"]:
             bad.append(f"{e['file']}: sha256 differs from the manifest")
     return len(episodes), bad
 

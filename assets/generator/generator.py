@@ -8,11 +8,8 @@ worker) regenerates byte-identical files.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
-import os
-import tempfile
 import time
 import zlib
 from dataclasses import asdict, dataclass, field
@@ -23,11 +20,11 @@ from mcap.writer import CompressionType, Writer
 from PIL import Image
 from pydrake.math import RigidTransform, RollPitchYaw
 
-from assets.recordings import mcap_schema as S
-from assets.recordings.expert import Plan, UnreachableTargetError, evaluate_plan, plan_waypoints, tick_times
-from assets.recordings.profiles import DefectRates, Profile
-from assets.recordings.scene import CUBE_SIZE, TARGET_RADIUS, scene_for
-from assets.recordings.tasks import TASK_FAMILIES, Layout, sample_layout, waypoints_for
+from assets.core import mcap_schema as S
+from assets.generator.expert import Plan, UnreachableTargetError, evaluate_plan, plan_waypoints, tick_times
+from assets.generator.profiles import DefectRates, Profile
+from assets.generator.scene import CUBE_SIZE, TARGET_RADIUS, scene_for
+from assets.generator.tasks import TASK_FAMILIES, Layout, sample_layout, waypoints_for
 from sim_eval.robots.descriptor import descriptor_for, intrinsic_matrix, look_at, pose_to_list
 from sim_eval.robots.plant import Robot, load_robot
 from sim_eval.robots.registry import get_spec, robot_names
@@ -402,22 +399,3 @@ def episode_to_mcap(ep: Episode, profile: Profile) -> bytes:
     if ep.truncate_fraction is not None:
         data = data[: int(len(data) * ep.truncate_fraction)]  # a logger that died mid-write
     return data
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def sha256_bytes(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()

@@ -31,8 +31,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from assets.hashing import sha256_file
-from assets.episodes.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.core.files import sha256_file
+from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 STATE_KEY = "observation.state"

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from assets.recordings.expert import Waypoint
-from assets.recordings.scene import COLORS, CUBE_SIZE, TOOL_LENGTH
+from assets.generator.expert import Waypoint
+from assets.generator.scene import COLORS, CUBE_SIZE, TOOL_LENGTH
 
 TASK_FAMILIES = ("pick_place", "relocate", "push", "pull", "tool_use")
 

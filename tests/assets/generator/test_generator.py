@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from assets.recordings import mcap_schema as S
-from assets.recordings.build import generate_robot
-from assets.recordings.expert import UnreachableTargetError, plan_waypoints, Waypoint
-from assets.recordings.generator import episode_to_mcap, generate_episode
-from assets.recordings.own_mcap import RecordingError, read_recording
-from assets.recordings.profiles import DefectRates, Profile, UnknownProfileError, get_profile
-from assets.recordings.tasks import TASK_FAMILIES
+from assets.core import mcap_schema as S
+from assets.generator.build import generate_robot
+from assets.generator.expert import UnreachableTargetError, plan_waypoints, Waypoint
+from assets.generator.generator import episode_to_mcap, generate_episode
+from assets.readers.own_mcap import RecordingError, read_recording
+from assets.generator.profiles import DefectRates, Profile, UnknownProfileError, get_profile
+from assets.generator.tasks import TASK_FAMILIES
 from sim_eval.robots.plant import load_robot
 from sim_eval.robots.registry import UnknownRobotError, get_spec
 
