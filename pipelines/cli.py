@@ -21,6 +21,7 @@ EXPECTED_ERRORS = (UnknownRobotError, UnknownProfileError, UnreachableTargetErro
 def _setup_env() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per stage is ours to draw
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
@@ -62,7 +63,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipelines.demo import run_demo
 
-    return run_demo(profile=args.profile, data_dir=args.data, robots=args.robots)
+    return run_demo(profile=args.profile, data_dir=args.data, robots=args.robots, dagster_home=args.dagster_home,
+                    verbose=args.verbose)
 
 
 def cmd_robots(args: argparse.Namespace) -> int:
@@ -141,9 +143,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quiet", action="store_true")
     g.set_defaults(func=cmd_generate)
     d = sub.add_parser("demo", help="materialize the whole Dagster DAG on the built-in dataset")
-    d.add_argument("--profile", default="small")
-    d.add_argument("--data", default=None, help="data folder (default ./data or $XEMBODY_DATA)")
+    d.add_argument("--profile", default=os.environ.get("XEMBODY_PROFILE") or "small",
+                   help="dataset profile (default $XEMBODY_PROFILE, else small)")
+    d.add_argument("--data", default=os.environ.get("XEMBODY_DATA") or "data",
+                   help="data folder (default $XEMBODY_DATA, else ./data)")
+    d.add_argument("--dagster-home", default=os.environ.get("DAGSTER_HOME") or None,
+                   help="Dagster instance folder (default $DAGSTER_HOME, else .xembody/dagster beside the data)")
     d.add_argument("--robots", nargs="*", help="only these robot partitions")
+    d.add_argument("--verbose", action="store_true", help="print Dagster's full run logs instead of progress bars")
     d.set_defaults(func=cmd_demo)
     i = sub.add_parser("ingest", help="read raw logs (MCAP, ROS 2 MCAP, LeRobot, RLDS) into synced LeRobot v3 datasets")
     i.add_argument("sources", nargs="+", help="files or folders")

@@ -1,7 +1,16 @@
-"""The Dagster code location of xembody (loaded by workspace.yaml and `dagster dev`)."""
+"""The Dagster code location of xembody (loaded by workspace.yaml and `dagster dev`).
 
-from dagster import AssetSelection, Definitions, ScheduleDefinition, define_asset_job
+Resources read their settings from the environment through ``dg.EnvVar`` where a variable is
+set (``XEMBODY_DATA``, ``XEMBODY_PROFILE``, ``XEMBODY_MLFLOW``), so the UI shows where a value
+comes from; otherwise the defaults apply (``data/`` under the working directory, profile
+``small``). Any run may override them in its run config.
+"""
 
+import os
+
+from dagster import AssetSelection, Definitions, EnvVar, ScheduleDefinition, define_asset_job
+
+from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
 from pipelines.prepare import (
     PrepareResource,
     dataset_splits,
@@ -13,15 +22,9 @@ from pipelines.prepare import (
     synced_episodes,
     windows_normalize_finite,
 )
-from pipelines.validation import (
-    PolicyResource,
-    experiment_report,
-    kinematic_validation,
-    policies,
-    recorded_validation,
-)
 from pipelines.recordings import raw_recordings, recordings_match_manifest, robot_partitions
 from pipelines.resources import DatasetResource, MlflowResource, StorageResource
+from pipelines.validation import recorded_validation
 
 RECORDINGS_JOB = "xembody_recordings"
 MAIN_JOB = "xembody_main"
@@ -38,6 +41,21 @@ main_job = define_asset_job(
 )
 weekly_rebuild = ScheduleDefinition(job=main_job, cron_schedule="0 3 * * 1", name="weekly_rebuild")
 
+
+def _from_env(field: str, var: str) -> dict:
+    """``{field: EnvVar(var)}`` when ``var`` is set, else nothing (the field keeps its default)."""
+    return {field: EnvVar(var)} if os.environ.get(var) else {}
+
+
+def default_resources() -> dict:
+    mlflow = _from_env("root", "XEMBODY_MLFLOW")
+    if not mlflow and os.environ.get("XEMBODY_DATA"):  # the tracking store lives with the data
+        mlflow = {"root": os.path.join(os.environ["XEMBODY_DATA"], "mlflow")}
+    return {"storage": StorageResource(**_from_env("root", "XEMBODY_DATA")),
+            "dataset": DatasetResource(**_from_env("profile", "XEMBODY_PROFILE")),
+            "prepare": PrepareResource(), "mlflow": MlflowResource(**mlflow), "policy": PolicyResource()}
+
+
 defs = Definitions(
     assets=[raw_recordings, synced_episodes, dataset_splits, normalization_stats, episode_windows,
             recorded_validation, policies, experiment_report],
@@ -45,8 +63,7 @@ defs = Definitions(
                   windows_normalize_finite, kinematic_validation],
     jobs=[recordings_job, main_job],
     schedules=[weekly_rebuild],
-    resources={"storage": StorageResource(), "dataset": DatasetResource(), "prepare": PrepareResource(),
-               "mlflow": MlflowResource(), "policy": PolicyResource()},
+    resources=default_resources(),
 )
 
 __all__ = ["MAIN_JOB", "RECORDINGS_JOB", "defs", "robot_partitions"]

@@ -5,7 +5,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 from dagster import (
     AllPartitionMapping,
     AssetCheckResult,
@@ -13,6 +12,7 @@ from dagster import (
     AssetDep,
     AssetExecutionContext,
     AutomationCondition,
+    Config,
     ConfigurableResource,
     DataVersion,
     MaterializeResult,
@@ -21,60 +21,47 @@ from dagster import (
     asset_check,
 )
 
+from pydantic import Field
+
 from assets.episodes.ingest import REPORT_FILE, IngestConfig, ingest
-from assets.core.files import atomic_write_bytes
-from assets.windows.prepare import build_splits, build_stats, build_window_index, load_episodes, normalizer
+from assets.windows.prepare import build_splits, build_stats, build_window_index, normalizer
+from assets.windows.prepared import SPLITS_FILE, STATS_FILE
 from assets.windows.splits import SplitConfig
 from assets.windows.windowing import WindowConfig, gather, window_indices
 from pipelines.recordings import raw_recordings
-from pipelines.resources import DatasetResource, StorageResource
+from pipelines.resources import DatasetResource, StorageResource, prepared
 
 
 class PrepareResource(ConfigurableResource):
-    """Settings of the preparation stage (sync tolerance, splits, windows)."""
+    """Window shape shared by every stage that cuts or checks action chunks."""
 
-    tolerance_s: float = -1.0  # < 0: half a period of each stream
-    split_seed: int = 0
-    target_robots: list[str] = ["pepper_arm", "so101"]
     n_obs_steps: int = 2
     chunk_size: int = 16
-    use_videos: bool = True
-    writer: str = "stream"  # "stream" (fast) or "lerobot" (LeRobotDataset.save_episode)
-
-    def ingest_config(self) -> IngestConfig:
-        return IngestConfig(tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s, use_videos=self.use_videos,
-                            writer=self.writer)
-
-    def split_config(self) -> SplitConfig:
-        return SplitConfig(seed=self.split_seed, target_robots=tuple(self.target_robots))
 
     def window_config(self) -> WindowConfig:
         return WindowConfig(n_obs_steps=self.n_obs_steps, chunk_size=self.chunk_size)
 
 
-def _prepared(storage: StorageResource, dataset: DatasetResource) -> Path:
-    return storage.path("prepared", dataset.get().name)
+class SyncConfig(Config):
+    """Run config of ``synced_episodes``."""
+
+    tolerance_s: float = Field(-1.0, description="sync tolerance [s]; < 0: half a period of each stream")
+    use_videos: bool = Field(True, description="store cameras as AV1 video (False: PNG images)")
+    writer: str = Field("stream", description='"stream" (fast) or "lerobot" (LeRobotDataset.save_episode)')
+
+    def ingest_config(self) -> IngestConfig:
+        return IngestConfig(tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s,
+                            use_videos=self.use_videos, writer=self.writer)
 
 
-def _report(storage: StorageResource, dataset: DatasetResource) -> dict:
-    p = _prepared(storage, dataset) / "synced" / REPORT_FILE
-    if not p.is_file():
-        raise FileNotFoundError(f"{p}: synced_episodes has not been materialized")
-    return json.loads(p.read_text())
+class SplitsConfig(Config):
+    """Run config of ``dataset_splits``."""
 
+    seed: int = Field(0, description="seed of the trajectory-level 70/15/15 assignment")
+    target_robots: list[str] = Field(["pepper_arm", "so101"], description="held-out target platforms")
 
-def _all_episodes(storage: StorageResource, dataset: DatasetResource):
-    rep = _report(storage, dataset)
-    eps = []
-    for info in rep["datasets"].values():
-        eps.extend(load_episodes(Path(info["path"])))
-    return rep, eps
-
-
-def _write_json(path: Path, obj) -> str:
-    data = json.dumps(obj, sort_keys=True, indent=1, allow_nan=False).encode()
-    atomic_write_bytes(path, data)
-    return hashlib.sha256(data).hexdigest()[:16]
+    def split_config(self) -> SplitConfig:
+        return SplitConfig(seed=self.seed, target_robots=tuple(self.target_robots))
 
 
 @asset(
@@ -85,12 +72,11 @@ def _write_json(path: Path, obj) -> str:
     description="Every recording time-synced to its control ticks and quality-gated; kept episodes written as "
     "LeRobot v3.0 datasets (one per robot), quarantined ones listed with the reason.",
 )
-def synced_episodes(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource,
-                    prepare: PrepareResource) -> MaterializeResult:
-    profile = dataset.get()
-    src = storage.path("recordings", profile.name)
-    out = _prepared(storage, dataset) / "synced"
-    rep = ingest([src], out, prepare.ingest_config(), progress=context.log.info)
+def synced_episodes(context: AssetExecutionContext, config: SyncConfig, storage: StorageResource,
+                    dataset: DatasetResource) -> MaterializeResult:
+    src = storage.path("recordings", dataset.get().name)
+    out = prepared(storage, dataset).synced_dir
+    rep = ingest([src], out, config.ingest_config(), progress=context.log.debug)
     d = rep.to_dict()
     return MaterializeResult(
         metadata={
@@ -107,7 +93,7 @@ def synced_episodes(context: AssetExecutionContext, storage: StorageResource, da
 @asset_check(asset=synced_episodes, blocking=True,
              description="Conservation: kept + quarantined = input episodes, and every input file is accounted for.")
 def synced_conservation(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    rep = _report(storage, dataset)
+    rep = prepared(storage, dataset).report()
     kept, quar, n_in = len(rep["kept"]), len(rep["quarantined"]), rep["episodes_in"]
     sources = {k["source"] for k in rep["kept"]} | {q["source"] for q in rep["quarantined"]}
     missing = sorted(set(rep["inputs"]) - sources)
@@ -118,13 +104,13 @@ def synced_conservation(storage: StorageResource, dataset: DatasetResource) -> A
 
 @asset(deps=[synced_episodes], group_name="prepare", automation_condition=AutomationCondition.eager(),
        description="Trajectory-level 70/15/15 splits per robot (seeded) and the source vs held-out target platforms.")
-def dataset_splits(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource,
-                   prepare: PrepareResource) -> MaterializeResult:
-    rep, eps = _all_episodes(storage, dataset)
-    splits = build_splits(eps, prepare.split_config())
-    doc = {"version": rep["fingerprint"], "config": {"seed": prepare.split_seed, "targets": prepare.target_robots},
+def dataset_splits(context: AssetExecutionContext, config: SplitsConfig, storage: StorageResource,
+                   dataset: DatasetResource) -> MaterializeResult:
+    data = prepared(storage, dataset)
+    splits = build_splits(data.episodes(), config.split_config())
+    doc = {"version": data.report()["fingerprint"], "config": {"seed": config.seed, "targets": config.target_robots},
            "episodes": splits}
-    h = _write_json(_prepared(storage, dataset) / "splits.json", doc)
+    h = data.write_json(SPLITS_FILE, doc)
     counts: dict[str, int] = {}
     for s in splits.values():
         key = f"{s['platform']}/{s['split']}"
@@ -133,14 +119,10 @@ def dataset_splits(context: AssetExecutionContext, storage: StorageResource, dat
                              data_version=DataVersion(h))
 
 
-def _splits(storage: StorageResource, dataset: DatasetResource) -> dict:
-    return json.loads((_prepared(storage, dataset) / "splits.json").read_text())
-
-
 @asset_check(asset=dataset_splits, blocking=True, description="No episode in two splits; every kept episode has one.")
 def splits_disjoint(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    rep = _report(storage, dataset)
-    doc = _splits(storage, dataset)
+    data = prepared(storage, dataset)
+    rep, doc = data.report(), data.splits_doc()
     kept = {f"{k['robot']}/{k['episode']}" for k in rep["kept"]}
     assigned = doc["episodes"]
     by_split: dict[str, set] = {}
@@ -155,10 +137,9 @@ def splits_disjoint(storage: StorageResource, dataset: DatasetResource) -> Asset
        description="Mergeable normalization statistics per (robot, action convention, feature) from the train "
        "split only: exact moments + quantile sketches kept per episode; q01/q99 map features to [-1, 1].")
 def normalization_stats(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource) -> MaterializeResult:
-    rep, eps = _all_episodes(storage, dataset)
-    splits = _splits(storage, dataset)["episodes"]
-    stats = build_stats(eps, splits, rep["fingerprint"])
-    h = _write_json(_prepared(storage, dataset) / "normalization_stats.json", stats)
+    data = prepared(storage, dataset)
+    stats = build_stats(data.episodes(), data.splits(), data.report()["fingerprint"])
+    h = data.write_json(STATS_FILE, stats)
     return MaterializeResult(
         metadata={"groups": MetadataValue.json({k: len(g["episodes"]) for k, g in stats["groups"].items()}), "sha": h},
         data_version=DataVersion(h),
@@ -167,8 +148,8 @@ def normalization_stats(context: AssetExecutionContext, storage: StorageResource
 
 @asset_check(asset=normalization_stats, blocking=True, description="Statistics come from train episodes only.")
 def stats_from_train_only(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    stats = json.loads((_prepared(storage, dataset) / "normalization_stats.json").read_text())
-    splits = _splits(storage, dataset)["episodes"]
+    data = prepared(storage, dataset)
+    stats, splits = data.stats(), data.splits()
     used = [u for g in stats["groups"].values() for u in g["episodes"]]
     leaked = [u for u in used if splits[u]["split"] != "train"]
     return AssetCheckResult(passed=not leaked and bool(used), severity=AssetCheckSeverity.ERROR,
@@ -179,13 +160,9 @@ def stats_from_train_only(storage: StorageResource, dataset: DatasetResource) ->
        description="Window index (episode, start): n_obs_steps of history + an action chunk, masked past the end.")
 def episode_windows(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource,
                     prepare: PrepareResource) -> MaterializeResult:
-    _, eps = _all_episodes(storage, dataset)
-    splits = _splits(storage, dataset)["episodes"]
-    table = build_window_index(eps, splits, prepare.window_config())
-    path = _prepared(storage, dataset) / "windows.parquet"
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp)
-    tmp.replace(path)
+    data = prepared(storage, dataset)
+    table = build_window_index(data.episodes(), data.splits(), prepare.window_config())
+    data.write_windows(table)
     h = hashlib.sha256(json.dumps(table.to_pydict(), sort_keys=True).encode()).hexdigest()[:16]
     by_split: dict[str, int] = {}
     for s in table.column("split").to_pylist():
@@ -198,9 +175,8 @@ def episode_windows(context: AssetExecutionContext, storage: StorageResource, da
 @asset_check(asset=episode_windows, blocking=True, additional_deps=[normalization_stats],
              description="Every train window's normalized actions are finite and inside [-1, 1].")
 def windows_normalize_finite(storage: StorageResource, dataset: DatasetResource, prepare: PrepareResource) -> AssetCheckResult:
-    _, eps = _all_episodes(storage, dataset)
-    stats = json.loads((_prepared(storage, dataset) / "normalization_stats.json").read_text())
-    table = pq.read_table(_prepared(storage, dataset) / "windows.parquet")
+    data = prepared(storage, dataset)
+    eps, stats, table = data.episodes(), data.stats(), data.windows()
     by_uid = {e.uid: e for e in eps}
     cfg = prepare.window_config()
     bad = checked = 0

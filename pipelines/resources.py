@@ -1,49 +1,54 @@
-"""Dagster resources: where the project keeps its data, and which dataset profile it builds."""
+"""Dagster resources: where the project keeps its data, which dataset profile it builds, MLflow.
+
+Resources hold no environment lookups of their own: ``pipelines.definitions`` binds them to
+``dg.EnvVar`` (``XEMBODY_DATA``, ``XEMBODY_PROFILE``, ``XEMBODY_MLFLOW``) where those are set,
+and a run may override any field in its run config (``xembody demo`` does).
+"""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from dagster import ConfigurableResource
 
 from assets.generator.profiles import Profile, get_profile
-
-
-def default_data_dir() -> str:
-    return os.environ.get("XEMBODY_DATA", str(Path.cwd() / "data"))
+from assets.windows.prepared import PreparedData
 
 
 class StorageResource(ConfigurableResource):
-    """Root of the project's data (a local folder; an object-store URI is the scale-out seam)."""
+    """Root of the project's data (a local folder, relative to the working directory unless absolute)."""
 
-    root: str = ""
+    root: str = "data"
 
     def path(self, *parts: str) -> Path:
-        base = Path(self.root or default_data_dir())
-        return base.joinpath(*parts)
+        return Path(self.root or "data").resolve().joinpath(*parts)
 
 
 class DatasetResource(ConfigurableResource):
     """The built-in dataset profile (tiny / small / paper) and its seed."""
 
-    profile: str = ""  # empty: $XEMBODY_PROFILE, else "small"
+    profile: str = "small"
     seed: int = 0
 
     def get(self) -> Profile:
-        return get_profile(self.profile or os.environ.get("XEMBODY_PROFILE", "small")).with_overrides(seed=self.seed)
+        return get_profile(self.profile or "small").with_overrides(seed=self.seed)
+
+
+def prepared(storage: StorageResource, dataset: DatasetResource) -> PreparedData:
+    """The prepared data of the configured profile (``<data>/prepared/<profile>``)."""
+    return PreparedData(storage.path("prepared", dataset.get().name))
 
 
 class MlflowResource(ConfigurableResource):
-    """The MLflow tracking store: sqlite database and local artifacts under ``<data>/mlflow``."""
+    """The MLflow tracking store: sqlite database and local artifacts (default ``<data>/mlflow``)."""
 
-    root: str = ""
+    root: str = "data/mlflow"
     experiment: str = "xembody"
 
     def config(self):
-        from sim_eval.tracking import TrackingConfig, default_tracking_root
+        from sim_eval.tracking import TrackingConfig
 
-        return TrackingConfig(Path(self.root) if self.root else default_tracking_root())
+        return TrackingConfig(Path(self.root or "data/mlflow").resolve())
 
     def client(self):
         from sim_eval.tracking import client

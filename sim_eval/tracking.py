@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,6 +54,55 @@ def experiment_id(cl, name: str, cfg: TrackingConfig) -> str:
     if exp is not None:
         return exp.experiment_id
     return cl.create_experiment(name, artifact_location=f"{cfg.artifact_root}/{name}")
+
+
+@contextmanager
+def tracked_run(cl, experiment_id: str, run_name: str, tags: Mapping[str, str],
+                parent_run_id: str | None = None) -> Iterator[str]:
+    """Open an MLflow run and yield its id; it ends FINISHED, or FAILED if the body raises.
+
+    No exception (not even KeyboardInterrupt) leaves a run RUNNING in the store.
+    """
+    tags = dict(tags)
+    if parent_run_id is not None:
+        tags["mlflow.parentRunId"] = parent_run_id
+    run_id = cl.create_run(experiment_id, run_name=run_name, tags=tags).info.run_id
+    try:
+        yield run_id
+    except BaseException:
+        cl.set_terminated(run_id, status="FAILED")
+        raise
+    cl.set_terminated(run_id, status="FINISHED")
+
+
+def log_metrics(cl, run_id: str, metrics: Mapping[str, float]) -> dict[str, float]:
+    """Log the finite values of ``metrics`` (MLflow stores NaN, but a missing metric reads better
+    in its tables than a NaN); returns what was logged."""
+    logged = {k: float(v) for k, v in metrics.items() if np.isfinite(v)}
+    for k, v in logged.items():
+        cl.log_metric(run_id, k, v)
+    return logged
+
+
+DECODED_ARTIFACT = "policy/decoded_actions.npz"
+
+
+def log_decoded(cl, run_id: str, decoded: Mapping[str, np.ndarray], q_start: Mapping[str, np.ndarray]) -> None:
+    """Store a policy run's decoded target action chunks and their start states, per robot."""
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / Path(DECODED_ARTIFACT).name
+        arrays = {f"{rb}__actions": a for rb, a in decoded.items()} | {f"{rb}__q_start": q for rb, q in q_start.items()}
+        np.savez(p, **arrays)
+        cl.log_artifact(run_id, str(p), str(Path(DECODED_ARTIFACT).parent))
+
+
+def load_decoded(cl, run_id: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """robot -> (action chunks, start states) of a policy run, as ``log_decoded`` stored them."""
+    with tempfile.TemporaryDirectory() as d:
+        local = cl.download_artifacts(run_id, DECODED_ARTIFACT, d)
+        with np.load(local) as z:
+            robots = sorted({k.split("__")[0] for k in z.files})
+            return {rb: (z[f"{rb}__actions"], z[f"{rb}__q_start"]) for rb in robots}
 
 
 def log_json_artifact(cl, run_id: str, obj, name: str, artifact_path: str | None = None) -> None:

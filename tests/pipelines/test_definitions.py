@@ -74,30 +74,37 @@ def test_cli_errors_are_clear(tmp_path):
         assert needle in out.stderr and "Traceback" not in out.stderr
 
 
-def test_main_job_on_tiny_profile_end_to_end(tmp_path):
+def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
     from pipelines.prepare import (
         PrepareResource, dataset_splits, episode_windows, normalization_stats, splits_disjoint,
         stats_from_train_only, synced_conservation, synced_episodes, windows_normalize_finite,
     )
 
+    from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
     from pipelines.resources import MlflowResource
-    from pipelines.validation import (
-        PolicyResource, experiment_report, kinematic_validation, policies, recorded_validation,
-    )
+    from pipelines.validation import recorded_validation
 
     resources = {"storage": StorageResource(root=str(tmp_path)), "dataset": DatasetResource(profile="tiny"),
                  "prepare": PrepareResource(), "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
-                 "policy": PolicyResource(seeds=[0, 1], min_executable_rate=0.0)}
+                 "policy": PolicyResource(min_executable_rate=0.0)}
+    run_config = {"ops": {"policies": {"config": {"seeds": [0, 1]}}}}
     main = [synced_episodes, dataset_splits, normalization_stats, episode_windows, synced_conservation,
             splits_disjoint, stats_from_train_only, windows_normalize_finite, recorded_validation, policies,
             kinematic_validation, experiment_report]
     with DagsterInstance.ephemeral() as instance:
         for robot in ("pepper_arm", "xarm7", "ur5"):
             assert materialize([raw_recordings], partition_key=robot, resources=resources, instance=instance).success
-        first = materialize(main, resources=resources, instance=instance)
+        first = materialize(main, resources=resources, instance=instance, run_config=run_config)
         assert first.success
         checks = first.get_asset_check_evaluations()
         assert len(checks) == 5 and all(c.passed for c in checks)
+        from pipelines.demo import _summarize
+
+        capsys.readouterr()
+        assert _summarize(first, 1.0, "main")  # what `xembody demo` prints for a run: a few lines
+        shown = capsys.readouterr().out.splitlines()
+        assert len(shown) <= 12 and "ok, 7 asset(s), 5 check(s) passed" in shown[0]
+        assert any("synced_episodes: " in line and "kept=" in line for line in shown)
         md = {n: first.asset_materializations_for_node(n)[0].metadata
               for n in ("synced_episodes", "dataset_splits", "normalization_stats", "episode_windows")}
         assert md["synced_episodes"]["inputs"].value == 15

@@ -1,0 +1,101 @@
+"""The prepared data of one dataset profile, as the preparation stage leaves it on disk.
+
+Layout under ``<data>/prepared/<profile>/``::
+
+    synced/ingest_report.json     what ingestion kept and quarantined, and where the datasets are
+    synced/<robot>/               one LeRobot v3.0 dataset per robot
+    splits.json                   trajectory-level splits and platforms
+    normalization_stats.json      train-split statistics per (robot, action convention, feature)
+    windows.parquet               the window index
+
+``PreparedData`` is the one reader (and writer of the JSON documents) that every later stage
+uses, so no stage needs to know another stage's file names.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from assets.core.files import atomic_write_bytes
+from assets.episodes.ingest import REPORT_FILE
+from assets.windows.prepare import EpisodeArrays, load_episode_info, load_episodes
+
+SPLITS_FILE = "splits.json"
+STATS_FILE = "normalization_stats.json"
+WINDOWS_FILE = "windows.parquet"
+
+
+class NotMaterializedError(FileNotFoundError):
+    """A stage's output is missing: the asset that writes it has not been materialized."""
+
+
+@dataclass(frozen=True)
+class PreparedData:
+    root: Path  # <data>/prepared/<profile>
+
+    @property
+    def synced_dir(self) -> Path:
+        return self.root / "synced"
+
+    def path(self, name: str) -> Path:
+        return self.root / name
+
+    def _read_json(self, name: str, asset: str) -> dict:
+        p = self.root / name
+        if not p.is_file():
+            raise NotMaterializedError(f"{p}: missing; materialize '{asset}' first")
+        return json.loads(p.read_text())
+
+    def write_json(self, name: str, obj, allow_nan: bool = False) -> str:
+        """Write ``obj`` atomically (sorted keys); returns the first 16 hex digits of its sha256."""
+        data = json.dumps(obj, sort_keys=True, indent=1, allow_nan=allow_nan).encode()
+        atomic_write_bytes(self.root / name, data)
+        return hashlib.sha256(data).hexdigest()[:16]
+
+    def report(self) -> dict:
+        return self._read_json(f"synced/{REPORT_FILE}", "synced_episodes")
+
+    def dataset_dirs(self) -> list[Path]:
+        return [Path(info["path"]) for info in self.report()["datasets"].values()]
+
+    def episodes(self) -> list[EpisodeArrays]:
+        """Numeric columns of every kept episode, all robots."""
+        out: list[EpisodeArrays] = []
+        for d in self.dataset_dirs():
+            out.extend(load_episodes(d))
+        return out
+
+    def episode_info(self) -> dict[str, dict]:
+        info: dict[str, dict] = {}
+        for d in self.dataset_dirs():
+            info.update(load_episode_info(d))
+        return info
+
+    def splits_doc(self) -> dict:
+        return self._read_json(SPLITS_FILE, "dataset_splits")
+
+    def splits(self) -> dict[str, dict[str, str]]:
+        """uid -> {"split": train|val|test, "platform": source|target}."""
+        return self.splits_doc()["episodes"]
+
+    def stats(self) -> dict:
+        return self._read_json(STATS_FILE, "normalization_stats")
+
+    def write_windows(self, table: pa.Table) -> None:
+        path = self.root / WINDOWS_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        pq.write_table(table, tmp)
+        tmp.replace(path)
+
+    def windows(self) -> pa.Table:
+        p = self.root / WINDOWS_FILE
+        if not p.is_file():
+            raise NotMaterializedError(f"{p}: missing; materialize 'episode_windows' first")
+        return pq.read_table(p)
