@@ -125,7 +125,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from pipelines.compare import run_compare
+    from sim_eval.comparison import run_compare
 
     return run_compare(experiment=args.experiment, out=args.out, tracking=args.tracking)
 

@@ -103,7 +103,7 @@ def kinematic_validation(storage: StorageResource, dataset: DatasetResource, mlf
        "as artifacts of the policies' parent run.")
 def experiment_report(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource,
                       mlflow: MlflowResource) -> MaterializeResult:
-    from pipelines.compare import write_report
+    from sim_eval.comparison import write_report
 
     cl = mlflow.client()
     doc = _policies_doc(storage, dataset)

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 
 from assets.readers.ros2_mcap import load_mapping
-from pipelines.compare import run_compare
+from sim_eval.comparison import run_compare
 from sim_eval import tracking as T
 
 REPO = Path(__file__).resolve().parents[2]

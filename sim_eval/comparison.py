@@ -1,4 +1,4 @@
-"""`xembody compare`: the comparison tables (seed 000 Tables 1 and 2) from MLflow, plus plots."""
+"""The comparison tables (seed 000 Tables 1 and 2) from MLflow, plus plots; `xembody compare` prints them."""
 
 from __future__ import annotations
 
