@@ -39,17 +39,16 @@ from typing import Literal
 
 import numpy as np
 
-from sim_eval.robots.registry import get_spec
-from sim_eval.validation import (
+from sim_eval.kinematics import (
     DEFAULT_POSITION_TOLERANCE_M,
     DEFAULT_ROTATION_TOLERANCE_RAD,
-    ValidationResult,
-    check_q_start,
+    RobotKinematics,
     ee_deltas_from_poses,
     kinematics_for,
     solve_ik_chain,
-    validate_chunk,
 )
+from sim_eval.robots.registry import RobotSpec, get_spec
+from sim_eval.validation import ValidationResult, check_q_start, validate_chunk
 
 DEFAULT_FIT_MARGIN_M = 0.02
 
@@ -100,6 +99,46 @@ def fit_scale(anchor: np.ndarray, deltas: np.ndarray, lower: np.ndarray, upper: 
     return max(s, 0.0)
 
 
+def _position_scale(scale: float | Literal["reach"], robot_a: str, robot_b: str) -> float:
+    """s of the position map before the workspace fit: a positive number, or the ratio of the
+    two descriptors' 95th-percentile horizontal reach for ``"reach"``."""
+    if scale == "reach":
+        from sim_eval.robots.descriptor import descriptor_for
+
+        return descriptor_for(robot_b).workspace["p95_reach"] / descriptor_for(robot_a).workspace["p95_reach"]
+    if isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0:
+        return float(scale)
+    raise ValueError(f"scale must be a positive number or 'reach', got {scale!r}")
+
+
+def _tracks_orientation(orientation: bool | Literal["auto"], spec_b: RobotSpec) -> bool:
+    if orientation == "auto":
+        return spec_b.dof >= 6
+    if isinstance(orientation, bool):
+        return orientation
+    raise ValueError(f"orientation must be True, False or 'auto', got {orientation!r}")
+
+
+def _actions_in_b_convention(
+    kin_b: RobotKinematics,
+    q_b: np.ndarray,
+    gripper: np.ndarray,
+    p_WG_b0: np.ndarray,
+    R_WG_b0: np.ndarray,
+    p_WG_b: np.ndarray,
+    R_WG_b: np.ndarray | None,
+) -> np.ndarray:
+    """Step 6: B's IK joint path, or the ee deltas between the mapped targets (rotations from the
+    IK path when orientation is not tracked), with A's gripper channel."""
+    if kin_b.spec.action_convention == "joint_position":
+        return np.column_stack([q_b, gripper])
+    if R_WG_b is None:
+        R_WG_b = np.empty((len(q_b), 3, 3))
+        for k, q in enumerate(q_b):
+            R_WG_b[k] = kin_b.pose(q)[1]
+    return np.column_stack([ee_deltas_from_poses(p_WG_b0, R_WG_b0, p_WG_b, R_WG_b), gripper])
+
+
 def retarget(
     actions_a: np.ndarray,
     robot_a: str,
@@ -116,71 +155,61 @@ def retarget(
     **validate_kwargs,
 ) -> RetargetResult:
     """Map ``actions_a`` (robot_a's convention) onto ``robot_b`` through end-effector space (see
-    the module docstring for the mapping). ``validate_kwargs`` go to ``validate_chunk`` on B."""
+    the module docstring for the mapping). ``validate_kwargs`` go to ``validate_chunk`` on B.
+
+    Names: ``p_WG_a`` / ``R_WG_a`` are A's executed tool poses per tick, ``p_WG_a0`` / ``R_WG_a0``
+    the tool pose of A's start (the anchor), likewise ``_b`` for B (base frames W of each robot)."""
     spec_a, spec_b = get_spec(robot_a), get_spec(robot_b)
     kin_a, kin_b = kinematics_for(robot_a), kinematics_for(robot_b)
     source = validate_chunk(robot_a, actions_a, q_start_a, check_collision=False)
     gripper = np.asarray(actions_a, dtype=float)[:, -1]
-    T = len(gripper)
 
     # 1-2. A's executed tool poses and both anchors.
-    pa_s, Ra_s = kin_a.pose(source.q_start)
-    Pa = np.empty((T, 3))
-    Ra = np.empty((T, 3, 3))
-    for k, q in enumerate(source.q_path):
-        Pa[k], Ra[k] = kin_a.pose(q)
-    qb0 = kin_b.home.copy() if q_start_b is None else check_q_start(kin_b, q_start_b)
-    pb_s, Rb_s = kin_b.pose(qb0)
+    p_WG_a0, R_WG_a0 = kin_a.pose(source.q_start)
+    p_WG_a, R_WG_a = kin_a.tool_poses(source.q_path)
+    q_b0 = kin_b.home.copy() if q_start_b is None else check_q_start(kin_b, q_start_b)
+    p_WG_b0, R_WG_b0 = kin_b.pose(q_b0)
 
     # 3. Positions: uniform scaling about the anchors.
-    if scale == "reach":
-        from sim_eval.robots.descriptor import descriptor_for
-
-        s = descriptor_for(robot_b).workspace["p95_reach"] / descriptor_for(robot_a).workspace["p95_reach"]
-    elif isinstance(scale, (int, float)) and np.isfinite(scale) and scale > 0:
-        s = float(scale)
-    else:
-        raise ValueError(f"scale must be a positive number or 'reach', got {scale!r}")
-    deltas = Pa - pa_s
+    s = _position_scale(scale, robot_a, robot_b)
+    deltas = p_WG_a - p_WG_a0
     if fit_workspace:
         lo, hi = kin_b.workspace
-        s = fit_scale(pb_s, deltas, lo + fit_margin, hi - fit_margin, s)
-    Pb = pb_s + s * deltas
+        s = fit_scale(p_WG_b0, deltas, lo + fit_margin, hi - fit_margin, s)
+    p_WG_b = p_WG_b0 + s * deltas
 
-    # 4. Orientation.
-    if orientation == "auto":
-        track = spec_b.dof >= 6
-    elif isinstance(orientation, bool):
-        track = orientation
-    else:
-        raise ValueError(f"orientation must be True, False or 'auto', got {orientation!r}")
-    Rb = np.einsum("kij,lj,lm->kim", Ra, Ra_s, Rb_s) if track else None  # (R_A,k R_A,s^T) R_B,s
+    # 4. Orientation: R_WG_b,k = (R_WG_a,k R_WG_a0^T) R_WG_b0.
+    track = _tracks_orientation(orientation, spec_b)
+    R_WG_b = np.einsum("kij,lj,lm->kim", R_WG_a, R_WG_a0, R_WG_b0) if track else None
 
     # 5. IK on B, warm-started along the chunk.
-    qb, results = solve_ik_chain(kin_b, Pb, Rb, qb0, True, position_tolerance, rotation_tolerance)
+    q_b, results = solve_ik_chain(kin_b, p_WG_b, R_WG_b, q_b0, True, position_tolerance, rotation_tolerance)
     failures = [k for k, r in enumerate(results) if not r.success]
 
-    # 6. B's action convention.
-    if spec_b.action_convention == "joint_position":
-        actions_b = np.column_stack([qb, gripper])
-    else:
-        if track:
-            rot = Rb
-        else:
-            rot = np.empty((T, 3, 3))
-            for k, q in enumerate(qb):
-                rot[k] = kin_b.pose(q)[1]
-        actions_b = np.column_stack([ee_deltas_from_poses(pb_s, Rb_s, Pb, rot), gripper])
-
-    # 7. Validate on B.
+    # 6. B's action convention; 7. validate on B.
+    actions_b = _actions_in_b_convention(kin_b, q_b, gripper, p_WG_b0, R_WG_b0, p_WG_b, R_WG_b)
     validation = validate_chunk(
-        robot_b, actions_b, qb0, position_tolerance=position_tolerance, rotation_tolerance=rotation_tolerance,
+        robot_b,
+        actions_b,
+        q_b0,
+        position_tolerance=position_tolerance,
+        rotation_tolerance=rotation_tolerance,
         **validate_kwargs,
     )
     return RetargetResult(
-        robot_a=spec_a.name, robot_b=spec_b.name, actions=actions_b, validation=validation, source=source,
-        scale=float(s), anchor_a=pa_s, anchor_b=pb_s, targets_b=Pb, orientation=track, ik_failures=failures,
-        q_path_b=qb, q_start_b=qb0,
+        robot_a=spec_a.name,
+        robot_b=spec_b.name,
+        actions=actions_b,
+        validation=validation,
+        source=source,
+        scale=float(s),
+        anchor_a=p_WG_a0,
+        anchor_b=p_WG_b0,
+        targets_b=p_WG_b,
+        orientation=track,
+        ik_failures=failures,
+        q_path_b=q_b,
+        q_start_b=q_b0,
     )
 
 

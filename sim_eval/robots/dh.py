@@ -22,14 +22,17 @@ def pose_transform(pose: Pose | RigidTransform) -> RigidTransform:
 
 
 def _row_constant(row: DHRow) -> RigidTransform:
-    return RigidTransform([0.0, 0.0, row.d]) @ RigidTransform([row.a, 0.0, 0.0]) @ RigidTransform(
-        RotationMatrix.MakeXRotation(row.alpha)
+    return (
+        RigidTransform([0.0, 0.0, row.d])
+        @ RigidTransform([row.a, 0.0, 0.0])
+        @ RigidTransform(RotationMatrix.MakeXRotation(row.alpha))
     )
 
 
-def _origin(tf: RigidTransform) -> str:
-    xyz = " ".join(f"{v:.6f}" for v in tf.translation())
-    rpy = " ".join(f"{v:.6f}" for v in RollPitchYaw(tf.rotation()).vector())
+def _origin(X_PC: RigidTransform) -> str:
+    """URDF ``<origin>`` of a child frame C (joint or geometry) posed at X_PC in its parent P."""
+    xyz = " ".join(f"{v:.6f}" for v in X_PC.translation())
+    rpy = " ".join(f"{v:.6f}" for v in RollPitchYaw(X_PC.rotation()).vector())
     return f'<origin xyz="{xyz}" rpy="{rpy}"/>'
 
 
@@ -45,11 +48,11 @@ def _cylinder_between(p: np.ndarray, radius: float, rgba: str, start: np.ndarray
     x = np.cross(ref, z)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
-    tf = RigidTransform(RotationMatrix(np.column_stack([x, y, z])), start + p / 2.0)
+    X_LS = RigidTransform(RotationMatrix(np.column_stack([x, y, z])), start + p / 2.0)  # shape S in link L
     geom = f'<geometry><cylinder radius="{radius}" length="{length:.6f}"/></geometry>'
     return (
-        f"<visual>{_origin(tf)}{geom}<material name=\"dh\"><color rgba=\"{rgba}\"/></material></visual>"
-        f"<collision>{_origin(tf)}{geom}</collision>"
+        f'<visual>{_origin(X_LS)}{geom}<material name="dh"><color rgba="{rgba}"/></material></visual>'
+        f"<collision>{_origin(X_LS)}{geom}</collision>"
     )
 
 
@@ -71,29 +74,32 @@ def dh_to_urdf(
     h = base_to_frame0.translation()[2]
     torso = np.array([torso_offset[0], torso_offset[1], 0.0])
     base_geom = _cylinder_between(np.array([0.0, 0.0, h]), 0.05, rgba, start=torso)
-    base_geom += _cylinder_between(np.array([-torso[0], -torso[1], 0.0]), link_radius, rgba,
-                                   start=torso + np.array([0.0, 0.0, h]))
+    base_geom += _cylinder_between(
+        np.array([-torso[0], -torso[1], 0.0]), link_radius, rgba, start=torso + np.array([0.0, 0.0, h])
+    )
     parts.append(f'<link name="base_link">{inertial}{base_geom}</link>')
-    parent_tf = base_to_frame0
+    # X_PF: D–H frame F_{i-1} in the parent link P; joint i's frame J is F_{i-1} turned by offset_i,
+    # and link i's frame L moves with the joint, so X_LF (row i's constant part) places F_i.
+    X_PF = base_to_frame0
     parent = "base_link"
     for i, row in enumerate(rows, start=1):
-        origin = parent_tf @ RigidTransform(RotationMatrix.MakeZRotation(row.offset))
-        const = _row_constant(row)
-        seg = _cylinder_between(const.translation(), link_radius, rgba)
+        X_PJ = X_PF @ RigidTransform(RotationMatrix.MakeZRotation(row.offset))
+        X_LF = _row_constant(row)
+        seg = _cylinder_between(X_LF.translation(), link_radius, rgba)
         parts.append(f'<link name="link{i}">{inertial}{seg}</link>')
         parts.append(
             f'<joint name="{row.name}" type="revolute"><parent link="{parent}"/><child link="link{i}"/>'
-            f'{_origin(origin)}<axis xyz="0 0 1"/>'
+            f'{_origin(X_PJ)}<axis xyz="0 0 1"/>'
             f'<limit lower="{row.lower}" upper="{row.upper}" velocity="{row.velocity}" effort="10"/></joint>'
         )
-        parent, parent_tf = f"link{i}", const
+        parent, X_PF = f"link{i}", X_LF
     hand = '<geometry><box size="0.05 0.05 0.03"/></geometry>'
     parts.append(
         f'<link name="tool">{inertial}<visual>{hand}<material name="hand"><color rgba="0.3 0.3 0.3 1"/>'
         f"</material></visual><collision>{hand}</collision></link>"
     )
     parts.append(
-        f'<joint name="tool_fixed" type="fixed"><parent link="{parent}"/><child link="tool"/>{_origin(parent_tf)}</joint>'
+        f'<joint name="tool_fixed" type="fixed"><parent link="{parent}"/><child link="tool"/>{_origin(X_PF)}</joint>'
     )
     parts.append("</robot>")
     return "".join(parts)
@@ -101,7 +107,7 @@ def dh_to_urdf(
 
 def dh_forward(rows: list[DHRow], q: np.ndarray, base_to_frame0: Pose | RigidTransform) -> RigidTransform:
     """Closed-form D–H forward kinematics (used to cross-check Drake's FK)."""
-    tf = pose_transform(base_to_frame0)
+    X_BF = pose_transform(base_to_frame0)  # D–H frame F_i in the base B, from i = 0
     for row, qi in zip(rows, q, strict=True):
-        tf = tf @ RigidTransform(RotationMatrix.MakeZRotation(qi + row.offset)) @ _row_constant(row)
-    return tf
+        X_BF = X_BF @ RigidTransform(RotationMatrix.MakeZRotation(qi + row.offset)) @ _row_constant(row)
+    return X_BF

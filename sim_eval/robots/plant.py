@@ -21,7 +21,13 @@ from pydrake.solvers import Solve
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 
 from sim_eval.robots.dh import dh_to_urdf
-from sim_eval.robots.registry import PEPPER_BASE_TO_FRAME0, PEPPER_TORSO_OFFSET, RobotSpec, example_robot_data_dir, get_spec
+from sim_eval.robots.registry import (
+    PEPPER_BASE_TO_FRAME0,
+    PEPPER_TORSO_OFFSET,
+    RobotSpec,
+    example_robot_data_dir,
+    get_spec,
+)
 from sim_eval.robots.urdf import prepare_urdf
 
 UNBOUNDED_JOINT_LIMIT = 2.0 * math.pi  # continuous joints are sampled and described within ±2π
@@ -133,7 +139,7 @@ class Robot:
 
     # --- kinematics ------------------------------------------------------------------------
     def fk(self, q_arm: np.ndarray) -> RigidTransform:
-        """Pose of the tool centre point in the robot base frame."""
+        """X_WG: pose of the tool centre point G in the robot base frame W (E shifted by ``ee_offset``)."""
         self.plant.SetPositions(self.context, self.model, self._model_q(q_arm))
         X_WE = self.plant.CalcRelativeTransform(self.context, self.plant.world_frame(), self.ee_frame)
         return X_WE @ RigidTransform(self.ee_offset)
@@ -173,7 +179,11 @@ class Robot:
             tol_deg = self.spec.approach_tolerance_deg if approach_tolerance_deg is None else approach_tolerance_deg
             if tol_deg < 179.0:
                 ik.AddAngleBetweenVectorsConstraint(
-                    plant.world_frame(), np.array([0.0, 0.0, -1.0]), self.ee_frame, self.approach_axis, 0.0,
+                    plant.world_frame(),
+                    np.array([0.0, 0.0, -1.0]),
+                    self.ee_frame,
+                    self.approach_axis,
+                    0.0,
                     math.radians(tol_deg),
                 )
         seed_arm = self.home if seed is None else np.asarray(seed, dtype=float)
@@ -188,12 +198,15 @@ class Robot:
         if not result.is_success():
             return None
         sol = result.GetSolution(q)[self.arm_idx]
-        if not self.within_limits(sol, tol=1e-4) or np.linalg.norm(self.fk_position(sol) - target) > 2 * position_tolerance:
+        if (
+            not self.within_limits(sol, tol=1e-4)
+            or np.linalg.norm(self.fk_position(sol) - target) > 2 * position_tolerance
+        ):
             return None
         return np.clip(sol, self.limits.lower, self.limits.upper)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_robot(name: str) -> Robot:
     """The kinematic model of a registry robot, built once per process."""
     return Robot(get_spec(name))

@@ -6,18 +6,26 @@ import pytest
 from mcap.reader import make_reader
 
 from assets.core import mcap_schema as S
-from assets.generator.build import generate_robot
-from assets.generator.expert import UnreachableTargetError, plan_waypoints, Waypoint
+from assets.generator.build import TIMINGS_FILE, generate_robot, verify_manifest
+from assets.generator.expert import UnreachableTargetError, Waypoint, plan_waypoints
 from assets.generator.generator import episode_to_mcap, generate_episode
-from assets.readers.own_mcap import RecordingError, read_recording
 from assets.generator.profiles import DefectRates, Profile, UnknownProfileError, get_profile
 from assets.generator.tasks import TASK_FAMILIES
+from assets.readers.own_mcap import RecordingError, read_recording
 from sim_eval.robots.plant import load_robot
 from sim_eval.robots.registry import UnknownRobotError, get_spec
 
 CLEAN = DefectRates(0, 0, 0, 0, 0, 0)
-DOCUMENTED_TOPICS = {S.TOPIC_JOINT_STATE, S.TOPIC_ACTION, S.TOPIC_EE_POSE, S.TOPIC_OBJECTS, S.TOPIC_CAMERA,
-                     S.TOPIC_CALIBRATION, S.TOPIC_EMBODIMENT, S.TOPIC_INSTRUCTION}
+DOCUMENTED_TOPICS = {
+    S.TOPIC_JOINT_STATE,
+    S.TOPIC_ACTION,
+    S.TOPIC_EE_POSE,
+    S.TOPIC_OBJECTS,
+    S.TOPIC_CAMERA,
+    S.TOPIC_CALIBRATION,
+    S.TOPIC_EMBODIMENT,
+    S.TOPIC_INSTRUCTION,
+}
 
 
 def _files(root: Path):
@@ -108,9 +116,16 @@ def test_actions_follow_the_robot_convention(tiny_dataset):
 
 @pytest.fixture(scope="module")
 def defect_profile():
-    return Profile("defects", ("pepper_arm",), ("pick_place", "relocate"), 3, seed=5,
-                   defects=DefectRates(task_failure=1.0, miscalibration=1.0, nan_state=1.0, dropped_frames=1.0,
-                                       truncated=0.0, clock_jump=1.0))
+    return Profile(
+        "defects",
+        ("pepper_arm",),
+        ("pick_place", "relocate"),
+        3,
+        seed=5,
+        defects=DefectRates(
+            task_failure=1.0, miscalibration=1.0, nan_state=1.0, dropped_frames=1.0, truncated=0.0, clock_jump=1.0
+        ),
+    )
 
 
 def test_labels_match_injected_defects(defect_profile):
@@ -195,6 +210,24 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
     assert victim.read_bytes()[:8] == b"\x89MCAP0\r\n"
 
 
+def test_regenerating_a_robot_of_tiny_gives_a_byte_identical_manifest(tiny_dataset, tmp_path):
+    """The manifest (and the labels) are reproducible: timings go to timings.json only."""
+    prof = get_profile("tiny")
+    res = generate_robot(prof, "pepper_arm", tmp_path)
+    first, again = tiny_dataset / "pepper_arm", tmp_path / "tiny" / "pepper_arm"
+    for name in ("manifest.json", "labels.jsonl"):
+        assert (again / name).read_bytes() == (first / name).read_bytes(), name
+    assert not res.skipped and verify_manifest(again) == (len(prof.families), [])
+    assert "seconds" not in (again / "manifest.json").read_text()
+    timings = json.loads((again / TIMINGS_FILE).read_text())
+    assert set(timings) == {"seconds", "render_seconds"} and timings["render_seconds"] == res.render_seconds
+    # An up-to-date folder reports the render time of the run that wrote it, and rewrites nothing.
+    mtimes = {p: p.stat().st_mtime_ns for p in again.iterdir()}
+    skipped = generate_robot(prof, "pepper_arm", tmp_path)
+    assert skipped.skipped and skipped.render_seconds == res.render_seconds
+    assert {p: p.stat().st_mtime_ns for p in again.iterdir()} == mtimes
+
+
 def test_bad_profile_and_robot_are_named():
     with pytest.raises(UnknownProfileError, match="unknown profile 'huge'.*tiny, small, paper"):
         get_profile("huge")
@@ -209,7 +242,9 @@ def test_bad_profile_and_robot_are_named():
 def test_unreachable_target_is_never_an_expert():
     robot = load_robot("so101")
     far = np.array([1.5, 0.0, 0.05])
-    with pytest.raises(UnreachableTargetError, match=r"robot 'so101' cannot reach waypoint 'grasp' at \[1.5, 0.0, 0.05\]"):
+    with pytest.raises(
+        UnreachableTargetError, match=r"robot 'so101' cannot reach waypoint 'grasp' at \[1.5, 0.0, 0.05\]"
+    ):
         plan_waypoints(robot, [Waypoint(far, 1.0, "grasp")], robot.home)
 
 
