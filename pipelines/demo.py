@@ -79,12 +79,11 @@ def _generate(prof, data: Path, keys: Sequence[str]) -> None:
     workers = min(2, os.cpu_count() or 1)
     t0 = time.perf_counter()
     with tqdm(total=len(keys), desc="generate recordings", unit="robot", disable=None) as bar:
-        def progress(msg: str) -> None:
-            if workers > 1 or "episodes" in msg:  # one message per finished robot
-                bar.set_postfix_str(msg.split(":")[0], refresh=False)
-                bar.update(1)
+        def done(result) -> None:
+            bar.set_postfix_str(result.robot, refresh=False)
+            bar.update(1)
 
-        gen = generate_profile(prof, data / "recordings", keys, workers=workers, progress=progress)
+        gen = generate_profile(prof, data / "recordings", keys, workers=workers, on_robot=done)
     print(f"  {sum(r.episodes for r in gen)} episodes, {sum(r.frames for r in gen)} frames "
           f"in {time.perf_counter() - t0:.1f}s ({workers} worker processes)")
 

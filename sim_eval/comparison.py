@@ -57,9 +57,13 @@ def ape_per_robot_plot(cl, experiment: str, run_ids: list[str] | None = None):
     fig, ax = plt.subplots(figsize=(7, 3.6))
     width = 0.8 / max(len(by), 1)
     for i, (method, d) in enumerate(sorted(by.items())):
-        means = [np.mean(d.get(rb, [np.nan])) for rb in robots]
+        means = [float(np.mean(d[rb])) if d.get(rb) else np.nan for rb in robots]
         ci = [1.96 * np.std(d[rb], ddof=1) / np.sqrt(len(d[rb])) if len(d.get(rb, [])) > 1 else 0 for rb in robots]
-        ax.bar(np.arange(len(robots)) + i * width, means, width, yerr=ci, capsize=3, label=method)
+        x = np.arange(len(robots)) + i * width
+        ax.bar(x, np.nan_to_num(means), width, yerr=ci, capsize=3, label=method)
+        for xi, m in zip(x, means):
+            if np.isnan(m):  # this method has no value for this robot: say so instead of drawing 0
+                ax.text(xi, 0, "n/a", ha="center", va="bottom", fontsize=7, rotation=90)
     ax.set_xticks(np.arange(len(robots)) + 0.4 - width / 2, robots)
     ax.set_ylabel("APE (normalized)")
     ax.set_title("APE across target embodiments, 95% CI over seeds")

@@ -71,8 +71,9 @@ class Cell:
 
     def text(self, digits: int = 3) -> str:
         if math.isnan(self.mean):
-            return "—"
-        s = f"{self.mean:.{digits}f} ± {self.sd:.{digits}f}"
+            return "n/a"  # no seed has a value: never shown as 0
+        sd = "n/a" if math.isnan(self.sd) else f"{self.sd:.{digits}f}"  # one seed has no spread
+        s = f"{self.mean:.{digits}f} ± {sd}"
         if self.p is not None:
             s += f" (p={self.p:.3f})"
         return s
@@ -109,7 +110,7 @@ def comparison_table(
         for m in metrics:
             seeds = per_metric.get(m, {})
             v = np.array(list(seeds.values()), dtype=float)
-            cell = Cell(float(v.mean()) if v.size else math.nan, float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size))
+            cell = Cell(float(v.mean()) if v.size else math.nan, float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size))
             if reference is not None and row != reference and m in values.get(reference, {}):
                 cell.p = paired_p(seeds, values[reference][m])
             cells[row][m] = cell

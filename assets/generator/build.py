@@ -230,13 +230,22 @@ def generate_profile(
     workers: int = 1,
     progress: Progress | None = None,
     force: bool = False,
+    on_robot: Callable[[RobotResult], None] | None = None,
 ) -> list[RobotResult]:
-    """Generate a whole profile; robots run in parallel processes when ``workers > 1``."""
+    """Generate a whole profile; robots run in parallel processes when ``workers > 1``.
+
+    ``progress`` gets text lines; ``on_robot`` gets each robot's result as soon as it is done.
+    """
     robots = list(robots or profile.robots)
     for r in robots:
         get_spec(r)
     if workers <= 1 or len(robots) == 1:
-        return [generate_robot(profile, r, out_dir, progress, force) for r in robots]
+        results = []
+        for r in robots:
+            results.append(generate_robot(profile, r, out_dir, progress, force))
+            if on_robot:
+                on_robot(results[-1])
+        return results
     results = []
     ctx = mp.get_context("spawn")  # Drake and VTK state must not be forked
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
@@ -247,5 +256,7 @@ def generate_profile(
                     f"{rr.robot}: {rr.episodes} episodes, {rr.frames} frames in {rr.seconds:.1f}s"
                     f"{' (up to date)' if rr.skipped else ''}"
                 )
+            if on_robot:
+                on_robot(rr)
             results.append(rr)
     return results
