@@ -67,8 +67,10 @@ def main() -> None:
             base_frames += 1
     base = time.perf_counter() - t1
     gen_fps, base_fps = frames / total, base_frames / base
-    print(f"generator: {n_eps} episodes, {int(frames)} frames in {total:.2f}s -> {n_eps / total:.2f} episodes/s, "
-          f"{gen_fps:.1f} frames/s")
+    print(
+        f"generator: {n_eps} episodes, {int(frames)} frames in {total:.2f}s -> {n_eps / total:.2f} episodes/s, "
+        f"{gen_fps:.1f} frames/s"
+    )
     print(f"rendering share of generator time: {render_s / total:.1%}")
     print(f"baseline bare render loop: {base_fps:.1f} frames/s; generator/baseline ratio = {gen_fps / base_fps:.2f}")
 
@@ -80,8 +82,10 @@ def main() -> None:
             wall = time.perf_counter() - t2
         eps = sum(r.episodes for r in res)
         fr = sum(r.frames for r in res)
-        print(f"profile {p.name}: {eps} episodes, {fr} frames in {wall:.1f}s with {args.workers} workers "
-              f"({fr / wall:.1f} frames/s)")
+        print(
+            f"profile {p.name}: {eps} episodes, {fr} frames in {wall:.1f}s with {args.workers} workers "
+            f"({fr / wall:.1f} frames/s)"
+        )
         if p.name == "small":
             print(f"small profile time / 5-minute budget = {wall / SMALL_BUDGET_S:.2f} (target <= 1.00)")
 

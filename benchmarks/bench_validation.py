@@ -58,8 +58,9 @@ def nlp_chain(robot, P, Rs, seed, warm: bool):
     q = np.asarray(seed, float)
     out = []
     for p, R in zip(P, Rs, strict=True):
-        sol = robot.ik(p, seed=q, position_tolerance=5e-4, target_rotation=RotationMatrix(R),
-                       rotation_tolerance_rad=5e-3)
+        sol = robot.ik(
+            p, seed=q, position_tolerance=5e-4, target_rotation=RotationMatrix(R), rotation_tolerance_rad=5e-3
+        )
         out.append(sol)
         if warm and sol is not None:
             q = sol
@@ -84,8 +85,10 @@ def main() -> None:
         raise SystemExit(f"{args.robot}: cannot reach the mid-task start pose")
     scenarios = {"from home": kin.home.copy(), "mid-task": mid.q}
 
-    print(f"robot {args.robot} ({spec.dof} joints, {spec.control_rate_hz:g} Hz), {STEPS}-step ee_delta chunk, "
-          f"median of {args.repeats}")
+    print(
+        f"robot {args.robot} ({spec.dof} joints, {spec.control_rate_hz:g} Hz), {STEPS}-step ee_delta chunk, "
+        f"median of {args.repeats}"
+    )
     ok_time, ratios = True, []
     for label, q0 in scenarios.items():
         res = validate_chunk(args.robot, a, q0)
@@ -106,22 +109,28 @@ def main() -> None:
         it_c = np.mean([r.iterations for r in cold_res])
 
         print(f"\n[{label}]")
-        print(f"  validate_chunk (warm-started IK, all checks)   {t_val:7.2f} ms/chunk   target <= {TARGET_MS:g} ms: "
-              f"{'met' if t_val <= TARGET_MS else 'NOT met'}")
+        print(
+            f"  validate_chunk (warm-started IK, all checks)   {t_val:7.2f} ms/chunk   target <= {TARGET_MS:g} ms: "
+            f"{'met' if t_val <= TARGET_MS else 'NOT met'}"
+        )
         print(f"  IK, validator solver, warm (previous tick)     {t_warm:7.2f} ms/chunk   {it_w:.2f} iterations/tick")
         print(f"  IK, validator solver, cold (home every tick)   {t_cold:7.2f} ms/chunk   {it_c:.2f} iterations/tick")
         print(f"  IK, Drake InverseKinematics, cold (home)       {t_nlp_cold:7.2f} ms/chunk")
         print(f"  IK, Drake InverseKinematics, warm (previous)   {t_nlp_warm:7.2f} ms/chunk")
         r_same = t_cold / t_warm
         r_nlp = t_nlp_cold / t_warm
-        print(f"  ratio cold/warm, same solver                   {r_same:7.1f}x   goal >= {TARGET_RATIO:g}x: "
-              f"{'met' if r_same >= TARGET_RATIO else 'NOT met'}")
+        print(
+            f"  ratio cold/warm, same solver                   {r_same:7.1f}x   goal >= {TARGET_RATIO:g}x: "
+            f"{'met' if r_same >= TARGET_RATIO else 'NOT met'}"
+        )
         print(f"  ratio Drake IK cold / validator warm           {r_nlp:7.1f}x")
         print(f"  ratio Drake IK cold / Drake IK warm            {t_nlp_cold / t_nlp_warm:7.1f}x")
         ok_time &= t_val <= TARGET_MS
         ratios.append(r_same)
-    print(f"\nsummary: validate <= {TARGET_MS:g} ms {'met' if ok_time else 'NOT met'}; same-solver cold/warm "
-          f"ratios {', '.join(f'{r:.1f}x' for r in ratios)} (goal {TARGET_RATIO:g}x)")
+    print(
+        f"\nsummary: validate <= {TARGET_MS:g} ms {'met' if ok_time else 'NOT met'}; same-solver cold/warm "
+        f"ratios {', '.join(f'{r:.1f}x' for r in ratios)} (goal {TARGET_RATIO:g}x)"
+    )
 
 
 if __name__ == "__main__":

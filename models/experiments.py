@@ -93,18 +93,35 @@ def run_policy_experiment(
         for method, spec in methods.items():
             cfg = RetrievalConfig(**spec.overrides)
             for seed in seeds:
-                ev = evaluate(data.memory, data.targets, data.source_test or data.memory, data.info, data.stats,
-                              cfg, wcfg, seed)
-                run_tags = {**tags, T.POLICY_TAG: "policy", T.METHOD_TAG: method, T.TABLE_TAG: spec.table,
-                            T.SEED_TAG: str(seed)}
+                ev = evaluate(
+                    data.memory, data.targets, data.source_test or data.memory, data.info, data.stats, cfg, wcfg, seed
+                )
+                run_tags = {
+                    **tags,
+                    T.POLICY_TAG: "policy",
+                    T.METHOD_TAG: method,
+                    T.TABLE_TAG: spec.table,
+                    T.SEED_TAG: str(seed),
+                }
                 with T.tracked_run(cl, experiment_id, f"{method} / seed {seed}", run_tags, parent) as rid:
-                    T.log_metrics(cl, rid, {"target/ape": ev.ape_target, "source/ape": ev.ape_source,
-                                            "target/ceg": ev.ceg, "target/rcs": ev.rcs,
-                                            **{f"target/{rb}/ape": v for rb, v in ev.ape_by_robot.items()}})
+                    T.log_metrics(
+                        cl,
+                        rid,
+                        {
+                            "target/ape": ev.ape_target,
+                            "source/ape": ev.ape_source,
+                            "target/ceg": ev.ceg,
+                            "target/rcs": ev.rcs,
+                            **{f"target/{rb}/ape": v for rb, v in ev.ape_by_robot.items()},
+                        },
+                    )
                     cl.log_param(rid, "retrieval", json.dumps(asdict(cfg), sort_keys=True))
-                    T.log_decoded(cl, rid, {rb: np.stack(v) for rb, v in ev.decoded.items()},
-                                  {rb: np.stack(v) for rb, v in ev.q_starts.items()})
+                    T.log_decoded(
+                        cl,
+                        rid,
+                        {rb: np.stack(v) for rb, v in ev.decoded.items()},
+                        {rb: np.stack(v) for rb, v in ev.q_starts.items()},
+                    )
                 records.append(RunRecord(rid, method, int(seed), ev.ape_target, ev.ceg, ev.rcs))
                 log(f"{method} seed {seed}: target APE {ev.ape_target:.3f}, CEG {ev.ceg:.3f}, RCS {ev.rcs:.3f}")
     return parent, records
-

@@ -26,8 +26,8 @@ import numpy as np
 from assets.windows.prepare import EpisodeArrays, normalizer
 from assets.windows.windowing import WindowConfig, window_indices
 from sim_eval.retarget import retarget
-from sim_eval.validation import validate_chunk
 from sim_eval.robots.descriptor import descriptor_for
+from sim_eval.validation import validate_chunk
 
 _WORD = re.compile(r"[a-z]+")
 
@@ -92,8 +92,9 @@ def _pos_feature(robot: str, ee_xyz: np.ndarray) -> np.ndarray:
     return np.asarray(ee_xyz, float) / ws["p95_reach"]  # where the tool is, in units of the robot's reach
 
 
-def make_items(episodes: list[EpisodeArrays], meta: dict[str, dict], vocab: Vocabulary, stride: int,
-               starts_of=None) -> list[Item]:
+def make_items(
+    episodes: list[EpisodeArrays], meta: dict[str, dict], vocab: Vocabulary, stride: int, starts_of=None
+) -> list[Item]:
     items = []
     emb_cache: dict[str, np.ndarray] = {}
     for e in episodes:
@@ -104,9 +105,18 @@ def make_items(episodes: list[EpisodeArrays], meta: dict[str, dict], vocab: Voca
             emb_cache[e.robot] = _unit(descriptor_for(e.robot).to_vector().astype(float))
         starts = starts_of(e) if starts_of else range(0, e.n_ticks, stride)
         for s in starts:
-            items.append(Item(e.robot, e.uid, int(s), vocab.vector(m["instruction"]),
-                              _pos_feature(e.robot, e.features["observation.ee_pose"][s, :3]), emb_cache[e.robot], e,
-                              m.get("task")))
+            items.append(
+                Item(
+                    e.robot,
+                    e.uid,
+                    int(s),
+                    vocab.vector(m["instruction"]),
+                    _pos_feature(e.robot, e.features["observation.ee_pose"][s, :3]),
+                    emb_cache[e.robot],
+                    e,
+                    m.get("task"),
+                )
+            )
     return items
 
 
@@ -214,5 +224,7 @@ def evaluate(
         ape_target=float(np.mean(all_t)) if all_t else float("nan"),
         ape_source=float(np.mean(all_s)) if all_s else float("nan"),
         rcs=float(np.mean(compat)) if compat else float("nan"),
-        ape_by_robot=by_robot, decoded=decoded, q_starts=q_starts,
+        ape_by_robot=by_robot,
+        decoded=decoded,
+        q_starts=q_starts,
     )

@@ -10,12 +10,19 @@ import time
 from pathlib import Path
 
 from assets.generator.expert import UnreachableTargetError
-from sim_eval.validation import InvalidActionError
 from assets.generator.profiles import PROFILES, UnknownProfileError, get_profile
 from sim_eval.robots.registry import UnknownRobotError, get_spec
+from sim_eval.validation import InvalidActionError
 
-EXPECTED_ERRORS = (UnknownRobotError, UnknownProfileError, UnreachableTargetError, InvalidActionError, ValueError,
-                   FileNotFoundError, KeyError)
+EXPECTED_ERRORS = (
+    UnknownRobotError,
+    UnknownProfileError,
+    UnreachableTargetError,
+    InvalidActionError,
+    ValueError,
+    FileNotFoundError,
+    KeyError,
+)
 
 
 def _setup_env() -> None:
@@ -38,6 +45,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     total = len(robots) * len(profile.families) * profile.episodes_per_pair
     t0 = time.perf_counter()
     with tqdm(total=total, desc=f"generate {profile.name}", unit="ep", disable=args.quiet) as bar:
+
         def progress(msg: str) -> None:
             if "up to date" in msg:
                 bar.update(len(profile.families) * profile.episodes_per_pair)
@@ -47,14 +55,20 @@ def cmd_generate(args: argparse.Namespace) -> int:
                 bar.update(1)
             bar.set_postfix_str(msg.split(":")[0])
 
-        results = generate_profile(profile, Path(args.out), robots, workers=args.workers, progress=progress,
-                                   force=args.force)
+        results = generate_profile(
+            profile, Path(args.out), robots, workers=args.workers, progress=progress, force=args.force
+        )
     secs = time.perf_counter() - t0
     summary = {
-        "profile": profile.name, "out": str(Path(args.out) / profile.name), "seconds": round(secs, 2),
-        "episodes": sum(r.episodes for r in results), "frames": sum(r.frames for r in results),
-        "robots": {r.robot: {"episodes": r.episodes, "frames": r.frames, "up_to_date": r.skipped,
-                             "defects": r.by_defect} for r in results},
+        "profile": profile.name,
+        "out": str(Path(args.out) / profile.name),
+        "seconds": round(secs, 2),
+        "episodes": sum(r.episodes for r in results),
+        "frames": sum(r.frames for r in results),
+        "robots": {
+            r.robot: {"episodes": r.episodes, "frames": r.frames, "up_to_date": r.skipped, "defects": r.by_defect}
+            for r in results
+        },
     }
     print(json.dumps(summary, indent=1))
     return 0
@@ -63,8 +77,13 @@ def cmd_generate(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipelines.demo import run_demo
 
-    return run_demo(profile=args.profile, data_dir=args.data, robots=args.robots, dagster_home=args.dagster_home,
-                    verbose=args.verbose)
+    return run_demo(
+        profile=args.profile,
+        data_dir=args.data,
+        robots=args.robots,
+        dagster_home=args.dagster_home,
+        verbose=args.verbose,
+    )
 
 
 def cmd_robots(args: argparse.Namespace) -> int:
@@ -80,15 +99,34 @@ def cmd_robots(args: argparse.Namespace) -> int:
 def cmd_ingest(args: argparse.Namespace) -> int:
     from assets.episodes.ingest import IngestConfig, ingest
 
-    cfg = IngestConfig(tolerance_s=args.tolerance, use_videos=not args.images, mapping=args.mapping,
-                       writer=args.writer)
-    report = ingest(args.sources, args.out, cfg, progress=None if args.quiet else (lambda m: print(m, file=sys.stderr)),
-                    force=args.force)
+    cfg = IngestConfig(tolerance_s=args.tolerance, use_videos=not args.images, mapping=args.mapping, writer=args.writer)
+    report = ingest(
+        args.sources,
+        args.out,
+        cfg,
+        progress=None if args.quiet else (lambda m: print(m, file=sys.stderr)),
+        force=args.force,
+    )
     d = report.to_dict()
     if args.report:
         Path(args.report).write_text(json.dumps(d, indent=1, sort_keys=True))
-    print(json.dumps({k: d[k] for k in ("episodes_in", "episodes_kept", "episodes_quarantined", "frames",
-                                         "quarantine_reasons", "fingerprint", "skipped")}, indent=1))
+    print(
+        json.dumps(
+            {
+                k: d[k]
+                for k in (
+                    "episodes_in",
+                    "episodes_kept",
+                    "episodes_quarantined",
+                    "frames",
+                    "quarantine_reasons",
+                    "fingerprint",
+                    "skipped",
+                )
+            },
+            indent=1,
+        )
+    )
     return 0 if report.conserved else 1
 
 
@@ -115,12 +153,25 @@ def cmd_validate(args: argparse.Namespace) -> int:
         qs = None if q_start is None else np.asarray(q_start, float)
         qs = qs[i] if qs is not None and qs.ndim == 2 else qs
         r = validate_chunk(args.robot, chunk, qs)
-        results.append({"chunk": i, "executable": r.executable, "counts": r.counts, "repair_size": r.repair_size,
-                        "violations": [{"kind": v.kind, "step": v.step, "joint": v.joint, "detail": v.detail}
-                                       for v in r.violations[:50]]})
+        results.append(
+            {
+                "chunk": i,
+                "executable": r.executable,
+                "counts": r.counts,
+                "repair_size": r.repair_size,
+                "violations": [
+                    {"kind": v.kind, "step": v.step, "joint": v.joint, "detail": v.detail} for v in r.violations[:50]
+                ],
+            }
+        )
     rate = sum(r["executable"] for r in results) / len(results)
-    print(json.dumps({"robot": args.robot, "chunks": len(results), "executable_rate": rate, "results": results},
-                     indent=1, default=float))
+    print(
+        json.dumps(
+            {"robot": args.robot, "chunks": len(results), "executable_rate": rate, "results": results},
+            indent=1,
+            default=float,
+        )
+    )
     return 0 if rate == 1.0 else 1
 
 
@@ -143,12 +194,21 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quiet", action="store_true")
     g.set_defaults(func=cmd_generate)
     d = sub.add_parser("demo", help="materialize the whole Dagster DAG on the built-in dataset")
-    d.add_argument("--profile", default=os.environ.get("XEMBODY_PROFILE") or "small",
-                   help="dataset profile (default $XEMBODY_PROFILE, else small)")
-    d.add_argument("--data", default=os.environ.get("XEMBODY_DATA") or "data",
-                   help="data folder (default $XEMBODY_DATA, else ./data)")
-    d.add_argument("--dagster-home", default=os.environ.get("DAGSTER_HOME") or None,
-                   help="Dagster instance folder (default $DAGSTER_HOME, else .xembody/dagster beside the data)")
+    d.add_argument(
+        "--profile",
+        default=os.environ.get("XEMBODY_PROFILE") or "small",
+        help="dataset profile (default $XEMBODY_PROFILE, else small)",
+    )
+    d.add_argument(
+        "--data",
+        default=os.environ.get("XEMBODY_DATA") or "data",
+        help="data folder (default $XEMBODY_DATA, else ./data)",
+    )
+    d.add_argument(
+        "--dagster-home",
+        default=os.environ.get("DAGSTER_HOME") or None,
+        help="Dagster instance folder (default $DAGSTER_HOME, else .xembody/dagster beside the data)",
+    )
     d.add_argument("--robots", nargs="*", help="only these robot partitions")
     d.add_argument("--verbose", action="store_true", help="print Dagster's full run logs instead of progress bars")
     d.set_defaults(func=cmd_demo)
@@ -159,8 +219,12 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--report", help="write the JSON ingest report here")
     i.add_argument("--tolerance", type=float, default=None, help="sync tolerance [s] (default: half a period)")
     i.add_argument("--images", action="store_true", help="store frames as PNG images instead of video")
-    i.add_argument("--writer", choices=["stream", "lerobot"], default="stream",
-                   help="dataset writer: 'stream' (fast, default) or 'lerobot' (LeRobotDataset.save_episode)")
+    i.add_argument(
+        "--writer",
+        choices=["stream", "lerobot"],
+        default="stream",
+        help="dataset writer: 'stream' (fast, default) or 'lerobot' (LeRobotDataset.save_episode)",
+    )
     i.add_argument("--force", action="store_true")
     i.add_argument("--quiet", action="store_true")
     i.set_defaults(func=cmd_ingest)

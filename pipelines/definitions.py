@@ -51,16 +51,34 @@ def default_resources() -> dict:
     mlflow = _from_env("root", "XEMBODY_MLFLOW")
     if not mlflow and os.environ.get("XEMBODY_DATA"):  # the tracking store lives with the data
         mlflow = {"root": os.path.join(os.environ["XEMBODY_DATA"], "mlflow")}
-    return {"storage": StorageResource(**_from_env("root", "XEMBODY_DATA")),
-            "dataset": DatasetResource(**_from_env("profile", "XEMBODY_PROFILE")),
-            "prepare": PrepareResource(), "mlflow": MlflowResource(**mlflow), "policy": PolicyResource()}
+    return {
+        "storage": StorageResource(**_from_env("root", "XEMBODY_DATA")),
+        "dataset": DatasetResource(**_from_env("profile", "XEMBODY_PROFILE")),
+        "prepare": PrepareResource(),
+        "mlflow": MlflowResource(**mlflow),
+        "policy": PolicyResource(),
+    }
 
 
 defs = Definitions(
-    assets=[raw_recordings, synced_episodes, dataset_splits, normalization_stats, episode_windows,
-            recorded_validation, policies, experiment_report],
-    asset_checks=[recordings_match_manifest, synced_conservation, splits_disjoint, stats_from_train_only,
-                  windows_normalize_finite, kinematic_validation],
+    assets=[
+        raw_recordings,
+        synced_episodes,
+        dataset_splits,
+        normalization_stats,
+        episode_windows,
+        recorded_validation,
+        policies,
+        experiment_report,
+    ],
+    asset_checks=[
+        recordings_match_manifest,
+        synced_conservation,
+        splits_disjoint,
+        stats_from_train_only,
+        windows_normalize_finite,
+        kinematic_validation,
+    ],
     jobs=[recordings_job, main_job],
     schedules=[weekly_rebuild],
     resources=default_resources(),

@@ -21,8 +21,20 @@ from assets.generator.profiles import get_profile
 from sim_eval.robots.registry import get_spec
 
 # Materialization metadata shown in the per-run summary, in this order.
-SHOWN = ("episodes", "frames", "inputs", "kept", "quarantined", "quarantine_reasons", "counts", "windows",
-         "by_split", "executable_rate", "runs", "target_ape")
+SHOWN = (
+    "episodes",
+    "frames",
+    "inputs",
+    "kept",
+    "quarantined",
+    "quarantine_reasons",
+    "counts",
+    "windows",
+    "by_split",
+    "executable_rate",
+    "runs",
+    "target_ape",
+)
 
 
 @dataclass
@@ -69,8 +81,11 @@ def default_dagster_home(data: Path) -> Path:
 
 def resource_config(data: Path, profile: str) -> dict:
     """Run config pointing every resource at this demo's stores (no environment variables involved)."""
-    return {"storage": {"config": {"root": str(data)}}, "dataset": {"config": {"profile": profile}},
-            "mlflow": {"config": {"root": str(data / "mlflow")}}}
+    return {
+        "storage": {"config": {"root": str(data)}},
+        "dataset": {"config": {"profile": profile}},
+        "mlflow": {"config": {"root": str(data / "mlflow")}},
+    }
 
 
 def _generate(prof, data: Path, keys: Sequence[str]) -> None:
@@ -79,21 +94,26 @@ def _generate(prof, data: Path, keys: Sequence[str]) -> None:
     workers = min(2, os.cpu_count() or 1)
     t0 = time.perf_counter()
     with tqdm(total=len(keys), desc="generate recordings", unit="robot", disable=None) as bar:
+
         def done(result) -> None:
             bar.set_postfix_str(result.robot, refresh=False)
             bar.update(1)
 
         gen = generate_profile(prof, data / "recordings", keys, workers=workers, on_robot=done)
-    print(f"  {sum(r.episodes for r in gen)} episodes, {sum(r.frames for r in gen)} frames "
-          f"in {time.perf_counter() - t0:.1f}s ({workers} worker processes)")
+    print(
+        f"  {sum(r.episodes for r in gen)} episodes, {sum(r.frames for r in gen)} frames "
+        f"in {time.perf_counter() - t0:.1f}s ({workers} worker processes)"
+    )
 
 
 def _summarize(result, seconds: float, label: str) -> bool:
     mats = [e for e in result.all_events if e.event_type_value == "ASSET_MATERIALIZATION"]
     checks = [e for e in result.all_events if e.event_type_value == "ASSET_CHECK_EVALUATION"]
     passed = all(e.event_specific_data.passed for e in checks)
-    print(f"  [{label}] run {result.run_id[:8]}: {'ok' if result.success else 'FAILED'}, {len(mats)} asset(s), "
-          f"{len(checks)} check(s) {'passed' if passed else 'FAILED'}, {seconds:.1f}s")
+    print(
+        f"  [{label}] run {result.run_id[:8]}: {'ok' if result.success else 'FAILED'}, {len(mats)} asset(s), "
+        f"{len(checks)} check(s) {'passed' if passed else 'FAILED'}, {seconds:.1f}s"
+    )
     for e in result.all_events:
         if e.event_type_value == "STEP_FAILURE":
             err = e.event_specific_data.error
@@ -119,8 +139,13 @@ def _short(v) -> str:
     return str(v)
 
 
-def run_demo(profile: str = "small", data_dir: str | None = None, robots: list[str] | None = None,
-             dagster_home: str | None = None, verbose: bool = False) -> int:
+def run_demo(
+    profile: str = "small",
+    data_dir: str | None = None,
+    robots: list[str] | None = None,
+    dagster_home: str | None = None,
+    verbose: bool = False,
+) -> int:
     global CURRENT
     prof = get_profile(profile)  # fail early with a clear message
     data = Path(data_dir or "data").resolve()
@@ -147,18 +172,24 @@ def run_demo(profile: str = "small", data_dir: str | None = None, robots: list[s
         for label, name, key in runs:
             job = jobs[name]
             t = time.perf_counter()
-            with tqdm(total=len(job.graph.nodes), desc=label, unit="step", leave=False,
-                      disable=True if verbose else None) as bar:
+            with tqdm(
+                total=len(job.graph.nodes), desc=label, unit="step", leave=False, disable=True if verbose else None
+            ) as bar:
                 CURRENT = StepBar(bar)
-                result = job.execute_in_process(partition_key=key, instance=instance, raise_on_error=False,
-                                                run_config=run_config)
+                result = job.execute_in_process(
+                    partition_key=key, instance=instance, raise_on_error=False, run_config=run_config
+                )
             for w in CURRENT.warnings[:10]:
                 print(f"      warning: {w}")
             if not _summarize(result, time.perf_counter() - t, label):
                 failed.append(label)
     print(f"xembody demo: {len(runs) - len(failed)}/{len(runs)} runs ok in {time.perf_counter() - t0:.1f}s.")
-    print(f"  Browse the runs:  DAGSTER_HOME={home} XEMBODY_DATA={data} XEMBODY_PROFILE={profile} "
-          "uv run dagster dev -h 127.0.0.1")
-    print(f"  Compare in MLflow: uv run mlflow ui --backend-store-uri sqlite:///{data / 'mlflow' / 'mlflow.db'} "
-          "-h 127.0.0.1   or   uv run xembody compare")
+    print(
+        f"  Browse the runs:  DAGSTER_HOME={home} XEMBODY_DATA={data} XEMBODY_PROFILE={profile} "
+        "uv run dagster dev -h 127.0.0.1"
+    )
+    print(
+        f"  Compare in MLflow: uv run mlflow ui --backend-store-uri sqlite:///{data / 'mlflow' / 'mlflow.db'} "
+        "-h 127.0.0.1   or   uv run xembody compare"
+    )
     return 1 if failed else 0

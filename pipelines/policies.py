@@ -15,7 +15,6 @@ from dagster import (
     asset,
     asset_check,
 )
-
 from pydantic import Field
 
 from assets.windows.prepared import NotMaterializedError
@@ -40,12 +39,21 @@ class PoliciesConfig(Config):
     methods: list[str] = Field([], description="methods to run (empty: all of models.experiments.METHODS)")
 
 
-@asset(deps=[synced_episodes, dataset_splits, normalization_stats], group_name="policy",
-       automation_condition=AutomationCondition.eager(),
-       description="Policy runs on held-out target robots, one MLflow run per method and seed (nested under a "
-       "parent run): APE, CEG, RCS, and the decoded target action chunks as an artifact.")
-def policies(context: AssetExecutionContext, config: PoliciesConfig, storage: StorageResource,
-             dataset: DatasetResource, prepare: PrepareResource, mlflow: MlflowResource) -> MaterializeResult:
+@asset(
+    deps=[synced_episodes, dataset_splits, normalization_stats],
+    group_name="policy",
+    automation_condition=AutomationCondition.eager(),
+    description="Policy runs on held-out target robots, one MLflow run per method and seed (nested under a "
+    "parent run): APE, CEG, RCS, and the decoded target action chunks as an artifact.",
+)
+def policies(
+    context: AssetExecutionContext,
+    config: PoliciesConfig,
+    storage: StorageResource,
+    dataset: DatasetResource,
+    prepare: PrepareResource,
+    mlflow: MlflowResource,
+) -> MaterializeResult:
     from models.experiments import METHODS, policy_data, run_policy_experiment
 
     unknown = sorted(set(config.methods) - set(METHODS))
@@ -55,14 +63,25 @@ def policies(context: AssetExecutionContext, config: PoliciesConfig, storage: St
     data = policy_data(prepared(storage, dataset))
     cl = mlflow.client()
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": data.version}
-    parent, runs = run_policy_experiment(cl, mlflow.experiment_id(cl), data, prepare.window_config(), config.seeds,
-                                         f"policies/{dataset.get().name}", tags, methods, log=context.log.info)
+    parent, runs = run_policy_experiment(
+        cl,
+        mlflow.experiment_id(cl),
+        data,
+        prepare.window_config(),
+        config.seeds,
+        f"policies/{dataset.get().name}",
+        tags,
+        methods,
+        log=context.log.info,
+    )
     doc = {"parent_run": parent, "runs": [r.__dict__ for r in runs], "dataset_version": data.version}
     prepared(storage, dataset).write_json(POLICIES_FILE, doc, allow_nan=True)
-    mean_ape = {m: sum(r.ape for r in runs if r.method == m) / max(1, sum(r.method == m for r in runs))
-                for m in methods}
-    return MaterializeResult(metadata={"runs": len(runs), "parent_run": parent,
-                                       "target_ape": MetadataValue.json(mean_ape)})
+    mean_ape = {
+        m: sum(r.ape for r in runs if r.method == m) / max(1, sum(r.method == m for r in runs)) for m in methods
+    }
+    return MaterializeResult(
+        metadata={"runs": len(runs), "parent_run": parent, "target_ape": MetadataValue.json(mean_ape)}
+    )
 
 
 def _policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
@@ -72,18 +91,23 @@ def _policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
     return json.loads(p.read_text())
 
 
-@asset_check(asset=policies, blocking=True,
-             description="Decoded target actions validated in Drake; the best run gets the MLflow alias `champion` "
-             "only if its executable rate passes the threshold and its target APE beats the current champion.")
-def kinematic_validation(storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource,
-                         policy: PolicyResource) -> AssetCheckResult:
+@asset_check(
+    asset=policies,
+    blocking=True,
+    description="Decoded target actions validated in Drake; the best run gets the MLflow alias `champion` "
+    "only if its executable rate passes the threshold and its target APE beats the current champion.",
+)
+def kinematic_validation(
+    storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource, policy: PolicyResource
+) -> AssetCheckResult:
     from sim_eval import tracking as T
     from sim_eval.run_validation import validate_policy_run
 
     doc = _policies_doc(storage, dataset)
     cl = mlflow.client()
-    rates = {r["run_id"]: validate_policy_run(cl, r["run_id"]).get("drake/executable_rate", math.nan)
-             for r in doc["runs"]}
+    rates = {
+        r["run_id"]: validate_policy_run(cl, r["run_id"]).get("drake/executable_rate", math.nan) for r in doc["runs"]
+    }
     # Candidate: the run with the lowest target APE.
     best = min(doc["runs"], key=lambda r: r["ape"] if math.isfinite(r["ape"]) else math.inf)
     rate = rates[best["run_id"]]
@@ -91,30 +115,45 @@ def kinematic_validation(storage: StorageResource, dataset: DatasetResource, mlf
     return AssetCheckResult(
         passed=bool(math.isfinite(rate) and rate >= policy.min_executable_rate),
         severity=AssetCheckSeverity.ERROR,
-        metadata={"candidate_run": best["run_id"], "candidate_method": best["method"],
-                  "executable_rate": float(rate), "threshold": policy.min_executable_rate,
-                  "champion_moved": decision.promoted, "decision": decision.reason,
-                  "executable_rate_by_run": MetadataValue.json(rates)},
+        metadata={
+            "candidate_run": best["run_id"],
+            "candidate_method": best["method"],
+            "executable_rate": float(rate),
+            "threshold": policy.min_executable_rate,
+            "champion_moved": decision.promoted,
+            "decision": decision.reason,
+            "executable_rate_by_run": MetadataValue.json(rates),
+        },
     )
 
 
-@asset(deps=[policies, recorded_validation], group_name="report", automation_condition=AutomationCondition.eager(),
-       description="Comparison tables (mean ± SD over seeds, paired t-tests) and plots, from MLflow, as files and "
-       "as artifacts of the policies' parent run.")
-def experiment_report(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource,
-                      mlflow: MlflowResource) -> MaterializeResult:
+@asset(
+    deps=[policies, recorded_validation],
+    group_name="report",
+    automation_condition=AutomationCondition.eager(),
+    description="Comparison tables (mean ± SD over seeds, paired t-tests) and plots, from MLflow, as files and "
+    "as artifacts of the policies' parent run.",
+)
+def experiment_report(
+    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource
+) -> MaterializeResult:
     from sim_eval.comparison import write_report
 
     cl = mlflow.client()
     doc = _policies_doc(storage, dataset)
     out = storage.path("reports", dataset.get().name)
-    files = write_report(cl, mlflow.experiment, out, parent_run=doc["parent_run"],
-                         run_ids=[r["run_id"] for r in doc["runs"]])
+    files = write_report(
+        cl, mlflow.experiment, out, parent_run=doc["parent_run"], run_ids=[r["run_id"] for r in doc["runs"]]
+    )
     for f in files:
         cl.log_artifact(doc["parent_run"], str(f), "report")
     text = (out / "baselines.txt").read_text() if (out / "baselines.txt").is_file() else ""
-    return MaterializeResult(metadata={"files": MetadataValue.json([str(f) for f in files]),
-                                       "table_1": MetadataValue.md(f"```\n{text}\n```")})
+    return MaterializeResult(
+        metadata={
+            "files": MetadataValue.json([str(f) for f in files]),
+            "table_1": MetadataValue.md(f"```\n{text}\n```"),
+        }
+    )
 
 
 __all__ = ["PoliciesConfig", "PolicyResource", "experiment_report", "kinematic_validation", "policies"]

@@ -2,7 +2,6 @@
 
 import hashlib
 import json
-from pathlib import Path
 
 import numpy as np
 from dagster import (
@@ -20,7 +19,6 @@ from dagster import (
     asset,
     asset_check,
 )
-
 from pydantic import Field
 
 from assets.episodes.ingest import REPORT_FILE, IngestConfig, ingest
@@ -50,8 +48,11 @@ class SyncConfig(Config):
     writer: str = Field("stream", description='"stream" (fast) or "lerobot" (LeRobotDataset.save_episode)')
 
     def ingest_config(self) -> IngestConfig:
-        return IngestConfig(tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s,
-                            use_videos=self.use_videos, writer=self.writer)
+        return IngestConfig(
+            tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s,
+            use_videos=self.use_videos,
+            writer=self.writer,
+        )
 
 
 class SplitsConfig(Config):
@@ -72,51 +73,76 @@ class SplitsConfig(Config):
     description="Every recording time-synced to its control ticks and quality-gated; kept episodes written as "
     "LeRobot v3.0 datasets (one per robot), quarantined ones listed with the reason.",
 )
-def synced_episodes(context: AssetExecutionContext, config: SyncConfig, storage: StorageResource,
-                    dataset: DatasetResource) -> MaterializeResult:
+def synced_episodes(
+    context: AssetExecutionContext, config: SyncConfig, storage: StorageResource, dataset: DatasetResource
+) -> MaterializeResult:
     src = storage.path("recordings", dataset.get().name)
     out = prepared(storage, dataset).synced_dir
     rep = ingest([src], out, config.ingest_config(), progress=context.log.debug)
     d = rep.to_dict()
     return MaterializeResult(
         metadata={
-            "inputs": rep.episodes_in, "kept": len(rep.kept), "quarantined": len(rep.quarantined),
-            "frames": rep.frames, "quarantine_reasons": MetadataValue.json(d["quarantine_reasons"]),
+            "inputs": rep.episodes_in,
+            "kept": len(rep.kept),
+            "quarantined": len(rep.quarantined),
+            "frames": rep.frames,
+            "quarantine_reasons": MetadataValue.json(d["quarantine_reasons"]),
             "kept_by_robot": MetadataValue.json({r: i["episodes"] for r, i in rep.datasets.items()}),
-            "fingerprint": rep.fingerprint, "up_to_date": rep.skipped, "seconds": round(rep.seconds, 2),
+            "fingerprint": rep.fingerprint,
+            "up_to_date": rep.skipped,
+            "seconds": round(rep.seconds, 2),
             "report": MetadataValue.path(str(out / REPORT_FILE)),
         },
         data_version=DataVersion(rep.fingerprint),
     )
 
 
-@asset_check(asset=synced_episodes, blocking=True,
-             description="Conservation: kept + quarantined = input episodes, and every input file is accounted for.")
+@asset_check(
+    asset=synced_episodes,
+    blocking=True,
+    description="Conservation: kept + quarantined = input episodes, and every input file is accounted for.",
+)
 def synced_conservation(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
     rep = prepared(storage, dataset).report()
     kept, quar, n_in = len(rep["kept"]), len(rep["quarantined"]), rep["episodes_in"]
     sources = {k["source"] for k in rep["kept"]} | {q["source"] for q in rep["quarantined"]}
     missing = sorted(set(rep["inputs"]) - sources)
-    return AssetCheckResult(passed=(kept + quar == n_in) and not missing, severity=AssetCheckSeverity.ERROR,
-                            metadata={"inputs": n_in, "kept": kept, "quarantined": quar,
-                                      "unaccounted_files": MetadataValue.json(missing[:20])})
+    return AssetCheckResult(
+        passed=(kept + quar == n_in) and not missing,
+        severity=AssetCheckSeverity.ERROR,
+        metadata={
+            "inputs": n_in,
+            "kept": kept,
+            "quarantined": quar,
+            "unaccounted_files": MetadataValue.json(missing[:20]),
+        },
+    )
 
 
-@asset(deps=[synced_episodes], group_name="prepare", automation_condition=AutomationCondition.eager(),
-       description="Trajectory-level 70/15/15 splits per robot (seeded) and the source vs held-out target platforms.")
-def dataset_splits(context: AssetExecutionContext, config: SplitsConfig, storage: StorageResource,
-                   dataset: DatasetResource) -> MaterializeResult:
+@asset(
+    deps=[synced_episodes],
+    group_name="prepare",
+    automation_condition=AutomationCondition.eager(),
+    description="Trajectory-level 70/15/15 splits per robot (seeded) and the source vs held-out target platforms.",
+)
+def dataset_splits(
+    context: AssetExecutionContext, config: SplitsConfig, storage: StorageResource, dataset: DatasetResource
+) -> MaterializeResult:
     data = prepared(storage, dataset)
     splits = build_splits(data.episodes(), config.split_config())
-    doc = {"version": data.report()["fingerprint"], "config": {"seed": config.seed, "targets": config.target_robots},
-           "episodes": splits}
+    doc = {
+        "version": data.report()["fingerprint"],
+        "config": {"seed": config.seed, "targets": config.target_robots},
+        "episodes": splits,
+    }
     h = data.write_json(SPLITS_FILE, doc)
     counts: dict[str, int] = {}
     for s in splits.values():
         key = f"{s['platform']}/{s['split']}"
         counts[key] = counts.get(key, 0) + 1
-    return MaterializeResult(metadata={"episodes": len(splits), "counts": MetadataValue.json(counts), "sha": h},
-                             data_version=DataVersion(h))
+    return MaterializeResult(
+        metadata={"episodes": len(splits), "counts": MetadataValue.json(counts), "sha": h}, data_version=DataVersion(h)
+    )
 
 
 @asset_check(asset=dataset_splits, blocking=True, description="No episode in two splits; every kept episode has one.")
@@ -128,15 +154,24 @@ def splits_disjoint(storage: StorageResource, dataset: DatasetResource) -> Asset
     by_split: dict[str, set] = {}
     for uid, s in assigned.items():
         by_split.setdefault(s["split"], set()).add(uid)
-    overlap = sum(len(a & b) for i, a in enumerate(by_split.values()) for b in list(by_split.values())[i + 1:])
-    return AssetCheckResult(passed=overlap == 0 and set(assigned) == kept, severity=AssetCheckSeverity.ERROR,
-                            metadata={"overlap": overlap, "unassigned": len(kept - set(assigned))})
+    overlap = sum(len(a & b) for i, a in enumerate(by_split.values()) for b in list(by_split.values())[i + 1 :])
+    return AssetCheckResult(
+        passed=overlap == 0 and set(assigned) == kept,
+        severity=AssetCheckSeverity.ERROR,
+        metadata={"overlap": overlap, "unassigned": len(kept - set(assigned))},
+    )
 
 
-@asset(deps=[synced_episodes, dataset_splits], group_name="prepare", automation_condition=AutomationCondition.eager(),
-       description="Mergeable normalization statistics per (robot, action convention, feature) from the train "
-       "split only: exact moments + quantile sketches kept per episode; q01/q99 map features to [-1, 1].")
-def normalization_stats(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource) -> MaterializeResult:
+@asset(
+    deps=[synced_episodes, dataset_splits],
+    group_name="prepare",
+    automation_condition=AutomationCondition.eager(),
+    description="Mergeable normalization statistics per (robot, action convention, feature) from the train "
+    "split only: exact moments + quantile sketches kept per episode; q01/q99 map features to [-1, 1].",
+)
+def normalization_stats(
+    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource
+) -> MaterializeResult:
     data = prepared(storage, dataset)
     stats = build_stats(data.episodes(), data.splits(), data.report()["fingerprint"])
     h = data.write_json(STATS_FILE, stats)
@@ -152,14 +187,22 @@ def stats_from_train_only(storage: StorageResource, dataset: DatasetResource) ->
     stats, splits = data.stats(), data.splits()
     used = [u for g in stats["groups"].values() for u in g["episodes"]]
     leaked = [u for u in used if splits[u]["split"] != "train"]
-    return AssetCheckResult(passed=not leaked and bool(used), severity=AssetCheckSeverity.ERROR,
-                            metadata={"episodes_used": len(used), "non_train": MetadataValue.json(leaked[:20])})
+    return AssetCheckResult(
+        passed=not leaked and bool(used),
+        severity=AssetCheckSeverity.ERROR,
+        metadata={"episodes_used": len(used), "non_train": MetadataValue.json(leaked[:20])},
+    )
 
 
-@asset(deps=[synced_episodes, dataset_splits], group_name="prepare", automation_condition=AutomationCondition.eager(),
-       description="Window index (episode, start): n_obs_steps of history + an action chunk, masked past the end.")
-def episode_windows(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource,
-                    prepare: PrepareResource) -> MaterializeResult:
+@asset(
+    deps=[synced_episodes, dataset_splits],
+    group_name="prepare",
+    automation_condition=AutomationCondition.eager(),
+    description="Window index (episode, start): n_obs_steps of history + an action chunk, masked past the end.",
+)
+def episode_windows(
+    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, prepare: PrepareResource
+) -> MaterializeResult:
     data = prepared(storage, dataset)
     table = build_window_index(data.episodes(), data.splits(), prepare.window_config())
     data.write_windows(table)
@@ -167,20 +210,33 @@ def episode_windows(context: AssetExecutionContext, storage: StorageResource, da
     by_split: dict[str, int] = {}
     for s in table.column("split").to_pylist():
         by_split[s] = by_split.get(s, 0) + 1
-    return MaterializeResult(metadata={"windows": table.num_rows, "by_split": MetadataValue.json(by_split), "sha": h,
-                                       "n_obs_steps": prepare.n_obs_steps, "chunk_size": prepare.chunk_size},
-                             data_version=DataVersion(h))
+    return MaterializeResult(
+        metadata={
+            "windows": table.num_rows,
+            "by_split": MetadataValue.json(by_split),
+            "sha": h,
+            "n_obs_steps": prepare.n_obs_steps,
+            "chunk_size": prepare.chunk_size,
+        },
+        data_version=DataVersion(h),
+    )
 
 
-@asset_check(asset=episode_windows, blocking=True, additional_deps=[normalization_stats],
-             description="Every train window's normalized actions are finite and inside [-1, 1].")
-def windows_normalize_finite(storage: StorageResource, dataset: DatasetResource, prepare: PrepareResource) -> AssetCheckResult:
+@asset_check(
+    asset=episode_windows,
+    blocking=True,
+    additional_deps=[normalization_stats],
+    description="Every train window's normalized actions are finite and inside [-1, 1].",
+)
+def windows_normalize_finite(
+    storage: StorageResource, dataset: DatasetResource, prepare: PrepareResource
+) -> AssetCheckResult:
     data = prepared(storage, dataset)
     eps, stats, table = data.episodes(), data.stats(), data.windows()
     by_uid = {e.uid: e for e in eps}
     cfg = prepare.window_config()
     bad = checked = 0
-    for uid, start, split in zip(*(table.column(c).to_pylist() for c in ("uid", "start", "split"))):
+    for uid, start in zip(table.column("uid").to_pylist(), table.column("start").to_pylist()):
         e = by_uid[uid]
         try:
             norm = normalizer(stats, e.robot, e.convention, "action")
@@ -190,5 +246,8 @@ def windows_normalize_finite(storage: StorageResource, dataset: DatasetResource,
         y = norm.normalize(gather(e.features["action"], ai, am))
         checked += 1
         bad += int(not (np.all(np.isfinite(y)) and np.all(np.abs(y) <= 1.0)))
-    return AssetCheckResult(passed=bad == 0 and checked > 0, severity=AssetCheckSeverity.ERROR,
-                            metadata={"windows_checked": checked, "non_finite": bad})
+    return AssetCheckResult(
+        passed=bad == 0 and checked > 0,
+        severity=AssetCheckSeverity.ERROR,
+        metadata={"windows_checked": checked, "non_finite": bad},
+    )

@@ -1,6 +1,5 @@
 """Stage 0: the raw recordings (the built-in generator), partitioned by robot."""
 
-
 from dagster import (
     AssetCheckResult,
     AssetCheckSeverity,
@@ -26,7 +25,9 @@ robot_partitions = StaticPartitionsDefinition(robot_names())
     "experts with labelled defects. Partitioned by robot.",
     kinds={"python", "mcap"},
 )
-def raw_recordings(context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource) -> MaterializeResult:
+def raw_recordings(
+    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource
+) -> MaterializeResult:
     profile = dataset.get()
     robot = context.partition_key
     if robot not in profile.robots:
@@ -50,7 +51,9 @@ def raw_recordings(context: AssetExecutionContext, storage: StorageResource, dat
     )
 
 
-@asset_check(asset=raw_recordings, blocking=True, description="Every file in the manifest exists and hashes as recorded.")
+@asset_check(
+    asset=raw_recordings, blocking=True, description="Every file in the manifest exists and hashes as recorded."
+)
 def recordings_match_manifest(context, storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
     profile = dataset.get()
     robot = context.partition_key if context.has_partition_key else None
@@ -62,6 +65,7 @@ def recordings_match_manifest(context, storage: StorageResource, dataset: Datase
         n += checked
         bad += problems
     return AssetCheckResult(
-        passed=not bad, severity=AssetCheckSeverity.ERROR,
+        passed=not bad,
+        severity=AssetCheckSeverity.ERROR,
         metadata={"files_checked": n, "mismatched": MetadataValue.json(bad[:50])},
     )

@@ -19,11 +19,15 @@ FULL_BASELINE = "Retrieval + Retargeting (no training)"
 METRICS = ["target/ape", "target/ceg", "target/rcs", "drake/executable_rate"]
 
 
-def build_tables(cl, experiment: str, run_ids: list[str] | None = None) -> dict[str, tuple[str, list[str], list[list[str]]]]:
+def build_tables(
+    cl, experiment: str, run_ids: list[str] | None = None
+) -> dict[str, tuple[str, list[str], list[list[str]]]]:
     values = policy_metric_values(cl, experiment, METRICS, run_ids)
     out = {}
-    for table, title in (("baselines", "Table 1. Comparison across baselines, mean ± SD over seeds"),
-                         ("ablations", "Table 2. Ablations, mean ± SD over seeds")):
+    for table, title in (
+        ("baselines", "Table 1. Comparison across baselines, mean ± SD over seeds"),
+        ("ablations", "Table 2. Ablations, mean ± SD over seeds"),
+    ):
         rows = values.get(table, {})
         if not rows:
             continue
@@ -72,8 +76,9 @@ def ape_per_robot_plot(cl, experiment: str, run_ids: list[str] | None = None):
     return fig
 
 
-def write_report(cl, experiment: str, out: Path, parent_run: str | None = None,
-                 run_ids: list[str] | None = None) -> list[Path]:
+def write_report(
+    cl, experiment: str, out: Path, parent_run: str | None = None, run_ids: list[str] | None = None
+) -> list[Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = []

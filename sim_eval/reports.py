@@ -110,12 +110,16 @@ def comparison_table(
         for m in metrics:
             seeds = per_metric.get(m, {})
             v = np.array(list(seeds.values()), dtype=float)
-            cell = Cell(float(v.mean()) if v.size else math.nan, float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size))
+            cell = Cell(
+                float(v.mean()) if v.size else math.nan, float(v.std(ddof=1)) if v.size > 1 else math.nan, int(v.size)
+            )
             if reference is not None and row != reference and m in values.get(reference, {}):
                 cell.p = paired_p(seeds, values[reference][m])
             cells[row][m] = cell
-    header = ["Method"] + [f"{LABELS.get(m.split('/')[-1], m)} {'↓' if LOWER_IS_BETTER.get(m.split('/')[-1], True) else '↑'}"
-                           for m in metrics]
+    header = ["Method"] + [
+        f"{LABELS.get(m.split('/')[-1], m)} {'↓' if LOWER_IS_BETTER.get(m.split('/')[-1], True) else '↑'}"
+        for m in metrics
+    ]
     rows = [[row] + [cells[row][m].text() for m in metrics] for row in values]
     return header, rows, cells
 
@@ -133,7 +137,9 @@ def strongest(values: dict[str, dict[str, dict[int, float]]], metric: str, exclu
 
 
 def format_table(header: list[str], rows: list[list[str]], title: str = "") -> str:
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)] if rows else [len(h) for h in header]
+    widths = (
+        [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)] if rows else [len(h) for h in header]
+    )
     line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths))  # noqa: E731
     out = [title] if title else []
     out += [line(header), line(["-" * w for w in widths])] + [line(r) for r in rows]

@@ -16,14 +16,19 @@ def validate_episode(robot: str, actions: np.ndarray, states: np.ndarray, chunk_
     the state recorded at its first tick."""
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    return [validate_chunk(robot, actions[s:s + chunk_size], states[s], check_collision=True)
-            for s in range(0, len(actions), chunk_size)]
+    return [
+        validate_chunk(robot, actions[s : s + chunk_size], states[s], check_collision=True)
+        for s in range(0, len(actions), chunk_size)
+    ]
 
 
 def episode_summary(results: list[ValidationResult]) -> dict:
     kinds = results[0].counts if results else {}
-    return {"chunks": len(results), "executable": int(sum(r.executable for r in results)),
-            "violations": {k: int(sum(r.counts.get(k, 0) for r in results)) for k in kinds}}
+    return {
+        "chunks": len(results),
+        "executable": int(sum(r.executable for r in results)),
+        "violations": {k: int(sum(r.counts.get(k, 0) for r in results)) for k in kinds},
+    }
 
 
 def validate_recordings(episodes: Iterable, chunk_size: int) -> tuple[dict[str, list[ValidationResult]], dict]:
@@ -44,8 +49,10 @@ def validate_policy_run(cl, run_id: str) -> dict[str, float]:
     metrics = validation_metrics(results)
     for k, v in metrics.items():
         cl.log_metric(run_id, k, v)
-    report = {rb: [{"executable": r.executable, "counts": r.counts, "repair_size": r.repair_size} for r in rs]
-              for rb, rs in results.items()}
+    report = {
+        rb: [{"executable": r.executable, "counts": r.counts, "repair_size": r.repair_size} for r in rs]
+        for rb, rs in results.items()
+    }
     T.log_json_artifact(cl, run_id, {"metrics": metrics, "chunks": report}, "kinematic_validation.json")
     T.log_figure(cl, run_id, validation_plot(results, f"Decoded actions, run {run_id[:8]}"), "kinematic_validation.png")
     return metrics

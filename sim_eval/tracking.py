@@ -57,8 +57,9 @@ def experiment_id(cl, name: str, cfg: TrackingConfig) -> str:
 
 
 @contextmanager
-def tracked_run(cl, experiment_id: str, run_name: str, tags: Mapping[str, str],
-                parent_run_id: str | None = None) -> Iterator[str]:
+def tracked_run(
+    cl, experiment_id: str, run_name: str, tags: Mapping[str, str], parent_run_id: str | None = None
+) -> Iterator[str]:
     """Open an MLflow run and yield its id; it ends FINISHED, or FAILED if the body raises.
 
     No exception (not even KeyboardInterrupt) leaves a run RUNNING in the store.
@@ -165,7 +166,9 @@ def promote_if_better(
     from mlflow.exceptions import MlflowException
 
     if not np.isfinite(executable_rate) or executable_rate < min_executable_rate:
-        return PromotionDecision(False, f"drake/executable_rate {executable_rate:.3f} < required {min_executable_rate:.3f}")
+        return PromotionDecision(
+            False, f"drake/executable_rate {executable_rate:.3f} < required {min_executable_rate:.3f}"
+        )
     mine = cl.get_run(run_id).data.metrics.get(metric)
     if mine is None or not np.isfinite(mine):
         return PromotionDecision(False, f"run {run_id} has no finite '{metric}' metric")
@@ -179,12 +182,19 @@ def promote_if_better(
         if theirs is not None:
             better = mine < theirs if lower_is_better else mine > theirs
             if not better:
-                return PromotionDecision(False, f"{metric} {mine:.4f} does not beat champion v{current.version} "
-                                                f"({theirs:.4f})", previous=current.version)
+                return PromotionDecision(
+                    False,
+                    f"{metric} {mine:.4f} does not beat champion v{current.version} ({theirs:.4f})",
+                    previous=current.version,
+                )
     version = register_version(cl, model_name, run_id, artifact_path)
     cl.set_registered_model_alias(model_name, CHAMPION, version)
-    return PromotionDecision(True, f"{metric} {mine:.4f}, executable rate {executable_rate:.3f}", version,
-                             current.version if current is not None else None)
+    return PromotionDecision(
+        True,
+        f"{metric} {mine:.4f}, executable rate {executable_rate:.3f}",
+        version,
+        current.version if current is not None else None,
+    )
 
 
 POLICY_TAG = "xembody.kind"
@@ -217,7 +227,11 @@ def policy_metric_values(cl, experiment: str, metrics: list[str], run_ids: list[
         seed = r.data.tags.get(SEED_TAG)
         if method is None or seed is None:
             continue
-        tables = {"baselines", "ablations"} if r.data.tags.get(TABLE_TAG) == "both" else {r.data.tags.get(TABLE_TAG, "baselines")}
+        tables = (
+            {"baselines", "ablations"}
+            if r.data.tags.get(TABLE_TAG) == "both"
+            else {r.data.tags.get(TABLE_TAG, "baselines")}
+        )
         for t in tables:
             row = out.setdefault(t, {}).setdefault(method, {})
             for m in metrics:

@@ -86,14 +86,17 @@ def test_core_imports_no_other_room():
 
 
 def test_only_pipelines_imports_dagster():
-    offenders = [str(f.relative_to(REPO)) for f in _files() if not f.is_relative_to(REPO / "pipelines")
-                 and any(i == "dagster" or i.startswith("dagster.") for i in _imports(f))]
+    offenders = [
+        str(f.relative_to(REPO))
+        for f in _files()
+        if not f.is_relative_to(REPO / "pipelines")
+        and any(i == "dagster" or i.startswith("dagster.") for i in _imports(f))
+    ]
     assert offenders == []
 
 
 def test_registry_and_core_load_without_drake():
-    code = ("import sys, sim_eval.robots.registry, assets.core.types, assets.core.files; "
-            "print('pydrake' in sys.modules)")
+    code = "import sys, sim_eval.robots.registry, assets.core.types, assets.core.files; print('pydrake' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"

@@ -65,6 +65,6 @@ class ReadResult:
     episodes: list[RawEpisode] = field(default_factory=list)
     problems: list[SourceProblem] = field(default_factory=list)
 
-    def extend(self, other: "ReadResult") -> None:
+    def extend(self, other: ReadResult) -> None:
         self.episodes.extend(other.episodes)
         self.problems.extend(other.problems)

@@ -53,8 +53,15 @@ def load_episodes(dataset_dir: Path) -> list[EpisodeArrays]:
         order = np.argsort(sub.column("frame_index").to_numpy())
         feats = {c: np.stack(sub.column(c).to_numpy(zero_copy_only=False))[order].astype(float) for c in cols}
         m = meta[idx]
-        out.append(EpisodeArrays(uid=f"{m['robot']}/{m['episode_key']}", robot=m["robot"], episode_index=idx,
-                                 convention=m.get("action_convention") or "unknown", features=feats))
+        out.append(
+            EpisodeArrays(
+                uid=f"{m['robot']}/{m['episode_key']}",
+                robot=m["robot"],
+                episode_index=idx,
+                convention=m.get("action_convention") or "unknown",
+                features=feats,
+            )
+        )
     return out
 
 
@@ -72,8 +79,11 @@ def load_episode_info(dataset_dir: Path) -> dict[str, dict]:
     out = {}
     for m in read_episode_meta(dataset_dir):
         lab = labels.get(m["episode_index"], {})
-        out[f"{m['robot']}/{m['episode_key']}"] = {"instruction": m["instruction"], "task": lab.get("task_family"),
-                                                    "robot": m["robot"]}
+        out[f"{m['robot']}/{m['episode_key']}"] = {
+            "instruction": m["instruction"],
+            "task": lab.get("task_family"),
+            "robot": m["robot"],
+        }
     return out
 
 
@@ -94,10 +104,11 @@ def build_stats(episodes: list[EpisodeArrays], splits: dict[str, dict[str, str]]
         if splits[e.uid]["split"] != "train":
             continue
         key = f"{e.robot}|{e.convention}"
-        g = groups.setdefault(key, {"robot": e.robot, "action_convention": e.convention, "episodes": [],
-                                    "features": {}})
+        g = groups.setdefault(
+            key, {"robot": e.robot, "action_convention": e.convention, "episodes": [], "features": {}}
+        )
         g["episodes"].append(e.uid)
-    for key, g in groups.items():
+    for g in groups.values():
         for feat in STAT_FEATURES:
             sks = [FeatureSketch.from_dict(per_ep[u][feat]) for u in g["episodes"] if feat in per_ep[u]]
             if sks:
@@ -111,12 +122,15 @@ def normalizer(stats: dict, robot: str, convention: str, feature: str) -> Normal
         g = stats["groups"][f"{robot}|{convention}"]
         return Normalizer.from_sketch(FeatureSketch.from_dict(g["features"][feature]["sketch"]))
     except KeyError:
-        raise KeyError(f"no normalization stats for robot '{robot}', convention '{convention}', feature '{feature}'") from None
+        raise KeyError(
+            f"no normalization stats for robot '{robot}', convention '{convention}', feature '{feature}'"
+        ) from None
 
 
 def build_window_index(episodes: list[EpisodeArrays], splits: dict[str, dict[str, str]], cfg: WindowConfig) -> pa.Table:
-    rows: dict[str, list] = {k: [] for k in ("robot", "uid", "episode_index", "start", "n_ticks", "valid_actions",
-                                             "split", "platform")}
+    rows: dict[str, list] = {
+        k: [] for k in ("robot", "uid", "episode_index", "start", "n_ticks", "valid_actions", "split", "platform")
+    }
     for e in episodes:
         T = e.n_ticks
         s = splits[e.uid]

@@ -28,7 +28,9 @@ def window_starts(n_ticks: int, cfg: WindowConfig) -> np.ndarray:
     return np.arange(0, n_ticks, cfg.stride, dtype=np.int64)
 
 
-def window_indices(start: int, n_ticks: int, cfg: WindowConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def window_indices(
+    start: int, n_ticks: int, cfg: WindowConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(obs_idx, obs_mask, act_idx, act_mask) for one window; indices are clamped into the episode."""
     obs = np.arange(start - cfg.n_obs_steps + 1, start + 1)
     act = np.arange(start, start + cfg.chunk_size)

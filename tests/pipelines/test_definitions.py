@@ -28,8 +28,12 @@ def test_definitions_load_and_validate():
 def test_raw_recordings_partition_materializes_with_counts(tmp_path):
     resources = {"storage": StorageResource(root=str(tmp_path)), "dataset": DatasetResource(profile="tiny")}
     with DagsterInstance.ephemeral() as instance:
-        result = materialize([raw_recordings, recordings_match_manifest], partition_key="pepper_arm",
-                             resources=resources, instance=instance)
+        result = materialize(
+            [raw_recordings, recordings_match_manifest],
+            partition_key="pepper_arm",
+            resources=resources,
+            instance=instance,
+        )
         assert result.success
         md = result.asset_materializations_for_node("raw_recordings")[0].metadata
         assert md["episodes"].value == 5
@@ -55,9 +59,14 @@ def _xembody() -> list[str]:
 
 def test_cli_generate_tiny(tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    out = subprocess.run(_xembody() + ["generate", "--profile", "tiny", "--out", str(tmp_path), "--robots",
-                                       "pepper_arm", "--quiet"], capture_output=True, text=True, env=env,
-                         cwd=REPO, timeout=300)
+    out = subprocess.run(
+        _xembody() + ["generate", "--profile", "tiny", "--out", str(tmp_path), "--robots", "pepper_arm", "--quiet"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=REPO,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     assert summary["episodes"] == 5 and summary["robots"]["pepper_arm"]["episodes"] == 5
@@ -65,32 +74,56 @@ def test_cli_generate_tiny(tmp_path):
 
 
 def test_cli_errors_are_clear(tmp_path):
-    for args, needle in [(["generate", "--profile", "huge"], "unknown profile 'huge'"),
-                         (["generate", "--robots", "robby"], "unknown robot 'robby'"),
-                         (["generate", "--profile", "tiny", "--robots", "panda"], "robot 'panda' is not part of profile 'tiny'")]:
-        out = subprocess.run(_xembody() + args + ["--out", str(tmp_path)], capture_output=True, text=True,
-                             cwd=REPO, timeout=120)
+    for args, needle in [
+        (["generate", "--profile", "huge"], "unknown profile 'huge'"),
+        (["generate", "--robots", "robby"], "unknown robot 'robby'"),
+        (["generate", "--profile", "tiny", "--robots", "panda"], "robot 'panda' is not part of profile 'tiny'"),
+    ]:
+        out = subprocess.run(
+            _xembody() + args + ["--out", str(tmp_path)], capture_output=True, text=True, cwd=REPO, timeout=120
+        )
         assert out.returncode == 2
         assert needle in out.stderr and "Traceback" not in out.stderr
 
 
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
-    from pipelines.prepare import (
-        PrepareResource, dataset_splits, episode_windows, normalization_stats, splits_disjoint,
-        stats_from_train_only, synced_conservation, synced_episodes, windows_normalize_finite,
-    )
-
     from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
+    from pipelines.prepare import (
+        PrepareResource,
+        dataset_splits,
+        episode_windows,
+        normalization_stats,
+        splits_disjoint,
+        stats_from_train_only,
+        synced_conservation,
+        synced_episodes,
+        windows_normalize_finite,
+    )
     from pipelines.resources import MlflowResource
     from pipelines.validation import recorded_validation
 
-    resources = {"storage": StorageResource(root=str(tmp_path)), "dataset": DatasetResource(profile="tiny"),
-                 "prepare": PrepareResource(), "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
-                 "policy": PolicyResource(min_executable_rate=0.0)}
+    resources = {
+        "storage": StorageResource(root=str(tmp_path)),
+        "dataset": DatasetResource(profile="tiny"),
+        "prepare": PrepareResource(),
+        "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
+        "policy": PolicyResource(min_executable_rate=0.0),
+    }
     run_config = {"ops": {"policies": {"config": {"seeds": [0, 1]}}}}
-    main = [synced_episodes, dataset_splits, normalization_stats, episode_windows, synced_conservation,
-            splits_disjoint, stats_from_train_only, windows_normalize_finite, recorded_validation, policies,
-            kinematic_validation, experiment_report]
+    main = [
+        synced_episodes,
+        dataset_splits,
+        normalization_stats,
+        episode_windows,
+        synced_conservation,
+        splits_disjoint,
+        stats_from_train_only,
+        windows_normalize_finite,
+        recorded_validation,
+        policies,
+        kinematic_validation,
+        experiment_report,
+    ]
     with DagsterInstance.ephemeral() as instance:
         for robot in ("pepper_arm", "xarm7", "ur5"):
             assert materialize([raw_recordings], partition_key=robot, resources=resources, instance=instance).success
@@ -105,8 +138,10 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         shown = capsys.readouterr().out.splitlines()
         assert len(shown) <= 12 and "ok, 7 asset(s), 5 check(s) passed" in shown[0]
         assert any("synced_episodes: " in line and "kept=" in line for line in shown)
-        md = {n: first.asset_materializations_for_node(n)[0].metadata
-              for n in ("synced_episodes", "dataset_splits", "normalization_stats", "episode_windows")}
+        md = {
+            n: first.asset_materializations_for_node(n)[0].metadata
+            for n in ("synced_episodes", "dataset_splits", "normalization_stats", "episode_windows")
+        }
         assert md["synced_episodes"]["inputs"].value == 15
         assert list(tmp_path.rglob("observation.images.rgb/chunk-000/file-000.mp4"))  # the streaming video writer
         assert md["synced_episodes"]["kept"].value + md["synced_episodes"]["quarantined"].value == 15
@@ -125,8 +160,10 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         m = cl.get_run(champ.run_id).data.metrics
         assert "drake/executable_rate" in m and "target/ape" in m and "drake/pepper_arm/executable_rate" in m
         second = materialize(main[:8], resources=resources, instance=instance)
-        md2 = {n: second.asset_materializations_for_node(n)[0].metadata
-               for n in ("dataset_splits", "normalization_stats", "episode_windows")}
+        md2 = {
+            n: second.asset_materializations_for_node(n)[0].metadata
+            for n in ("dataset_splits", "normalization_stats", "episode_windows")
+        }
         assert second.asset_materializations_for_node("synced_episodes")[0].metadata["up_to_date"].value is True
         for n in md2:  # unchanged inputs -> identical outputs
             assert md2[n]["sha"].value == md[n]["sha"].value
@@ -146,17 +183,32 @@ def test_cli_validate_reports_violations_and_bad_input(tmp_path):
     bad = ok.copy()
     bad[5, 1] = robot.limits.upper[1] + 0.3  # joint 2 past its upper limit at step 5
     np.savez(tmp_path / "chunks.npz", actions=np.stack([ok, bad]), q_start=np.stack([robot.home, robot.home]))
-    out = subprocess.run(_xembody() + ["validate", "xarm7", str(tmp_path / "chunks.npz")], capture_output=True,
-                         text=True, cwd=REPO, timeout=120)
+    out = subprocess.run(
+        _xembody() + ["validate", "xarm7", str(tmp_path / "chunks.npz")],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert out.returncode == 1, out.stderr
     doc = json.loads(out.stdout)
     assert doc["executable_rate"] == 0.5 and doc["results"][0]["executable"]
     kinds = {(v["kind"], v["step"]) for v in doc["results"][1]["violations"]}
     assert ("joint_position", 5) in kinds
     np.save(tmp_path / "wide.npy", np.zeros((4, 3)))
-    out = subprocess.run(_xembody() + ["validate", "xarm7", str(tmp_path / "wide.npy")], capture_output=True,
-                         text=True, cwd=REPO, timeout=120)
+    out = subprocess.run(
+        _xembody() + ["validate", "xarm7", str(tmp_path / "wide.npy")],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert out.returncode == 2 and "xarm7" in out.stderr and "8" in out.stderr and "Traceback" not in out.stderr
-    out = subprocess.run(_xembody() + ["validate", "robby", str(tmp_path / "wide.npy")], capture_output=True,
-                         text=True, cwd=REPO, timeout=120)
+    out = subprocess.run(
+        _xembody() + ["validate", "robby", str(tmp_path / "wide.npy")],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
     assert out.returncode == 2 and "unknown robot 'robby'" in out.stderr

@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 
 from assets.readers.ros2_mcap import load_mapping
-from sim_eval.comparison import run_compare
 from sim_eval import tracking as T
+from sim_eval.comparison import run_compare
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -17,13 +17,28 @@ def test_compare_prints_tables_and_writes_plot(tmp_path, capsys):
     exp = T.experiment_id(cl, "xembody", cfg)
     parent = cl.create_run(exp, tags={T.POLICY_TAG: "parent"}).info.run_id
     rng = np.random.default_rng(1)
-    for method, table, base in (("Retrieval + Retargeting (no training)", "both", 0.5),
-                                ("w/o Compatibility Gate", "ablations", 0.6)):
+    for method, table, base in (
+        ("Retrieval + Retargeting (no training)", "both", 0.5),
+        ("w/o Compatibility Gate", "ablations", 0.6),
+    ):
         for seed in range(5):
-            r = cl.create_run(exp, tags={T.POLICY_TAG: "policy", T.METHOD_TAG: method, T.TABLE_TAG: table,
-                                         T.SEED_TAG: str(seed), "mlflow.parentRunId": parent}).info.run_id
-            for k, v in {"target/ape": base + 0.01 * rng.normal(), "target/ceg": 0.1, "target/rcs": 0.3,
-                         "drake/executable_rate": 1.0, "target/pepper_arm/ape": base}.items():
+            r = cl.create_run(
+                exp,
+                tags={
+                    T.POLICY_TAG: "policy",
+                    T.METHOD_TAG: method,
+                    T.TABLE_TAG: table,
+                    T.SEED_TAG: str(seed),
+                    "mlflow.parentRunId": parent,
+                },
+            ).info.run_id
+            for k, v in {
+                "target/ape": base + 0.01 * rng.normal(),
+                "target/ceg": 0.1,
+                "target/rcs": 0.3,
+                "drake/executable_rate": 1.0,
+                "target/pepper_arm/ape": base,
+            }.items():
                 cl.log_metric(r, k, v)
     assert run_compare("xembody", str(tmp_path / "out"), str(tmp_path / "mlflow")) == 0
     out = capsys.readouterr().out

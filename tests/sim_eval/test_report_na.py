@@ -4,8 +4,7 @@ from sim_eval.reports import comparison_table
 
 
 def test_missing_values_and_single_seed_read_n_a():
-    values = {"A": {"target/ape": {0: 0.5, 1: 0.7}, "target/rcs": {}},
-              "B": {"target/ape": {0: 0.25}}}
+    values = {"A": {"target/ape": {0: 0.5, 1: 0.7}, "target/rcs": {}}, "B": {"target/ape": {0: 0.25}}}
     _, rows, cells = comparison_table(values, ["target/ape", "target/rcs"])
     assert rows[0][1] == "0.600 ± 0.141"
     assert rows[0][2] == "n/a"
