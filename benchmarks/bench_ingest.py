@@ -1,23 +1,27 @@
 """Ingestion throughput against a bare video encode of the same frames, and peak memory by size.
 
-    uv run python benchmarks/bench_ingest.py --profile small
+    uv run python benchmarks/bench_ingest.py --profile small [--recordings DIR]
     uv run python benchmarks/bench_ingest.py --profile tiny --memory tiny small
     uv run python benchmarks/bench_ingest.py --source ../shared/data/bridge_widowx_rlds/<file>.tfrecord-...
 
 Prints, measured in this command (imports are warmed first, so neither side pays them):
   * ingest video frames/s (control ticks x cameras; read, gate, sync, decode, LeRobot v3 write
     incl. AV1 video),
-    for the default streaming writer and, with --reference, for LeRobot's own
-    ``LeRobotDataset.save_episode`` writer;
+    for the default streaming writer, for LeRobot's own writer in its fastest configuration
+    (``LeRobotDataset.create(streaming_encoding=True, encoder_threads=...)`` / ``add_frame`` /
+    ``save_episode``, through the same ingest path), and, with --reference, for that writer
+    with LeRobot's defaults. LeRobot's other speed option, ``batch_encoding_size`` > 1, fails
+    in lerobot 0.6.1 on a new dataset (huggingface/lerobot#2509, #2836), so it is not timed;
   * bare encode frames/s: the same synced frames, already decoded in memory, encoded through
     PyAV with LeRobot's codec settings (``rgb_encoder_defaults()``: libsvtav1, yuv420p, g=2,
     crf=30) in the layout the writer produces: one stream per robot camera, a keyframe at
     each episode start. For context it also times the per-episode-file layout of LeRobot's
     own writer (an encoder started per episode);
-  * ingest / bare encode of the same layout (goal >= 0.7).
+  * ingest / bare encode of the same layout (goal >= 0.7), and streaming writer / LeRobot's
+    fastest configuration.
   * with --memory, the peak RSS of a fresh ingest process for each profile (it must stream:
     peak memory should not grow with the number of episodes).
-Recordings are generated into benchmarks/results/recordings if missing.
+Recordings are generated into --recordings (default benchmarks/results/recordings) if missing.
 """
 
 from __future__ import annotations
@@ -34,18 +38,17 @@ from pathlib import Path
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("SVT_LOG", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from assets.episodes.ingest import IngestConfig, gate_and_sync, ingest  # noqa: E402
-from assets.generator.build import generate_profile  # noqa: E402
-from assets.generator.profiles import get_profile  # noqa: E402
-from assets.readers.sources import read_source  # noqa: E402
+from assets.episodes.ingest import IngestConfig, gate_and_sync, ingest
+from assets.generator.build import generate_profile
+from assets.generator.profiles import get_profile
+from assets.readers.sources import read_source
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def recordings(profile: str) -> Path:
-    out = RESULTS / "recordings"
+def recordings(profile: str, out: Path = RESULTS / "recordings") -> Path:
     generate_profile(get_profile(profile), out, workers=min(2, os.cpu_count() or 1))
     return out / profile
 
@@ -89,8 +92,7 @@ def bare_encode(by_stream: dict[tuple[str, str], tuple[list[list[np.ndarray]], i
 
 def synced_frames(src: Path) -> dict[tuple[str, str], tuple[list[list[np.ndarray]], int]]:
     """Per (robot, camera): every kept episode's frames at control ticks, decoded, in file order."""
-    from assets.episodes.lerobot_writer import decode_episode_frames, tick_frames
-
+    from assets.episodes.frames import decode_episode_frames, tick_frames
     from assets.episodes.ingest import expand_sources
 
     out: dict = {}
@@ -111,11 +113,21 @@ def warm_imports() -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: F401
 
 
-def timed_ingest(src: Path, writer: str):
+def timed_ingest(src: Path, writer: str, writer_factory=None):
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
-        rep = ingest([src], d, IngestConfig(writer=writer))
+        rep = ingest([src], d, IngestConfig(writer=writer), writer_factory=writer_factory)
         return rep, time.perf_counter() - t0
+
+
+def lerobot_fastest(encoder_threads: int | None):
+    """A writer factory for LeRobot's own writer with streaming encoding (its fastest configuration)."""
+    from assets.episodes.lerobot_writer import LeRobotApiWriter
+
+    def factory(root: Path, robot: str) -> LeRobotApiWriter:
+        return LeRobotApiWriter(root, robot, streaming_encoding=True, encoder_threads=encoder_threads)
+
+    return factory
 
 
 def peak_rss_of_ingest(src: Path) -> float:
@@ -124,8 +136,13 @@ def peak_rss_of_ingest(src: Path) -> float:
         f"ingest([{str(src)!r}], tempfile.mkdtemp()); "
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=Path(__file__).resolve().parents[1])
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[1],
+    )
     return int(res.stdout.strip().splitlines()[-1]) / 1024.0  # MiB (ru_maxrss is KiB on Linux)
 
 
@@ -133,11 +150,23 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--profile", default="small")
     ap.add_argument("--source", help="measure on this source (file or folder) instead of a generated profile")
-    ap.add_argument("--reference", action="store_true", help="also time LeRobot's own save_episode writer")
+    ap.add_argument(
+        "--recordings",
+        type=Path,
+        default=RESULTS / "recordings",
+        help="folder of generated recordings (<profile>/ is made there if missing)",
+    )
+    ap.add_argument("--reference", action="store_true", help="also time LeRobot's own writer with its default settings")
+    ap.add_argument(
+        "--lerobot-encoder-threads",
+        type=int,
+        default=None,
+        help="encoder_threads for LeRobot's streaming configuration (default: the codec decides)",
+    )
     ap.add_argument("--memory", nargs="*", default=[], help="profiles whose peak ingest memory to compare")
     args = ap.parse_args()
 
-    src = Path(args.source) if args.source else recordings(args.profile)
+    src = Path(args.source) if args.source else recordings(args.profile, args.recordings)
     warm_imports()
     rep, t_ingest = timed_ingest(src, "stream")
     frames = synced_frames(src)
@@ -146,22 +175,42 @@ def main() -> None:
     t_stream, t_files = bare_encode(frames)
     # Both sides count video frames (control ticks x cameras): the same frames encoded.
     fps_ingest, fps_stream, fps_files = n / t_ingest, n / t_stream, n / t_files
-    print(json.dumps({"source": str(src) if args.source else args.profile, "episodes_in": rep.episodes_in,
-                      "kept": len(rep.kept), "frames": rep.frames, "cameras": len(frames)}))
-    print(f"ingest (streaming writer): {rep.frames} ticks, {n} video frames in {t_ingest:.2f}s -> "
-          f"{fps_ingest:.1f} video frames/s")
+    print(
+        json.dumps(
+            {
+                "source": str(src) if args.source else args.profile,
+                "episodes_in": rep.episodes_in,
+                "kept": len(rep.kept),
+                "frames": rep.frames,
+                "cameras": len(frames),
+            }
+        )
+    )
+    print(
+        f"ingest (streaming writer): {rep.frames} ticks, {n} video frames in {t_ingest:.2f}s -> "
+        f"{fps_ingest:.1f} video frames/s"
+    )
     print(f"bare AV1 encode, one stream per robot camera: {n} frames in {t_stream:.2f}s -> {fps_stream:.1f} frames/s")
     print(f"bare AV1 encode, one file per episode ({n_eps} files): {t_files:.2f}s -> {fps_files:.1f} frames/s")
     print(f"ingest / bare encode (same layout) = {fps_ingest / fps_stream:.2f} (goal >= 0.70)")
     print(f"ingest / bare encode (one file per episode) = {fps_ingest / fps_files:.2f}")
+    fast, t_fast = timed_ingest(src, "lerobot", lerobot_fastest(args.lerobot_encoder_threads))
+    assert fast.frames == rep.frames, "LeRobot's writer kept other episodes than the streaming writer"
+    print(
+        f"ingest (LeRobot writer, streaming_encoding=True, encoder_threads={args.lerobot_encoder_threads}): "
+        f"{n} video frames in {t_fast:.2f}s -> {n / t_fast:.1f} video frames/s"
+    )
+    print(f"ingest / LeRobot's fastest configuration = {fps_ingest / (n / t_fast):.2f}")
     if args.reference:
         ref, t_ref = timed_ingest(src, "lerobot")
-        print(f"ingest (LeRobotDataset.save_episode writer): {n} video frames in {t_ref:.2f}s -> "
-              f"{n / t_ref:.1f} video frames/s; streaming writer is x{t_ref / t_ingest:.1f} faster")
+        print(
+            f"ingest (LeRobot writer, default settings): {n} video frames in {t_ref:.2f}s -> "
+            f"{n / t_ref:.1f} video frames/s; ingest / LeRobot's default = {t_ref / t_ingest:.2f}"
+        )
     if args.memory:
         base = None
         for prof in args.memory:
-            s = recordings(prof)
+            s = recordings(prof, args.recordings)
             mib = peak_rss_of_ingest(s)
             eps = len(list(s.rglob("*.mcap")))
             base = base or mib

@@ -33,8 +33,13 @@ def vector_stats(values: np.ndarray) -> dict[str, np.ndarray]:
     n = x.shape[0]
     if n == 0:
         raise ValueError("no samples to compute statistics from")
-    out = {"min": x.min(axis=0), "max": x.max(axis=0), "mean": x.mean(axis=0), "std": x.std(axis=0),
-           "count": np.array([n])}
+    out = {
+        "min": x.min(axis=0),
+        "max": x.max(axis=0),
+        "mean": x.mean(axis=0),
+        "std": x.std(axis=0),
+        "count": np.array([n]),
+    }
     if n < 2:  # LeRobot's convention for a single sample: every quantile is the mean
         out.update({k: out["mean"].copy() for k in QUANTILE_KEYS})
     else:
@@ -89,7 +94,7 @@ def _channel_histograms(frames: list[np.ndarray]) -> np.ndarray:
     out = np.zeros((channels, 256), dtype=np.int64)
     per_call = max(1, (1 << 24) // max(1, frames[0].shape[0] * frames[0].shape[1]))  # float32 counts stay exact
     for i in range(0, len(frames), per_call):
-        tall = np.ascontiguousarray(np.concatenate(frames[i:i + per_call], axis=0))
+        tall = np.ascontiguousarray(np.concatenate(frames[i : i + per_call], axis=0))
         for c in range(channels):
             out[c] += cv2.calcHist([tall], [c], None, [256], [0, 256]).ravel().astype(np.int64)
     return out

@@ -18,11 +18,13 @@ from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from assets.core.files import sha256_file
-from assets.episodes.lerobot_writer import WRITERS, FrameDecodeError, make_writer
-from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode  # noqa: F401
+from assets.core.files import atomic_write_bytes, sha256_file
 from assets.core.types import RawEpisode
-from assets.core.files import atomic_write_bytes
+from assets.episodes.frames import FrameDecodeError
+from assets.episodes.lerobot_writer import WRITERS, EpisodeWriter, make_writer
+from assets.episodes.publish import remove_stale_builds
+from assets.episodes.sidecars import EPISODES_FILE
+from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode
 from sim_eval.robots.registry import robot_names
 
 INGEST_VERSION = "2"
@@ -69,8 +71,6 @@ class IngestReport:
         return len(self.kept) + len(self.quarantined) == self.episodes_in
 
 
-
-
 def expand_sources(sources: Iterable[str | Path]) -> list[Path]:
     """Files and dataset folders to read. A folder with meta/info.json is one LeRobot dataset;
     another folder contributes its *.mcap and *.tfrecord* files (recursively)."""
@@ -78,7 +78,9 @@ def expand_sources(sources: Iterable[str | Path]) -> list[Path]:
     for s in sources:
         p = Path(s)
         if p.is_dir() and not (p / "meta" / "info.json").is_file():
-            out.extend(sorted(q for q in p.rglob("*") if q.is_file() and (q.suffix == ".mcap" or ".tfrecord" in q.name)))
+            out.extend(
+                sorted(q for q in p.rglob("*") if q.is_file() and (q.suffix == ".mcap" or ".tfrecord" in q.name))
+            )
         else:
             out.append(p)
     return out
@@ -111,8 +113,14 @@ def gate_and_sync(raws: list[RawEpisode], cfg: IngestConfig) -> tuple[list[Synce
         issues = quality_issues(raw, known if _requires_registry(raw) else None)
         if issues:
             reason, detail = issues[0]
-            quarantined.append(Quarantine(str(raw.source), raw.episode_key, reason,
-                                          detail + (f" (+{len(issues) - 1} more)" if len(issues) > 1 else "")))
+            quarantined.append(
+                Quarantine(
+                    str(raw.source),
+                    raw.episode_key,
+                    reason,
+                    detail + (f" (+{len(issues) - 1} more)" if len(issues) > 1 else ""),
+                )
+            )
             continue
         ep = sync_episode(raw, cfg.tolerance_s)
         post = post_sync_issues(ep)
@@ -141,17 +149,28 @@ def joint_limit_flags(ep: SyncedEpisode) -> list[str]:
     return []
 
 
+WriterFactory = Callable[[Path, str], EpisodeWriter]
+
+
 def ingest(
     sources: Iterable[str | Path],
     out_dir: str | Path,
     cfg: IngestConfig | None = None,
     progress: Callable[[str], None] | None = None,
     force: bool = False,
+    writer_factory: WriterFactory | None = None,
 ) -> IngestReport:
+    """Ingest ``sources`` into ``out_dir`` (see the module docstring). ``writer_factory(datasets_root,
+    robot)`` builds each robot's writer in place of ``cfg.writer``'s (benchmarks time other writer
+    settings through the same path); the fingerprint does not know about it, so use a fresh folder."""
     cfg = cfg or IngestConfig()
     out_dir = Path(out_dir)
+
+    def configured_writer(root: Path, robot: str) -> EpisodeWriter:
+        return make_writer(root, robot, cfg.use_videos, cfg.writer, progress)
+
     with _exclusive(out_dir):
-        return _ingest(sources, out_dir, cfg, progress, force)
+        return _ingest(sources, out_dir, cfg, progress, force, writer_factory or configured_writer)
 
 
 class IngestBusyError(RuntimeError):
@@ -174,75 +193,113 @@ def _exclusive(out_dir: Path):
             fcntl.flock(fh, fcntl.LOCK_UN)
 
 
-def remove_stale_builds(datasets_root: Path) -> list[str]:
-    """Delete hidden build folders a killed run left behind (safe: we hold the folder's lock)."""
-    removed = []
-    if datasets_root.is_dir():
-        for d in sorted(datasets_root.glob(".*.tmp-*")) + sorted(datasets_root.glob(".*.old-*")):
-            if d.is_dir():
-                shutil.rmtree(d, ignore_errors=True)
-                removed.append(d.name)
-    return removed
+def _unchanged_report(report_path: Path, fp: str, progress) -> IngestReport | None:
+    """The previous run's report if it had the same fingerprint and its datasets are all there."""
+    if not report_path.is_file():
+        return None
+    old = json.loads(report_path.read_text())
+    if old.get("fingerprint") != fp or not all(Path(d["path"]).is_dir() for d in old.get("datasets", {}).values()):
+        return None
+    if progress:
+        progress(f"ingest: inputs unchanged ({fp}); {old['episodes_kept']} episodes already written")
+    return IngestReport(
+        inputs=old["inputs"],
+        episodes_in=old["episodes_in"],
+        kept=old["kept"],
+        quarantined=old["quarantined"],
+        frames=old["frames"],
+        datasets=old["datasets"],
+        fingerprint=fp,
+        skipped=True,
+    )
 
 
-def _ingest(sources, out_dir: Path, cfg: IngestConfig, progress, force: bool) -> IngestReport:
+def _ingest_source(
+    path: Path,
+    cfg: IngestConfig,
+    report: IngestReport,
+    writers: dict[str, EpisodeWriter],
+    new_writer: Callable[[str], EpisodeWriter],
+) -> None:
+    """Read, gate and sync one source and write its kept episodes; every episode lands in the report."""
     from assets.readers.sources import read_source
 
+    result = read_source(path, mapping=cfg.mapping)
+    kept, quarantined = gate_and_sync(result.episodes, cfg)
+    # A file with no readable episode is one quarantined input.
+    for prob in result.problems:
+        report.episodes_in += 1
+        report.quarantined.append(
+            {"source": str(prob.source), "episode": prob.episode_key, "reason": prob.reason, "detail": prob.detail}
+        )
+    report.episodes_in += len(result.episodes)
+    for q in quarantined:
+        report.quarantined.append(
+            {"source": q.source, "episode": q.episode_key, "reason": q.reason, "detail": q.detail}
+        )
+    for ep in kept:
+        robot = ep.raw.robot or "unknown"
+        w = writers.get(robot)
+        if w is None:
+            w = writers[robot] = new_writer(robot)
+        try:
+            n = w.add(ep)
+        except (FrameDecodeError, ValueError) as exc:
+            reason = "undecodable_image" if isinstance(exc, FrameDecodeError) else "layout_mismatch"
+            report.quarantined.append(
+                {"source": str(ep.raw.source), "episode": ep.raw.episode_key, "reason": reason, "detail": str(exc)}
+            )
+            continue
+        report.kept.append(
+            {
+                "source": str(ep.raw.source),
+                "episode": ep.raw.episode_key,
+                "robot": robot,
+                "episode_index": n,
+                "frames": ep.n_ticks,
+                "flags": ep.flags,
+            }
+        )
+        report.frames += ep.n_ticks
+
+
+def _remove_orphan_datasets(datasets_root: Path, current: dict) -> None:
+    """Datasets of robots that no longer have kept episodes would be read as current: remove them."""
+    if datasets_root.is_dir():
+        for d in datasets_root.iterdir():
+            if d.is_dir() and d.name not in current and (d / EPISODES_FILE).is_file():
+                shutil.rmtree(d)
+
+
+def _ingest(
+    sources, out_dir: Path, cfg: IngestConfig, progress, force: bool, writer_factory: WriterFactory
+) -> IngestReport:
     t0 = time.perf_counter()
     paths = expand_sources(sources)
     fp = fingerprint_inputs(paths, cfg)
     report_path = out_dir / REPORT_FILE
-    if not force and report_path.is_file():
-        old = json.loads(report_path.read_text())
-        if old.get("fingerprint") == fp and all(Path(d["path"]).is_dir() for d in old.get("datasets", {}).values()):
-            if progress:
-                progress(f"ingest: inputs unchanged ({fp}); {old['episodes_kept']} episodes already written")
-            rep = IngestReport(inputs=old["inputs"], episodes_in=old["episodes_in"], kept=old["kept"],
-                               quarantined=old["quarantined"], frames=old["frames"], datasets=old["datasets"],
-                               fingerprint=fp, skipped=True)
-            rep.seconds = time.perf_counter() - t0
-            return rep
+    previous = None if force else _unchanged_report(report_path, fp, progress)
+    if previous is not None:
+        previous.seconds = time.perf_counter() - t0
+        return previous
 
     report = IngestReport(inputs=[str(p) for p in paths], fingerprint=fp)
     datasets_root = out_dir / "lerobot"
     stale = remove_stale_builds(datasets_root)
     if stale and progress:
         progress(f"ingest: removed {len(stale)} unfinished build folder(s) of an interrupted run: {', '.join(stale)}")
-    writers: dict = {}
+    writers: dict[str, EpisodeWriter] = {}
     # One source at a time, each episode's frames decoded only when it is written, so memory
     # does not grow with a source's episodes. (Reading the next source on a thread while this
     # one is written measured no faster on two cores: SVT-AV1 already keeps both busy.)
     try:
         for i, path in enumerate(paths):
-            result = read_source(path, mapping=cfg.mapping)
-            kept, quarantined = gate_and_sync(result.episodes, cfg)
-            # A file with no readable episode is one quarantined input.
-            for prob in result.problems:
-                report.episodes_in += 1
-                report.quarantined.append({"source": str(prob.source), "episode": prob.episode_key,
-                                           "reason": prob.reason, "detail": prob.detail})
-            report.episodes_in += len(result.episodes)
-            for q in quarantined:
-                report.quarantined.append({"source": q.source, "episode": q.episode_key, "reason": q.reason,
-                                           "detail": q.detail})
-            for ep in kept:
-                robot = ep.raw.robot or "unknown"
-                w = writers.get(robot)
-                if w is None:
-                    w = writers[robot] = make_writer(datasets_root, robot, cfg.use_videos, cfg.writer, progress)
-                try:
-                    n = w.add(ep)
-                except (FrameDecodeError, ValueError) as exc:
-                    reason = "undecodable_image" if isinstance(exc, FrameDecodeError) else "layout_mismatch"
-                    report.quarantined.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key,
-                                               "reason": reason, "detail": str(exc)})
-                    continue
-                report.kept.append({"source": str(ep.raw.source), "episode": ep.raw.episode_key, "robot": robot,
-                                    "episode_index": n, "frames": ep.n_ticks, "flags": ep.flags})
-                report.frames += ep.n_ticks
+            _ingest_source(path, cfg, report, writers, lambda robot: writer_factory(datasets_root, robot))
             if progress and (i % 10 == 0 or i == len(paths) - 1):
-                progress(f"ingest: read {i + 1}/{len(paths)} sources, {len(report.kept)} kept, "
-                         f"{len(report.quarantined)} quarantined")
+                progress(
+                    f"ingest: read {i + 1}/{len(paths)} sources, {len(report.kept)} kept, "
+                    f"{len(report.quarantined)} quarantined"
+                )
         for robot, w in sorted(writers.items()):
             info = w.close()
             if info["episodes"]:
@@ -251,11 +308,7 @@ def _ingest(sources, out_dir: Path, cfg: IngestConfig, progress, force: bool) ->
         for w in writers.values():
             w.abort()
         raise
-    # Datasets of robots that no longer have kept episodes would be read as current: remove them.
-    if datasets_root.is_dir():
-        for d in datasets_root.iterdir():
-            if d.is_dir() and d.name not in report.datasets and (d / "meta" / "xembody_episodes.jsonl").is_file():
-                shutil.rmtree(d)
+    _remove_orphan_datasets(datasets_root, report.datasets)
     report.seconds = round(time.perf_counter() - t0, 3)
     atomic_write_bytes(report_path, json.dumps(report.to_dict(), indent=1, sort_keys=True).encode())
     return report

@@ -24,8 +24,19 @@ import numpy as np
 
 
 class VideoStreamWriter:
-    def __init__(self, root: Path, path_template: str, video_key: str, fps: int, width: int, height: int,
-                 encoder=None, chunks_size: int = 1000, max_mb: float = 200.0, encoder_threads: int | None = None):
+    def __init__(
+        self,
+        root: Path,
+        path_template: str,
+        video_key: str,
+        fps: int,
+        width: int,
+        height: int,
+        encoder=None,
+        chunks_size: int = 1000,
+        max_mb: float = 200.0,
+        encoder_threads: int | None = None,
+    ):
         from lerobot.configs.video import rgb_encoder_defaults
 
         self.root, self.template, self.key = Path(root), path_template, video_key
@@ -80,8 +91,11 @@ class VideoStreamWriter:
         if self._container is None:
             self._open()
         self._episode_start = True
-        return {f"videos/{self.key}/chunk_index": self.chunk, f"videos/{self.key}/file_index": self.file,
-                f"videos/{self.key}/from_timestamp": self._frames / self.fps}
+        return {
+            f"videos/{self.key}/chunk_index": self.chunk,
+            f"videos/{self.key}/file_index": self.file,
+            f"videos/{self.key}/from_timestamp": self._frames / self.fps,
+        }
 
     def write(self, frame: np.ndarray) -> None:
         """Encode one HWC uint8 RGB frame."""

@@ -70,14 +70,17 @@ def test_episode_metadata_info_and_tasks_match_lerobots_own(both):
             if k.startswith("videos/") and k.endswith("timestamp"):
                 assert f[k] == pytest.approx(rv, abs=1e-6), k
             elif k.startswith("stats/") and not k.endswith("/count"):
-                feature, stat = k[len("stats/"):].rsplit("/", 1)
+                feature, stat = k[len("stats/") :].rsplit("/", 1)
                 got, want = np.asarray(f[k], float), np.asarray(rv, float)
                 if "images" in k:
                     assert np.abs(got - want).max() <= (0.05 if stat.startswith("q") else 0.01), k
                     continue
                 x = np.asarray(data[feature][rows], dtype=np.float64).reshape(rows.stop - rows.start, -1)
-                exact = (np.quantile(x, int(stat[1:]) / 100, axis=0) if stat.startswith("q")
-                         else getattr(np, stat)(x, axis=0))
+                exact = (
+                    np.quantile(x, int(stat[1:]) / 100, axis=0)
+                    if stat.startswith("q")
+                    else getattr(np, stat)(x, axis=0)
+                )
                 np.testing.assert_allclose(got, exact, rtol=1e-6, atol=1e-9, err_msg=k)  # ours are exact
                 lo, hi = x.min(axis=0), x.max(axis=0)
                 if stat.startswith("q"):
@@ -195,8 +198,11 @@ def test_rewriting_the_same_episodes_gives_the_same_bytes(episodes, both, tmp_pa
     write_robot_dataset(eps, tmp_path, robot)
 
     def digest(root: Path) -> dict:
-        return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-                for p in sorted(root.rglob("*")) if p.is_file()}
+        return {
+            str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*"))
+            if p.is_file()
+        }
 
     assert digest(tmp_path / robot) == digest(both[2]["stream"])
 
@@ -204,7 +210,7 @@ def test_rewriting_the_same_episodes_gives_the_same_bytes(episodes, both, tmp_pa
 def test_decoding_one_episode_of_a_shared_video_file_seeks_to_it(both):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from assets.episodes.lerobot_writer import FrameDecodeError, _decode_video_frames
+    from assets.episodes.frames import FrameDecodeError, decode_video_frames
 
     robot, eps, d = both
     root = d["stream"]
@@ -214,11 +220,85 @@ def test_decoding_one_episode_of_a_shared_video_file_seeks_to_it(both):
     fps = json.loads((root / "meta/info.json").read_text())["fps"]
     first = int(round(last["videos/observation.images.rgb/from_timestamp"] * fps))
     idx = list(range(first, first + last["length"]))
-    frames = _decode_video_frames(video, idx)
+    frames = decode_video_frames(video, idx)
     assert len(frames) == last["length"] and frames[0].shape[2] == 3
     ds = LeRobotDataset(f"xembody/{robot}", root=root, video_backend="pyav")
     for j in (0, last["length"] - 1):
-        ref = (ds[last["dataset_from_index"] + j]["observation.images.rgb"].numpy().transpose(1, 2, 0) * 255)
+        ref = ds[last["dataset_from_index"] + j]["observation.images.rgb"].numpy().transpose(1, 2, 0) * 255
         assert np.abs(frames[j].astype(float) - ref).mean() < 1.0  # the same decoded frame
     with pytest.raises(FrameDecodeError, match="needs frame"):
-        _decode_video_frames(video, [idx[-1] + 5])
+        decode_video_frames(video, [idx[-1] + 5])
+
+
+def test_lerobots_streaming_encoding_writes_the_same_frame_table(episodes, both, tmp_path):
+    """The configuration bench_ingest.py times as LeRobot's fastest gives the same dataset."""
+    robot, eps = episodes
+    w = LeRobotApiWriter(tmp_path, robot, streaming_encoding=True, encoder_threads=1)
+    for ep in eps:
+        w.add(ep)
+    w.close()
+    fast, ref = _table(both[2]["stream"], "data"), _table(tmp_path / robot, "data")
+    assert fast.schema.equals(ref.schema) and all(fast.column(n).equals(ref.column(n)) for n in ref.column_names)
+    info = [json.loads((d / "meta/info.json").read_text()) for d in (both[2]["stream"], tmp_path / robot)]
+    assert info[0] == info[1]
+
+
+def test_another_lerobot_version_is_refused_with_both_versions_named(tmp_path, monkeypatch, request):
+    import importlib.metadata
+
+    from assets.episodes import lerobot_compat
+
+    real = importlib.metadata.version
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.7.0" if name == "lerobot" else real(name))
+    lerobot_compat.installed_lerobot_version.cache_clear()
+    request.addfinalizer(lerobot_compat.installed_lerobot_version.cache_clear)  # forget the pretend version
+    with pytest.raises(lerobot_compat.LeRobotVersionError) as err:
+        make_writer(tmp_path, "ur5")
+    msg = str(err.value)
+    assert "lerobot_compat.py" in msg and "found lerobot 0.7.0" in msg
+    assert f"supports only lerobot {lerobot_compat.SUPPORTED_LEROBOT}" in msg and "_save_episode_metadata" in msg
+    assert not list(tmp_path.iterdir())  # refused before any build folder was made
+    with pytest.raises(lerobot_compat.LeRobotVersionError, match="0.7.0"):
+        lerobot_compat.EpisodeMetadataInternals(object())
+    assert isinstance(make_writer(tmp_path, "ur5", writer="lerobot"), LeRobotApiWriter)  # public API only
+
+
+def test_the_pinned_lerobot_has_the_private_members_the_adapter_uses(tmp_path):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    from assets.episodes.lerobot_compat import (
+        SUPPORTED_LEROBOT,
+        EpisodeMetadataInternals,
+        LeRobotVersionError,
+        require_supported_lerobot,
+    )
+
+    assert require_supported_lerobot() == SUPPORTED_LEROBOT
+    meta = LeRobotDatasetMetadata.create("xembody/t", fps=10, features={}, root=tmp_path / "t", use_videos=False)
+    EpisodeMetadataInternals(meta).discard_buffered_rows()  # present, and callable
+    with pytest.raises(LeRobotVersionError, match="has no _save_episode_metadata"):
+        EpisodeMetadataInternals(object.__new__(type("Meta", (), {})))
+
+
+def test_stale_build_folders_are_the_ones_a_build_makes(tmp_path):
+    from assets.episodes.publish import BuildFolder, publish_folder, remove_stale_builds
+
+    kept, left = BuildFolder(tmp_path, "ur5"), BuildFolder(tmp_path, "xarm7")
+    kept.path.mkdir()
+    (kept.path / "x").write_text("1")
+    publish_folder(kept.path, kept.final)
+    left.path.mkdir()
+    assert (tmp_path / "ur5" / "x").read_text() == "1"
+    # the published build's (now empty) hidden parent and an unfinished one: both are leftovers
+    assert set(remove_stale_builds(tmp_path)) == {left.path.parent.name, kept.path.parent.name}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ur5"]
+
+
+def test_sidecar_lines_name_the_file_they_cannot_read(tmp_path):
+    from assets.episodes.sidecars import EPISODES_FILE, read_episode_labels, read_episode_meta
+
+    (tmp_path / "meta").mkdir()
+    (tmp_path / EPISODES_FILE).write_text('{"episode_index": 0}\n{broken\n')
+    with pytest.raises(ValueError, match=r"xembody_episodes.jsonl: line 2 is not JSON"):
+        read_episode_meta(tmp_path)
+    assert read_episode_labels(tmp_path) == {}
