@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +34,9 @@ import pyarrow.parquet as pq
 
 from assets.core.files import sha256_file
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.readers.feature_keys import ACTION, OBS_STATE
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
 # Bookkeeping columns: not signals.
 INDEX_COLUMNS = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
 
@@ -81,8 +81,10 @@ def _info(root: Path) -> dict:
             raise LeRobotFolderError(root, f"meta/info.json has no '{key}'")
     if info["codebase_version"] not in SUPPORTED_VERSIONS:
         raise LeRobotFolderError(
-            root, f"unsupported codebase_version '{info['codebase_version']}' (supported: {', '.join(SUPPORTED_VERSIONS)})",
-            "unsupported_version")
+            root,
+            f"unsupported codebase_version '{info['codebase_version']}' (supported: {', '.join(SUPPORTED_VERSIONS)})",
+            "unsupported_version",
+        )
     return info
 
 
@@ -128,10 +130,6 @@ def _episodes_v3(root: Path) -> list[dict]:
 # hashing
 
 
-
-
-
-
 def _episode_digest(root: Path, files: list[Path]) -> str:
     """sha256 over the dataset's meta files and the files holding this episode (path + content hash)."""
     meta = sorted(p for p in (root / "meta").rglob("*") if p.is_file())
@@ -157,9 +155,13 @@ def probe_video(path: Path) -> dict:
         pts = sorted(p.pts for p in c.demux(s) if p.pts is not None)
         tb = float(s.time_base)
         return {
-            "n_frames": len(pts), "first_s": pts[0] * tb if pts else None, "last_s": pts[-1] * tb if pts else None,
-            "fps": float(s.average_rate) if s.average_rate else None, "width": s.codec_context.width,
-            "height": s.codec_context.height, "codec": s.codec_context.name,
+            "n_frames": len(pts),
+            "first_s": pts[0] * tb if pts else None,
+            "last_s": pts[-1] * tb if pts else None,
+            "fps": float(s.average_rate) if s.average_rate else None,
+            "width": s.codec_context.width,
+            "height": s.codec_context.height,
+            "codec": s.codec_context.name,
         }
 
 
@@ -178,7 +180,9 @@ def _format_path(template: str, **kw) -> str:
 def _column_array(table: pa.Table, name: str) -> np.ndarray:
     col = table[name].combine_chunks()
     if pa.types.is_list(col.type) or pa.types.is_fixed_size_list(col.type) or pa.types.is_large_list(col.type):
-        lengths = set(col.value_lengths().to_pylist()) if not pa.types.is_fixed_size_list(col.type) else {col.type.list_size}
+        lengths = (
+            set(col.value_lengths().to_pylist()) if not pa.types.is_fixed_size_list(col.type) else {col.type.list_size}
+        )
         if len(lengths) > 1:
             width = max(v for v in lengths if v is not None)
             rows = [np.asarray(r, dtype=float) if r is not None else np.zeros(0) for r in col.to_pylist()]
@@ -204,6 +208,26 @@ def _names(feature: dict | None) -> list[str] | None:
     return None
 
 
+@dataclass
+class _Dataset:
+    """One dataset folder's metadata and the caches its episodes share."""
+
+    root: Path
+    info: dict
+    version: str
+    fps: float
+    tasks: dict[int, str]
+    video_keys: list[str]
+    image_keys: list[str]
+    probe_videos: bool = True
+    data_cache: dict[Path, pa.Table] = field(default_factory=dict)
+    probe_cache: dict[Path, dict | Exception] = field(default_factory=dict)
+
+    @property
+    def features(self) -> dict:
+        return self.info["features"]
+
+
 def read_lerobot(root: str | Path, probe_videos: bool = True) -> ReadResult:
     """Read a local LeRobot dataset folder: one ``RawEpisode`` per episode.
 
@@ -218,51 +242,64 @@ def read_lerobot(root: str | Path, probe_videos: bool = True) -> ReadResult:
     root = Path(root)
     result = ReadResult()
     try:
-        info = _info(root)
-        version = info["codebase_version"]
-        tasks = _tasks(root, version)
-        episodes = _episodes_v3(root) if version == "v3.0" else _episodes_v2(root)
-        fps = float(info["fps"])
-        features = info["features"]
-        video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
-        image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
-        folder_notes = _folder_notes(root, info, version, episodes, video_keys)
-        if not fps > 0:
-            raise LeRobotFolderError(root, f"meta/info.json: fps must be positive, got {info['fps']!r}")
+        ds, episodes, folder_notes = _open_dataset(root, probe_videos)
     except LeRobotFolderError as exc:
         result.problems.append(SourceProblem(root, None, exc.reason, str(exc)))
         return result
     except (OSError, pa.ArrowException, KeyError, ValueError, TypeError, AttributeError) as exc:
-        result.problems.append(SourceProblem(root, None, "bad_metadata",
-                                             f"{root}: unreadable metadata ({type(exc).__name__}: {exc})"))
+        result.problems.append(
+            SourceProblem(root, None, "bad_metadata", f"{root}: unreadable metadata ({type(exc).__name__}: {exc})")
+        )
         return result
-
-    data_cache: dict[Path, pa.Table] = {}
-    probe_cache: dict[Path, dict | Exception] = {}
     for n, ep in enumerate(episodes):
         try:
             idx = int(ep["episode_index"])
         except (KeyError, TypeError, ValueError):
-            result.problems.append(SourceProblem(root, None, "bad_metadata",
-                                                 f"{root}: episode record #{n} has no valid episode_index ({ep!r:.80})"))
+            result.problems.append(
+                SourceProblem(
+                    root, None, "bad_metadata", f"{root}: episode record #{n} has no valid episode_index ({ep!r:.80})"
+                )
+            )
             continue
         key = f"episode_{idx:06d}"
         try:
-            raw = _read_episode(root, info, version, fps, tasks, ep, video_keys, image_keys, list(folder_notes),
-                                data_cache, probe_cache, probe_videos)
+            raw = _read_episode(ds, ep, list(folder_notes))
         except _EpisodeError as exc:
             result.problems.append(SourceProblem(root, key, exc.reason, f"{root} [{key}]: {exc}"))
             continue
         except (OSError, pa.ArrowException, KeyError, ValueError, TypeError, IndexError) as exc:
-            result.problems.append(SourceProblem(root, key, "bad_episode",
-                                                 f"{root} [{key}]: unreadable ({type(exc).__name__}: {exc})"))
+            result.problems.append(
+                SourceProblem(root, key, "bad_episode", f"{root} [{key}]: unreadable ({type(exc).__name__}: {exc})")
+            )
             continue
         result.episodes.append(raw)
-    declared = info.get("total_episodes")
+    declared = ds.info.get("total_episodes")
     if declared is not None and int(declared) != len(episodes):
-        result.problems.append(SourceProblem(root, None, "count_mismatch",
-                                             f"{root}: info.json declares {declared} episodes, the episode index lists {len(episodes)}"))
+        result.problems.append(
+            SourceProblem(
+                root,
+                None,
+                "count_mismatch",
+                f"{root}: info.json declares {declared} episodes, the episode index lists {len(episodes)}",
+            )
+        )
     return result
+
+
+def _open_dataset(root: Path, probe_videos: bool) -> tuple[_Dataset, list[dict], list[str]]:
+    """The folder's metadata, its episode records and the dataset-level notes; raises on bad metadata."""
+    info = _info(root)
+    version = info["codebase_version"]
+    tasks = _tasks(root, version)
+    episodes = _episodes_v3(root) if version == "v3.0" else _episodes_v2(root)
+    fps = float(info["fps"])
+    features = info["features"]
+    video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
+    image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
+    folder_notes = _folder_notes(root, info, version, episodes, video_keys)
+    if not fps > 0:
+        raise LeRobotFolderError(root, f"meta/info.json: fps must be positive, got {info['fps']!r}")
+    return _Dataset(root, info, version, fps, tasks, video_keys, image_keys, probe_videos), episodes, folder_notes
 
 
 class _EpisodeError(ValueError):
@@ -282,12 +319,16 @@ def _folder_notes(root: Path, info: dict, version: str, episodes: list[dict], vi
     if version != "v3.0":
         expected_chunks = -(-len(episodes) // int(info.get("chunks_size") or 1000)) if episodes else 0
         if "total_chunks" in info and int(info["total_chunks"]) != expected_chunks:
-            notes.append(f"info.json declares total_chunks={info['total_chunks']} for {len(episodes)} episodes "
-                         f"(expected {expected_chunks})")
+            notes.append(
+                f"info.json declares total_chunks={info['total_chunks']} for {len(episodes)} episodes "
+                f"(expected {expected_chunks})"
+            )
         if "total_videos" in info:
             n_mp4 = sum(1 for _ in videos_dir.glob("**/*.mp4")) if videos_dir.is_dir() else 0
             if int(info["total_videos"]) != n_mp4:
-                notes.append(f"info.json declares total_videos={info['total_videos']}; the folder has {n_mp4} mp4 files")
+                notes.append(
+                    f"info.json declares total_videos={info['total_videos']}; the folder has {n_mp4} mp4 files"
+                )
     return notes
 
 
@@ -299,14 +340,20 @@ def _data_file_v2(root: Path, info: dict, idx: int, notes: list[str]) -> Path:
         return p
     # Some published datasets put {episode_index} where {episode_chunk} belongs (the GR1 sample:
     # "data/chunk-{episode_index:03d}/..."); the file then sits in chunk idx // chunks_size.
-    fixed = re.sub(r"chunk-\{episode_index(:[^}]*)?\}", lambda m: "chunk-{episode_chunk" + (m.group(1) or "") + "}", template)
+    fixed = re.sub(
+        r"chunk-\{episode_index(:[^}]*)?\}", lambda m: "chunk-{episode_chunk" + (m.group(1) or "") + "}", template
+    )
     alt = root / _format_path(fixed, episode_chunk=idx // chunks_size, episode_index=idx)
     if alt.is_file():
-        notes.append(f"info.json data_path '{template}' does not resolve for episode {idx}; read {alt.relative_to(root)}")
+        notes.append(
+            f"info.json data_path '{template}' does not resolve for episode {idx}; read {alt.relative_to(root)}"
+        )
         return alt
     found = sorted((root / "data").glob(f"**/episode_{idx:06d}.parquet"))
     if found:
-        notes.append(f"info.json data_path '{template}' does not resolve for episode {idx}; found {found[0].relative_to(root)}")
+        notes.append(
+            f"info.json data_path '{template}' does not resolve for episode {idx}; found {found[0].relative_to(root)}"
+        )
         return found[0]
     raise _EpisodeError("missing_file", f"data file {p.relative_to(root)} not found")
 
@@ -317,63 +364,112 @@ def _video_file_v2(root: Path, info: dict, idx: int, vk: str, notes: list[str]) 
     p = root / _format_path(template, episode_chunk=idx // chunks_size, episode_index=idx, video_key=vk)
     if p.is_file():
         return p
-    fixed = re.sub(r"chunk-\{episode_index(:[^}]*)?\}", lambda m: "chunk-{episode_chunk" + (m.group(1) or "") + "}", template)
+    fixed = re.sub(
+        r"chunk-\{episode_index(:[^}]*)?\}", lambda m: "chunk-{episode_chunk" + (m.group(1) or "") + "}", template
+    )
     alt = root / _format_path(fixed, episode_chunk=idx // chunks_size, episode_index=idx, video_key=vk)
     if alt.is_file():
-        notes.append(f"info.json video_path '{template}' does not resolve for episode {idx}; read {alt.relative_to(root)}")
+        notes.append(
+            f"info.json video_path '{template}' does not resolve for episode {idx}; read {alt.relative_to(root)}"
+        )
         return alt
     found = sorted((root / "videos").glob(f"**/{vk}/episode_{idx:06d}.mp4")) if (root / "videos").is_dir() else []
     if found:
-        notes.append(f"info.json video_path does not resolve for {vk} episode {idx}; found {found[0].relative_to(root)}")
+        notes.append(
+            f"info.json video_path does not resolve for {vk} episode {idx}; found {found[0].relative_to(root)}"
+        )
         return found[0]
     return None
 
 
-def _read_episode(root, info, version, fps, tasks, ep, video_keys, image_keys, notes, data_cache, probe_cache,
-                  probe_videos) -> RawEpisode:
+def _read_episode(ds: _Dataset, ep: dict, notes: list[str]) -> RawEpisode:
+    """One episode: its rows, time base, signals, instruction and cameras (``notes`` gets its quirks)."""
     idx = int(ep["episode_index"])
-    key = f"episode_{idx:06d}"
-    features = info["features"]
-    files: list[Path] = []
-    if version == "v3.0":
-        template = info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
-        data_path = root / _format_path(template, chunk_index=int(ep["data/chunk_index"]),
-                                        file_index=int(ep["data/file_index"]))
-        if not data_path.is_file():
-            raise _EpisodeError("missing_file", f"data file {data_path.relative_to(root)} not found")
-    else:
-        data_path = _data_file_v2(root, info, idx, notes)
-    files.append(data_path)
-    if data_path not in data_cache:
-        data_cache.clear()  # one data file at a time: v3 episodes are sorted, so they come in file order
-        data_cache[data_path] = pq.read_table(data_path)
-    table = data_cache[data_path]
+    data_path = _data_file(ds, ep, idx, notes)
+    table = _episode_rows(ds, data_path, ep, idx, notes)
+    ts, t_ns = _time_base(table, ds.fps, notes)
+    state = _signal(table, OBS_STATE, t_ns, ds.features, notes)
+    action = _signal(table, ACTION, t_ns, ds.features, notes)
+    extras = _extras(ds, table, t_ns, notes)
+    instruction = _instruction(table, ep, ds.tasks, notes)
+    files = [data_path]
+    images: dict[str, TimedImages] = {}
+    for vk in ds.video_keys:
+        found = _video(ds, ep, idx, vk, ts, t_ns, notes)
+        if found is not None:
+            images[vk], vpath = found
+            files.append(vpath)
+    images.update(_embedded_images(ds, table, t_ns, notes))
+    declared = {"n_ticks": int(ep["length"])} if "length" in ep else {}
+    if images and "length" in ep:
+        declared["n_frames"] = int(ep["length"])
+    return RawEpisode(
+        source=ds.root,
+        source_sha256=_episode_digest(ds.root, files),
+        episode_key=f"episode_{idx:06d}",
+        robot=ds.info.get("robot_type"),
+        control_rate_hz=ds.fps,
+        instruction=instruction,
+        state=state,
+        action=action,
+        images=images,
+        extras=extras,
+        declared=declared,
+        embodiment=None,
+        labels=None,
+        action_convention=None,
+        problems=notes,
+    )
+
+
+def _data_file(ds: _Dataset, ep: dict, idx: int, notes: list[str]) -> Path:
+    if ds.version != "v3.0":
+        return _data_file_v2(ds.root, ds.info, idx, notes)
+    template = ds.info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
+    data_path = ds.root / _format_path(
+        template, chunk_index=int(ep["data/chunk_index"]), file_index=int(ep["data/file_index"])
+    )
+    if not data_path.is_file():
+        raise _EpisodeError("missing_file", f"data file {data_path.relative_to(ds.root)} not found")
+    return data_path
+
+
+def _episode_rows(ds: _Dataset, data_path: Path, ep: dict, idx: int, notes: list[str]) -> pa.Table:
+    """The episode's rows of its data file (the last file read is cached)."""
+    if data_path not in ds.data_cache:
+        ds.data_cache.clear()  # one data file at a time: v3 episodes are sorted, so they come in file order
+        ds.data_cache[data_path] = pq.read_table(data_path)
+    table = ds.data_cache[data_path]
+    rel = data_path.relative_to(ds.root)
     if "episode_index" in table.column_names:
-        ep_col = table["episode_index"].to_numpy()
-        rows = np.where(ep_col == idx)[0]
-        if version == "v3.0" and "index" in table.column_names and "dataset_from_index" in ep:
+        rows = np.where(table["episode_index"].to_numpy() == idx)[0]
+        if ds.version == "v3.0" and "index" in table.column_names and "dataset_from_index" in ep:
             gidx = table["index"].to_numpy()
             want = (gidx >= int(ep["dataset_from_index"])) & (gidx < int(ep["dataset_to_index"]))
             if not np.array_equal(np.where(want)[0], rows):
-                notes.append("rows selected by episode_index differ from dataset_from_index..dataset_to_index; "
-                             "episode_index used")
+                notes.append(
+                    "rows selected by episode_index differ from dataset_from_index..dataset_to_index; "
+                    "episode_index used"
+                )
         if rows.size == 0:
-            raise _EpisodeError("missing_rows", f"{data_path.relative_to(root)} has no rows with episode_index {idx}")
+            raise _EpisodeError("missing_rows", f"{rel} has no rows with episode_index {idx}")
         if rows.size != table.num_rows or rows[0] != 0:
             table = table.take(pa.array(rows))
-    elif version == "v3.0":
-        raise _EpisodeError("bad_episode", f"{data_path.relative_to(root)} has no episode_index column")
-    n = table.num_rows
-    if n == 0:
-        raise _EpisodeError("empty_episode", f"{data_path.relative_to(root)} has no rows")
+    elif ds.version == "v3.0":
+        raise _EpisodeError("bad_episode", f"{rel} has no episode_index column")
+    if table.num_rows == 0:
+        raise _EpisodeError("empty_episode", f"{rel} has no rows")
+    return table
 
-    # Time base.
+
+def _time_base(table: pa.Table, fps: float, notes: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Row times in seconds and nanoseconds (synthesized from fps without a timestamp column), checked."""
+    n = table.num_rows
     if "timestamp" in table.column_names:
         ts = table["timestamp"].to_numpy().astype(np.float64)
     else:
         ts = np.arange(n) / fps
         notes.append(f"no timestamp column: synthesized from the row index at {fps:g} fps")
-    t_ns = np.round(ts * 1e9).astype(np.int64)
     if n > 1:
         d = np.diff(ts)
         if np.any(d <= 0):
@@ -387,31 +483,41 @@ def _read_episode(root, info, version, fps, tasks, ep, video_keys, image_keys, n
         notes.append("no frame_index column")
     elif not np.array_equal(table["frame_index"].to_numpy(), np.arange(n)):
         notes.append("frame_index is not 0..n-1")
+    return ts, np.round(ts * 1e9).astype(np.int64)
 
-    state = action = None
-    if STATE_KEY in table.column_names:
-        state = TimedArray(t_ns.copy(), _column_array(table, STATE_KEY), _names(features.get(STATE_KEY)))
-    else:
-        notes.append(f"no {STATE_KEY} column")
-    if ACTION_KEY in table.column_names:
-        action = TimedArray(t_ns.copy(), _column_array(table, ACTION_KEY), _names(features.get(ACTION_KEY)))
-    else:
-        notes.append(f"no {ACTION_KEY} column")
 
+def _signal(table: pa.Table, col: str, t_ns: np.ndarray, features: dict, notes: list[str]) -> TimedArray | None:
+    if col not in table.column_names:
+        notes.append(f"no {col} column")
+        return None
+    return TimedArray(t_ns.copy(), _column_array(table, col), _names(features.get(col)))
+
+
+def _extras(ds: _Dataset, table: pa.Table, t_ns: np.ndarray, notes: list[str]) -> dict[str, TimedArray]:
+    """Every other numeric column (bookkeeping and camera columns aside)."""
     extras: dict[str, TimedArray] = {}
+    skip = {OBS_STATE, ACTION} | INDEX_COLUMNS | set(ds.image_keys) | set(ds.video_keys)
     for col in table.column_names:
-        if col in (STATE_KEY, ACTION_KEY) or col in INDEX_COLUMNS or col in image_keys or col in video_keys:
+        if col in skip:
             continue
         typ = table.schema.field(col).type
-        if not (pa.types.is_integer(typ) or pa.types.is_floating(typ) or pa.types.is_boolean(typ)
-                or pa.types.is_list(typ) or pa.types.is_fixed_size_list(typ)):
+        if not (
+            pa.types.is_integer(typ)
+            or pa.types.is_floating(typ)
+            or pa.types.is_boolean(typ)
+            or pa.types.is_list(typ)
+            or pa.types.is_fixed_size_list(typ)
+        ):
             continue
         try:
-            extras[col] = TimedArray(t_ns.copy(), _column_array(table, col), _names(features.get(col)))
+            extras[col] = TimedArray(t_ns.copy(), _column_array(table, col), _names(ds.features.get(col)))
         except (pa.ArrowException, ValueError, TypeError) as exc:
             notes.append(f"column {col} skipped ({type(exc).__name__}: {exc})")
+    return extras
 
-    # Instruction: the task of the rows (task_index), else the episode's first task.
+
+def _instruction(table: pa.Table, ep: dict, tasks: dict[int, str], notes: list[str]) -> str:
+    """The task of the rows (task_index), else the episode's first task."""
     instruction = ""
     ep_tasks = list(ep.get("tasks") or [])
     if "task_index" in table.column_names:
@@ -431,78 +537,97 @@ def _read_episode(root, info, version, fps, tasks, ep, video_keys, image_keys, n
     extra_tasks = [t for t in ep_tasks if t != instruction]
     if extra_tasks:
         notes.append(f"episode also lists tasks {extra_tasks} (not used as the instruction)")
+    return instruction
 
-    # Cameras.
-    images: dict[str, TimedImages] = {}
-    for vk in video_keys:
-        ft = features[vk]
-        shape = ft.get("shape") or [None, None, None]
-        vfps = float((ft.get("video_info") or ft.get("info") or {}).get("video.fps", fps))
-        if version == "v3.0":
-            ck = f"videos/{vk}/chunk_index"
-            if ep.get(ck) is None:
-                notes.append(f"declared video key {vk} has no entry in the episode index")
-                continue
-            template = info.get("video_path") or "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-            vpath = root / _format_path(template, video_key=vk, chunk_index=int(ep[ck]),
-                                        file_index=int(ep[f"videos/{vk}/file_index"]))
-            from_ts = float(ep.get(f"videos/{vk}/from_timestamp") or 0.0)
-            to_ts = ep.get(f"videos/{vk}/to_timestamp")
-            if not vpath.is_file():
-                notes.append(f"video file {vpath.relative_to(root)} for {vk} not found")
-                continue
-        else:
-            vpath = _video_file_v2(root, info, idx, vk, notes)
-            from_ts, to_ts = 0.0, None
-            if vpath is None:
-                if not any(n == f"declared video key {vk} has no files" for n in notes):
-                    notes.append(f"video file for {vk} episode {idx} not found")
-                continue
-        files.append(vpath)
-        # LeRobot's convention: row i shows the frame at time from_timestamp + timestamp[i].
-        video_ts = from_ts + ts
-        frame_idx = np.round(video_ts * vfps).astype(np.int64)
-        height, width = shape[0], shape[1]
-        if probe_videos:
-            if vpath not in probe_cache:
-                try:
-                    probe_cache[vpath] = probe_video(vpath)
-                except Exception as exc:  # av raises its own error tree for corrupt files
-                    probe_cache[vpath] = exc
-            pr = probe_cache[vpath]
-            if isinstance(pr, Exception):
-                notes.append(f"video {vpath.relative_to(root)} cannot be opened ({type(pr).__name__}: {pr}); {vk} not kept")
-                continue
-            height, width = pr["height"] or height, pr["width"] or width
-            video_ts, frame_idx = _video_notes(vk, vpath.relative_to(root), pr, video_ts, frame_idx, vfps, from_ts,
-                                               to_ts, version, notes)
-            if (shape[0], shape[1]) != (None, None) and (pr["height"], pr["width"]) != (shape[0], shape[1]):
-                notes.append(f"{vk}: info.json declares {shape[0]}x{shape[1]}, the video is {pr['height']}x{pr['width']}")
-        images[vk] = TimedImages(t_ns=t_ns.copy(), frames=[float(v) for v in video_ts], encoding=f"video:{vpath}",
-                                 height=height, width=width, frame_indices=frame_idx)
-    for ik in image_keys:
-        if ik in table.column_names:
-            col = table[ik].to_pylist()
-            frames = [c.get("bytes") if isinstance(c, dict) else c for c in col]
-            if all(isinstance(f, (bytes, bytearray)) for f in frames):
-                enc = "png" if frames and bytes(frames[0][:4]) == b"\x89PNG" else "jpeg"
-                shape = features[ik].get("shape") or [None, None]
-                images[ik] = TimedImages(t_ns.copy(), [bytes(f) for f in frames], enc, shape[0], shape[1],
-                                         np.arange(n, dtype=np.int64))
-            else:
-                notes.append(f"image column {ik} holds no embedded bytes (paths to image files); not kept")
-        else:
-            notes.append(f"declared image key {ik} has no column in the data")
 
-    declared = {"n_ticks": int(ep["length"])} if "length" in ep else {}
-    if images and "length" in ep:
-        declared["n_frames"] = int(ep["length"])
-    return RawEpisode(
-        source=root, source_sha256=_episode_digest(root, files), episode_key=key,
-        robot=info.get("robot_type"), control_rate_hz=fps, instruction=instruction, state=state, action=action,
-        images=images, extras=extras, declared=declared, embodiment=None, labels=None, action_convention=None,
-        problems=notes,
+def _video_location(
+    ds: _Dataset, ep: dict, idx: int, vk: str, notes: list[str]
+) -> tuple[Path, float, float | None] | None:
+    """(mp4, the episode's first and end times in it) for one video key, or None (noted) when absent."""
+    root = ds.root
+    if ds.version != "v3.0":
+        vpath = _video_file_v2(root, ds.info, idx, vk, notes)
+        if vpath is None:
+            if not any(n == f"declared video key {vk} has no files" for n in notes):
+                notes.append(f"video file for {vk} episode {idx} not found")
+            return None
+        return vpath, 0.0, None
+    ck = f"videos/{vk}/chunk_index"
+    if ep.get(ck) is None:
+        notes.append(f"declared video key {vk} has no entry in the episode index")
+        return None
+    template = ds.info.get("video_path") or "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    vpath = root / _format_path(
+        template, video_key=vk, chunk_index=int(ep[ck]), file_index=int(ep[f"videos/{vk}/file_index"])
     )
+    if not vpath.is_file():
+        notes.append(f"video file {vpath.relative_to(root)} for {vk} not found")
+        return None
+    return vpath, float(ep.get(f"videos/{vk}/from_timestamp") or 0.0), ep.get(f"videos/{vk}/to_timestamp")
+
+
+def _probe(ds: _Dataset, vpath: Path) -> dict | Exception:
+    if vpath not in ds.probe_cache:
+        try:
+            ds.probe_cache[vpath] = probe_video(vpath)
+        except Exception as exc:  # av raises its own error tree for corrupt files
+            ds.probe_cache[vpath] = exc
+    return ds.probe_cache[vpath]
+
+
+def _video(
+    ds: _Dataset, ep: dict, idx: int, vk: str, ts: np.ndarray, t_ns: np.ndarray, notes: list[str]
+) -> tuple[TimedImages, Path] | None:
+    """One video key of the episode: frame times and numbers in its mp4 (probed, not decoded)."""
+    ft = ds.features[vk]
+    shape = ft.get("shape") or [None, None, None]
+    vfps = float((ft.get("video_info") or ft.get("info") or {}).get("video.fps", ds.fps))
+    found = _video_location(ds, ep, idx, vk, notes)
+    if found is None:
+        return None
+    vpath, from_ts, to_ts = found
+    rel = vpath.relative_to(ds.root)
+    # LeRobot's convention: row i shows the frame at time from_timestamp + timestamp[i].
+    video_ts = from_ts + ts
+    frame_idx = np.round(video_ts * vfps).astype(np.int64)
+    height, width = shape[0], shape[1]
+    if ds.probe_videos:
+        pr = _probe(ds, vpath)
+        if isinstance(pr, Exception):
+            notes.append(f"video {rel} cannot be opened ({type(pr).__name__}: {pr}); {vk} not kept")
+            return None
+        height, width = pr["height"] or height, pr["width"] or width
+        video_ts, frame_idx = _video_notes(vk, rel, pr, video_ts, frame_idx, vfps, from_ts, to_ts, ds.version, notes)
+        if (shape[0], shape[1]) != (None, None) and (pr["height"], pr["width"]) != (shape[0], shape[1]):
+            notes.append(f"{vk}: info.json declares {shape[0]}x{shape[1]}, the video is {pr['height']}x{pr['width']}")
+    images = TimedImages(
+        t_ns=t_ns.copy(),
+        frames=[float(v) for v in video_ts],
+        encoding=f"video:{vpath}",
+        height=height,
+        width=width,
+        frame_indices=frame_idx,
+    )
+    return images, vpath
+
+
+def _embedded_images(ds: _Dataset, table: pa.Table, t_ns: np.ndarray, notes: list[str]) -> dict[str, TimedImages]:
+    """Image keys stored in the parquet rows (PNG / JPEG bytes)."""
+    images: dict[str, TimedImages] = {}
+    for ik in ds.image_keys:
+        if ik not in table.column_names:
+            notes.append(f"declared image key {ik} has no column in the data")
+            continue
+        frames = [c.get("bytes") if isinstance(c, dict) else c for c in table[ik].to_pylist()]
+        if not all(isinstance(f, (bytes, bytearray)) for f in frames):
+            notes.append(f"image column {ik} holds no embedded bytes (paths to image files); not kept")
+            continue
+        enc = "png" if frames and bytes(frames[0][:4]) == b"\x89PNG" else "jpeg"
+        shape = ds.features[ik].get("shape") or [None, None]
+        images[ik] = TimedImages(
+            t_ns.copy(), [bytes(f) for f in frames], enc, shape[0], shape[1], np.arange(table.num_rows, dtype=np.int64)
+        )
+    return images
 
 
 def _video_notes(vk, rel, pr, video_ts, frame_idx, vfps, from_ts, to_ts, version, notes):
@@ -527,9 +652,11 @@ def _video_notes(vk, rel, pr, video_ts, frame_idx, vfps, from_ts, to_ts, version
         offset = float(video_ts[0]) - pr["first_s"]
         if abs(offset) > 0.5 / vfps:
             past = video_ts[-1] > pr["last_s"] + 0.5 / vfps
-            msg = (f"{vk}: row timestamps start at {video_ts[0]:.4f}s but the video's first frame is at "
-                   f"{pr['first_s']:.4f}s (offset {offset:+.4f}s = {offset * vfps:+.2f} frames); the last row "
-                   f"({video_ts[-1]:.4f}s) {'lies past' if past else 'is within'} the last frame ({pr['last_s']:.4f}s)")
+            msg = (
+                f"{vk}: row timestamps start at {video_ts[0]:.4f}s but the video's first frame is at "
+                f"{pr['first_s']:.4f}s (offset {offset:+.4f}s = {offset * vfps:+.2f} frames); the last row "
+                f"({video_ts[-1]:.4f}s) {'lies past' if past else 'is within'} the last frame ({pr['last_s']:.4f}s)"
+            )
             if pr["n_frames"] == n:
                 notes.append(msg + "; the video has one frame per row, so rows are paired with frames by index")
                 frame_idx = np.arange(n, dtype=np.int64)

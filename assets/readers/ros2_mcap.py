@@ -1,28 +1,7 @@
 """Reader for ROS 2 MCAP files (CDR, ``ros2msg`` schemas) through a YAML topic mapping.
 
-ROS 2 bags carry no notion of "state" or "action": a mapping says which topic is which::
-
-    robot: panda                 # optional: registry name or the source's robot type
-    control_rate_hz: 15          # optional
-    instruction: "pick up the red cube"   # optional; a topic mapped to `instruction` wins
-    action_convention: joint_position     # optional: joint_position | ee_delta
-    topics:
-      /joint_states:
-        feature: observation.state   # observation.state | action | observation.images.<cam>
-        fields: [position]           #   | ee_pose | gripper | instruction | extras.<name>
-        joints: [j1, j2, j3]         # optional (JointState): pick and order columns by joint name
-      /arm/command:
-        feature: action
-        fields: [position]
-      /wrist/image/compressed:
-        feature: observation.images.wrist
-      /tf:
-        feature: ee_pose
-        child_frame: tool0           # required for tf2_msgs/msg/TFMessage
-      /gripper/state:
-        feature: gripper
-        fields: [position[0]]        # field paths: a.b.c, list[i], list[a:b]
-        stamp: log_time              # auto (header.stamp when set, else log time) | header | log_time
+ROS 2 bags carry no notion of "state" or "action": a mapping (``ros2_mapping``: YAML format,
+validation, ``Ros2Mapping``) says which topic is which feature.
 
 Without ``fields``, standard messages get defaults: ``JointState`` → ``position``;
 ``PoseStamped`` → ``pose.position.{x,y,z}``, ``pose.orientation.{w,x,y,z}``; ``TFMessage`` /
@@ -49,199 +28,37 @@ import numpy as np
 
 from assets.core.files import sha256_file
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.readers.feature_keys import ACTION, OBS_IMAGES_PREFIX, OBS_STATE
+from assets.readers.ros2_mapping import (  # noqa: F401  (load_mapping: tests/pipelines/test_compare.py imports it from here)
+    MappingError,
+    Ros2Mapping,
+    TopicMapping,
+    as_mapping,
+    load_mapping,
+)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-FEATURES = ("observation.state", "action", "ee_pose", "gripper", "instruction")
-FEATURE_PREFIXES = ("observation.images.", "extras.")
-STAMP_MODES = ("auto", "header", "log_time")
-ACTION_CONVENTIONS = ("joint_position", "ee_delta")
-_PATH_RE = re.compile(r"^[A-Za-z_]\w*(\[-?\d*(:-?\d*)?\])*(\.[A-Za-z_]\w*(\[-?\d*(:-?\d*)?\])*)*$")
 _TOKEN_RE = re.compile(r"([A-Za-z_]\w*)|\[(-?\d*)(?::(-?\d*))?\]")
 
-POSE_FIELDS = ("position.x", "position.y", "position.z", "orientation.w", "orientation.x", "orientation.y",
-               "orientation.z")
-TRANSFORM_FIELDS = ("transform.translation.x", "transform.translation.y", "transform.translation.z",
-                    "transform.rotation.w", "transform.rotation.x", "transform.rotation.y", "transform.rotation.z")
+POSE_FIELDS = (
+    "position.x",
+    "position.y",
+    "position.z",
+    "orientation.w",
+    "orientation.x",
+    "orientation.y",
+    "orientation.z",
+)
+TRANSFORM_FIELDS = (
+    "transform.translation.x",
+    "transform.translation.y",
+    "transform.translation.z",
+    "transform.rotation.w",
+    "transform.rotation.x",
+    "transform.rotation.y",
+    "transform.rotation.z",
+)
 POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")
-
-
-# ---------------------------------------------------------------------------------------------
-# mapping
-
-
-class MappingError(ValueError):
-    """A topic mapping is malformed; names the file (or origin), the key and the problem."""
-
-    def __init__(self, origin: Path | str, problem: str):
-        self.origin, self.problem = origin, problem
-        super().__init__(f"{origin}: {problem}")
-
-
-@dataclass(frozen=True)
-class TopicMapping:
-    topic: str
-    feature: str
-    fields: tuple[str, ...] = ()
-    names: tuple[str, ...] | None = None  # column names (override)
-    joints: tuple[str, ...] | None = None  # JointState: select / order columns by joint name
-    child_frame: str | None = None  # TFMessage: the transform to take
-    parent_frame: str | None = None
-    stamp: str = "auto"
-
-
-@dataclass(frozen=True)
-class Ros2Mapping:
-    topics: tuple[TopicMapping, ...] = ()
-    robot: str | None = None
-    control_rate_hz: float | None = None
-    instruction: str | None = None
-    action_convention: str | None = None
-
-    def for_feature(self, feature: str) -> list[TopicMapping]:
-        return [t for t in self.topics if t.feature == feature]
-
-
-EMPTY_MAPPING = Ros2Mapping()
-_TOP_KEYS = {"topics", "robot", "control_rate_hz", "instruction", "action_convention"}
-_TOPIC_KEYS = {"feature", "fields", "names", "joints", "child_frame", "parent_frame", "stamp"}
-
-
-def load_mapping(path: str | Path) -> Ros2Mapping:
-    """Load a YAML topic mapping; raises ``MappingError`` naming the file and the bad key."""
-    import yaml
-
-    path = Path(path)
-    if not path.is_file():
-        raise MappingError(path, "mapping file not found")
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        raise MappingError(path, f"not valid YAML{where} ({getattr(exc, 'problem', exc)})") from exc
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MappingError(path, f"cannot read the mapping ({exc})") from exc
-    return parse_mapping(data, origin=path)
-
-
-def parse_mapping(data, origin: Path | str = "<mapping>") -> Ros2Mapping:
-    """Validate a mapping given as a dict (the YAML document); see the module docstring."""
-    if data is None:
-        return EMPTY_MAPPING
-    if not isinstance(data, dict):
-        raise MappingError(origin, f"the mapping must be a YAML mapping (key: value), got {type(data).__name__}")
-    _reject_unknown_keys(origin, "", data, _TOP_KEYS, "top-level ")
-    robot = data.get("robot")
-    if robot is not None and not isinstance(robot, str):
-        raise MappingError(origin, f"'robot' must be a string, got {robot!r}")
-    rate = data.get("control_rate_hz")
-    if rate is not None:
-        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
-            raise MappingError(origin, f"'control_rate_hz' must be a positive number, got {rate!r}")
-        rate = float(rate)
-    instruction = data.get("instruction")
-    if instruction is not None and not isinstance(instruction, str):
-        raise MappingError(origin, f"'instruction' must be a string, got {instruction!r}")
-    conv = data.get("action_convention")
-    if conv is not None and conv not in ACTION_CONVENTIONS:
-        raise MappingError(origin, f"'action_convention' must be one of {list(ACTION_CONVENTIONS)}, got {conv!r}")
-    topics_raw = data.get("topics") or {}
-    if not isinstance(topics_raw, dict):
-        raise MappingError(origin, f"'topics' must map topic names to settings, got {type(topics_raw).__name__}")
-    topics = []
-    for topic, spec in topics_raw.items():
-        topics.append(_parse_topic(origin, str(topic), spec))
-    for feat in ("observation.state", "action", "ee_pose", "gripper", "instruction"):
-        claimed = [t.topic for t in topics if t.feature == feat]
-        if len(claimed) > 1:
-            raise MappingError(origin, f"feature '{feat}' is mapped from several topics {claimed}; map it from one")
-    cams = [t.feature for t in topics if t.feature.startswith("observation.images.")]
-    if len(cams) != len(set(cams)):
-        raise MappingError(origin, f"a camera feature is mapped from several topics: {sorted(cams)}")
-    return Ros2Mapping(tuple(topics), robot, rate, instruction, conv)
-
-
-def _reject_unknown_keys(origin, where: str, data: dict, allowed: frozenset | set, kind: str = "") -> None:
-    unknown = sorted(set(map(str, data)) - allowed)
-    if unknown:
-        raise MappingError(origin, f"{where}unknown {kind}key(s) {unknown}; expected some of {sorted(allowed)}")
-
-
-def _str_list(origin, topic: str, key: str, value) -> tuple[str, ...]:
-    if isinstance(value, str):
-        value = [value]
-    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
-        raise MappingError(origin, f"topic '{topic}': '{key}' must be a list of strings, got {value!r}")
-    return tuple(value)
-
-
-def _parse_topic(origin, topic: str, spec) -> TopicMapping:
-    if isinstance(spec, str):
-        spec = {"feature": spec}
-    if not isinstance(spec, dict):
-        raise MappingError(origin, f"topic '{topic}': settings must be a mapping with at least 'feature', got {spec!r}")
-    _reject_unknown_keys(origin, f"topic '{topic}': ", spec, _TOPIC_KEYS)
-    feat = spec.get("feature")
-    if not isinstance(feat, str) or not (feat in FEATURES or (feat.startswith(FEATURE_PREFIXES)
-                                                               and len(feat.split(".")[-1]) > 0
-                                                               and feat not in FEATURE_PREFIXES)):
-        raise MappingError(origin, f"topic '{topic}': 'feature' must be one of {list(FEATURES)} or start with "
-                                   f"{list(FEATURE_PREFIXES)}, got {feat!r}")
-    fields = _str_list(origin, topic, "fields", spec["fields"]) if spec.get("fields") is not None else ()
-    for fp in fields:
-        if not _PATH_RE.match(fp):
-            raise MappingError(origin, f"topic '{topic}': field path '{fp}' is not of the form a.b[0].c or a[0:3]")
-    names = _str_list(origin, topic, "names", spec["names"]) if spec.get("names") is not None else None
-    joints = _str_list(origin, topic, "joints", spec["joints"]) if spec.get("joints") is not None else None
-    stamp = spec.get("stamp", "auto")
-    if stamp not in STAMP_MODES:
-        raise MappingError(origin, f"topic '{topic}': 'stamp' must be one of {list(STAMP_MODES)}, got {stamp!r}")
-    for k in ("child_frame", "parent_frame"):
-        if spec.get(k) is not None and not isinstance(spec[k], str):
-            raise MappingError(origin, f"topic '{topic}': '{k}' must be a string, got {spec[k]!r}")
-    return TopicMapping(topic, feat, fields, names, joints, spec.get("child_frame"), spec.get("parent_frame"), stamp)
-
-
-# ---------------------------------------------------------------------------------------------
-# message definitions for writing standard messages (tests, fixtures, exporters)
-
-_SEP = "=" * 80
-_TIME = "int32 sec\nuint32 nanosec"
-_HEADER = "builtin_interfaces/Time stamp\nstring frame_id"
-
-
-def _msgdef(main: str, *deps: tuple[str, str]) -> str:
-    return main + "".join(f"\n{_SEP}\nMSG: {name}\n{text}" for name, text in deps)
-
-
-_DEP_HEADER = (("std_msgs/Header", _HEADER), ("builtin_interfaces/Time", _TIME))
-_DEP_POSE = (("geometry_msgs/Pose", "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation"),
-             ("geometry_msgs/Point", "float64 x\nfloat64 y\nfloat64 z"),
-             ("geometry_msgs/Quaternion", "float64 x\nfloat64 y\nfloat64 z\nfloat64 w"))
-_DEP_TRANSFORM = (("geometry_msgs/Transform", "geometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation"),
-                  ("geometry_msgs/Vector3", "float64 x\nfloat64 y\nfloat64 z"),
-                  ("geometry_msgs/Quaternion", "float64 x\nfloat64 y\nfloat64 z\nfloat64 w"))
-_TRANSFORM_STAMPED = "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform"
-
-STANDARD_MSGDEFS: dict[str, str] = {
-    "sensor_msgs/msg/JointState": _msgdef(
-        "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort", *_DEP_HEADER),
-    "sensor_msgs/msg/CompressedImage": _msgdef("std_msgs/Header header\nstring format\nuint8[] data", *_DEP_HEADER),
-    "sensor_msgs/msg/Image": _msgdef(
-        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\n"
-        "uint8[] data", *_DEP_HEADER),
-    "geometry_msgs/msg/PoseStamped": _msgdef("std_msgs/Header header\ngeometry_msgs/Pose pose", *_DEP_HEADER,
-                                             *_DEP_POSE),
-    "geometry_msgs/msg/TransformStamped": _msgdef(_TRANSFORM_STAMPED, *_DEP_HEADER, *_DEP_TRANSFORM),
-    "tf2_msgs/msg/TFMessage": _msgdef("geometry_msgs/TransformStamped[] transforms",
-                                      ("geometry_msgs/TransformStamped", _TRANSFORM_STAMPED), *_DEP_HEADER,
-                                      *_DEP_TRANSFORM),
-    "std_msgs/msg/String": "string data",
-    "std_msgs/msg/Float64MultiArray": _msgdef(
-        "std_msgs/MultiArrayLayout layout\nfloat64[] data",
-        ("std_msgs/MultiArrayLayout", "std_msgs/MultiArrayDimension[] dim\nuint32 data_offset"),
-        ("std_msgs/MultiArrayDimension", "string label\nuint32 size\nuint32 stride")),
-}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -295,7 +112,7 @@ def _stamp_ns(msg) -> int | None:
 
 
 # ---------------------------------------------------------------------------------------------
-# reading
+# reading: scan the records, decode the kept messages, apply the mapping
 
 
 @dataclass
@@ -309,10 +126,6 @@ class _Topic:
     log_ns: list[int] = field(default_factory=list)
     data: list[bytes] = field(default_factory=list)
     n: int = 0
-
-
-
-
 
 
 def mcap_profile(path: str | Path) -> str | None:
@@ -346,117 +159,178 @@ def read_ros2_mcap(
         ``ReadResult`` with one episode per file that opens; CRC errors, truncation and
         undecodable schemas become ``SourceProblem`` records.
     """
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Header, Message, Schema, Statistics
-    from mcap.stream_reader import CRCValidationError, StreamReader
-
     path = Path(path)
     result = ReadResult()
-
-    def problem(reason: str, detail: str) -> ReadResult:
-        result.problems.append(SourceProblem(path, None, reason, detail))
-        return result
-
     try:
         mp = as_mapping(mapping)
+        _check_file(path)
+        scan = _scan(path, {t.topic for t in mp.topics})
     except MappingError as exc:
-        return problem("bad_mapping", f"{path}: {exc}")
+        return _with_problem(result, path, exc.reason, f"{path}: {exc}")
+    except _FileError as exc:
+        return _with_problem(result, path, exc.reason, str(exc))
+    notes = _scan_notes(scan)
+    decoded = _decode_topics(path, scan, {t.topic for t in mp.topics}, result, notes)
+    ep = RawEpisode(
+        source=path,
+        source_sha256=sha256_file(path),
+        episode_key=path.stem,
+        robot=mp.robot,
+        control_rate_hz=mp.control_rate_hz,
+        instruction=mp.instruction or "",
+        state=None,
+        action=None,
+        declared={"message_counts": scan.declared_counts if scan.declared_counts is not None else scan.counts},
+        action_convention=mp.action_convention,
+        problems=notes,
+    )
+    _apply_mapping(ep, mp, scan, decoded, verify_images, result, notes)
+    _declare_counts(ep, mp, scan.declared_counts)
+    result.episodes.append(ep)
+    return result
+
+
+def _with_problem(result: ReadResult, path: Path, reason: str, detail: str) -> ReadResult:
+    result.problems.append(SourceProblem(path, None, reason, detail))
+    return result
+
+
+class _FileError(ValueError):
+    """The file cannot be read as an MCAP at all; ``reason`` is the ``SourceProblem`` reason."""
+
+    def __init__(self, reason: str, message: str):
+        self.reason = reason
+        super().__init__(message)
+
+
+def _check_file(path: Path) -> None:
+    """Missing, empty, not an MCAP, or cut (no closing magic): raise ``_FileError``."""
     if not path.is_file():
-        return problem("missing_file", f"{path}: file not found")
+        raise _FileError("missing_file", f"{path}: file not found")
     size = path.stat().st_size
     if size == 0:
-        return problem("empty_file", f"{path}: empty file")
+        raise _FileError("empty_file", f"{path}: empty file")
     with open(path, "rb") as f:
         head = f.read(len(MCAP_MAGIC))
         f.seek(max(0, size - len(MCAP_MAGIC)))
         tail = f.read(len(MCAP_MAGIC))
     if head != MCAP_MAGIC:
-        return problem("not_mcap", f"{path}: not an MCAP file (no MCAP magic at the start)")
+        raise _FileError("not_mcap", f"{path}: not an MCAP file (no MCAP magic at the start)")
     if tail != MCAP_MAGIC:
-        return problem("truncated_mcap", f"{path}: truncated MCAP (no closing magic: the file was cut at {size} bytes)")
+        raise _FileError(
+            "truncated_mcap", f"{path}: truncated MCAP (no closing magic: the file was cut at {size} bytes)"
+        )
 
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    topics: dict[int, _Topic] = {}
-    stats: Statistics | None = None
-    profile = None
-    wanted = {t.topic for t in mp.topics}
+
+@dataclass
+class _Scan:
+    """The records of one file: schemas, channels, raw messages per channel, statistics."""
+
+    schemas: dict = field(default_factory=dict)  # id -> mcap.records.Schema
+    channels: dict = field(default_factory=dict)  # id -> mcap.records.Channel
+    topics: dict[int, _Topic] = field(default_factory=dict)  # channel id -> raw messages
+    stats: object | None = None  # mcap.records.Statistics
+    profile: str | None = None
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages per topic in the file."""
+        counts: dict[str, int] = {}
+        for cid, ch in sorted(self.channels.items()):
+            counts[ch.topic] = counts.get(ch.topic, 0) + (self.topics[cid].n if cid in self.topics else 0)
+        return counts
+
+    @property
+    def declared_counts(self) -> dict[str, int] | None:
+        """Messages per topic that the statistics record declares (None without one)."""
+        if self.stats is None:
+            return None
+        return {
+            self.channels[c].topic: int(n) for c, n in self.stats.channel_message_counts.items() if c in self.channels
+        }
+
+
+def _scan(path: Path, wanted: set[str]) -> _Scan:
+    """Read every record (CRCs checked); keep every message of a mapped topic, the first of the others."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Header, Message, Schema, Statistics
+    from mcap.stream_reader import CRCValidationError, StreamReader
+
+    scan = _Scan()
     try:
         with open(path, "rb") as f:
             for rec in StreamReader(f, validate_crcs=True).records:
                 if isinstance(rec, Schema):
-                    schemas[rec.id] = rec
+                    scan.schemas[rec.id] = rec
                 elif isinstance(rec, Channel):
-                    channels[rec.id] = rec
+                    scan.channels[rec.id] = rec
                 elif isinstance(rec, Message):
-                    ch = channels.get(rec.channel_id)
-                    if ch is None:
-                        return problem("corrupt_mcap", f"{path}: message on channel id {rec.channel_id} "
-                                                       "before (or without) its channel record")
-                    tp = topics.get(ch.id)
-                    if tp is None:
-                        sc = schemas.get(ch.schema_id)
-                        tp = topics[ch.id] = _Topic(ch.topic, sc.name if sc else "", sc.encoding if sc else "",
-                                                    ch.message_encoding)
-                    tp.n += 1
-                    # Keep every message of a mapped topic; only the first of the others (to probe it).
-                    if ch.topic in wanted or tp.n == 1:
-                        tp.log_ns.append(int(rec.log_time))
-                        tp.data.append(bytes(rec.data))
+                    _keep_message(path, scan, rec, wanted)
                 elif isinstance(rec, Statistics):
-                    stats = rec
+                    scan.stats = rec
                 elif isinstance(rec, Header):
-                    profile = rec.profile
+                    scan.profile = rec.profile
+    except _FileError:
+        raise
     except CRCValidationError as exc:
-        return problem("bad_crc", f"{path}: CRC check failed ({exc})")
+        raise _FileError("bad_crc", f"{path}: CRC check failed ({exc})") from exc
     except (McapError, EOFError, OSError, ValueError, KeyError, IndexError) as exc:
-        return problem("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})")
+        raise _FileError("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})") from exc
     except Exception as exc:  # zstd / lz4 decompression errors come from their own libraries
-        return problem("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})")
+        raise _FileError("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})") from exc
+    return scan
 
+
+def _keep_message(path: Path, scan: _Scan, rec, wanted: set[str]) -> None:
+    ch = scan.channels.get(rec.channel_id)
+    if ch is None:
+        raise _FileError(
+            "corrupt_mcap", f"{path}: message on channel id {rec.channel_id} before (or without) its channel record"
+        )
+    tp = scan.topics.get(ch.id)
+    if tp is None:
+        sc = scan.schemas.get(ch.schema_id)
+        tp = scan.topics[ch.id] = _Topic(
+            ch.topic, sc.name if sc else "", sc.encoding if sc else "", ch.message_encoding
+        )
+    tp.n += 1
+    # Keep every message of a mapped topic; only the first of the others (to probe it).
+    if ch.topic in wanted or tp.n == 1:
+        tp.log_ns.append(int(rec.log_time))
+        tp.data.append(bytes(rec.data))
+
+
+def _scan_notes(scan: _Scan) -> list[str]:
+    """The episode's first notes: profile, topics with their schemas and counts, statistics mismatches."""
     notes: list[str] = []
-    if profile not in ("ros2", None):
-        notes.append(f"MCAP profile is '{profile}', not 'ros2'")
-    counts = {}
-    for cid, ch in sorted(channels.items()):
-        counts[ch.topic] = counts.get(ch.topic, 0) + (topics[cid].n if cid in topics else 0)
-    declared_counts = ({channels[c].topic: int(n) for c, n in stats.channel_message_counts.items() if c in channels}
-                       if stats is not None else None)
-    summary = ", ".join(f"{ch.topic} ({schemas[ch.schema_id].name if ch.schema_id in schemas else 'no schema'}): "
-                        f"{counts[ch.topic]}" for ch in channels.values())
+    if scan.profile not in ("ros2", None):
+        notes.append(f"MCAP profile is '{scan.profile}', not 'ros2'")
+    counts, declared = scan.counts, scan.declared_counts
+    summary = ", ".join(
+        f"{ch.topic} ({scan.schemas[ch.schema_id].name if ch.schema_id in scan.schemas else 'no schema'}): "
+        f"{counts[ch.topic]}"
+        for ch in scan.channels.values()
+    )
     notes.append(f"topics: {summary or 'none'}")
-    if declared_counts is not None:
-        for t, n in declared_counts.items():
-            if counts.get(t, 0) != n:
-                notes.append(f"statistics record declares {n} messages on {t}, the file holds {counts.get(t, 0)}")
+    for t, n in (declared or {}).items():
+        if counts.get(t, 0) != n:
+            notes.append(f"statistics record declares {n} messages on {t}, the file holds {counts.get(t, 0)}")
+    return notes
 
-    # Decode: every message of a mapped topic, the first message of the others.
+
+def _decode_topics(
+    path: Path, scan: _Scan, wanted: set[str], result: ReadResult, notes: list[str]
+) -> dict[str, tuple[_Topic, list]]:
+    """Decode every kept message: {mapped topic: (topic, messages with None for undecodable ones)}."""
     from mcap_ros2.decoder import DecoderFactory
 
     factory = DecoderFactory()
     decoded: dict[str, tuple[_Topic, list]] = {}
-    for cid, tp in topics.items():
-        ch = channels[cid]
-        sc = schemas.get(ch.schema_id)
+    for cid, tp in scan.topics.items():
+        ch = scan.channels[cid]
         where = f"{path}: topic {tp.topic} (schema {tp.schema_name or 'none'}, {tp.schema_encoding or 'no'} encoding)"
-        err = io.StringIO()
-        try:
-            with contextlib.redirect_stderr(err):
-                dec = factory.decoder_for(ch.message_encoding, sc)
-        except Exception as exc:  # the vendored rosidl parser raises its own exception types
-            said = err.getvalue().strip().replace("\n", " ")
-            result.problems.append(SourceProblem(path, path.stem, "undecodable_schema",
-                                                 f"{where}: the ROS 2 decoder rejects the schema "
-                                                 f"({type(exc).__name__}: {exc}{'; ' + said if said else ''}); "
-                                                 f"its {tp.n} messages are not read"))
-            continue
+        dec = _decoder(factory, path, ch, scan.schemas.get(ch.schema_id), tp, where, wanted, result, notes)
         if dec is None:
-            if tp.topic in wanted:
-                result.problems.append(SourceProblem(path, path.stem, "undecodable_schema",
-                                                     f"{where}: no ROS 2 decoder for message encoding "
-                                                     f"'{ch.message_encoding}'; its {tp.n} messages are not read"))
-            else:
-                notes.append(f"topic {tp.topic}: message encoding '{ch.message_encoding}' is not CDR (not decoded)")
             continue
         msgs, bad, first_err = [], [], None
         for i, data in enumerate(tp.data):
@@ -467,62 +341,110 @@ def read_ros2_mcap(
                 bad.append(i)
                 first_err = first_err or f"{type(exc).__name__}: {exc}"
         if bad:
-            result.problems.append(SourceProblem(path, path.stem, "undecodable_message",
-                                                 f"{where}: {len(bad)} of {len(tp.data)} messages do not decode "
-                                                 f"(first at #{bad[0]}: {first_err}); they are dropped"))
+            result.problems.append(
+                SourceProblem(
+                    path,
+                    path.stem,
+                    "undecodable_message",
+                    f"{where}: {len(bad)} of {len(tp.data)} messages do not decode "
+                    f"(first at #{bad[0]}: {first_err}); they are dropped",
+                )
+            )
         if tp.topic in wanted:
             decoded[tp.topic] = (tp, msgs)
+    return decoded
 
-    ep = RawEpisode(
-        source=path, source_sha256=sha256_file(path), episode_key=path.stem, robot=mp.robot,
-        control_rate_hz=mp.control_rate_hz, instruction=mp.instruction or "", state=None, action=None,
-        declared={"message_counts": declared_counts if declared_counts is not None else counts},
-        action_convention=mp.action_convention, problems=notes,
-    )
+
+def _decoder(
+    factory, path: Path, ch, sc, tp: _Topic, where: str, wanted: set[str], result: ReadResult, notes: list[str]
+):
+    """The channel's CDR decoder, or None (a rejected schema or a non-CDR encoding is reported)."""
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            dec = factory.decoder_for(ch.message_encoding, sc)
+    except Exception as exc:  # the vendored rosidl parser raises its own exception types
+        said = err.getvalue().strip().replace("\n", " ")
+        result.problems.append(
+            SourceProblem(
+                path,
+                path.stem,
+                "undecodable_schema",
+                f"{where}: the ROS 2 decoder rejects the schema "
+                f"({type(exc).__name__}: {exc}{'; ' + said if said else ''}); "
+                f"its {tp.n} messages are not read",
+            )
+        )
+        return None
+    if dec is None:
+        if tp.topic in wanted:
+            result.problems.append(
+                SourceProblem(
+                    path,
+                    path.stem,
+                    "undecodable_schema",
+                    f"{where}: no ROS 2 decoder for message encoding "
+                    f"'{ch.message_encoding}'; its {tp.n} messages are not read",
+                )
+            )
+        else:
+            notes.append(f"topic {tp.topic}: message encoding '{ch.message_encoding}' is not CDR (not decoded)")
+    return dec
+
+
+def _apply_mapping(
+    ep: RawEpisode,
+    mp: Ros2Mapping,
+    scan: _Scan,
+    decoded: dict[str, tuple[_Topic, list]],
+    verify_images: bool,
+    result: ReadResult,
+    notes: list[str],
+) -> None:
+    """Fill the episode's features from the mapped topics; a topic whose fields do not fit is a problem."""
+    path, counts = ep.source, scan.counts
     for tm in mp.topics:
         if tm.topic not in counts:
             notes.append(f"mapped topic {tm.topic} ({tm.feature}) is not in the file")
             continue
         if tm.topic not in decoded:
-            continue  # reported above as a SourceProblem
+            continue  # reported as a SourceProblem while decoding
         tp, msgs = decoded[tm.topic]
+        where = f"{path}: topic {tm.topic} (schema {tp.schema_name})"
         try:
             _apply(ep, tm, tp, msgs, verify_images, notes)
         except _MapError as exc:
-            result.problems.append(SourceProblem(path, path.stem, "bad_field",
-                                                 f"{path}: topic {tm.topic} (schema {tp.schema_name}): {exc}"))
+            result.problems.append(SourceProblem(path, path.stem, exc.reason, f"{where}: {exc}"))
         except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:  # a message unlike its type
-            result.problems.append(SourceProblem(path, path.stem, "bad_field",
-                                                 f"{path}: topic {tm.topic} (schema {tp.schema_name}): messages do "
-                                                 f"not have the fields of a {tp.schema_name} ({type(exc).__name__}: {exc})"))
-    for feat in ("observation.state", "action"):
+            result.problems.append(
+                SourceProblem(
+                    path,
+                    path.stem,
+                    "bad_field",
+                    f"{where}: messages do not have the fields of a {tp.schema_name} ({type(exc).__name__}: {exc})",
+                )
+            )
+    for feat in (OBS_STATE, ACTION):
         if not mp.for_feature(feat):
             notes.append(f"no topic mapped to {feat}")
-    if declared_counts is not None:
-        st = mp.for_feature("observation.state")
-        if st and st[0].topic in declared_counts:
-            ep.declared["n_ticks"] = declared_counts[st[0].topic]
-        cams = [t for t in mp.topics if t.feature.startswith("observation.images.")]
-        if len(cams) == 1 and cams[0].topic in declared_counts:
-            ep.declared["n_frames"] = declared_counts[cams[0].topic]
-    result.episodes.append(ep)
-    return result
+
+
+def _declare_counts(ep: RawEpisode, mp: Ros2Mapping, declared_counts: dict[str, int] | None) -> None:
+    """Ticks and frames the statistics record declares for the state topic and the one camera."""
+    if declared_counts is None:
+        return
+    st = mp.for_feature(OBS_STATE)
+    if st and st[0].topic in declared_counts:
+        ep.declared["n_ticks"] = declared_counts[st[0].topic]
+    cams = [t for t in mp.topics if t.feature.startswith(OBS_IMAGES_PREFIX)]
+    if len(cams) == 1 and cams[0].topic in declared_counts:
+        ep.declared["n_frames"] = declared_counts[cams[0].topic]
 
 
 class _MapError(ValueError):
-    pass
+    """A mapped field does not fit the topic's messages."""
 
-
-def as_mapping(mapping) -> Ros2Mapping:
-    if mapping is None:
-        return EMPTY_MAPPING
-    if isinstance(mapping, Ros2Mapping):
-        return mapping
-    if isinstance(mapping, dict):
-        return parse_mapping(mapping)
-    if isinstance(mapping, (str, Path)):
-        return load_mapping(mapping)
-    raise MappingError("<mapping>", f"expected a Ros2Mapping, dict or YAML path, got {type(mapping).__name__}")
+    reason = "bad_field"
 
 
 def _default_fields(short: str, feature: str) -> tuple[str, ...]:
@@ -546,8 +468,8 @@ def _default_fields(short: str, feature: str) -> tuple[str, ...]:
 def _apply(ep: RawEpisode, tm: TopicMapping, tp: _Topic, msgs: list, verify_images: bool, notes: list[str]) -> None:
     short = _short_type(tp.schema_name)
     pairs = [(t, m) for t, m in zip(tp.log_ns, msgs) if m is not None]
-    if tm.feature.startswith("observation.images."):
-        cam = tm.feature[len("observation.images."):]
+    if tm.feature.startswith(OBS_IMAGES_PREFIX):
+        cam = tm.feature[len(OBS_IMAGES_PREFIX) :]
         imgs = _images(tm, short, pairs, verify_images, notes)
         if imgs is not None:
             ep.images[cam] = imgs
@@ -572,12 +494,12 @@ def _apply(ep: RawEpisode, tm: TopicMapping, tp: _Topic, msgs: list, verify_imag
     arr = _numeric_stream(tm, short, pairs, notes)
     if arr is None:
         return
-    if tm.feature == "observation.state":
+    if tm.feature == OBS_STATE:
         ep.state = arr
-    elif tm.feature == "action":
+    elif tm.feature == ACTION:
         ep.action = arr
     elif tm.feature.startswith("extras."):
-        ep.extras[tm.feature[len("extras."):]] = arr
+        ep.extras[tm.feature[len("extras.") :]] = arr
     else:  # ee_pose, gripper
         ep.extras[tm.feature] = arr
 
@@ -590,11 +512,15 @@ def _tf_pairs(tm: TopicMapping, pairs: list, notes: list[str]) -> list:
     for t, m in pairs:
         for tr in m.transforms:
             seen.add(tr.child_frame_id)
-            if tr.child_frame_id == tm.child_frame and (tm.parent_frame is None or tr.header.frame_id == tm.parent_frame):
+            if tr.child_frame_id == tm.child_frame and (
+                tm.parent_frame is None or tr.header.frame_id == tm.parent_frame
+            ):
                 out.append((t, tr))
     if not out:
-        notes.append(f"{tm.topic}: no transform to child frame '{tm.child_frame}' "
-                     f"(child frames present: {sorted(seen) or 'none'})")
+        notes.append(
+            f"{tm.topic}: no transform to child frame '{tm.child_frame}' "
+            f"(child frames present: {sorted(seen) or 'none'})"
+        )
     return out
 
 
@@ -630,8 +556,9 @@ def _numeric_stream(tm: TopicMapping, short: str, pairs: list, notes: list[str])
         times.append(t)
         header_stamps.append(_stamp_ns(m))
     if reordered and not tm.joints:
-        notes.append(f"{tm.topic}: joint names differ from the first message's in {reordered} messages "
-                     "(columns matched by name)")
+        notes.append(
+            f"{tm.topic}: joint names differ from the first message's in {reordered} messages (columns matched by name)"
+        )
     if missing:
         notes.append(f"{tm.topic}: {missing} joint values missing (NaN) when matching columns by name")
     widths = {r.size for r in rows}
@@ -726,15 +653,18 @@ def _images(tm: TopicMapping, short: str, pairs: list, verify: bool, notes: list
         index.append(i)
         header_stamps.append(_stamp_ns(m))
     if dropped:
-        notes.append(f"{tm.topic}: {len(dropped)} of {len(pairs)} frames undecodable and dropped "
-                     f"(first: frame {dropped[0][0]}, {dropped[0][1]})")
+        notes.append(
+            f"{tm.topic}: {len(dropped)} of {len(pairs)} frames undecodable and dropped "
+            f"(first: frame {dropped[0][0]}, {dropped[0][1]})"
+        )
     if not frames:
         notes.append(f"{tm.topic} ({tm.feature}): no decodable frames")
         return None
     t_ns = _times(tm, np.asarray(times, dtype=np.int64), header_stamps, notes)
     order = np.argsort(t_ns, kind="stable")
-    return TimedImages(t_ns[order], [frames[i] for i in order], enc0 or "jpeg", hw[0], hw[1],
-                       np.asarray(index, dtype=np.int64)[order])
+    return TimedImages(
+        t_ns[order], [frames[i] for i in order], enc0 or "jpeg", hw[0], hw[1], np.asarray(index, dtype=np.int64)[order]
+    )
 
 
 def _raw_image(m) -> np.ndarray:

@@ -21,13 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
+from assets.core import mcap_schema as S
 from assets.core.files import sha256_file
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
-from assets.core import mcap_schema as S
 from assets.readers.lerobot_local import is_lerobot_folder, read_lerobot
 from assets.readers.own_mcap import Recording, RecordingError, read_recording
 from assets.readers.rlds import read_rlds
-from assets.readers.ros2_mcap import MCAP_MAGIC, MappingError, Ros2Mapping, as_mapping, mcap_profile, read_ros2_mcap
+from assets.readers.ros2_mapping import MappingError, Ros2Mapping, as_mapping
+from assets.readers.ros2_mcap import MCAP_MAGIC, mcap_profile, read_ros2_mcap
 
 MCAP_SUFFIX = ".mcap"
 
@@ -70,8 +71,9 @@ def read_source(path: str | Path, mapping: Ros2Mapping | dict | str | Path | Non
     try:
         return _read(path, mapping)
     except Exception as exc:  # the last line of defence: report, never raise from deep inside a library
-        return ReadResult(problems=[SourceProblem(path, None, "reader_error",
-                                                  f"{path}: reader failed ({type(exc).__name__}: {exc})")])
+        return ReadResult(
+            problems=[SourceProblem(path, None, "reader_error", f"{path}: reader failed ({type(exc).__name__}: {exc})")]
+        )
 
 
 def _problem(path: Path, reason: str, detail: str) -> ReadResult:
@@ -96,21 +98,27 @@ def _read(path: Path, mapping) -> ReadResult:
         try:
             mp = as_mapping(mapping)
         except MappingError as exc:
-            return _problem(path, "bad_mapping", f"{path}: {exc}")
+            return _problem(path, exc.reason, f"{path}: {exc}")
         return read_ros2_mcap(path, mp)
     if fmt == "mcap":
-        return _problem(path, "unknown_format", f"{path}: MCAP with profile '{mcap_profile(path)}' "
-                                                f"(supported: '{S.PROFILE}', 'ros2')")
-    return _problem(path, "unknown_format", f"{path}: unknown format (not a LeRobot folder, an RLDS "
-                                            "*.tfrecord* shard or an MCAP file)")
+        return _problem(
+            path,
+            "unknown_format",
+            f"{path}: MCAP with profile '{mcap_profile(path)}' (supported: '{S.PROFILE}', 'ros2')",
+        )
+    return _problem(
+        path,
+        "unknown_format",
+        f"{path}: unknown format (not a LeRobot folder, an RLDS *.tfrecord* shard or an MCAP file)",
+    )
 
 
 def _read_folder(path: Path, mapping) -> ReadResult:
-    files = sorted(p for p in path.rglob("*") if p.is_file()
-                   and (".tfrecord" in p.name or p.suffix == MCAP_SUFFIX))
+    files = sorted(p for p in path.rglob("*") if p.is_file() and (".tfrecord" in p.name or p.suffix == MCAP_SUFFIX))
     if not files:
-        return _problem(path, "unknown_format", f"{path}: folder holds no LeRobot meta/info.json, "
-                                                "*.tfrecord* or *.mcap files")
+        return _problem(
+            path, "unknown_format", f"{path}: folder holds no LeRobot meta/info.json, *.tfrecord* or *.mcap files"
+        )
     result = ReadResult()
     for f in files:
         result.extend(read_source(f, mapping))
@@ -132,7 +140,9 @@ def note_duplicates(episodes: list[RawEpisode]) -> None:
         key = h.hexdigest()
         first = seen.setdefault(key, ep)
         if first is not ep:
-            ep.problems.append(f"same state and action as {first.source} [{first.episode_key}]: likely a duplicate episode")
+            ep.problems.append(
+                f"same state and action as {first.source} [{first.episode_key}]: likely a duplicate episode"
+            )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -140,31 +150,19 @@ def note_duplicates(episodes: list[RawEpisode]) -> None:
 
 
 def _reason_for(exc: RecordingError, path: Path) -> str:
-    p = exc.problem
-    if p == "file not found":
-        return "missing_file"
-    if p == "empty file":
-        return "empty_file"
-    if p.startswith("unknown MCAP profile"):
-        return "unknown_format"
-    if p.startswith("missing topic"):
-        return "missing_topic"
-    if p.startswith("missing '") and "metadata" in p:
-        return "missing_metadata"
-    if "undecodable camera image" in p:
-        return "undecodable_image"
-    if "CRCValidationError" in p or "crc validation failed" in p.lower():
-        return "bad_crc"
-    if p.startswith("corrupt or truncated"):
-        try:
-            with open(path, "rb") as f:
-                f.seek(-len(MCAP_MAGIC), 2)
-                if f.read() != MCAP_MAGIC:
-                    return "truncated_mcap"
-        except OSError:
-            pass
-        return "corrupt_mcap"
-    return "bad_recording"
+    """The error's own reason; a corrupt MCAP without its closing magic is a truncated one."""
+    if exc.reason == "corrupt_mcap" and not _ends_with_magic(path):
+        return "truncated_mcap"
+    return exc.reason
+
+
+def _ends_with_magic(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            f.seek(-len(MCAP_MAGIC), 2)
+            return f.read() == MCAP_MAGIC
+    except OSError:
+        return True  # cannot tell: leave it corrupt
 
 
 def read_own_mcap(path: str | Path) -> ReadResult:
@@ -182,8 +180,6 @@ def read_own_mcap(path: str | Path) -> ReadResult:
         return _problem(path, _reason_for(exc, path), str(exc))
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         return _problem(path, "bad_recording", f"{path}: cannot convert to an episode ({type(exc).__name__}: {exc})")
-
-
 
 
 def recording_to_raw(rec: Recording) -> RawEpisode:
@@ -207,14 +203,16 @@ def recording_to_raw(rec: Recording) -> RawEpisode:
 
     extras: dict[str, TimedArray] = {}
     grip = [m.get("gripper") for m in js.messages]
-    extras["gripper"] = TimedArray(js.log_time_ns.copy(),
-                                   np.array([[np.nan if g is None else g] for g in grip], dtype=float), ["gripper"])
+    extras["gripper"] = TimedArray(
+        js.log_time_ns.copy(), np.array([[np.nan if g is None else g] for g in grip], dtype=float), ["gripper"]
+    )
     if S.TOPIC_EE_POSE in rec.streams:
         ee = rec.stream(S.TOPIC_EE_POSE)
         pos = rec.array(S.TOPIC_EE_POSE, "position")
         quat = rec.array(S.TOPIC_EE_POSE, "quaternion_wxyz")
-        extras["ee_pose"] = TimedArray(ee.log_time_ns.copy(), np.hstack([pos, quat]),
-                                       ["x", "y", "z", "qw", "qx", "qy", "qz"])
+        extras["ee_pose"] = TimedArray(
+            ee.log_time_ns.copy(), np.hstack([pos, quat]), ["x", "y", "z", "qw", "qx", "qy", "qz"]
+        )
     else:
         notes.append(f"no {S.TOPIC_EE_POSE} topic")
 
@@ -227,8 +225,11 @@ def recording_to_raw(rec: Recording) -> RawEpisode:
         h = headers[0].get("height") if headers else cm.get("height")
         w = headers[0].get("width") if headers else cm.get("width")
         images["rgb"] = TimedImages(
-            t_ns=cam.log_time_ns.copy(), frames=frames, encoding="jpeg",
-            height=int(h) if h is not None else None, width=int(w) if w is not None else None,
+            t_ns=cam.log_time_ns.copy(),
+            frames=frames,
+            encoding="jpeg",
+            height=int(h) if h is not None else None,
+            width=int(w) if w is not None else None,
             frame_indices=np.array([hd.get("frame_index", i) for i, hd in enumerate(headers)], dtype=np.int64),
         )
     else:
@@ -240,10 +241,19 @@ def recording_to_raw(rec: Recording) -> RawEpisode:
             declared[k] = int(md[k])
     rate = md.get("control_rate_hz")
     return RawEpisode(
-        source=path, source_sha256=sha256_file(path), episode_key=md.get("episode_id", path.stem),
+        source=path,
+        source_sha256=sha256_file(path),
+        episode_key=md.get("episode_id", path.stem),
         robot=md.get("robot") or (rec.embodiment or {}).get("robot"),
         control_rate_hz=float(rate) if rate is not None else None,
-        instruction=str(rec.instruction.get("text", "")), state=state, action=action, images=images, extras=extras,
-        declared=declared, embodiment=rec.embodiment, labels=rec.labels, action_convention=convention,
+        instruction=str(rec.instruction.get("text", "")),
+        state=state,
+        action=action,
+        images=images,
+        extras=extras,
+        declared=declared,
+        embodiment=rec.embodiment,
+        labels=rec.labels,
+        action_convention=convention,
         problems=notes,
     )

@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import struct
 from pathlib import Path
 
 import numpy as np
@@ -13,17 +12,19 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from PIL import Image
+from reader_encoders import STANDARD_MSGDEFS, encode_example, write_tfrecord
 
 from assets.core.types import ReadResult
 from assets.readers import rlds
 from assets.readers.lerobot_local import read_lerobot
+from assets.readers.own_mcap import RecordingError, read_recording
+from assets.readers.ros2_mapping import MappingError, load_mapping, parse_mapping
+from assets.readers.ros2_mcap import read_ros2_mcap
 from assets.readers.sources import detect_format, read_source
-from assets.readers.ros2_mcap import STANDARD_MSGDEFS, MappingError, load_mapping, parse_mapping, read_ros2_mcap
+from assets.readers.tf_example import Example, ExampleError, parse_example
+from assets.readers.tfrecord import CRC32C_IMPLEMENTATION, crc32c, iter_tfrecord, masked_crc32c
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-
-
 
 
 def _jpeg(value: int | np.ndarray, size: int = 16) -> bytes:
@@ -45,54 +46,154 @@ def _reasons(res: ReadResult) -> list[str]:
 # RLDS
 
 
-def test_crc32c_matches_the_reference_and_the_plain_loop():
-    assert rlds.crc32c(b"123456789") == 0xE3069283  # RFC 3720 check value
-    assert rlds.crc32c(b"") == 0
-    rng = np.random.default_rng(0)
-    for n in (1, 3, 4, 255, 1023, 1024, 1025, 4096 + 7, 70_001):
-        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
-        assert rlds.crc32c(data) == rlds._crc_register_py(data, 0xFFFFFFFF) ^ 0xFFFFFFFF, n
+def test_crc32c_is_the_c_implementation_and_matches_the_reference_vectors():
+    assert CRC32C_IMPLEMENTATION == "c"
+    assert crc32c(b"") == 0
+    assert crc32c(b"123456789") == 0xE3069283  # the CRC-32C check value
+    # RFC 3720 (iSCSI) appendix B.4
+    assert crc32c(bytes(32)) == 0x8A9136AA
+    assert crc32c(b"\xff" * 32) == 0x62A8AB43
+    assert crc32c(bytes(range(32))) == 0x46DD794E
+    assert crc32c(bytes(range(31, -1, -1))) == 0x113FDB5C
+
+
+def test_tfrecord_masking():
+    # rotate right by 15 bits, add 0xA282EAD8 (mod 2**32)
+    assert masked_crc32c(b"") == 0xA282EAD8
+    c = 0xE3069283
+    assert masked_crc32c(b"123456789") == (((c >> 15) | (c << 17)) + 0xA282EAD8) & 0xFFFFFFFF == 0xC78AB0E5
+    # An empty record as TensorFlow writes it: 8 zero bytes of length, 29 03 98 07, (no payload), d8 ea 82 a2.
+    assert masked_crc32c(bytes(8)) == 0x07980329
+
+
+def _varint(v: int) -> bytes:
+    v &= (1 << 64) - 1
+    out = bytearray()
+    while True:
+        out.append((v & 0x7F) | (0x80 if v > 0x7F else 0))
+        v >>= 7
+        if not v:
+            return bytes(out)
+
+
+def _ld(num: int, data: bytes) -> bytes:
+    """A length-delimited protobuf field."""
+    return _varint((num << 3) | 2) + _varint(len(data)) + data
 
 
 def test_example_decoder_reads_packed_and_unpacked_lists():
-    payload = rlds.encode_example({"b": [b"ab", b""], "f": np.array([1.5, -2.0], np.float32),
-                                   "i": np.array([-1, 7, 2**40])})
-    ex = rlds.parse_example(payload)
+    # Hand-typed wire bytes: Example{features{feature{key: "a", value{float_list{value: [1.5]}}}}}
+    golden = bytes.fromhex("0a0f0a0d0a0161120812060a040000c03f")
+    assert parse_example(golden) == {"a": pytest.approx(np.array([1.5], np.float32))}
+    assert encode_example({"a": np.array([1.5], np.float32)}) == golden
+    payload = encode_example(
+        {
+            "b": [b"ab", b""],
+            "f": np.array([1.5, -2.0], np.float32),
+            "i": np.array([-1, 7, 2**40]),
+            "e": np.zeros(0, np.float32),
+        }
+    )
+    ex = parse_example(payload)
+    assert list(ex) == ["b", "e", "f", "i"]  # by key
     assert ex["b"] == [b"ab", b""]
+    assert ex["f"].dtype == np.float32 and ex["i"].dtype == np.int64 and ex["e"].dtype == np.float32
     np.testing.assert_array_equal(ex["f"], [1.5, -2.0])
     np.testing.assert_array_equal(ex["i"], [-1, 7, 2**40])
+    assert ex["e"].size == 0
     # Unpacked encodings: each float a fixed32 field (wire type 5), each int64 a varint field.
-    floats = b"".join(b"\x0d" + struct.pack("<f", v) for v in (0.5, 3.0))
-    ints = b"".join(b"\x08" + rlds._enc_varint(v) for v in (-5, 9))
-    feat_f = rlds._len_delim(2, floats)
-    feat_i = rlds._len_delim(3, ints)
-    entries = (rlds._len_delim(1, rlds._len_delim(1, b"uf") + rlds._len_delim(2, feat_f))
-               + rlds._len_delim(1, rlds._len_delim(1, b"ui") + rlds._len_delim(2, feat_i)))
-    ex = rlds.parse_example(rlds._len_delim(1, entries))
+    floats = b"".join(b"\x0d" + np.float32(v).tobytes() for v in (0.5, 3.0))
+    ints = b"".join(b"\x08" + _varint(v) for v in (-5, 9))
+    entries = (
+        _ld(1, _ld(1, b"uf") + _ld(2, _ld(2, floats)))
+        + _ld(1, _ld(1, b"ui") + _ld(2, _ld(3, ints)))
+        + _ld(1, _ld(1, b"none") + _ld(2, b""))
+    )
+    ex = parse_example(_ld(1, entries))
     np.testing.assert_array_equal(ex["uf"], [0.5, 3.0])
     np.testing.assert_array_equal(ex["ui"], [-5, 9])
-    with pytest.raises(rlds.ProtoError):
-        rlds.parse_example(payload[:-3])
+    assert ex["none"].dtype == np.float32 and ex["none"].size == 0  # a Feature with no kind set
+    with pytest.raises(ExampleError, match=r"^shard.tfrecord: not a tf.train.Example") as err:
+        parse_example(payload[:-3], "shard.tfrecord")
+    assert err.value.reason == "bad_protobuf"
+
+
+def test_example_classes_match_tensorflows_protos():
+    d = Example.DESCRIPTOR
+    assert d.full_name == "tensorflow.Example" and d.file.name == "tensorflow/core/example/example.proto"
+    features = d.fields_by_name["features"].message_type
+    assert features.full_name == "tensorflow.Features"
+    entry = features.fields_by_name["feature"].message_type
+    assert entry.GetOptions().map_entry and entry.fields_by_name["key"].type == entry.fields_by_name["key"].TYPE_STRING
+    feature = entry.fields_by_name["value"].message_type
+    assert feature.file.name == "tensorflow/core/example/feature.proto"
+    assert [f.name for f in feature.oneofs_by_name["kind"].fields] == ["bytes_list", "float_list", "int64_list"]
+    assert [f.number for f in feature.fields] == [1, 2, 3]
+    for name, typ, packed in (
+        ("bytes_list", "TYPE_BYTES", False),
+        ("float_list", "TYPE_FLOAT", True),
+        ("int64_list", "TYPE_INT64", True),
+    ):
+        value = feature.fields_by_name[name].message_type.fields_by_name["value"]
+        assert value.number == 1 and value.type == getattr(value, typ) and value.GetOptions().packed is packed
+
+
+def test_bad_protobuf_record_is_a_problem_naming_the_record(tmp_path):
+    path = tmp_path / "x.tfrecord-00000-of-00001"
+    good = encode_example({"steps/action": np.zeros(14, np.float32), "steps/is_first": np.array([1, 0])})
+    write_tfrecord(path, [good, b"\x0a\x05\x0a"])
+    res = rlds.read_rlds(path)
+    assert len(res.episodes) == 1 and _reasons(res) == ["bad_protobuf"]
+    p = res.problems[0]
+    assert p.episode_key == "episode_000001" and p.detail.startswith(f"{path}: record 1 at byte ")
+    assert "not a tf.train.Example" in p.detail
 
 
 FEATURES_JSON = {
-    "featuresDict": {"features": {
-        "steps": {"sequence": {"feature": {"featuresDict": {"features": {
-            "action": {"tensor": {"shape": {"dimensions": ["7"]}, "dtype": "float32"}},
-            "reward": {"tensor": {"shape": {}, "dtype": "float32"}},
-            "is_first": {"tensor": {"shape": {}, "dtype": "bool"}},
-            "language_instruction": {"pythonClassName": "tensorflow_datasets.core.features.text_feature.Text"},
-            "observation": {"featuresDict": {"features": {
-                "state": {"tensor": {"shape": {"dimensions": ["7"]}, "dtype": "float32"}},
-                "image_0": {"image": {"shape": {"dimensions": ["16", "16", "3"]}, "dtype": "uint8",
-                                      "encodingFormat": "jpeg"}},
-                "image_1": {"image": {"shape": {"dimensions": ["16", "16", "3"]}, "dtype": "uint8",
-                                      "encodingFormat": "jpeg"}},
-            }}},
-        }}}}},
-        "episode_metadata": {"featuresDict": {"features": {
-            "has_image_1": {"tensor": {"shape": {}, "dtype": "bool"}}}}},
-    }}
+    "featuresDict": {
+        "features": {
+            "steps": {
+                "sequence": {
+                    "feature": {
+                        "featuresDict": {
+                            "features": {
+                                "action": {"tensor": {"shape": {"dimensions": ["7"]}, "dtype": "float32"}},
+                                "reward": {"tensor": {"shape": {}, "dtype": "float32"}},
+                                "is_first": {"tensor": {"shape": {}, "dtype": "bool"}},
+                                "language_instruction": {
+                                    "pythonClassName": "tensorflow_datasets.core.features.text_feature.Text"
+                                },
+                                "observation": {
+                                    "featuresDict": {
+                                        "features": {
+                                            "state": {"tensor": {"shape": {"dimensions": ["7"]}, "dtype": "float32"}},
+                                            "image_0": {
+                                                "image": {
+                                                    "shape": {"dimensions": ["16", "16", "3"]},
+                                                    "dtype": "uint8",
+                                                    "encodingFormat": "jpeg",
+                                                }
+                                            },
+                                            "image_1": {
+                                                "image": {
+                                                    "shape": {"dimensions": ["16", "16", "3"]},
+                                                    "dtype": "uint8",
+                                                    "encodingFormat": "jpeg",
+                                                }
+                                            },
+                                        }
+                                    }
+                                },
+                            }
+                        }
+                    }
+                }
+            },
+            "episode_metadata": {
+                "featuresDict": {"features": {"has_image_1": {"tensor": {"shape": {}, "dtype": "bool"}}}}
+            },
+        }
+    }
 }
 
 
@@ -101,26 +202,35 @@ def _rlds_episode(n: int, seed: int, text: str, bad_frame: int | None = None) ->
     cam0 = [_jpeg(_noise(seed * 100 + i)) for i in range(n)]
     if bad_frame is not None:
         cam0[bad_frame] = b"\xff\xd8\xff\xe0 not a jpeg"
-    return rlds.encode_example({
-        "steps/observation/state": rng.normal(size=n * 7).astype(np.float32),
-        "steps/action": rng.normal(size=n * 7).astype(np.float32),
-        "steps/reward": np.zeros(n, np.float32),
-        "steps/is_first": np.array([1] + [0] * (n - 1)),
-        "steps/language_instruction": [text.encode()] * n,
-        "steps/observation/image_0": cam0,
-        "steps/observation/image_1": [_jpeg(0)] * n,  # a blank camera
-        "episode_metadata/has_image_1": np.array([0]),
-    })
+    return encode_example(
+        {
+            "steps/observation/state": rng.normal(size=n * 7).astype(np.float32),
+            "steps/action": rng.normal(size=n * 7).astype(np.float32),
+            "steps/reward": np.zeros(n, np.float32),
+            "steps/is_first": np.array([1] + [0] * (n - 1)),
+            "steps/language_instruction": [text.encode()] * n,
+            "steps/observation/image_0": cam0,
+            "steps/observation/image_1": [_jpeg(0)] * n,  # a blank camera
+            "episode_metadata/has_image_1": np.array([0]),
+        }
+    )
 
 
 @pytest.fixture
 def rlds_file(tmp_path) -> Path:
     (tmp_path / "features.json").write_text(json.dumps(FEATURES_JSON))
-    (tmp_path / "dataset_info.json").write_text(json.dumps({"name": "toy_rlds", "splits": [
-        {"name": "train", "shardLengths": ["3"]}]}))
+    (tmp_path / "dataset_info.json").write_text(
+        json.dumps({"name": "toy_rlds", "splits": [{"name": "train", "shardLengths": ["3"]}]})
+    )
     path = tmp_path / "toy_rlds-train.tfrecord-00000-of-00001"
-    rlds.write_tfrecord(path, [_rlds_episode(12, 1, "push the cube"), _rlds_episode(11, 2, "open the drawer", 4),
-                               _rlds_episode(10, 3, "push the cube")])
+    write_tfrecord(
+        path,
+        [
+            _rlds_episode(12, 1, "push the cube"),
+            _rlds_episode(11, 2, "open the drawer", 4),
+            _rlds_episode(10, 3, "push the cube"),
+        ],
+    )
     return path
 
 
@@ -189,8 +299,9 @@ def test_bridge_rlds_real_file(shared_data):
     assert e.state.values.shape == (10, 7) and e.action.values.shape == (10, 7)
     np.testing.assert_array_equal(np.diff(e.state.t_ns), 200_000_000)
     assert set(e.images) == {"image_0", "image_1", "image_2", "image_3"}
-    assert all(len(c.frames) == 10 and c.encoding == "jpeg" and (c.height, c.width) == (64, 64)
-               for c in e.images.values())
+    assert all(
+        len(c.frames) == 10 and c.encoding == "jpeg" and (c.height, c.width) == (64, 64) for c in e.images.values()
+    )
     notes = "\n".join(e.problems)
     assert "camera image_3 is blank" in notes and "camera image_0 is blank" not in notes
     assert "has_image_0 says 0 but 10 image_0 frames are present" in notes
@@ -198,43 +309,18 @@ def test_bridge_rlds_real_file(shared_data):
 
 
 @pytest.mark.shared
-def test_bridge_example_decoder_agrees_with_protobuf(shared_data):
-    pytest.importorskip("google.protobuf")
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-
+def test_bridge_records_parse_and_reencode_to_the_same_features(shared_data):
     path = shared_data("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
-    F = descriptor_pb2.FieldDescriptorProto
-    fdp = descriptor_pb2.FileDescriptorProto(name="example_test.proto", package="tft", syntax="proto3")
-    for name, typ in (("BytesList", F.TYPE_BYTES), ("FloatList", F.TYPE_FLOAT), ("Int64List", F.TYPE_INT64)):
-        fdp.message_type.add(name=name).field.add(name="value", number=1, type=typ, label=F.LABEL_REPEATED)
-    feat = fdp.message_type.add(name="Feature")
-    for i, name in enumerate(("bytes_list", "float_list", "int64_list"), 1):
-        feat.field.add(name=name, number=i, type=F.TYPE_MESSAGE, label=F.LABEL_OPTIONAL,
-                       type_name=".tft." + ("BytesList", "FloatList", "Int64List")[i - 1])
-    feats = fdp.message_type.add(name="Features")
-    feats.field.add(name="feature", number=1, type=F.TYPE_MESSAGE, label=F.LABEL_REPEATED,
-                    type_name=".tft.Features.FeatureEntry")
-    entry = feats.nested_type.add(name="FeatureEntry")
-    entry.options.map_entry = True
-    entry.field.add(name="key", number=1, type=F.TYPE_STRING, label=F.LABEL_OPTIONAL)
-    entry.field.add(name="value", number=2, type=F.TYPE_MESSAGE, label=F.LABEL_OPTIONAL, type_name=".tft.Feature")
-    fdp.message_type.add(name="Example").field.add(name="features", number=1, type=F.TYPE_MESSAGE,
-                                                   label=F.LABEL_OPTIONAL, type_name=".tft.Features")
-    pool = descriptor_pool.DescriptorPool()
-    pool.Add(fdp)
-    Example = message_factory.GetMessageClass(pool.FindMessageTypeByName("tft.Example"))
-    for _, payload in list(rlds.iter_tfrecord(path))[:5]:
-        ref = Example()
-        ref.ParseFromString(payload)
-        mine = rlds.parse_example(payload)
-        assert set(mine) == set(ref.features.feature)
-        for k, f in ref.features.feature.items():
-            if f.HasField("bytes_list"):
-                assert mine[k] == list(f.bytes_list.value)
-            elif f.HasField("float_list"):
-                np.testing.assert_array_equal(mine[k], np.array(f.float_list.value, np.float32))
+    for _, payload in list(iter_tfrecord(path))[:5]:
+        ex = parse_example(payload, path)
+        again = parse_example(encode_example(ex))
+        assert list(again) == list(ex)
+        for k, v in ex.items():
+            if isinstance(v, list):
+                assert again[k] == v
             else:
-                assert list(mine[k]) == list(f.int64_list.value)
+                assert again[k].dtype == v.dtype
+                np.testing.assert_array_equal(again[k], v)
 
 
 @pytest.mark.shared
@@ -268,42 +354,62 @@ def _write_mp4(path: Path, n: int, fps: int = 10, size: int = 16) -> None:
 
 def _episode_table(ep: int, n: int, fps: int, task_index: int, start_index: int, t0: float = 0.0) -> pa.Table:
     rng = np.random.default_rng(ep)
-    return pa.table({
-        "observation.state": pa.array(rng.normal(size=(n, 3)).tolist(), pa.list_(pa.float32(), 3)),
-        "action": pa.array(rng.normal(size=(n, 2)).tolist(), pa.list_(pa.float32(), 2)),
-        "timestamp": pa.array((t0 + np.arange(n) / fps).astype(np.float32)),
-        "frame_index": pa.array(np.arange(n), pa.int64()),
-        "episode_index": pa.array([ep] * n, pa.int64()),
-        "index": pa.array(start_index + np.arange(n), pa.int64()),
-        "task_index": pa.array([task_index] * n, pa.int64()),
-        "next.done": pa.array([False] * (n - 1) + [True]),
-    })
+    return pa.table(
+        {
+            "observation.state": pa.array(rng.normal(size=(n, 3)).tolist(), pa.list_(pa.float32(), 3)),
+            "action": pa.array(rng.normal(size=(n, 2)).tolist(), pa.list_(pa.float32(), 2)),
+            "timestamp": pa.array((t0 + np.arange(n) / fps).astype(np.float32)),
+            "frame_index": pa.array(np.arange(n), pa.int64()),
+            "episode_index": pa.array([ep] * n, pa.int64()),
+            "index": pa.array(start_index + np.arange(n), pa.int64()),
+            "task_index": pa.array([task_index] * n, pa.int64()),
+            "next.done": pa.array([False] * (n - 1) + [True]),
+        }
+    )
 
 
 def _features(video_keys: list[str]) -> dict:
-    f = {"observation.state": {"dtype": "float32", "shape": [3], "names": ["a", "b", "c"]},
-         "action": {"dtype": "float32", "shape": [2], "names": None},
-         "timestamp": {"dtype": "float32", "shape": [1]}, "frame_index": {"dtype": "int64", "shape": [1]},
-         "episode_index": {"dtype": "int64", "shape": [1]}, "index": {"dtype": "int64", "shape": [1]},
-         "task_index": {"dtype": "int64", "shape": [1]}, "next.done": {"dtype": "bool", "shape": [1]}}
+    f = {
+        "observation.state": {"dtype": "float32", "shape": [3], "names": ["a", "b", "c"]},
+        "action": {"dtype": "float32", "shape": [2], "names": None},
+        "timestamp": {"dtype": "float32", "shape": [1]},
+        "frame_index": {"dtype": "int64", "shape": [1]},
+        "episode_index": {"dtype": "int64", "shape": [1]},
+        "index": {"dtype": "int64", "shape": [1]},
+        "task_index": {"dtype": "int64", "shape": [1]},
+        "next.done": {"dtype": "bool", "shape": [1]},
+    }
     for vk in video_keys:
-        f[vk] = {"dtype": "video", "shape": [16, 16, 3], "names": ["height", "width", "channel"],
-                 "info": {"video.fps": 10}}
+        f[vk] = {
+            "dtype": "video",
+            "shape": [16, 16, 3],
+            "names": ["height", "width", "channel"],
+            "info": {"video.fps": 10},
+        }
     return f
 
 
 def _make_v21(root: Path, lengths=(6, 8, 5), fps: int = 10) -> Path:
     tasks = ["pick the cube", "stack the cubes"]
-    info = {"codebase_version": "v2.1", "robot_type": "so101", "fps": fps, "total_episodes": len(lengths),
-            "total_frames": sum(lengths), "total_tasks": 2, "total_chunks": 1, "chunks_size": 1000,
-            "total_videos": len(lengths),
-            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-            "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
-            "features": _features(["observation.images.wrist", "observation.images.top"])}
+    info = {
+        "codebase_version": "v2.1",
+        "robot_type": "so101",
+        "fps": fps,
+        "total_episodes": len(lengths),
+        "total_frames": sum(lengths),
+        "total_tasks": 2,
+        "total_chunks": 1,
+        "chunks_size": 1000,
+        "total_videos": len(lengths),
+        "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        "video_path": "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        "features": _features(["observation.images.wrist", "observation.images.top"]),
+    }
     (root / "meta").mkdir(parents=True)
     (root / "meta" / "info.json").write_text(json.dumps(info))
-    (root / "meta" / "tasks.jsonl").write_text("\n".join(json.dumps({"task_index": i, "task": t})
-                                                         for i, t in enumerate(tasks)))
+    (root / "meta" / "tasks.jsonl").write_text(
+        "\n".join(json.dumps({"task_index": i, "task": t}) for i, t in enumerate(tasks))
+    )
     eps, start = [], 0
     for ep, n in enumerate(lengths):
         eps.append(json.dumps({"episode_index": ep, "tasks": [tasks[ep % 2]], "length": n}))
@@ -327,7 +433,7 @@ def test_lerobot_v21_synthetic_folder(tmp_path):
     assert e0.instruction == "pick the cube" and res.episodes[1].instruction == "stack the cubes"
     assert e0.robot == "so101" and e0.control_rate_hz == 10.0 and e0.state.names == ["a", "b", "c"]
     cam = e0.images["observation.images.wrist"]
-    assert cam.encoding.startswith("video:") and Path(cam.encoding[len("video:"):]).is_file()
+    assert cam.encoding.startswith("video:") and Path(cam.encoding[len("video:") :]).is_file()
     assert len(cam.frames) == 6 and cam.frame_indices.tolist() == list(range(6))
     np.testing.assert_allclose(cam.frames, np.arange(6) / 10, atol=1e-6)
     assert "declared video key observation.images.top has no files" in e0.problems
@@ -353,23 +459,43 @@ def test_lerobot_bad_metadata_is_a_source_problem(tmp_path):
 def _make_v30(root: Path, lengths=(5, 7, 4), fps: int = 10) -> Path:
     """A v3.0 folder as LeRobot 0.6 writes it: one data file, one mp4, episodes back to back."""
     vk = "observation.images.cam"
-    info = {"codebase_version": "v3.0", "fps": fps, "robot_type": None, "total_episodes": len(lengths),
-            "total_frames": sum(lengths), "total_tasks": 2, "chunks_size": 1000,
-            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
-            "features": _features([vk])}
+    info = {
+        "codebase_version": "v3.0",
+        "fps": fps,
+        "robot_type": None,
+        "total_episodes": len(lengths),
+        "total_frames": sum(lengths),
+        "total_tasks": 2,
+        "chunks_size": 1000,
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+        "features": _features([vk]),
+    }
     (root / "meta/episodes/chunk-000").mkdir(parents=True)
     (root / "meta/info.json").write_text(json.dumps(info))
-    pq.write_table(pa.table({"task_index": [0, 1], "task": ["open the drawer", "close the drawer"]}),
-                   root / "meta/tasks.parquet")
+    pq.write_table(
+        pa.table({"task_index": [0, 1], "task": ["open the drawer", "close the drawer"]}), root / "meta/tasks.parquet"
+    )
     tables, rows, start, t_from = [], [], 0, 0.0
     for ep, n in enumerate(lengths):
         tables.append(_episode_table(ep, n, fps, ep % 2, start))
-        rows.append({"episode_index": ep, "tasks": [["open the drawer", "close the drawer"][ep % 2]], "length": n,
-                     "data/chunk_index": 0, "data/file_index": 0, "dataset_from_index": start,
-                     "dataset_to_index": start + n, f"videos/{vk}/chunk_index": 0, f"videos/{vk}/file_index": 0,
-                     f"videos/{vk}/from_timestamp": t_from, f"videos/{vk}/to_timestamp": t_from + n / fps,
-                     "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
+        rows.append(
+            {
+                "episode_index": ep,
+                "tasks": [["open the drawer", "close the drawer"][ep % 2]],
+                "length": n,
+                "data/chunk_index": 0,
+                "data/file_index": 0,
+                "dataset_from_index": start,
+                "dataset_to_index": start + n,
+                f"videos/{vk}/chunk_index": 0,
+                f"videos/{vk}/file_index": 0,
+                f"videos/{vk}/from_timestamp": t_from,
+                f"videos/{vk}/to_timestamp": t_from + n / fps,
+                "meta/episodes/chunk_index": 0,
+                "meta/episodes/file_index": 0,
+            }
+        )
         start += n
         t_from += n / fps
     (root / "data/chunk-000").mkdir(parents=True)
@@ -395,15 +521,22 @@ def test_lerobot_v30_synthetic_folder(tmp_path):
 def test_lerobot_v30_written_by_lerobot(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    features = {"observation.state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
-                "action": {"dtype": "float32", "shape": (2,), "names": None},
-                "observation.images.cam": {"dtype": "image", "shape": (8, 8, 3), "names": ["height", "width", "channel"]}}
-    ds = LeRobotDataset.create(repo_id="local/test", root=tmp_path / "lr", fps=10, features=features,
-                               use_videos=False)
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+        "observation.images.cam": {"dtype": "image", "shape": (8, 8, 3), "names": ["height", "width", "channel"]},
+    }
+    ds = LeRobotDataset.create(repo_id="local/test", root=tmp_path / "lr", fps=10, features=features, use_videos=False)
     for ep, n in enumerate((6, 9)):
         for i in range(n):
-            ds.add_frame({"observation.state": np.full(3, i, np.float32), "action": np.full(2, ep, np.float32),
-                          "observation.images.cam": np.full((8, 8, 3), 10 * i, np.uint8), "task": f"task {ep}"})
+            ds.add_frame(
+                {
+                    "observation.state": np.full(3, i, np.float32),
+                    "action": np.full(2, ep, np.float32),
+                    "observation.images.cam": np.full((8, 8, 3), 10 * i, np.uint8),
+                    "task": f"task {ep}",
+                }
+            )
         ds.save_episode()
     ds.finalize()
     res = read_lerobot(tmp_path / "lr")
@@ -432,7 +565,7 @@ def test_gr1_lerobot_v2_real_folder(shared_data):
         assert "declared video key observation.images.egoview has no files" in e.problems
         assert set(e.images) == {"observation.images.ego_view"}
         cam = e.images["observation.images.ego_view"]
-        assert Path(cam.encoding[len("video:"):]).is_file() and (cam.height, cam.width) == (256, 256)
+        assert Path(cam.encoding[len("video:") :]).is_file() and (cam.height, cam.width) == (256, 256)
         assert len(cam.frames) == len(e.state.values) == e.declared["n_ticks"]
         assert any("offset +0.0500s" in p for p in e.problems)  # rows start one frame after the video
         assert cam.frame_indices[0] == 0 and cam.frame_indices[-1] == len(cam.frames) - 1
@@ -460,31 +593,91 @@ def _write_ros2(path: Path, n: int = 12, bad_image_at: int | None = None, compre
         for i in range(n):
             t = t0 + i * 100_000_000  # 10 Hz
             hdr = {"stamp": _stamp(t), "frame_id": "base"}
-            w.write_message("/joint_states", sch["sensor_msgs/msg/JointState"],
-                            {"header": hdr, "name": joints, "position": [0.1 * i, 0.2, -0.1 * i],
-                             "velocity": [1.0, 0.0, -1.0], "effort": []}, log_time=t + 2_000_000)
-            w.write_message("/joint_command", sch["sensor_msgs/msg/JointState"],
-                            {"header": hdr, "name": joints[::-1], "position": [-0.1 * i, 0.2, 0.1 * i],
-                             "velocity": [], "effort": []}, log_time=t + 3_000_000)
-            w.write_message("/ee_pose", sch["geometry_msgs/msg/PoseStamped"],
-                            {"header": hdr, "pose": {"position": {"x": i, "y": 0.0, "z": 0.5},
-                                                     "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}},
-                            log_time=t)
-            w.write_message("/tf", sch["tf2_msgs/msg/TFMessage"], {"transforms": [
-                {"header": hdr, "child_frame_id": "other", "transform": {
-                    "translation": {"x": 9.0, "y": 9.0, "z": 9.0}, "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}},
-                {"header": hdr, "child_frame_id": "tool0", "transform": {
-                    "translation": {"x": 0.01 * i, "y": 0.0, "z": 0.3}, "rotation": {"x": 0.0, "y": 0.0, "z": 1.0, "w": 0.0}}},
-            ]}, log_time=t)
+            w.write_message(
+                "/joint_states",
+                sch["sensor_msgs/msg/JointState"],
+                {
+                    "header": hdr,
+                    "name": joints,
+                    "position": [0.1 * i, 0.2, -0.1 * i],
+                    "velocity": [1.0, 0.0, -1.0],
+                    "effort": [],
+                },
+                log_time=t + 2_000_000,
+            )
+            w.write_message(
+                "/joint_command",
+                sch["sensor_msgs/msg/JointState"],
+                {
+                    "header": hdr,
+                    "name": joints[::-1],
+                    "position": [-0.1 * i, 0.2, 0.1 * i],
+                    "velocity": [],
+                    "effort": [],
+                },
+                log_time=t + 3_000_000,
+            )
+            w.write_message(
+                "/ee_pose",
+                sch["geometry_msgs/msg/PoseStamped"],
+                {
+                    "header": hdr,
+                    "pose": {
+                        "position": {"x": i, "y": 0.0, "z": 0.5},
+                        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                    },
+                },
+                log_time=t,
+            )
+            w.write_message(
+                "/tf",
+                sch["tf2_msgs/msg/TFMessage"],
+                {
+                    "transforms": [
+                        {
+                            "header": hdr,
+                            "child_frame_id": "other",
+                            "transform": {
+                                "translation": {"x": 9.0, "y": 9.0, "z": 9.0},
+                                "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+                            },
+                        },
+                        {
+                            "header": hdr,
+                            "child_frame_id": "tool0",
+                            "transform": {
+                                "translation": {"x": 0.01 * i, "y": 0.0, "z": 0.3},
+                                "rotation": {"x": 0.0, "y": 0.0, "z": 1.0, "w": 0.0},
+                            },
+                        },
+                    ]
+                },
+                log_time=t,
+            )
             if i % 2 == 0:  # a 5 Hz camera
                 data = b"\x00garbage" if i == bad_image_at else _jpeg(_noise(i))
-                w.write_message("/wrist/image/compressed", sch["sensor_msgs/msg/CompressedImage"],
-                                {"header": hdr, "format": "jpeg", "data": data}, log_time=t + 5_000_000)
+                w.write_message(
+                    "/wrist/image/compressed",
+                    sch["sensor_msgs/msg/CompressedImage"],
+                    {"header": hdr, "format": "jpeg", "data": data},
+                    log_time=t + 5_000_000,
+                )
             if i < 3:
                 img = _noise(50 + i, 8)
-                w.write_message("/top/image_raw", sch["sensor_msgs/msg/Image"],
-                                {"header": hdr, "height": 8, "width": 8, "encoding": "bgr8", "is_bigendian": 0,
-                                 "step": 24, "data": img[..., ::-1].tobytes()}, log_time=t)
+                w.write_message(
+                    "/top/image_raw",
+                    sch["sensor_msgs/msg/Image"],
+                    {
+                        "header": hdr,
+                        "height": 8,
+                        "width": 8,
+                        "encoding": "bgr8",
+                        "is_bigendian": 0,
+                        "step": 24,
+                        "data": img[..., ::-1].tobytes(),
+                    },
+                    log_time=t,
+                )
         w.finish()
     return path
 
@@ -545,8 +738,12 @@ def test_ros2_full_image_verification_drops_truncated_jpeg(tmp_path):
         w = Writer(f)
         s = w.register_msgdef("sensor_msgs/msg/CompressedImage", STANDARD_MSGDEFS["sensor_msgs/msg/CompressedImage"])
         for i, data in enumerate([_jpeg(_noise(1)), _jpeg(_noise(2))[:40]]):
-            w.write_message("/cam", s, {"header": {"stamp": _stamp(10**9 * (i + 1)), "frame_id": ""}, "format": "jpeg",
-                                        "data": data}, log_time=10**9 * (i + 1))
+            w.write_message(
+                "/cam",
+                s,
+                {"header": {"stamp": _stamp(10**9 * (i + 1)), "frame_id": ""}, "format": "jpeg", "data": data},
+                log_time=10**9 * (i + 1),
+            )
         w.finish()
     mapping = {"topics": {"/cam": {"feature": "observation.images.cam"}}}
     assert len(read_ros2_mcap(path, mapping).episodes[0].images["cam"].frames) == 2  # magic bytes look fine
@@ -576,9 +773,15 @@ def test_ros2_bad_inputs_become_source_problems(ros2_file, tmp_path):
     (tmp_path / "text.mcap").write_text("hello")
     assert _reasons(read_source(tmp_path / "text.mcap")) == ["not_mcap"]
     # A mapped field that does not exist: reported for that topic, the rest is read.
-    res = read_source(ros2_file, mapping={"topics": {"/joint_states": {"feature": "observation.state",
-                                                                      "fields": ["positions"]},
-                                                     "/joint_command": {"feature": "action"}}})
+    res = read_source(
+        ros2_file,
+        mapping={
+            "topics": {
+                "/joint_states": {"feature": "observation.state", "fields": ["positions"]},
+                "/joint_command": {"feature": "action"},
+            }
+        },
+    )
     assert _reasons(res) == ["bad_field"] and "/joint_states" in res.problems[0].detail
     assert res.episodes[0].state is None and res.episodes[0].action is not None
     res = read_source(ros2_file, mapping={"topics": {"/nope": {"feature": "action"}}})
@@ -593,8 +796,9 @@ def test_unknown_schema_and_unknown_mcap_profile(tmp_path):
     with open(path, "wb") as f:
         w = Writer(f)
         s = w.register_msgdef("my_pkg/msg/Odd", "wibble wobble\n")  # not a ROS 2 field definition
-        w._writer.add_message(w._writer.register_channel("/odd", "cdr", s.id), log_time=1, publish_time=1,
-                              data=b"\x00\x01\x00\x00")
+        w._writer.add_message(
+            w._writer.register_channel("/odd", "cdr", s.id), log_time=1, publish_time=1, data=b"\x00\x01\x00\x00"
+        )
         w.finish()
     res = read_source(path, mapping={"topics": {"/odd": {"feature": "observation.state", "fields": ["x"]}}})
     assert _reasons(res) == ["undecodable_schema"]
@@ -642,8 +846,10 @@ def test_ros2_real_samples_open_and_report_topic_counts(shared_data):
     talker = read_source(root / "rosbag2_py/test/resources/mcap/talker/talker.mcap")
     assert talker.problems == []
     assert talker.episodes[0].declared["message_counts"] == {"/rosout": 10, "/topic": 10}
-    split = [read_source(root / f"rosbag2_py/test/resources/mcap/reindex_test_bags/multiple_files/multiple_files_{i}.mcap")
-             for i in range(3)]
+    split = [
+        read_source(root / f"rosbag2_py/test/resources/mcap/reindex_test_bags/multiple_files/multiple_files_{i}.mcap")
+        for i in range(3)
+    ]
     assert [r.episodes[0].declared["message_counts"]["/chatter"] for r in split] == [1324, 1324, 529]
     wbag = read_source(root / "rosbag2_py/test/resources/mcap/wbag")  # a rosbag2 folder of 5 files
     assert wbag.problems == [] and len(wbag.episodes) == 5
@@ -655,9 +861,13 @@ def test_ros2_real_samples_open_and_report_topic_counts(shared_data):
 @pytest.mark.shared
 def test_ros2_real_sample_through_a_generic_mapping(shared_data):
     path = shared_data("rosbag2_mcap_samples", "rosbag2_tests/resources/mcap/cdr_test/cdr_test_0.mcap")
-    mapping = {"control_rate_hz": 20, "topics": {
-        "/array_topic": {"feature": "observation.state", "fields": ["float64_values", "int32_values[0:2]"]},
-        "/test_topic": {"feature": "action", "fields": ["int32_value", "float64_value", "bool_value"]}}}
+    mapping = {
+        "control_rate_hz": 20,
+        "topics": {
+            "/array_topic": {"feature": "observation.state", "fields": ["float64_values", "int32_values[0:2]"]},
+            "/test_topic": {"feature": "action", "fields": ["int32_value", "float64_value", "bool_value"]},
+        },
+    }
     res = read_source(path, mapping=mapping)
     assert res.problems == []
     e = res.episodes[0]
@@ -726,6 +936,34 @@ def test_own_mcap_bad_inputs(own_mcap, tmp_path):
     res = read_source(tmp_path / "damaged.mcap")
     assert res.episodes == [] and _reasons(res)[0] in ("bad_crc", "corrupt_mcap")
     assert "damaged.mcap" in res.problems[0].detail
+
+
+def test_reader_errors_carry_their_reason(own_mcap, tmp_path):
+    from mcap.writer import Writer
+
+    def reason(path) -> str:
+        with pytest.raises(RecordingError) as err:
+            read_recording(path)
+        assert str(err.value).startswith(f"{path}: ")
+        return err.value.reason
+
+    assert reason(tmp_path / "gone.mcap") == "missing_file"
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    assert reason(tmp_path / "empty.mcap") == "empty_file"
+    (tmp_path / "cut.mcap").write_bytes(own_mcap.read_bytes()[:2000])
+    assert reason(tmp_path / "cut.mcap") == "corrupt_mcap"  # read_source tells it is truncated_mcap
+    for name, profile in (("other.mcap", "someone-else"), ("bare.mcap", "xembody")):
+        with open(tmp_path / name, "wb") as f:
+            w = Writer(f)
+            w.start(profile=profile, library="test")
+            w.finish()
+    assert reason(tmp_path / "other.mcap") == "unknown_format"
+    assert reason(tmp_path / "bare.mcap") == "missing_metadata"
+    assert _reasons(read_source(tmp_path / "bare.mcap")) == ["missing_metadata"]
+    with pytest.raises(MappingError) as err:
+        parse_mapping({"robots": "x"})
+    assert err.value.reason == "bad_mapping"
+    assert _reasons(read_source(tmp_path / "cut.mcap")) == ["truncated_mcap"]
 
 
 def test_read_source_unknown_missing_and_empty(tmp_path):

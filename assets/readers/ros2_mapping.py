@@ -1,0 +1,195 @@
+"""The YAML topic mapping of the ROS 2 MCAP reader (``ros2_mcap.read_ros2_mcap``): parsing and validation.
+
+ROS 2 bags carry no notion of "state" or "action": a mapping says which topic is which::
+
+    robot: panda                 # optional: registry name or the source's robot type
+    control_rate_hz: 15          # optional
+    instruction: "pick up the red cube"   # optional; a topic mapped to `instruction` wins
+    action_convention: joint_position     # optional: joint_position | ee_delta
+    topics:
+      /joint_states:
+        feature: observation.state   # observation.state | action | observation.images.<cam>
+        fields: [position]           #   | ee_pose | gripper | instruction | extras.<name>
+        joints: [j1, j2, j3]         # optional (JointState): pick and order columns by joint name
+      /arm/command:
+        feature: action
+        fields: [position]
+      /wrist/image/compressed:
+        feature: observation.images.wrist
+      /tf:
+        feature: ee_pose
+        child_frame: tool0           # required for tf2_msgs/msg/TFMessage
+      /gripper/state:
+        feature: gripper
+        fields: [position[0]]        # field paths: a.b.c, list[i], list[a:b]
+        stamp: log_time              # auto (header.stamp when set, else log time) | header | log_time
+Feature names are LeRobot's feature keys (``feature_keys``) plus ``ee_pose``, ``gripper``,
+``instruction`` and ``extras.<name>``. Every problem raises ``MappingError`` naming the file (or
+origin) and the key.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from assets.readers.feature_keys import ACTION, OBS_IMAGES_PREFIX, OBS_STATE
+
+FEATURES = (OBS_STATE, ACTION, "ee_pose", "gripper", "instruction")
+FEATURE_PREFIXES = (OBS_IMAGES_PREFIX, "extras.")
+STAMP_MODES = ("auto", "header", "log_time")
+ACTION_CONVENTIONS = ("joint_position", "ee_delta")
+_PATH_RE = re.compile(r"^[A-Za-z_]\w*(\[-?\d*(:-?\d*)?\])*(\.[A-Za-z_]\w*(\[-?\d*(:-?\d*)?\])*)*$")
+
+
+class MappingError(ValueError):
+    """A topic mapping is malformed; names the file (or origin), the key and the problem."""
+
+    reason = "bad_mapping"
+
+    def __init__(self, origin: Path | str, problem: str):
+        self.origin, self.problem = origin, problem
+        super().__init__(f"{origin}: {problem}")
+
+
+@dataclass(frozen=True)
+class TopicMapping:
+    topic: str
+    feature: str
+    fields: tuple[str, ...] = ()
+    names: tuple[str, ...] | None = None  # column names (override)
+    joints: tuple[str, ...] | None = None  # JointState: select / order columns by joint name
+    child_frame: str | None = None  # TFMessage: the transform to take
+    parent_frame: str | None = None
+    stamp: str = "auto"
+
+
+@dataclass(frozen=True)
+class Ros2Mapping:
+    topics: tuple[TopicMapping, ...] = ()
+    robot: str | None = None
+    control_rate_hz: float | None = None
+    instruction: str | None = None
+    action_convention: str | None = None
+
+    def for_feature(self, feature: str) -> list[TopicMapping]:
+        return [t for t in self.topics if t.feature == feature]
+
+
+EMPTY_MAPPING = Ros2Mapping()
+_TOP_KEYS = {"topics", "robot", "control_rate_hz", "instruction", "action_convention"}
+_TOPIC_KEYS = {"feature", "fields", "names", "joints", "child_frame", "parent_frame", "stamp"}
+
+
+def load_mapping(path: str | Path) -> Ros2Mapping:
+    """Load a YAML topic mapping; raises ``MappingError`` naming the file and the bad key."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise MappingError(path, "mapping file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise MappingError(path, f"not valid YAML{where} ({getattr(exc, 'problem', exc)})") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MappingError(path, f"cannot read the mapping ({exc})") from exc
+    return parse_mapping(data, origin=path)
+
+
+def parse_mapping(data, origin: Path | str = "<mapping>") -> Ros2Mapping:
+    """Validate a mapping given as a dict (the YAML document); see the module docstring."""
+    if data is None:
+        return EMPTY_MAPPING
+    if not isinstance(data, dict):
+        raise MappingError(origin, f"the mapping must be a YAML mapping (key: value), got {type(data).__name__}")
+    _reject_unknown_keys(origin, "", data, _TOP_KEYS, "top-level ")
+    robot = data.get("robot")
+    if robot is not None and not isinstance(robot, str):
+        raise MappingError(origin, f"'robot' must be a string, got {robot!r}")
+    rate = data.get("control_rate_hz")
+    if rate is not None:
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
+            raise MappingError(origin, f"'control_rate_hz' must be a positive number, got {rate!r}")
+        rate = float(rate)
+    instruction = data.get("instruction")
+    if instruction is not None and not isinstance(instruction, str):
+        raise MappingError(origin, f"'instruction' must be a string, got {instruction!r}")
+    conv = data.get("action_convention")
+    if conv is not None and conv not in ACTION_CONVENTIONS:
+        raise MappingError(origin, f"'action_convention' must be one of {list(ACTION_CONVENTIONS)}, got {conv!r}")
+    topics_raw = data.get("topics") or {}
+    if not isinstance(topics_raw, dict):
+        raise MappingError(origin, f"'topics' must map topic names to settings, got {type(topics_raw).__name__}")
+    topics = []
+    for topic, spec in topics_raw.items():
+        topics.append(_parse_topic(origin, str(topic), spec))
+    for feat in FEATURES:
+        claimed = [t.topic for t in topics if t.feature == feat]
+        if len(claimed) > 1:
+            raise MappingError(origin, f"feature '{feat}' is mapped from several topics {claimed}; map it from one")
+    cams = [t.feature for t in topics if t.feature.startswith(OBS_IMAGES_PREFIX)]
+    if len(cams) != len(set(cams)):
+        raise MappingError(origin, f"a camera feature is mapped from several topics: {sorted(cams)}")
+    return Ros2Mapping(tuple(topics), robot, rate, instruction, conv)
+
+
+def _reject_unknown_keys(origin, where: str, data: dict, allowed: frozenset | set, kind: str = "") -> None:
+    unknown = sorted(set(map(str, data)) - allowed)
+    if unknown:
+        raise MappingError(origin, f"{where}unknown {kind}key(s) {unknown}; expected some of {sorted(allowed)}")
+
+
+def _str_list(origin, topic: str, key: str, value) -> tuple[str, ...]:
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise MappingError(origin, f"topic '{topic}': '{key}' must be a list of strings, got {value!r}")
+    return tuple(value)
+
+
+def _parse_topic(origin, topic: str, spec) -> TopicMapping:
+    if isinstance(spec, str):
+        spec = {"feature": spec}
+    if not isinstance(spec, dict):
+        raise MappingError(origin, f"topic '{topic}': settings must be a mapping with at least 'feature', got {spec!r}")
+    _reject_unknown_keys(origin, f"topic '{topic}': ", spec, _TOPIC_KEYS)
+    feat = spec.get("feature")
+    if not isinstance(feat, str) or not (
+        feat in FEATURES
+        or (feat.startswith(FEATURE_PREFIXES) and len(feat.split(".")[-1]) > 0 and feat not in FEATURE_PREFIXES)
+    ):
+        raise MappingError(
+            origin,
+            f"topic '{topic}': 'feature' must be one of {list(FEATURES)} or start with "
+            f"{list(FEATURE_PREFIXES)}, got {feat!r}",
+        )
+    fields = _str_list(origin, topic, "fields", spec["fields"]) if spec.get("fields") is not None else ()
+    for fp in fields:
+        if not _PATH_RE.match(fp):
+            raise MappingError(origin, f"topic '{topic}': field path '{fp}' is not of the form a.b[0].c or a[0:3]")
+    names = _str_list(origin, topic, "names", spec["names"]) if spec.get("names") is not None else None
+    joints = _str_list(origin, topic, "joints", spec["joints"]) if spec.get("joints") is not None else None
+    stamp = spec.get("stamp", "auto")
+    if stamp not in STAMP_MODES:
+        raise MappingError(origin, f"topic '{topic}': 'stamp' must be one of {list(STAMP_MODES)}, got {stamp!r}")
+    for k in ("child_frame", "parent_frame"):
+        if spec.get(k) is not None and not isinstance(spec[k], str):
+            raise MappingError(origin, f"topic '{topic}': '{k}' must be a string, got {spec[k]!r}")
+    return TopicMapping(topic, feat, fields, names, joints, spec.get("child_frame"), spec.get("parent_frame"), stamp)
+
+
+def as_mapping(mapping) -> Ros2Mapping:
+    """A ``Ros2Mapping`` from a mapping, a dict (the YAML document), a YAML path or None (maps nothing)."""
+    if mapping is None:
+        return EMPTY_MAPPING
+    if isinstance(mapping, Ros2Mapping):
+        return mapping
+    if isinstance(mapping, dict):
+        return parse_mapping(mapping)
+    if isinstance(mapping, (str, Path)):
+        return load_mapping(mapping)
+    raise MappingError("<mapping>", f"expected a Ros2Mapping, dict or YAML path, got {type(mapping).__name__}")
