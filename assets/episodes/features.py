@@ -1,9 +1,4 @@
-"""The features of an xembody LeRobot dataset and the columns of one episode.
-
-LeRobot's own keys (``observation.state``, ``action``, ``observation.images.<cam>``) come from
-``lerobot.utils.constants``, imported where they are used: importing LeRobot pulls in torch, and
-this module is imported by code that only reads the sidecar files. The other keys are ours.
-"""
+"""The features of an xembody LeRobot dataset and the columns of one episode (keys: ``assets.core.feature_keys``)."""
 
 from __future__ import annotations
 
@@ -11,29 +6,25 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from assets.core.feature_keys import (
+    ACTION,
+    EE_DELTA,
+    EE_POSE,
+    FRAME_VALID_PREFIX,
+    GRIPPER,
+    OBS_IMAGES_PREFIX,
+    OBS_STATE,
+)
 from assets.episodes.sync import SyncedEpisode
-
-GRIPPER = "observation.gripper"
-EE_POSE = "observation.ee_pose"
-EE_DELTA = "action.ee_delta"
-FRAME_VALID_PREFIX = "observation.frame_valid."
-
-
-def _images_prefix() -> str:
-    from lerobot.utils.constants import OBS_IMAGES
-
-    return f"{OBS_IMAGES}."
 
 
 def camera_key(cam: str) -> str:
     """LeRobot feature key of a camera (readers may name it either way)."""
-    prefix = _images_prefix()
-    return cam if cam.startswith(prefix) else f"{prefix}{cam}"
+    return cam if cam.startswith(OBS_IMAGES_PREFIX) else f"{OBS_IMAGES_PREFIX}{cam}"
 
 
 def camera_short(cam: str) -> str:
-    prefix = _images_prefix()
-    return cam[len(prefix) :] if cam.startswith(prefix) else cam
+    return cam[len(OBS_IMAGES_PREFIX) :] if cam.startswith(OBS_IMAGES_PREFIX) else cam
 
 
 def valid_key(cam: str) -> str:
@@ -44,8 +35,6 @@ def valid_key(cam: str) -> str:
 
 def dataset_features(ep: SyncedEpisode, frame_shapes: dict[str, tuple[int, int, int]], use_videos: bool) -> dict:
     """LeRobot feature spec of a robot's dataset, from its first episode and its cameras' frame shapes."""
-    from lerobot.utils.constants import ACTION, OBS_STATE
-
     state_names = ep.raw.state.names if ep.raw.state and ep.raw.state.names else None
     action_names = ep.raw.action.names if ep.raw.action and ep.raw.action.names else None
     f: dict[str, dict] = {
@@ -85,8 +74,6 @@ def numeric_columns(
     ep: SyncedEpisode, features: dict, cameras: Iterable[str], ee_delta: np.ndarray | None
 ) -> dict[str, np.ndarray]:
     """An episode's non-image feature columns, one row per control tick."""
-    from lerobot.utils.constants import ACTION, OBS_STATE
-
     cols = {OBS_STATE: ep.state.astype(np.float32), ACTION: ep.action.astype(np.float32)}
     if GRIPPER in features:
         cols[GRIPPER] = ep.extras["gripper"][:, :1].astype(np.float32)

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from assets.core.feature_keys import OBS_STATE
 from assets.episodes.episode_stats import camera_stats, vector_stats
 from assets.episodes.features import EE_DELTA, camera_key, canonical_ee_delta, dataset_features, numeric_columns
 from assets.episodes.frame_table import FrameTableWriter
@@ -135,8 +136,6 @@ class EpisodeWriter(abc.ABC):
 
     def _check_layout(self, ep: SyncedEpisode, decoded: dict[str, list[np.ndarray]]) -> None:
         """ValueError if the episode's cameras, state width or frame shapes differ from the dataset's."""
-        from lerobot.utils.constants import OBS_STATE
-
         shapes = self._shapes
         if set(decoded) != set(shapes) or ep.state.shape[1] != self._features[OBS_STATE]["shape"][0]:
             raise ValueError(

@@ -32,9 +32,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from assets.core.feature_keys import ACTION, OBS_STATE
 from assets.core.files import sha256_file
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
-from assets.readers.feature_keys import ACTION, OBS_STATE
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 # Bookkeeping columns: not signals.

@@ -34,7 +34,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from assets.readers.feature_keys import ACTION, OBS_IMAGES_PREFIX, OBS_STATE
+from assets.core.feature_keys import ACTION, OBS_IMAGES_PREFIX, OBS_STATE
 
 FEATURES = (OBS_STATE, ACTION, "ee_pose", "gripper", "instruction")
 FEATURE_PREFIXES = (OBS_IMAGES_PREFIX, "extras.")

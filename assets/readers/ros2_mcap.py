@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
+from assets.core.feature_keys import ACTION, OBS_IMAGES_PREFIX, OBS_STATE
 from assets.core.files import sha256_file
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
-from assets.readers.feature_keys import ACTION, OBS_IMAGES_PREFIX, OBS_STATE
 from assets.readers.ros2_mapping import (  # noqa: F401  (load_mapping: tests/pipelines/test_compare.py imports it from here)
     MappingError,
     Ros2Mapping,

@@ -15,13 +15,14 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from assets.core.feature_keys import ACTION, EE_DELTA, EE_POSE, OBS_STATE
 from assets.episodes.lerobot_writer import read_episode_meta
 from assets.windows.splits import SplitConfig, assign_splits
 from assets.windows.stats import FeatureSketch, Normalizer, merge_all
 from assets.windows.windowing import WindowConfig, window_starts
 
-STAT_FEATURES = ("observation.state", "action", "action.ee_delta")
-LOADED_FEATURES = STAT_FEATURES + ("observation.ee_pose",)
+STAT_FEATURES = (OBS_STATE, ACTION, EE_DELTA)
+LOADED_FEATURES = STAT_FEATURES + (EE_POSE,)
 
 
 @dataclass

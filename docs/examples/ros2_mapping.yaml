@@ -1,4 +1,4 @@
-# Topic mapping for a ROS 2 bag of a Panda (see assets/recordings/ros2_mcap.py for every key).
+# Topic mapping for a ROS 2 bag of a Panda (see assets/readers/ros2_mapping.py for every key).
 robot: panda
 control_rate_hz: 15
 instruction: "pick up the red cube and place it on the blue plate"

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
-from assets.readers.ros2_mcap import load_mapping
+from assets.readers.ros2_mapping import load_mapping
 from sim_eval import tracking as T
 from sim_eval.comparison import run_compare
 

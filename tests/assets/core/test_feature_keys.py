@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from assets.readers import feature_keys
+from assets.core import feature_keys
 
 
 @pytest.mark.slow
