@@ -23,11 +23,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from assets.core.feature_keys import ACTION, EE_POSE, OBS_STATE
 from assets.windows.prepare import EpisodeArrays, normalizer
 from assets.windows.windowing import WindowConfig, window_indices
 from sim_eval.retarget import retarget
 from sim_eval.robots.descriptor import descriptor_for
-from sim_eval.validation import validate_chunk
 
 _WORD = re.compile(r"[a-z]+")
 
@@ -98,7 +98,7 @@ def make_items(
     items = []
     emb_cache: dict[str, np.ndarray] = {}
     for e in episodes:
-        if "observation.ee_pose" not in e.features:
+        if EE_POSE not in e.features:
             continue
         m = meta[e.uid]
         if e.robot not in emb_cache:
@@ -111,7 +111,7 @@ def make_items(
                     e.uid,
                     int(s),
                     vocab.vector(m["instruction"]),
-                    _pos_feature(e.robot, e.features["observation.ee_pose"][s, :3]),
+                    _pos_feature(e.robot, e.features[EE_POSE][s, :3]),
                     emb_cache[e.robot],
                     e,
                     m.get("task"),
@@ -130,30 +130,34 @@ def scores(q: Item, memory: list[Item], cfg: RetrievalConfig) -> np.ndarray:
 
 def _chunk(e: EpisodeArrays, start: int, wcfg: WindowConfig) -> tuple[np.ndarray, np.ndarray]:
     _, _, ai, am = window_indices(start, e.n_ticks, wcfg)
-    return e.features["action"][ai], am
+    return e.features[ACTION][ai], am
 
 
 @dataclass
 class Decoded:
-    actions: np.ndarray  # the target robot's chunk, repaired to its limits (what would be sent)
+    actions: np.ndarray  # the target robot's chunk as the policy produced it (before any repair)
+    repaired: np.ndarray  # the validator's repair of it (clipped, time-scaled): what would be sent
     reached: bool  # IK reached every retargeted tool target
-    raw_executable: bool  # the retargeted chunk passed validation before any repair
+    raw_executable: bool  # ``actions`` passed validation on the target as they are
 
 
 def decode(q: Item, best: Item, wcfg: WindowConfig) -> Decoded:
-    """The retrieved chunk retargeted onto the query's robot, starting from the query's state, then
-    repaired by the validator (clipped to joint limits, time-scaled to the velocity limits) — a
-    decoder's outputs are clipped to the executable range."""
+    """The retrieved chunk retargeted onto the query's robot, starting from the query's state.
+
+    ``actions`` is the retargeted chunk itself, so what is scored (APE) and gated (Drake) is what
+    the policy produced; the validator's repair is kept beside it."""
     a_src, _ = _chunk(best.episode, best.start, wcfg)
-    q_src = best.episode.features["observation.state"][best.start]
-    q_dst = q.episode.features["observation.state"][q.start]
+    q_src = best.episode.features[OBS_STATE][best.start]
+    q_dst = q.episode.features[OBS_STATE][q.start]
     res = retarget(a_src, best.robot, q.robot, q_src, q_dst, fit_workspace=best.robot != q.robot)
-    return Decoded(res.validation.repaired, not res.ik_failures, bool(res.validation.executable))
+    return Decoded(res.actions, res.validation.repaired, not res.ik_failures, bool(res.validation.executable))
 
 
 def ape(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, stats: dict, robot: str, convention: str) -> float:
-    norm = normalizer(stats, robot, convention, "action")
-    err = norm.normalize(pred[mask]) - norm.normalize(truth[mask])
+    """RMS error of the normalized chunks over valid ticks; not clipped, so an action far outside
+    the robot's range counts in full."""
+    norm = normalizer(stats, robot, convention, ACTION)
+    err = norm.normalize(pred[mask], clip=False) - norm.normalize(truth[mask], clip=False)
     return float(np.sqrt(np.mean(err**2)))
 
 
@@ -185,30 +189,28 @@ def evaluate(
         for q in items:
             s = scores(q, memory, cfg)
             order = np.argsort(-s)[: cfg.top_k if cfg.gate else 1]
-            q0 = q.episode.features["observation.state"][q.start]
             res = None
             for i in order:  # the gate: the first (highest-scoring) item executable on the target wins
                 cand = decode(q, memory[int(i)], wcfg)
                 if res is None:
                     res = cand
-                if not cfg.gate or validate_chunk(q.robot, cand.actions, q0).executable:
+                if not cfg.gate or cand.raw_executable:
                     res = cand
                     break
             truth, mask = _chunk(q.episode, q.start, wcfg)
             errs.setdefault(q.robot, []).append(ape(res.actions, truth, mask, stats, q.robot, q.episode.convention))
             if collect:
                 decoded.setdefault(q.robot, []).append(res.actions)
-                q_starts.setdefault(q.robot, []).append(q.episode.features["observation.state"][q.start])
+                q_starts.setdefault(q.robot, []).append(q.episode.features[OBS_STATE][q.start])
         return items, errs, decoded, q_starts
 
     t_items, t_errs, decoded, q_starts = run(target_eps, True)
     _, s_errs, _, _ = run(source_test_eps, False)
     # RCS over the top-k of a few target queries: same task family (ground truth, evaluation only)
-    # and the retargeted, time-scaled motion validates on the target.
+    # and the retargeted motion validates on the target as it is (before any repair).
     compat = []
     for q in t_items[: cfg.rcs_queries]:
         order = np.argsort(-scores(q, memory, cfg))[: cfg.top_k]
-        q0 = q.episode.features["observation.state"][q.start]
         for i in order:
             m = memory[int(i)]
             same_task = m.task is not None and m.task == q.task
@@ -216,7 +218,7 @@ def evaluate(
                 compat.append(False)
                 continue
             d = decode(q, m, wcfg)
-            compat.append(bool(d.reached and validate_chunk(q.robot, d.actions, q0).executable))
+            compat.append(bool(d.reached and d.raw_executable))
     by_robot = {r: float(np.mean(v)) for r, v in t_errs.items()}
     all_t = [x for v in t_errs.values() for x in v]
     all_s = [x for v in s_errs.values() for x in v]

@@ -157,7 +157,6 @@ def run_demo(
     for k in keys:
         get_spec(k)
     print(f"xembody demo: profile '{profile}', data in {data}, Dagster instance in {home}")
-    logging.getLogger("mlflow").setLevel(logging.WARNING)  # its INFO lines are for MLflow's own debugging
     t0 = time.perf_counter()
     # The robot partitions are independent: generate them on every core first (the same library call
     # the asset makes); the Dagster runs below then find them up to date, verify and record them.

@@ -23,6 +23,7 @@ from pipelines.resources import DatasetResource, MlflowResource, StorageResource
 from pipelines.validation import recorded_validation
 
 POLICIES_FILE = "policies.json"
+RAW_RATE = "drake/raw_executable_rate"
 
 
 class PolicyResource(ConfigurableResource):
@@ -94,8 +95,9 @@ def _policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
 @asset_check(
     asset=policies,
     blocking=True,
-    description="Decoded target actions validated in Drake; the best run gets the MLflow alias `champion` "
-    "only if its executable rate passes the threshold and its target APE beats the current champion.",
+    description="Decoded target actions validated in Drake as decoded (before repair); the best run gets the "
+    "MLflow alias `champion` only if that raw executable rate passes the threshold and its target APE beats "
+    "the current champion.",
 )
 def kinematic_validation(
     storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource, policy: PolicyResource
@@ -105,24 +107,28 @@ def kinematic_validation(
 
     doc = _policies_doc(storage, dataset)
     cl = mlflow.client()
-    rates = {
-        r["run_id"]: validate_policy_run(cl, r["run_id"]).get("drake/executable_rate", math.nan) for r in doc["runs"]
-    }
+    metrics = {r["run_id"]: validate_policy_run(cl, r["run_id"]) for r in doc["runs"]}
+    # The gate judges the chunks as the policy decoded them, before the validator's repair.
+    rates = {rid: m.get(RAW_RATE, math.nan) for rid, m in metrics.items()}
     # Candidate: the run with the lowest target APE.
     best = min(doc["runs"], key=lambda r: r["ape"] if math.isfinite(r["ape"]) else math.inf)
     rate = rates[best["run_id"]]
-    decision = T.promote_if_better(cl, policy.model_name, best["run_id"], rate, policy.min_executable_rate)
+    decision = T.promote_if_better(
+        cl, policy.model_name, best["run_id"], rate, policy.min_executable_rate, rate_name=RAW_RATE
+    )
     return AssetCheckResult(
         passed=bool(math.isfinite(rate) and rate >= policy.min_executable_rate),
         severity=AssetCheckSeverity.ERROR,
         metadata={
             "candidate_run": best["run_id"],
             "candidate_method": best["method"],
-            "executable_rate": float(rate),
+            "raw_executable_rate": float(rate),
+            "repaired_executable_rate": float(metrics[best["run_id"]].get("drake/executable_rate", math.nan)),
+            "mean_repair": float(metrics[best["run_id"]].get("drake/raw_mean_repair", math.nan)),
             "threshold": policy.min_executable_rate,
             "champion_moved": decision.promoted,
             "decision": decision.reason,
-            "executable_rate_by_run": MetadataValue.json(rates),
+            "raw_executable_rate_by_run": MetadataValue.json(rates),
         },
     )
 

@@ -3,7 +3,6 @@
 import hashlib
 import json
 
-import numpy as np
 from dagster import (
     AllPartitionMapping,
     AssetCheckResult,
@@ -22,10 +21,10 @@ from dagster import (
 from pydantic import Field
 
 from assets.episodes.ingest import REPORT_FILE, IngestConfig, ingest
-from assets.windows.prepare import build_splits, build_stats, build_window_index, normalizer
+from assets.windows.prepare import build_splits, build_stats, build_window_index, normalized_range
 from assets.windows.prepared import SPLITS_FILE, STATS_FILE
 from assets.windows.splits import SplitConfig
-from assets.windows.windowing import WindowConfig, gather, window_indices
+from assets.windows.windowing import WindowConfig
 from pipelines.recordings import raw_recordings
 from pipelines.resources import DatasetResource, StorageResource, prepared
 
@@ -35,6 +34,7 @@ class PrepareResource(ConfigurableResource):
 
     n_obs_steps: int = 2
     chunk_size: int = 16
+    max_share_outside: float = 0.05  # of normalized train action values outside [-1, 1], unclipped
 
     def window_config(self) -> WindowConfig:
         return WindowConfig(n_obs_steps=self.n_obs_steps, chunk_size=self.chunk_size)
@@ -226,28 +226,24 @@ def episode_windows(
     asset=episode_windows,
     blocking=True,
     additional_deps=[normalization_stats],
-    description="Every train window's normalized actions are finite and inside [-1, 1].",
+    description="Normalized actions of the train windows, before any clipping: all finite, and no more than "
+    "`prepare.max_share_outside` of them outside [-1, 1] (q01/q99 statistics leave about 2 % outside).",
 )
 def windows_normalize_finite(
     storage: StorageResource, dataset: DatasetResource, prepare: PrepareResource
 ) -> AssetCheckResult:
     data = prepared(storage, dataset)
-    eps, stats, table = data.episodes(), data.stats(), data.windows()
-    by_uid = {e.uid: e for e in eps}
-    cfg = prepare.window_config()
-    bad = checked = 0
-    for uid, start in zip(table.column("uid").to_pylist(), table.column("start").to_pylist()):
-        e = by_uid[uid]
-        try:
-            norm = normalizer(stats, e.robot, e.convention, "action")
-        except KeyError:
-            continue  # a robot with no train episode has no statistics
-        _, _, ai, am = window_indices(start, e.n_ticks, cfg)
-        y = norm.normalize(gather(e.features["action"], ai, am))
-        checked += 1
-        bad += int(not (np.all(np.isfinite(y)) and np.all(np.abs(y) <= 1.0)))
+    rep = normalized_range(data.episodes(), data.windows(), data.stats(), prepare.window_config())
+    share = rep.share_outside("train")
     return AssetCheckResult(
-        passed=bad == 0 and checked > 0,
+        passed=rep.non_finite == 0 and rep.windows.get("train", 0) > 0 and share <= prepare.max_share_outside,
         severity=AssetCheckSeverity.ERROR,
-        metadata={"windows_checked": checked, "non_finite": bad},
+        metadata={
+            "windows_checked": MetadataValue.json(rep.windows),
+            "non_finite": rep.non_finite,
+            "share_outside_train": share,
+            "share_outside": MetadataValue.json({s: rep.share_outside(s) for s in rep.values}),
+            "threshold": prepare.max_share_outside,
+            "robots_without_stats": MetadataValue.json(rep.robots_without_stats),
+        },
     )

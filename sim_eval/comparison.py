@@ -16,7 +16,7 @@ from sim_eval.tracking import (
 )
 
 FULL_BASELINE = "Retrieval + Retargeting (no training)"
-METRICS = ["target/ape", "target/ceg", "target/rcs", "drake/executable_rate"]
+METRICS = ["target/ape", "target/ceg", "target/rcs", "drake/raw_executable_rate", "drake/executable_rate"]
 
 
 def build_tables(

@@ -11,12 +11,13 @@ import numpy as np
 from sim_eval.validation import KINDS, ValidationResult
 
 
-def validation_metrics(results: dict[str, Sequence[ValidationResult]]) -> dict[str, float]:
+def validation_metrics(results: dict[str, Sequence[ValidationResult]], stage: str = "") -> dict[str, float]:
     """MLflow metrics for validated chunks, overall and per robot.
 
-    ``drake/executable_rate``: share of chunks with no violation; ``drake/<kind>_rate``: share of
-    chunks with at least one violation of that kind; ``drake/mean_repair``: mean RMS size of
-    the repair (same units as the actions).
+    ``drake/<stage>executable_rate``: share of chunks with no violation; ``drake/<stage><kind>_rate``:
+    share of chunks with at least one violation of that kind; ``drake/<stage>mean_repair``: mean
+    RMS size of the repair (same units as the actions). ``stage`` tells chunks apart that were
+    validated as decoded (``"raw_"``) from repaired ones (``""``).
     """
     out: dict[str, float] = {}
     every = [r for rs in results.values() for r in rs]
@@ -30,9 +31,9 @@ def validation_metrics(results: dict[str, Sequence[ValidationResult]]) -> dict[s
         out[f"{prefix}mean_repair"] = float(np.mean([r.repair_size for r in rs]))
         out[f"{prefix}chunks"] = float(len(rs))
 
-    block("drake/", every)
+    block(f"drake/{stage}", every)
     for robot, rs in results.items():
-        block(f"drake/{robot}/", rs)
+        block(f"drake/{robot}/{stage}", rs)
     return out
 
 
@@ -79,8 +80,14 @@ class Cell:
         return s
 
 
-LABELS = {"ape": "APE", "ceg": "CEG", "rcs": "RCS", "executable_rate": "Drake exec. rate"}
-LOWER_IS_BETTER = {"ape": True, "ceg": True, "rcs": False, "executable_rate": False}
+LABELS = {
+    "ape": "APE",
+    "ceg": "CEG",
+    "rcs": "RCS",
+    "raw_executable_rate": "Drake exec. rate as decoded",
+    "executable_rate": "Drake exec. rate",
+}
+LOWER_IS_BETTER = {"ape": True, "ceg": True, "rcs": False, "raw_executable_rate": False, "executable_rate": False}
 
 
 def paired_p(a: dict[int, float], b: dict[int, float]) -> float | None:

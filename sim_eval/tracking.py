@@ -160,15 +160,14 @@ def promote_if_better(
     metric: str = "target/ape",
     lower_is_better: bool = True,
     artifact_path: str = "policy",
+    rate_name: str = "drake/executable_rate",
 ) -> PromotionDecision:
     """Give ``run_id`` the `champion` alias only if its actions are executable enough on the target
     robot *and* its target metric beats the current champion's. The alias never moves otherwise."""
     from mlflow.exceptions import MlflowException
 
     if not np.isfinite(executable_rate) or executable_rate < min_executable_rate:
-        return PromotionDecision(
-            False, f"drake/executable_rate {executable_rate:.3f} < required {min_executable_rate:.3f}"
-        )
+        return PromotionDecision(False, f"{rate_name} {executable_rate:.3f} < required {min_executable_rate:.3f}")
     mine = cl.get_run(run_id).data.metrics.get(metric)
     if mine is None or not np.isfinite(mine):
         return PromotionDecision(False, f"run {run_id} has no finite '{metric}' metric")

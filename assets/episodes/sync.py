@@ -142,8 +142,13 @@ def sync_episode(raw: RawEpisode, tolerance_s: float | None = None) -> SyncedEpi
         counts[f"{cam}_ticks_without_frame"] = int((idx < 0).sum())
         counts[f"{cam}_frames_dropped"] = int(imgs.t_ns.size - np.unique(idx[idx >= 0]).size)
     return SyncedEpisode(
-        raw=raw, t=(ticks - ticks[0]) / 1e9, state=raw.state.values.astype(float), action=action, extras=extras,
-        image_index=image_index, counts=counts,
+        raw=raw,
+        t=(ticks - ticks[0]) / 1e9,
+        state=raw.state.values.astype(float),
+        action=action,
+        extras=extras,
+        image_index=image_index,
+        counts=counts,
     )
 
 
@@ -152,10 +157,13 @@ def post_sync_issues(ep: SyncedEpisode, max_missing_share: float = 0.2) -> list[
     src = f"{ep.raw.source} [{ep.raw.episode_key}]"
     out = []
     if ep.counts["action_ticks_missing"] > 0:
-        out.append(("missing_modality", f"{src}: no action within tolerance at {ep.counts['action_ticks_missing']} ticks"))
+        out.append(
+            ("missing_modality", f"{src}: no action within tolerance at {ep.counts['action_ticks_missing']} ticks")
+        )
     for cam in ep.image_index:
         miss = ep.counts[f"{cam}_ticks_without_frame"]
         if miss > max_missing_share * ep.n_ticks:
-            out.append(("dropped_frames", f"{src}: camera {cam} has no frame within tolerance at {miss}/{ep.n_ticks} ticks"))
+            out.append(
+                ("dropped_frames", f"{src}: camera {cam} has no frame within tolerance at {miss}/{ep.n_ticks} ticks")
+            )
     return out
-

@@ -18,9 +18,7 @@ class UnreachableTargetError(ValueError):
 
     def __init__(self, robot: str, target: np.ndarray, what: str = "target"):
         self.robot, self.target = robot, np.asarray(target)
-        super().__init__(
-            f"robot '{robot}' cannot reach {what} at {np.round(self.target, 3).tolist()} m (base frame)"
-        )
+        super().__init__(f"robot '{robot}' cannot reach {what} at {np.round(self.target, 3).tolist()} m (base frame)")
 
 
 def quintic(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

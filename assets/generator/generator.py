@@ -479,49 +479,22 @@ def _write_tick(w: Writer, ch: dict[str, int], ep: Episode, convention: str, i: 
     """Joint state, tool pose, object poses and action of control tick ``i``."""
     X_WG = ep.ee[i]
     quat = X_WG.rotation().ToQuaternion()
-    w.add_message(
-        ch[S.TOPIC_JOINT_STATE],
-        log_time=stamp,
-        publish_time=stamp,
-        sequence=i,
-        data=S.encode_json(
-            {
-                "tick": i,
-                "stamp_ns": stamp,
-                "position": _f(ep.q[i]),
-                "velocity": _f(ep.qd[i]),
-                "gripper": round(float(ep.gripper[i]), 6),
-            }
-        ),
-    )
-    w.add_message(
-        ch[S.TOPIC_EE_POSE],
-        log_time=stamp,
-        publish_time=stamp,
-        sequence=i,
-        data=S.encode_json(
-            {
-                "tick": i,
-                "stamp_ns": stamp,
-                "position": _f(X_WG.translation()),
-                "quaternion_wxyz": _f([quat.w(), quat.x(), quat.y(), quat.z()]),
-            }
-        ),
-    )
-    w.add_message(
-        ch[S.TOPIC_OBJECTS],
-        log_time=stamp,
-        publish_time=stamp,
-        sequence=i,
-        data=S.encode_json({"tick": i, "stamp_ns": stamp, "objects": ep.objects[i], "attached": ep.attached[i]}),
-    )
-    w.add_message(
-        ch[S.TOPIC_ACTION],
-        log_time=stamp,
-        publish_time=stamp,
-        sequence=i,
-        data=S.encode_json({"tick": i, "stamp_ns": stamp, "convention": convention, "action": _f(ep.action[i])}),
-    )
+    messages = {
+        S.TOPIC_JOINT_STATE: {
+            "position": _f(ep.q[i]),
+            "velocity": _f(ep.qd[i]),
+            "gripper": round(float(ep.gripper[i]), 6),
+        },
+        S.TOPIC_EE_POSE: {
+            "position": _f(X_WG.translation()),
+            "quaternion_wxyz": _f([quat.w(), quat.x(), quat.y(), quat.z()]),
+        },
+        S.TOPIC_OBJECTS: {"objects": ep.objects[i], "attached": ep.attached[i]},
+        S.TOPIC_ACTION: {"convention": convention, "action": _f(ep.action[i])},
+    }
+    for topic, fields in messages.items():  # one JSON message per topic, stamped with the tick
+        data = S.encode_json({"tick": i, "stamp_ns": stamp, **fields})
+        w.add_message(ch[topic], log_time=stamp, publish_time=stamp, sequence=i, data=data)
 
 
 def _write_frame(w: Writer, ch: dict[str, int], ep: Episode, i: int, stamp: int) -> None:

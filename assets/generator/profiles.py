@@ -58,13 +58,14 @@ class Profile:
         blob = json.dumps({"profile": asdict(self), "generator": generator_version}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
-    def with_overrides(self, **kw) -> "Profile":
+    def with_overrides(self, **kw) -> Profile:
         return replace(self, **kw)
 
 
 PROFILES: dict[str, Profile] = {
-    "tiny": Profile("tiny", ("pepper_arm", "xarm7", "ur5"), TASK_FAMILIES, 1,
-                    defects=DefectRates(0.2, 0.2, 0.2, 0.2, 0.1, 0.2)),
+    "tiny": Profile(
+        "tiny", ("pepper_arm", "xarm7", "ur5"), TASK_FAMILIES, 1, defects=DefectRates(0.2, 0.2, 0.2, 0.2, 0.1, 0.2)
+    ),
     "small": Profile("small", tuple(robot_names()), TASK_FAMILIES, 6),
     "paper": Profile("paper", tuple(robot_names()), TASK_FAMILIES, 30),
 }

@@ -8,8 +8,8 @@ the scripted expert decides where objects are (attached to the gripper while gra
 from __future__ import annotations
 
 import functools
-import os
 import logging
+import os
 
 import numpy as np
 from pydrake.geometry import (
@@ -45,9 +45,7 @@ TOOL_LENGTH = 0.22
 HIDDEN = RigidTransform([0.0, 0.0, -10.0])
 RENDERER = "xembody_vtk"
 
-OBJECTS = (
-    [f"cube_{c}" for c in COLORS] + [f"target_{c}" for c in COLORS] + ["tool"]
-)
+OBJECTS = [f"cube_{c}" for c in COLORS] + [f"target_{c}" for c in COLORS] + ["tool"]
 
 
 class SceneRenderer:
@@ -62,11 +60,17 @@ class SceneRenderer:
         self.model = add_robot(plant, spec)
         # Table: top surface at z = 0, in front of the robot.
         plant.RegisterVisualGeometry(
-            plant.world_body(), RigidTransform([0.3, 0.0, -0.03]), Box(1.8, 1.6, 0.06), "table",
+            plant.world_body(),
+            RigidTransform([0.3, 0.0, -0.03]),
+            Box(1.8, 1.6, 0.06),
+            "table",
             np.array([0.62, 0.5, 0.38, 1.0]),
         )
         plant.RegisterVisualGeometry(
-            plant.world_body(), RigidTransform([0.3, 0.0, -1.0]), Box(6.0, 6.0, 0.05), "floor",
+            plant.world_body(),
+            RigidTransform([0.3, 0.0, -1.0]),
+            Box(6.0, 6.0, 0.05),
+            "floor",
             np.array([0.35, 0.35, 0.38, 1.0]),
         )
         inertia = SpatialInertia(0.1, np.zeros(3), UnitInertia.SolidBox(0.04, 0.04, 0.04))
@@ -83,16 +87,22 @@ class SceneRenderer:
             plant.RegisterVisualGeometry(body, RigidTransform(), shape, name, np.array(color))
             self.bodies[name] = body
         plant.Finalize()
-        scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend=os.environ.get("XEMBODY_VTK_BACKEND", "EGL"))))
+        scene_graph.AddRenderer(
+            RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend=os.environ.get("XEMBODY_VTK_BACKEND", "EGL")))
+        )
         cam = spec.camera
         core = RenderCameraCore(
-            RENDERER, CameraInfo(cam.width, cam.height, np.radians(cam.fov_y_deg)), ClippingRange(0.01, 10.0),
+            RENDERER,
+            CameraInfo(cam.width, cam.height, np.radians(cam.fov_y_deg)),
+            ClippingRange(0.01, 10.0),
             RigidTransform(),
         )
         self.X_WC = X_WC if X_WC is not None else look_at(np.array(cam.eye), np.array(cam.target))
         sensor = builder.AddSystem(
             RgbdSensor(
-                scene_graph.world_frame_id(), self.X_WC, ColorRenderCamera(core, False),
+                scene_graph.world_frame_id(),
+                self.X_WC,
+                ColorRenderCamera(core, False),
                 DepthRenderCamera(core, DepthRange(0.02, 9.0)),
             )
         )
@@ -108,15 +118,16 @@ class SceneRenderer:
     def render(self, q_arm: np.ndarray, gripper: float, poses: dict[str, RigidTransform]) -> np.ndarray:
         """RGB uint8 image (H, W, 3) of the robot at ``q_arm`` with the given object poses."""
         q_full = self.robot.full_q(np.asarray(q_arm, float), gripper)
-        self.plant.SetPositions(self.plant_context, self.model, self.robot.plant.GetPositionsFromArray(
-            self.robot.model, q_full))
+        self.plant.SetPositions(
+            self.plant_context, self.model, self.robot.plant.GetPositionsFromArray(self.robot.model, q_full)
+        )
         for name, body in self.bodies.items():
             self.plant.SetFreeBodyPose(self.plant_context, body, poses.get(name, HIDDEN))
         image = self.sensor.color_image_output_port().Eval(self.sensor_context)
         return np.array(image.data[:, :, :3], dtype=np.uint8, copy=True)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def scene_for(robot_name: str) -> SceneRenderer:
     logging.getLogger(__name__).debug("building render scene for %s", robot_name)
     return SceneRenderer(robot_name)

@@ -44,8 +44,12 @@ INSTRUCTIONS: dict[str, tuple[str, ...]] = {
     ),
 }
 OBJECT_WORDS = ("cube", "block")
-DIRECTIONS = {"left": np.array([0.0, 1.0]), "right": np.array([0.0, -1.0]),
-              "front": np.array([1.0, 0.0]), "back": np.array([-1.0, 0.0])}
+DIRECTIONS = {
+    "left": np.array([0.0, 1.0]),
+    "right": np.array([0.0, -1.0]),
+    "front": np.array([1.0, 0.0]),
+    "back": np.array([-1.0, 0.0]),
+}
 DIRECTION_ADV = {"left": "to the left", "right": "to the right", "front": "forward", "back": "backward"}
 
 

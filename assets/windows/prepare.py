@@ -19,7 +19,7 @@ from assets.core.feature_keys import ACTION, EE_DELTA, EE_POSE, OBS_STATE
 from assets.episodes.lerobot_writer import read_episode_meta
 from assets.windows.splits import SplitConfig, assign_splits
 from assets.windows.stats import FeatureSketch, Normalizer, merge_all
-from assets.windows.windowing import WindowConfig, window_starts
+from assets.windows.windowing import WindowConfig, window_indices, window_starts
 
 STAT_FEATURES = (OBS_STATE, ACTION, EE_DELTA)
 LOADED_FEATURES = STAT_FEATURES + (EE_POSE,)
@@ -146,3 +146,44 @@ def build_window_index(episodes: list[EpisodeArrays], splits: dict[str, dict[str
             rows["platform"].append(s["platform"])
     table = pa.table(rows)
     return table.replace_schema_metadata({"window_config": json.dumps(asdict(cfg))})
+
+
+@dataclass
+class RangeReport:
+    """How normalized actions of the windows sit against [-1, 1], before any clipping."""
+
+    windows: dict[str, int]  # split -> windows measured
+    values: dict[str, int]  # split -> valid (unmasked) action entries
+    outside: dict[str, int]  # split -> entries with |y| > 1
+    non_finite: int
+    robots_without_stats: list[str]
+
+    def share_outside(self, split: str) -> float:
+        n = self.values.get(split, 0)
+        return self.outside.get(split, 0) / n if n else float("nan")
+
+
+def normalized_range(episodes: list[EpisodeArrays], table: pa.Table, stats: dict, cfg: WindowConfig) -> RangeReport:
+    """Normalize every window's valid action rows with its robot's statistics, unclipped, and count
+    what falls outside [-1, 1] per split. With q01/q99 statistics about 2 % of train values fall
+    outside by construction (on `small`: 1.6 %); far more means statistics that do not fit the data."""
+    by_uid = {e.uid: e for e in episodes}
+    rep = RangeReport({}, {}, {}, 0, [])
+    missing: set[str] = set()
+    cols = (table.column(c).to_pylist() for c in ("uid", "start", "split"))
+    for uid, start, split in zip(*cols):
+        e = by_uid[uid]
+        try:
+            norm = normalizer(stats, e.robot, e.convention, ACTION)
+        except KeyError:
+            missing.add(e.robot)  # a robot with no train episode has no statistics
+            continue
+        _, _, ai, am = window_indices(start, e.n_ticks, cfg)
+        y = norm.normalize(e.features[ACTION][ai[am]], clip=False)
+        finite = np.isfinite(y)
+        rep.non_finite += int((~finite).sum())
+        rep.windows[split] = rep.windows.get(split, 0) + 1
+        rep.values[split] = rep.values.get(split, 0) + int(y.size)
+        rep.outside[split] = rep.outside.get(split, 0) + int((np.abs(y[finite]) > 1.0).sum())
+    rep.robots_without_stats = sorted(missing)
+    return rep

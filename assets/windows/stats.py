@@ -45,6 +45,12 @@ def merge_moments(a: tuple[int, float, float], b: tuple[int, float, float]) -> t
     return n, mean_a + delta * (n_b / n), m2_a + m2_b + delta * delta * (n_a * n_b / n)
 
 
+def _bucket(magnitude):
+    """Bucket key of positive magnitudes: bucket k holds (GAMMA**(k-1), GAMMA**k]."""
+    keys = np.ceil(np.log(magnitude) / LOG_GAMMA).astype(np.int64)
+    return int(keys) if np.ndim(keys) == 0 else keys
+
+
 @dataclass
 class DimSketch:
     count: int = 0
@@ -72,7 +78,7 @@ class DimSketch:
         self.zeros += int(small.sum())
         for store, vals in ((self.pos, x[(x > 0) & ~small]), (self.neg, -x[(x < 0) & ~small])):
             if vals.size:
-                keys, counts = np.unique(np.ceil(np.log(vals) / LOG_GAMMA).astype(np.int64), return_counts=True)
+                keys, counts = np.unique(_bucket(vals), return_counts=True)
                 for k, c in zip(keys.tolist(), counts.tolist()):
                     store[k] = store.get(k, 0) + c
 
@@ -110,19 +116,23 @@ class DimSketch:
         if not self.count:
             return math.nan
         rank = q * (self.count - 1)
+        # The buckets holding min and max return them exactly: within the sketch's error bound, and
+        # exact where values pile up at an extreme (a gripper fully open half the time, a joint at
+        # its limit), which the bucket's representative value would miss by up to ALPHA.
+        exact = {(v > 0, _bucket(abs(v))): v for v in (self.min, self.max) if abs(v) >= MIN_ABS}
         # Ascending order: most negative (largest key in neg) ... zeros ... positive keys ascending.
         seen = 0
         for k in sorted(self.neg, reverse=True):
             seen += self.neg[k]
             if seen > rank:
-                return float(np.clip(-2 * GAMMA**k / (GAMMA + 1), self.min, self.max))
+                return exact.get((False, k), float(np.clip(-2 * GAMMA**k / (GAMMA + 1), self.min, self.max)))
         seen += self.zeros
         if seen > rank:
             return 0.0
         for k in sorted(self.pos):
             seen += self.pos[k]
             if seen > rank:
-                return float(np.clip(2 * GAMMA**k / (GAMMA + 1), self.min, self.max))
+                return exact.get((True, k), float(np.clip(2 * GAMMA**k / (GAMMA + 1), self.min, self.max)))
         return self.max
 
     def to_dict(self) -> dict:

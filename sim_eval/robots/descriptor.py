@@ -21,9 +21,10 @@ WORKSPACE_SAMPLES = 10_000
 DESCRIPTOR_VERSION = 1
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> RigidTransform:
-    """Camera pose X_BC in Drake's camera convention (+z forward, +x right, +y down)."""
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> RigidTransform:
+    """Camera pose X_BC in Drake's camera convention (+z forward, +x right, +y down); ``up`` default +z."""
     eye, target = np.asarray(eye, float), np.asarray(target, float)
+    up = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, float)
     z = target - eye
     z /= np.linalg.norm(z)
     x = np.cross(z, up)
@@ -36,8 +37,14 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
 
 def intrinsics(cam: CameraSpec) -> dict[str, float]:
     fy = cam.height / (2.0 * math.tan(math.radians(cam.fov_y_deg) / 2.0))
-    return {"width": cam.width, "height": cam.height, "fx": fy, "fy": fy, "cx": cam.width / 2.0 - 0.5,
-            "cy": cam.height / 2.0 - 0.5}
+    return {
+        "width": cam.width,
+        "height": cam.height,
+        "fx": fy,
+        "fy": fy,
+        "cx": cam.width / 2.0 - 0.5,
+        "cy": cam.height / 2.0 - 0.5,
+    }
 
 
 def intrinsic_matrix(cam: CameraSpec) -> np.ndarray:
@@ -83,7 +90,7 @@ class EmbodimentDescriptor:
         return json.dumps(asdict(self), sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> "EmbodimentDescriptor":
+    def from_json(cls, text: str) -> EmbodimentDescriptor:
         return cls(**json.loads(text))
 
     def to_vector(self) -> np.ndarray:
@@ -98,11 +105,18 @@ class EmbodimentDescriptor:
         k = self.camera_intrinsics
         cam = np.array(self.camera_extrinsics, float)
         ws = self.workspace
-        scalars = np.array([
-            self.dof / MAX_DOF, self.gripper_max_opening_m * 10.0, self.action_dim / (MAX_DOF + 1),
-            self.control_rate_hz / 30.0, self.camera_rate_hz / 30.0, k["fy"] / k["height"],
-            ws["reach"], ws["p95_reach"],
-        ])
+        scalars = np.array(
+            [
+                self.dof / MAX_DOF,
+                self.gripper_max_opening_m * 10.0,
+                self.action_dim / (MAX_DOF + 1),
+                self.control_rate_hz / 30.0,
+                self.camera_rate_hz / 30.0,
+                k["fy"] / k["height"],
+                ws["reach"],
+                ws["p95_reach"],
+            ]
+        )
         return np.concatenate([scalars, lower, upper, vel, mask, grip, conv, cam, ws["lower"], ws["upper"]]).astype(
             np.float32
         )
@@ -140,7 +154,7 @@ def build_descriptor(robot: Robot, samples: int = WORKSPACE_SAMPLES, seed: int =
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def descriptor_for(name: str) -> EmbodimentDescriptor:
     """Descriptor of a registry robot (workspace from 10,000 seeded FK samples), cached per process."""
     return build_descriptor(load_robot(name))

@@ -64,9 +64,7 @@ def convert_mesh(
     if not src.is_file():
         raise MeshConversionError(f"{src}: mesh file not found")
     cache_dir = cache_dir or default_cache_dir()
-    key = hashlib.sha256(
-        f"{_sha256(src)}|{role}|{scale}|{_CONVERTER_VERSION}".encode()
-    ).hexdigest()[:32]
+    key = hashlib.sha256(f"{_sha256(src)}|{role}|{scale}|{_CONVERTER_VERSION}".encode()).hexdigest()[:32]
     out = cache_dir / f"{key}.obj"
     if out.is_file():
         return out

@@ -126,7 +126,9 @@ def example_robot_data_dir() -> Path:
 # offsets, limits and speeds below are our choices, documented in docs/robots.md.
 PEPPER_DH: tuple[DHRow, ...] = (
     DHRow("RShoulderPitch", d=0.0, a=0.0, alpha=math.pi / 2, offset=0.0, lower=-2.0857, upper=2.0857, velocity=2.0),
-    DHRow("RShoulderRoll", d=0.0, a=0.0, alpha=math.pi / 2, offset=math.pi / 2, lower=-1.5620, upper=0.0087, velocity=2.0),
+    DHRow(
+        "RShoulderRoll", d=0.0, a=0.0, alpha=math.pi / 2, offset=math.pi / 2, lower=-1.5620, upper=0.0087, velocity=2.0
+    ),
     DHRow("RElbowYaw", d=0.1812, a=0.0, alpha=-math.pi / 2, offset=0.0, lower=-2.0857, upper=2.0857, velocity=2.0),
     DHRow("RElbowRoll", d=0.0, a=0.0, alpha=math.pi / 2, offset=0.0, lower=0.0087, upper=1.5620, velocity=2.0),
     DHRow("RWristYaw", d=0.2195, a=0.0, alpha=0.0, offset=0.0, lower=-1.8239, upper=1.8239, velocity=2.0),
@@ -173,7 +175,14 @@ _register(
         display="Universal Robots UR5",
         source="example-robot-data",
         urdf="robots/ur_description/urdf/ur5_robot.urdf",
-        arm_joints=("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"),
+        arm_joints=(
+            "shoulder_pan_joint",
+            "shoulder_lift_joint",
+            "elbow_joint",
+            "wrist_1_joint",
+            "wrist_2_joint",
+            "wrist_3_joint",
+        ),
         ee_body="tool0",
         ee_offset=(0.0, 0.0, 0.15),
         approach_axis=(0.0, 0.0, 1.0),

@@ -21,8 +21,9 @@ def store(mlflow_store, request):
 
 
 def _run(cl, exp, ape: float, method="m", seed=0, table="baselines") -> str:
-    r = cl.create_run(exp, tags={T.POLICY_TAG: "policy", T.METHOD_TAG: method, T.SEED_TAG: str(seed),
-                                 T.TABLE_TAG: table})
+    r = cl.create_run(
+        exp, tags={T.POLICY_TAG: "policy", T.METHOD_TAG: method, T.SEED_TAG: str(seed), T.TABLE_TAG: table}
+    )
     cl.log_metric(r.info.run_id, "target/ape", ape)
     T.log_json_artifact(cl, r.info.run_id, {"ape": ape}, "policy.json", "policy")
     return r.info.run_id
@@ -59,8 +60,9 @@ def test_tables_from_mlflow_with_paired_t_tests(store):
         _run(cl, exp, 0.18 + 0.01 * rng.normal(), "BC-VLA", seed)
         _run(cl, exp, 0.13 + 0.01 * rng.normal(), "Proposed Method", seed)
     runs = cl.search_runs([exp])
-    values = T.policy_metric_values(cl, "test_tables_from_mlflow_with_paired_t_tests", ["target/ape"],
-                                    run_ids=[r.info.run_id for r in runs])
+    values = T.policy_metric_values(
+        cl, "test_tables_from_mlflow_with_paired_t_tests", ["target/ape"], run_ids=[r.info.run_id for r in runs]
+    )
     rows = values["baselines"]
     assert set(rows) == {"BC-VLA", "Proposed Method"} and len(rows["BC-VLA"]["target/ape"]) == 5
     ref = strongest(rows, "target/ape", exclude=["Proposed Method"])

@@ -58,8 +58,9 @@ def test_home_is_collision_free_and_holding_it_validates(name):
 
 def test_adjacency_filter_skips_geometry_free_links_but_keeps_distant_pairs():
     kin = kinematics_for("pepper_arm")
-    names = {frozenset((kin.plant.get_body(_bi(a)).name(), kin.plant.get_body(_bi(b)).name()))
-             for a, b in kin.filtered_pairs}
+    names = {
+        frozenset((kin.plant.get_body(_bi(a)).name(), kin.plant.get_body(_bi(b)).name())) for a, b in kin.filtered_pairs
+    }
     # link1, link2 and link4 of the D–H chain have no collision geometry: base_link touches
     # link3 at the shoulder, link3 touches link5 at the elbow.
     assert frozenset(("base_link", "link3")) in names
@@ -131,7 +132,10 @@ def test_pure_check_functions():
     lower, upper = np.array([-1.0, -2.0]), np.array([1.0, 2.0])
     q = np.array([[0.0, 0.0], [1.5, 0.0], [0.0, -2.5]])
     v = check_joint_positions(q, lower, upper, ("a", "b"))
-    assert [(x.step, x.joint, x.value, x.limit, x.detail) for x in v] == [(1, 0, 1.5, 1.0, "a"), (2, 1, -2.5, -2.0, "b")]
+    assert [(x.step, x.joint, x.value, x.limit, x.detail) for x in v] == [
+        (1, 0, 1.5, 1.0, "a"),
+        (2, 1, -2.5, -2.0, "b"),
+    ]
     speeds = check_joint_velocities(q, np.zeros(2), np.array([10.0, 30.0]), 10.0)
     # |Δq| * 10: row 1 joint 0 = 15 > 10; row 2 joint 0 = 15 > 10, joint 1 = 25 < 30
     assert [(x.step, x.joint, x.value) for x in speeds] == [(1, 0, 15.0), (2, 0, 15.0)]

@@ -49,8 +49,10 @@ def test_datasets_load_unmodified_in_lerobot(ingested):
         assert ds.meta.total_episodes == info["episodes"] and len(ds) == info["frames"]
         item = ds[len(ds) // 2]
         assert tuple(item["observation.images.rgb"].shape)[0] == 3
-        assert item["action"].shape[0] == json.loads((Path(info["path"]) / "meta/info.json").read_text())[
-            "features"]["action"]["shape"][0]
+        assert (
+            item["action"].shape[0]
+            == json.loads((Path(info["path"]) / "meta/info.json").read_text())["features"]["action"]["shape"][0]
+        )
         meta = [json.loads(x) for x in (Path(info["path"]) / "meta/xembody_episodes.jsonl").read_text().splitlines()]
         assert all(len(m["source_sha256"]) == 64 and m["embodiment"]["robot"] == robot for m in meta)
         labels = (Path(info["path"]) / "meta/xembody_labels.jsonl").read_text()
@@ -110,6 +112,7 @@ def test_bad_inputs_get_named_reasons(tmp_path, monkeypatch):
     def const_state(ep):
         ep.q[:] = ep.q[0]
         ep.action[:] = ep.action[0]
+
     _write_episode(d / "constant.mcap", const_state)
     rep = ingest([d], tmp_path / "out")
     reasons = {Path(q["source"]).name: q["reason"] for q in rep.quarantined}
@@ -161,11 +164,27 @@ def test_real_bridge_rlds_ingests_to_lerobot_and_lerobot_edits_it(tmp_path, shar
     assert sum(k.startswith("observation.images.") for k in meta["features"]) == 4
     # LeRobot's own editing tool accepts the dataset unmodified.
     exe = Path(sys.executable).parent / "lerobot-edit-dataset"
-    out = subprocess.run([str(exe), "--repo_id", "xembody/widowx_250", "--root", info["path"],
-                          "--new_repo_id", "xembody/widowx_250_edit", "--new_root", str(tmp_path / "edited"),
-                          "--operation.type", "delete_episodes", "--operation.episode_indices", "[0, 2]"],
-                         capture_output=True, text=True, timeout=300, env={**__import__("os").environ,
-                                                                            "HF_HUB_OFFLINE": "1"})
+    out = subprocess.run(
+        [
+            str(exe),
+            "--repo_id",
+            "xembody/widowx_250",
+            "--root",
+            info["path"],
+            "--new_repo_id",
+            "xembody/widowx_250_edit",
+            "--new_root",
+            str(tmp_path / "edited"),
+            "--operation.type",
+            "delete_episodes",
+            "--operation.episode_indices",
+            "[0, 2]",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**__import__("os").environ, "HF_HUB_OFFLINE": "1"},
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     edited = json.loads((tmp_path / "edited/meta/info.json").read_text())
     assert edited["total_episodes"] == 23 and edited["total_frames"] == 230
@@ -179,11 +198,18 @@ def test_a_real_kill_mid_write_leaves_nothing_visible_and_the_next_run_completes
     import time
 
     out = tmp_path / "out"
-    code = ("import sys; from assets.episodes.ingest import ingest; "
-            f"ingest([{str(tiny_dataset)!r}], {str(out)!r}, progress=lambda m: print(m, flush=True))")
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[3],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    code = (
+        "import sys; from assets.episodes.ingest import ingest; "
+        f"ingest([{str(tiny_dataset)!r}], {str(out)!r}, progress=lambda m: print(m, flush=True))"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=Path(__file__).resolve().parents[3],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+    )
     try:
         for line in proc.stdout:  # kill it once it has written an episode, i.e. mid-dataset
             if ": wrote episode" in line:

@@ -2,8 +2,8 @@ from pathlib import Path
 
 import numpy as np
 
-from assets.episodes.sync import find_clock_jumps, nearest_within, quality_issues, sync_episode
 from assets.core.types import RawEpisode, TimedArray, TimedImages
+from assets.episodes.sync import find_clock_jumps, nearest_within, quality_issues, sync_episode
 
 RATE = 10.0
 
@@ -13,10 +13,18 @@ def _raw(n=30, cam_rate=5.0, **kw) -> RawEpisode:
     q = np.column_stack([np.sin(np.arange(n) / 5.0), np.cos(np.arange(n) / 7.0)])
     a = np.column_stack([q[:, 0] + 0.1, q[:, 1], np.ones(n)])
     tc = (np.arange(int(n / RATE * cam_rate)) / cam_rate * 1e9).astype(np.int64)
-    raw = RawEpisode(Path("x.mcap"), "0" * 64, "ep0", "ur5", RATE, "push the cube",
-                     TimedArray(t, q), TimedArray(t, a),
-                     images={"rgb": TimedImages(tc, [b"jpeg"] * tc.size, "jpeg")},
-                     declared={"n_ticks": n, "n_frames": int(tc.size)})
+    raw = RawEpisode(
+        Path("x.mcap"),
+        "0" * 64,
+        "ep0",
+        "ur5",
+        RATE,
+        "push the cube",
+        TimedArray(t, q),
+        TimedArray(t, a),
+        images={"rgb": TimedImages(tc, [b"jpeg"] * tc.size, "jpeg")},
+        declared={"n_ticks": n, "n_frames": int(tc.size)},
+    )
     for k, v in kw.items():
         setattr(raw, k, v)
     return raw
@@ -36,7 +44,7 @@ def test_sync_matches_slow_camera_to_fast_ticks_and_counts_gaps():
     assert np.unique(ep.image_index["rgb"]).size == raw.images["rgb"].t_ns.size
     # Drop frames 4..9: ticks in that second have nothing within half a camera period.
     imgs = raw.images["rgb"]
-    keep = np.r_[0:4, 10:imgs.t_ns.size]
+    keep = np.r_[0:4, 10 : imgs.t_ns.size]
     raw.images["rgb"] = TimedImages(imgs.t_ns[keep], [imgs.frames[i] for i in keep], "jpeg")
     ep = sync_episode(raw)
     # Frames at 0.6 s and 2.0 s cover ticks up to 0.7 s and from 1.9 s (tolerance 0.1 s).
