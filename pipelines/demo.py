@@ -189,6 +189,6 @@ def run_demo(
     )
     print(
         f"  Compare in MLflow: uv run mlflow ui --backend-store-uri sqlite:///{data / 'mlflow' / 'mlflow.db'} "
-        "-h 127.0.0.1   or   uv run xembody compare"
+        f"-h 127.0.0.1   or   uv run xembody compare --tracking {data / 'mlflow'}"
     )
     return 1 if failed else 0
