@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -100,7 +101,9 @@ def paired_p(a: dict[int, float], b: dict[int, float]) -> float | None:
     x, y = np.array([a[s] for s in seeds]), np.array([b[s] for s in seeds])
     if np.allclose(x - y, 0.0):
         return 1.0
-    return float(stats.ttest_rel(x, y).pvalue)
+    with warnings.catch_warnings():  # nearly identical rows: scipy warns on stderr, the p-value still holds
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(stats.ttest_rel(x, y).pvalue)
 
 
 def comparison_table(
