@@ -1,6 +1,5 @@
 """Stage 4b: the policy runs, their Drake validation and `champion` alias, and the experiment report."""
 
-import json
 import math
 
 from dagster import (
@@ -17,7 +16,6 @@ from dagster import (
 )
 from pydantic import Field
 
-from assets.windows.prepared import NotMaterializedError
 from pipelines.prepare import PrepareResource, dataset_splits, normalization_stats, synced_episodes
 from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared
 from pipelines.validation import recorded_validation
@@ -86,10 +84,7 @@ def policies(
 
 
 def _policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
-    p = prepared(storage, dataset).path(POLICIES_FILE)
-    if not p.is_file():
-        raise NotMaterializedError(f"{p}: missing; materialize 'policies' first")
-    return json.loads(p.read_text())
+    return prepared(storage, dataset).read_json(POLICIES_FILE, "policies")
 
 
 @asset_check(

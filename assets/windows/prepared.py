@@ -46,7 +46,8 @@ class PreparedData:
     def path(self, name: str) -> Path:
         return self.root / name
 
-    def _read_json(self, name: str, asset: str) -> dict:
+    def read_json(self, name: str, asset: str) -> dict:
+        """A JSON document of this folder; a missing one names the asset that writes it."""
         p = self.root / name
         if not p.is_file():
             raise NotMaterializedError(f"{p}: missing; materialize '{asset}' first")
@@ -59,7 +60,7 @@ class PreparedData:
         return hashlib.sha256(data).hexdigest()[:16]
 
     def report(self) -> dict:
-        return self._read_json(f"synced/{REPORT_FILE}", "synced_episodes")
+        return self.read_json(f"synced/{REPORT_FILE}", "synced_episodes")
 
     def dataset_dirs(self) -> list[Path]:
         return [Path(info["path"]) for info in self.report()["datasets"].values()]
@@ -78,14 +79,14 @@ class PreparedData:
         return info
 
     def splits_doc(self) -> dict:
-        return self._read_json(SPLITS_FILE, "dataset_splits")
+        return self.read_json(SPLITS_FILE, "dataset_splits")
 
     def splits(self) -> dict[str, dict[str, str]]:
         """uid -> {"split": train|val|test, "platform": source|target}."""
         return self.splits_doc()["episodes"]
 
     def stats(self) -> dict:
-        return self._read_json(STATS_FILE, "normalization_stats")
+        return self.read_json(STATS_FILE, "normalization_stats")
 
     def write_windows(self, table: pa.Table) -> None:
         path = self.root / WINDOWS_FILE
