@@ -60,9 +60,14 @@ class SplitsConfig(Config):
 
     seed: int = Field(0, description="seed of the trajectory-level 70/15/15 assignment")
     target_robots: list[str] = Field(["pepper_arm", "so101"], description="held-out target platforms")
+    target_few_shot: float = Field(
+        0.10, description="share of each target robot's episodes given to training as few-shot data; the rest is test"
+    )
 
     def split_config(self) -> SplitConfig:
-        return SplitConfig(seed=self.seed, target_robots=tuple(self.target_robots))
+        return SplitConfig(
+            seed=self.seed, target_robots=tuple(self.target_robots), target_few_shot=self.target_few_shot
+        )
 
 
 @asset(
@@ -123,7 +128,8 @@ def synced_conservation(storage: StorageResource, dataset: DatasetResource) -> A
     deps=[synced_episodes],
     group_name="prepare",
     automation_condition=AutomationCondition.eager(),
-    description="Trajectory-level 70/15/15 splits per robot (seeded) and the source vs held-out target platforms.",
+    description="Trajectory-level 70/15/15 splits of the source robots (seeded); held-out target robots are test "
+    "data but for a 10 % few-shot share.",
 )
 def dataset_splits(
     context: AssetExecutionContext, config: SplitsConfig, storage: StorageResource, dataset: DatasetResource
@@ -132,7 +138,7 @@ def dataset_splits(
     splits = build_splits(data.episodes(), config.split_config())
     doc = {
         "version": data.report()["fingerprint"],
-        "config": {"seed": config.seed, "targets": config.target_robots},
+        "config": {"seed": config.seed, "targets": config.target_robots, "target_few_shot": config.target_few_shot},
         "episodes": splits,
     }
     h = data.write_json(SPLITS_FILE, doc)

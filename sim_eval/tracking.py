@@ -76,12 +76,17 @@ def tracked_run(
     cl.set_terminated(run_id, status="FINISHED")
 
 
-def log_metrics(cl, run_id: str, metrics: Mapping[str, float]) -> dict[str, float]:
-    """Log the finite values of ``metrics`` (MLflow stores NaN, but a missing metric reads better
-    in its tables than a NaN); returns what was logged."""
+def log_metrics(cl, run_id: str, metrics: Mapping[str, float], step: int = 0) -> dict[str, float]:
+    """Log the finite values of ``metrics`` at ``step`` in one batch (MLflow stores NaN, but a missing
+    metric reads better in its tables than a NaN); returns what was logged."""
+    import time
+
+    from mlflow.entities import Metric
+
     logged = {k: float(v) for k, v in metrics.items() if np.isfinite(v)}
-    for k, v in logged.items():
-        cl.log_metric(run_id, k, v)
+    if logged:
+        now = int(time.time() * 1000)
+        cl.log_batch(run_id, metrics=[Metric(k, v, now, int(step)) for k, v in logged.items()])
     return logged
 
 
@@ -147,7 +152,9 @@ def register_version(cl, model_name: str, run_id: str, artifact_path: str = "pol
     except MlflowException:
         cl.create_registered_model(model_name)
     run = cl.get_run(run_id)
-    mv = cl.create_model_version(model_name, source=f"{run.info.artifact_uri}/{artifact_path}", run_id=run_id)
+    # A run that logged an MLflow model says where (MLflow 3 keeps logged models beside runs, not in them).
+    source = run.data.tags.get(MODEL_URI_TAG) or f"{run.info.artifact_uri}/{artifact_path}"
+    mv = cl.create_model_version(model_name, source=source, run_id=run_id)
     return mv.version
 
 
@@ -197,6 +204,7 @@ def promote_if_better(
 
 
 POLICY_TAG = "xembody.kind"
+MODEL_URI_TAG = "xembody.model_uri"
 METHOD_TAG = "xembody.method"
 TABLE_TAG = "xembody.table"  # "baselines" | "ablations" | "both"
 SEED_TAG = "xembody.seed"

@@ -1,4 +1,11 @@
-"""Trajectory-level splits (70/15/15, seeded) and the source / held-out target platform split."""
+"""Trajectory-level splits (70/15/15, seeded) and the source / held-out target platform split.
+
+Source robots are cut 70/15/15 into train / val / test. Held-out target robots are test data:
+only a small few-shot share (``target_few_shot``, 10 % by default, at least one episode when
+the robot has two or more) is marked ``train``; it gives the target its normalization
+statistics and is what the target-fine-tuning baseline may train on. Nothing else of a
+target robot is ever trained on, retrieved from or used for model selection.
+"""
 
 from __future__ import annotations
 
@@ -15,10 +22,13 @@ class SplitConfig:
     fractions: tuple[float, float, float] = (0.70, 0.15, 0.15)
     seed: int = 0
     target_robots: tuple[str, ...] = ("pepper_arm", "so101")
+    target_few_shot: float = 0.10  # share of each target robot's episodes marked "train" (few-shot)
 
     def __post_init__(self) -> None:
         if len(self.fractions) != 3 or abs(sum(self.fractions) - 1.0) > 1e-9 or min(self.fractions) < 0:
             raise ValueError(f"split fractions must be three non-negative numbers summing to 1, got {self.fractions}")
+        if not 0.0 <= self.target_few_shot < 1.0:
+            raise ValueError(f"target_few_shot must lie in [0, 1), got {self.target_few_shot}")
 
 
 def _stable_int(text: str) -> int:
@@ -41,12 +51,18 @@ def assign_splits(episodes: list[tuple[str, str]], cfg: SplitConfig) -> dict[str
         rng = np.random.default_rng([cfg.seed, _stable_int(robot) % (2**32)])
         order = rng.permutation(len(uids))
         n = len(uids)
-        n_train = int(round(cfg.fractions[0] * n))
-        n_val = int(round(cfg.fractions[1] * n))
-        if n >= 3:  # keep val and test non-empty when there is anything to split
-            n_val = max(n_val, 1)
-            n_train = min(n_train, n - n_val - 1)
         platform = "target" if robot in cfg.target_robots else "source"
+        if platform == "target":  # held out: a few-shot share, the rest is test
+            n_train = int(round(cfg.target_few_shot * n))
+            if cfg.target_few_shot > 0 and n >= 2:
+                n_train = min(max(n_train, 1), n - 1)
+            n_val = 0
+        else:
+            n_train = int(round(cfg.fractions[0] * n))
+            n_val = int(round(cfg.fractions[1] * n))
+            if n >= 3:  # keep val and test non-empty when there is anything to split
+                n_val = max(n_val, 1)
+                n_train = min(n_train, n - n_val - 1)
         for rank, i in enumerate(order):
             split = "train" if rank < n_train else "val" if rank < n_train + n_val else "test"
             out[uids[i]] = {"split": split, "platform": platform, "robot": robot}

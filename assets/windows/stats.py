@@ -250,6 +250,10 @@ class Normalizer:
         y = np.where(span > 1e-12, y, 0.0)  # a constant dimension carries no information
         return np.clip(y, -1.0, 1.0) if clip else y
 
-    def unnormalize(self, y: np.ndarray) -> np.ndarray:
-        y = np.clip(np.asarray(y, dtype=float), -1.0, 1.0)
+    def unnormalize(self, y: np.ndarray, clip: bool = True) -> np.ndarray:
+        """The inverse map; ``clip=False`` keeps a value beyond ±1 beyond the q01 / q99 range (what a
+        policy produced, before any repair)."""
+        y = np.asarray(y, dtype=float)
+        if clip:
+            y = np.clip(y, -1.0, 1.0)
         return (y + 1.0) / 2.0 * self.span + self.low

@@ -1,0 +1,215 @@
+"""Training and evaluation of the retrieval-augmented VLA; runs without Dagster or MLflow.
+
+``train`` takes a ``log_metrics(metrics, step)`` callable (per-epoch ``train/loss`` and
+``val/loss``), so the same function backs the Dagster asset, the benchmarks and the tests.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models.compat import CompatibilityOracle
+from models.configuration_ravla import RAVLAConfig
+from models.memory_bank import MemoryBank
+from models.ravla_data import WindowSet, as_torch
+from models.retrieval_index import RetrievalWeights
+
+LogFn = Callable[[dict[str, float], int], None]
+
+
+@dataclass
+class Retrieved:
+    """The top-k memory items of each window of a set (fixed: retrieval is not learned)."""
+
+    idx: np.ndarray  # (N, k) item indices
+    score: np.ndarray  # (N, k) S_i
+    label: np.ndarray  # (N, k) Drake compatibility for the gate: 1, 0 or NaN (not computed)
+
+    def subset(self, rows: np.ndarray) -> Retrieved:
+        return Retrieved(self.idx[rows], self.score[rows], self.label[rows])
+
+
+def retrieve(ws: WindowSet, bank: MemoryBank, cfg: RAVLAConfig) -> Retrieved | None:
+    if not cfg.use_retrieval:
+        return None
+    idx, score = bank.retrieve(ws, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma), cfg.top_k)
+    return Retrieved(idx, score.astype(np.float32), np.full(idx.shape, np.nan, np.float32))
+
+
+def label_gate(
+    ws: WindowSet, ret: Retrieved, bank: MemoryBank, oracle: CompatibilityOracle, budget: int, seed: int = 0
+) -> Retrieved:
+    """Drake labels for ``budget`` (query, item) pairs of randomly chosen windows (all k items of each)."""
+    k = ret.idx.shape[1]
+    n_q = min(len(ws), max(0, budget // max(k, 1)))
+    rows = np.sort(np.random.default_rng(seed).choice(len(ws), n_q, replace=False)) if n_q else np.zeros(0, int)
+    label = ret.label.copy()
+    for r in rows:
+        q_ep = ws.episodes[ws.episode[r]]
+        for j, it in enumerate(ret.idx[r]):
+            i_ep = bank.items.episodes[bank.items.episode[it]]
+            label[r, j] = float(oracle(q_ep, int(ws.start[r]), i_ep, int(bank.items.start[it])))
+    return Retrieved(ret.idx, ret.score, label)
+
+
+def batch_arrays(ws: WindowSet, rows: np.ndarray, bank: MemoryBank | None, ret: Retrieved | None) -> dict:
+    out = {k: v[rows] for k, v in ws.arrays.items()}
+    if ret is not None and bank is not None:
+        idx = ret.idx[rows]  # (B, k)
+        for k, v in bank.items.arrays.items():
+            out["item_" + k] = v[idx]
+        out["item_score"] = ret.score[rows]
+        out["item_label"] = ret.label[rows]
+    return out
+
+
+@dataclass
+class History:
+    train_loss: list[float] = field(default_factory=list)
+    val_loss: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+    steps: int = 0
+
+
+def _epochs(model, opt, cfg: RAVLAConfig, ws, ret, bank, rows: np.ndarray, epochs: int, rng, val, hist, log, step0):
+    import torch
+
+    for ep in range(epochs):
+        model.train()
+        order = rng.permutation(rows)
+        losses = []
+        for b in range(0, len(order), cfg.batch_size):
+            batch = as_torch(batch_arrays(ws, order[b : b + cfg.batch_size], bank, ret))
+            out = model.loss(batch)
+            opt.zero_grad(set_to_none=True)
+            out["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            losses.append(out["loss"].item())
+            hist.steps += 1
+        hist.train_loss.append(float(np.mean(losses)) if losses else float("nan"))
+        metrics = {"train/loss": hist.train_loss[-1]}
+        if val is not None:
+            hist.val_loss.append(validation_loss(model, *val, bank))
+            metrics["val/loss"] = hist.val_loss[-1]
+        if log is not None:
+            log(metrics, step0 + ep)
+
+
+def train(
+    cfg: RAVLAConfig,
+    train_ws: WindowSet,
+    train_ret: Retrieved | None,
+    bank: MemoryBank | None,
+    seed: int,
+    val: tuple[WindowSet, Retrieved | None] | None = None,
+    fine_tune: tuple[WindowSet, Retrieved | None] | None = None,
+    log_metrics: LogFn | None = None,
+):
+    """A fresh policy trained on ``train_ws`` (seed: initialization, data order and the 90 % sample),
+    then fine-tuned on ``fine_tune`` for ``cfg.fine_tune_epochs`` when given. Returns (model, history)."""
+    import torch
+
+    from models.modeling_ravla import RAVLAPolicy
+
+    if len(train_ws) == 0:
+        raise ValueError("no training windows: the source robots' train split is empty")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model = RAVLAPolicy(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n = len(train_ws)
+    rows = np.sort(rng.permutation(n)[: max(1, int(round(cfg.train_fraction * n)))])
+    hist = History()
+    t0 = time.perf_counter()
+    _epochs(model, opt, cfg, train_ws, train_ret, bank, rows, cfg.epochs, rng, val, hist, log_metrics, 0)
+    if fine_tune is not None and cfg.fine_tune_epochs > 0:
+        ft_ws, ft_ret = fine_tune
+        if len(ft_ws) == 0:
+            raise ValueError("fine-tuning asked for, but the target robots have no few-shot windows")
+        _epochs(
+            model,
+            opt,
+            cfg,
+            ft_ws,
+            ft_ret,
+            bank,
+            np.arange(len(ft_ws)),
+            cfg.fine_tune_epochs,
+            rng,
+            val,
+            hist,
+            log_metrics,
+            cfg.epochs,
+        )
+    hist.seconds = time.perf_counter() - t0
+    model.eval()
+    return model, hist
+
+
+def predict(model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBank | None, batch: int = 512):
+    """(normalized chunks (N, C, W) as decoded, fusion weights (N, k) or (N, 0))."""
+    import torch
+
+    model.eval()
+    acts, weights = [], []
+    with torch.no_grad():
+        for b in range(0, len(ws), batch):
+            rows = np.arange(b, min(b + batch, len(ws)))
+            out = model(as_torch(batch_arrays(ws, rows, bank, ret)))
+            acts.append(out["actions"].numpy())
+            weights.append(out["weights"].numpy())
+    if not acts:
+        return np.zeros((0, model.cfg.chunk_size, model.cfg.action_width), np.float32), np.zeros((0, 0), np.float32)
+    return np.concatenate(acts), np.concatenate(weights)
+
+
+def window_ape(pred: np.ndarray, ws: WindowSet) -> np.ndarray:
+    """(N,) RMS error of each normalized chunk over its valid entries, unclipped."""
+    m = ws.arrays["action_mask"]
+    sq = ((pred - ws.arrays["actions"]) ** 2) * m
+    return np.sqrt(sq.sum((1, 2)) / np.maximum(m.sum((1, 2)), 1))
+
+
+def validation_loss(model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBank | None) -> float:
+    """Masked MSE of the decoded normalized chunks (comparable across decoders)."""
+    if len(ws) == 0:
+        return float("nan")
+    pred, _ = predict(model, ws, ret, bank)
+    m = ws.arrays["action_mask"]
+    model.train()
+    return float((((pred - ws.arrays["actions"]) ** 2) * m).sum() / max(m.sum(), 1))
+
+
+def weighted_rcs(
+    ws: WindowSet, ret: Retrieved, weights: np.ndarray | None, bank: MemoryBank, oracle: CompatibilityOracle, rows
+) -> float:
+    """Share of the retrieved experience a prediction used that is compatible with the target (same
+    task family and Drake-valid retargeted motion), weighted by the fusion weights (uniform when None)."""
+    vals = []
+    for r in rows:
+        q_ep = ws.episodes[ws.episode[r]]
+        k = ret.idx.shape[1]
+        w = np.full(k, 1.0 / k) if weights is None or weights.shape[1] == 0 else weights[r]
+        comp = np.zeros(k)
+        for j, it in enumerate(ret.idx[r]):
+            i_ep = bank.items.episodes[bank.items.episode[it]]
+            if i_ep.task is not None and i_ep.task == q_ep.task:
+                comp[j] = float(oracle(q_ep, int(ws.start[r]), i_ep, int(bank.items.start[it])))
+        vals.append(float((w * comp).sum() / max(w.sum(), 1e-12)))
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def rcs_rows(ws: WindowSet, per_robot: int) -> np.ndarray:
+    """A fixed, evenly spread choice of ``per_robot`` windows of each robot of ``ws``."""
+    robots = np.array(ws.robots)
+    out = []
+    for r in sorted(set(robots)):
+        idx = np.flatnonzero(robots == r)
+        take = np.unique(np.linspace(0, len(idx) - 1, min(per_robot, len(idx))).round().astype(int))
+        out.extend(idx[take])
+    return np.array(sorted(out), np.int64)
