@@ -10,6 +10,7 @@ import os
 
 from dagster import AssetSelection, Definitions, EnvVar, ScheduleDefinition, define_asset_job
 
+from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
 from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
 from pipelines.prepare import (
     PrepareResource,
@@ -55,6 +56,7 @@ def default_resources() -> dict:
         "storage": StorageResource(**_from_env("root", "XEMBODY_DATA")),
         "dataset": DatasetResource(**_from_env("profile", "XEMBODY_PROFILE")),
         "prepare": PrepareResource(),
+        "inputs": PolicyInputsResource(),
         "mlflow": MlflowResource(**mlflow),
         "policy": PolicyResource(),
     }
@@ -68,6 +70,8 @@ defs = Definitions(
         normalization_stats,
         episode_windows,
         recorded_validation,
+        frame_features,
+        memory_bank,
         policies,
         experiment_report,
     ],
@@ -77,6 +81,7 @@ defs = Definitions(
         splits_disjoint,
         stats_from_train_only,
         windows_normalize_finite,
+        memory_bank_no_leakage,
         kinematic_validation,
     ],
     jobs=[recordings_job, main_job],

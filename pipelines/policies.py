@@ -16,6 +16,7 @@ from dagster import (
 )
 from pydantic import Field
 
+from pipelines.memory import MEMORY_DIR, PolicyInputsResource, frame_features, memory_bank
 from pipelines.prepare import PrepareResource, dataset_splits, normalization_stats, synced_episodes
 from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared
 from pipelines.validation import recorded_validation
@@ -36,14 +37,25 @@ class PoliciesConfig(Config):
 
     seeds: list[int] = Field([0, 1, 2, 3, 4], description="one run per method and seed")
     methods: list[str] = Field([], description="methods to run (empty: all of models.experiments.METHODS)")
+    epochs: int = Field(30, description="training epochs of every learned method (AdamW, lr 1e-4, batch 32)")
+    fine_tune_epochs: int = Field(10, description="epochs on the target few-shot share (fine-tuning baseline)")
+    gate_label_pairs: int = Field(400, description="(query, item) pairs labelled in Drake to supervise the gate")
+    rcs_windows_per_robot: int = Field(
+        8, description="target windows per robot whose retrieved items are checked (RCS)"
+    )
+    decoded_per_robot: int = Field(24, description="decoded target chunks per robot kept for Drake validation")
+    log_models: str = Field(
+        "proposed", description='which learned runs log an MLflow model: "proposed" (the full method), "all", "none"'
+    )
 
 
 @asset(
-    deps=[synced_episodes, dataset_splits, normalization_stats],
+    deps=[synced_episodes, dataset_splits, normalization_stats, frame_features, memory_bank],
     group_name="policy",
     automation_condition=AutomationCondition.eager(),
-    description="Policy runs on held-out target robots, one MLflow run per method and seed (nested under a "
-    "parent run): APE, CEG, RCS, and the decoded target action chunks as an artifact.",
+    description="The retrieval-augmented VLA, its baselines and ablations, trained on the source robots and scored "
+    "on held-out target robots: one MLflow run per method and seed (nested under a parent run) with per-epoch "
+    "losses, APE, CEG, RCS, the decoded target chunks and, for the full method, the policy as an MLflow model.",
 )
 def policies(
     context: AssetExecutionContext,
@@ -51,27 +63,34 @@ def policies(
     storage: StorageResource,
     dataset: DatasetResource,
     prepare: PrepareResource,
+    inputs: PolicyInputsResource,
     mlflow: MlflowResource,
 ) -> MaterializeResult:
-    from models.experiments import METHODS, policy_data, run_policy_experiment
+    from models.experiments import METHODS, Budgets, run_policy_experiment
 
     unknown = sorted(set(config.methods) - set(METHODS))
     if unknown:
         raise ValueError(f"policies: unknown method(s) {unknown}; known: {sorted(METHODS)}")
+    if config.log_models not in ("proposed", "all", "none"):
+        raise ValueError(f'policies: log_models must be "proposed", "all" or "none"; got {config.log_models!r}')
     methods = {m: spec for m, spec in METHODS.items() if not config.methods or m in config.methods}
-    data = policy_data(prepared(storage, dataset))
+    data, p, log_model = _experiment_inputs(config, storage, dataset, prepare, inputs, methods)
     cl = mlflow.client()
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": data.version}
+    budgets = Budgets(config.gate_label_pairs, config.rcs_windows_per_robot, config.decoded_per_robot)
     parent, runs = run_policy_experiment(
         cl,
         mlflow.experiment_id(cl),
         data,
+        p,
         prepare.window_config(),
         config.seeds,
         f"policies/{dataset.get().name}",
         tags,
         methods,
+        budgets,
         log=context.log.info,
+        log_model=(lambda rid, model, cfg, method: log_model(cl, rid, model, cfg, method)) if log_model else None,
     )
     doc = {"parent_run": parent, "runs": [r.__dict__ for r in runs], "dataset_version": data.version}
     prepared(storage, dataset).write_json(POLICIES_FILE, doc, allow_nan=True)
@@ -81,6 +100,61 @@ def policies(
     return MaterializeResult(
         metadata={"runs": len(runs), "parent_run": parent, "target_ape": MetadataValue.json(mean_ape)}
     )
+
+
+def _experiment_inputs(config, storage, dataset, prepare, inputs, methods):
+    """Policy data, the learned methods' prepared inputs (None if none is learned) and the model logger."""
+    from models.compat import CompatibilityOracle
+    from models.experiments import policy_data, prepare_experiment
+    from models.features import load_features
+    from models.memory_bank import MemoryBank
+    from models.ravla_data import episode_tensors
+
+    pdata = prepared(storage, dataset)
+    data = policy_data(pdata)
+    if not any(spec.learned for spec in methods.values()):
+        return data, None, None
+    from pipelines.memory import _features_path
+
+    base = inputs.base_config(prepare, epochs=config.epochs, fine_tune_epochs=config.fine_tune_epochs)
+    feats = load_features(_features_path(storage, dataset))
+    tensors = {e.uid: episode_tensors(e, data.info, data.stats, base) for e in data.memory}
+    bank = MemoryBank.load(pdata.path(MEMORY_DIR), tensors)
+    oracle = CompatibilityOracle(base.chunk_size, pdata.path(MEMORY_DIR) / "compat.json")
+    p = prepare_experiment(data, feats, bank, base, inputs.sampling(), oracle)
+
+    def log_model(cl, rid, model, cfg, method):
+        from models.experiments import policy_input_example
+        from models.ravla_pyfunc import log_policy_model
+        from sim_eval.tracking import PROPOSED
+
+        if config.log_models == "none" or (config.log_models == "proposed" and method != PROPOSED):
+            return False
+        log_policy_model(
+            cl,
+            rid,
+            model,
+            cfg,
+            data.stats,
+            bank if cfg.use_retrieval else None,
+            _prompts(feats),
+            policy_input_example(p.targets),
+        )
+        return True
+
+    return data, p, log_model
+
+
+def _prompts(feats) -> dict:
+    from sim_eval.robots.descriptor import descriptor_for
+    from sim_eval.robots.registry import robot_names
+
+    out = {}
+    for r in robot_names():
+        t = descriptor_for(r).to_prompt()
+        if t in feats.text:
+            out[r] = feats.text[t]
+    return out
 
 
 def _policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
@@ -105,8 +179,9 @@ def kinematic_validation(
     metrics = {r["run_id"]: validate_policy_run(cl, r["run_id"]) for r in doc["runs"]}
     # The gate judges the chunks as the policy decoded them, before the validator's repair.
     rates = {rid: m.get(RAW_RATE, math.nan) for rid, m in metrics.items()}
-    # Candidate: the run with the lowest target APE.
-    best = min(doc["runs"], key=lambda r: r["ape"] if math.isfinite(r["ape"]) else math.inf)
+    # Candidate: the run with the lowest target APE among those that logged a deployable model.
+    candidates = [r for r in doc["runs"] if r.get("has_model")] or doc["runs"]
+    best = min(candidates, key=lambda r: r["ape"] if math.isfinite(r["ape"]) else math.inf)
     rate = rates[best["run_id"]]
     decision = T.promote_if_better(
         cl, policy.model_name, best["run_id"], rate, policy.min_executable_rate, rate_name=RAW_RATE

@@ -63,8 +63,10 @@ class Profile:
 
 
 PROFILES: dict[str, Profile] = {
+    # Every defect kind appears in tiny, and its held-out target (pepper_arm) keeps all five episodes:
+    # one few-shot, four test (the policy stage needs both).
     "tiny": Profile(
-        "tiny", ("pepper_arm", "xarm7", "ur5"), TASK_FAMILIES, 1, defects=DefectRates(0.2, 0.2, 0.2, 0.2, 0.1, 0.2)
+        "tiny", ("pepper_arm", "xarm7", "ur5"), TASK_FAMILIES, 1, defects=DefectRates(0.2, 0.2, 0.1, 0.2, 0.1, 0.1)
     ),
     "small": Profile("small", tuple(robot_names()), TASK_FAMILIES, 6),
     "paper": Profile("paper", tuple(robot_names()), TASK_FAMILIES, 30),

@@ -87,6 +87,7 @@ def test_cli_errors_are_clear(tmp_path):
 
 
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
+    from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
     from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
     from pipelines.prepare import (
         PrepareResource,
@@ -106,10 +107,21 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         "storage": StorageResource(root=str(tmp_path)),
         "dataset": DatasetResource(profile="tiny"),
         "prepare": PrepareResource(),
+        "inputs": PolicyInputsResource(cache=str(tmp_path / "features")),
         "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
         "policy": PolicyResource(min_executable_rate=0.0),
     }
-    run_config = {"ops": {"policies": {"config": {"seeds": [0, 1]}}}}
+    methods = ["BC-VLA", "Proposed Method", "Retrieval + Retargeting (no training)"]
+    policy_config = {
+        "seeds": [0, 1],
+        "methods": methods,
+        "epochs": 2,
+        "fine_tune_epochs": 1,
+        "gate_label_pairs": 10,
+        "rcs_windows_per_robot": 2,
+        "decoded_per_robot": 4,
+    }
+    run_config = {"ops": {"policies": {"config": policy_config}}}
     main = [
         synced_episodes,
         dataset_splits,
@@ -120,6 +132,9 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         stats_from_train_only,
         windows_normalize_finite,
         recorded_validation,
+        frame_features,
+        memory_bank,
+        memory_bank_no_leakage,
         policies,
         kinematic_validation,
         experiment_report,
@@ -130,13 +145,13 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         first = materialize(main, resources=resources, instance=instance, run_config=run_config)
         assert first.success
         checks = first.get_asset_check_evaluations()
-        assert len(checks) == 5 and all(c.passed for c in checks)
+        assert len(checks) == 6 and all(c.passed for c in checks)
         from pipelines.demo import _summarize
 
         capsys.readouterr()
         assert _summarize(first, 1.0, "main")  # what `xembody demo` prints for a run: a few lines
         shown = capsys.readouterr().out.splitlines()
-        assert len(shown) <= 12 and "ok, 7 asset(s), 5 check(s) passed" in shown[0]
+        assert len(shown) <= 12 and "ok, 9 asset(s), 6 check(s) passed" in shown[0]
         assert any("synced_episodes: " in line and "kept=" in line for line in shown)
         md = {
             n: first.asset_materializations_for_node(n)[0].metadata
@@ -149,6 +164,10 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         rv = first.asset_materializations_for_node("recorded_validation")[0].metadata
         assert 0.0 <= rv["executable_rate"].value <= 1.0 and rv["chunks"].value > 0
         assert first.asset_materializations_for_node("policies")[0].metadata["runs"].value == 6  # 3 methods x 2 seeds
+        mb = first.asset_materializations_for_node("memory_bank")[0].metadata
+        assert mb["items"].value > 0 and set(mb["robots"].value) == {"xarm7", "ur5"}  # sources only
+        ff = first.asset_materializations_for_node("frame_features")[0].metadata
+        assert ff["frames"].value > 0 and ff["newly_encoded"].value > 0
         kv = [c for c in checks if c.check_name == "kinematic_validation"][0]
         assert kv.metadata["champion_moved"].value is True
         assert (tmp_path / "reports/tiny/baselines.txt").read_text().count("±") >= 3
