@@ -6,7 +6,9 @@ Per window (batch ``B``, retrieved items ``k``, chunk ``C``, unified action widt
   projected, a learned embodiment encoder over the descriptor vector and its prompt embedding,
   and the proprioceptive state (joints padded to the unified width with a mask, tool pose);
 * items: each retrieved memory item is encoded with the same ``s`` encoder plus its canonical
-  end-effector motion and its own action chunk into ``h_i``;
+  end-effector motion, its own action chunk, and its tool motion expressed on the query's body
+  (``dq``: the displacement mapped through the query robot's damped Jacobian pseudo-inverse, a
+  first-order retargeting computed with Drake) into ``h_i``;
 * gate ``g_i = sigmoid(W_g [s_t; s_i; b; b_i] + c_g)`` with ``b = F_e(e)``;
 * fusion ``r_t = sum_i g_i exp(S_i) h_i / sum_j g_j exp(S_j)`` (``S_i`` the retrieval score);
 * generator ``z_t = G([s_t; r_t])``; decoder ``D_phi(z_t, e)`` to the chunk in the unified tensor,
@@ -107,7 +109,7 @@ class RAVLAPolicy(nn.Module):
         self.state_encoder = StateEncoder(cfg)
         ds = self.state_encoder.out_dim
         C, W = cfg.chunk_size, cfg.action_width
-        self.item_encoder = _mlp(ds + C * EE_DELTA_DIM + 2 * C * W, d, cfg.d_item, cfg.dropout)
+        self.item_encoder = _mlp(ds + C * EE_DELTA_DIM + 3 * C * W, d, cfg.d_item, cfg.dropout)
         self.gate = nn.Linear(2 * ds + 2 * d, 1)  # W_g, c_g
         self.generator = _mlp(ds + cfg.d_item, d, d, cfg.dropout)
         flat = C * W
@@ -137,6 +139,7 @@ class RAVLAPolicy(nn.Module):
                     flat["motion"].reshape(B * k, -1),
                     acts.reshape(B * k, C * W),
                     flat["action_mask"].reshape(B * k, C * W).to(acts.dtype),
+                    flat["dq"].reshape(B * k, C * W),
                 ],
                 -1,
             )

@@ -20,6 +20,8 @@ from assets.windows.prepare import EpisodeArrays, normalizer
 from models.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
 from sim_eval.robots.descriptor import descriptor_for
 
+JACOBIAN_DAMPING = 0.02  # [m] damped least squares: a singular arm maps a tool motion to a bounded joint change
+
 
 class PolicyInputError(ValueError):
     """An episode cannot be fed to the policy (missing statistics, an action width that does not fit)."""
@@ -61,6 +63,8 @@ class EpisodeTensors:
     action_cols: np.ndarray  # (action_dim,) column of each of the robot's action dims in the unified tensor
     residual: np.ndarray  # (T, W) the normalized joint state in the action's joint columns (joint-position robots)
     ee: np.ndarray  # (T, 7) tool position / p95 reach, orientation wxyz
+    reach: float  # the robot's p95 reach [m]
+    joint_scale: np.ndarray  # (dof,) 2 / span of each joint's action: radians -> normalized units (joint-position)
     motion: np.ndarray  # (T, 7) normalized canonical end-effector delta
     raw: EpisodeArrays  # the unnormalized episode (Drake retargeting, denormalization)
 
@@ -128,6 +132,9 @@ def episode_tensors(ep: EpisodeArrays, info: Mapping[str, dict], stats: dict, cf
     reach = float(descriptor_for(ep.robot).workspace["p95_reach"])
     ee = np.column_stack([pose[:, :3] / reach, pose[:, 3:7]]).astype(np.float32)
     m = info.get(ep.uid, {})
+    n_j = ep.features[OBS_STATE].shape[1] if ep.convention == "joint_position" else 0
+    span = n_act.span[:n_j]
+    joint_scale = np.where(span > 1e-12, 2.0 / np.where(span > 1e-12, span, 1.0), 0.0)
     return EpisodeTensors(
         uid=ep.uid,
         robot=ep.robot,
@@ -141,6 +148,8 @@ def episode_tensors(ep: EpisodeArrays, info: Mapping[str, dict], stats: dict, cf
         action_cols=cols,
         residual=residual,
         ee=ee,
+        reach=reach,
+        joint_scale=joint_scale,
         motion=n_delta.normalize(ep.features[EE_DELTA], clip=False).astype(np.float32),
         raw=ep,
     )
@@ -187,10 +196,37 @@ class Features:
         return self.text[text]
 
 
+def kinematic_map(robot: str, q_arm: np.ndarray, reach: float, joint_scale: np.ndarray, width: int) -> np.ndarray:
+    """(W, 3): a tool displacement in units of reach -> the normalized joint change that makes it, to first
+    order (damped pseudo-inverse of the translational Jacobian at ``q_arm``, Drake). This is how a
+    retrieved item's tool motion, recorded on another body, is expressed on this one. Zero for a robot
+    whose actions are not joint positions."""
+    from sim_eval.kinematics import kinematics_for
+
+    out = np.zeros((width, 3), np.float32)
+    n_j = len(joint_scale)
+    if n_j == 0:
+        return out
+    J_p = kinematics_for(robot).jacobian(np.asarray(q_arm, float)[:n_j])[3:]  # (3, n_j) translational rows
+    J_pinv = J_p.T @ np.linalg.inv(J_p @ J_p.T + JACOBIAN_DAMPING**2 * np.eye(3))  # (n_j, 3)
+    out[:n_j] = (joint_scale[:, None] * J_pinv * reach).astype(np.float32)
+    return out
+
+
+def kinematic_map_of(e: EpisodeTensors, tick: int, width: int) -> np.ndarray:
+    return kinematic_map(e.robot, e.raw.features[OBS_STATE][tick], e.reach, e.joint_scale, width)
+
+
 def window_set(
-    episodes: Sequence[EpisodeTensors], stride: int, features: Features, cfg: RAVLAConfig, offset: int = 0
+    episodes: Sequence[EpisodeTensors],
+    stride: int,
+    features: Features,
+    cfg: RAVLAConfig,
+    offset: int = 0,
+    kinematic_map: bool = True,
 ) -> WindowSet:
-    """Every window starting at ``offset + stride * n`` of each episode."""
+    """Every window starting at ``offset + stride * n`` of each episode (``kinematic_map``: compute each
+    window's Drake Jacobian map, which query windows need and memory items do not)."""
     C = cfg.chunk_size
     ep_idx, starts = [], []
     for i, e in enumerate(episodes):
@@ -213,6 +249,8 @@ def window_set(
         "action_mask": np.zeros((n, C, W), bool),
         "motion": np.zeros((n, C, EE_DELTA_DIM), np.float32),
         "residual": np.zeros((n, W), np.float32),
+        "disp": np.zeros((n, C, 3), np.float32),  # tool displacement over the chunk / reach
+        "jmap": np.zeros((n, W, 3), np.float32),  # tool displacement / reach -> normalized joint change
     }
     desc: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for row, (i, s) in enumerate(zip(episode, start)):
@@ -233,6 +271,11 @@ def window_set(
         a["action_mask"][row] = valid[:, None] & e.action_mask[None, :]
         a["motion"][row] = e.motion[ticks] * valid[:, None]
         a["residual"][row] = e.residual[s]
+        a["disp"][row] = (e.ee[np.minimum(np.arange(s + 1, s + C + 1), e.n_ticks - 1), :3] - e.ee[s, :3]) * valid[
+            :, None
+        ]
+        if kinematic_map:
+            a["jmap"][row] = kinematic_map_of(e, int(s), W)
     return WindowSet(episode, start, a, list(episodes))
 
 

@@ -30,7 +30,7 @@ def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndar
     """The model's input arrays for rows of ``df`` (see ``INPUT_COLUMNS``)."""
     from assets.core.feature_keys import ACTION, OBS_STATE
     from assets.windows.prepare import normalizer
-    from models.ravla_data import PolicyInputError
+    from models.ravla_data import PolicyInputError, kinematic_map
     from sim_eval.robots.descriptor import descriptor_for
 
     missing = [c for c in INPUT_COLUMNS if c not in df.columns]
@@ -50,6 +50,8 @@ def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndar
         "action_mask": np.zeros((n, C, W), bool),
         "motion": np.zeros((n, C, EE_DELTA_DIM), np.float32),
         "residual": np.zeros((n, W), np.float32),
+        "disp": np.zeros((n, C, 3), np.float32),
+        "jmap": np.zeros((n, W, 3), np.float32),
     }
     widths = []
     for row, (robot, state, pose) in enumerate(zip(df["robot"], df["state"], df["ee_pose"])):
@@ -75,6 +77,9 @@ def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndar
         if conv == "joint_position":
             n_j = min(s.shape[0], width - 1)
             a["residual"][row, :n_j] = s[:n_j]
+            span = normalizer(stats, robot, conv, ACTION).span[: s.shape[0]]
+            scale = np.where(span > 1e-12, 2.0 / np.where(span > 1e-12, span, 1.0), 0.0)
+            a["jmap"][row] = kinematic_map(robot, np.asarray(state, float), d.workspace["p95_reach"], scale, W)
         widths.append((robot, conv, width))
     return a, widths
 

@@ -64,6 +64,8 @@ def batch_arrays(ws: WindowSet, rows: np.ndarray, bank: MemoryBank | None, ret: 
             out["item_" + k] = v[idx]
         out["item_score"] = ret.score[rows]
         out["item_label"] = ret.label[rows]
+        # each item's tool motion expressed on the query's body: (B, W, 3) x (B, k, C, 3) -> (B, k, C, W)
+        out["item_dq"] = np.einsum("bwx,bkcx->bkcw", out["jmap"], out["item_disp"]).astype(np.float32)
     return out
 
 

@@ -11,7 +11,13 @@ import os
 from dagster import AssetSelection, Definitions, EnvVar, ScheduleDefinition, define_asset_job
 
 from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
-from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
+from pipelines.policies import (
+    PolicyResource,
+    experiment_report,
+    kinematic_validation,
+    policies,
+    policy_metrics_finite,
+)
 from pipelines.prepare import (
     PrepareResource,
     dataset_splits,
@@ -82,6 +88,7 @@ defs = Definitions(
         stats_from_train_only,
         windows_normalize_finite,
         memory_bank_no_leakage,
+        policy_metrics_finite,
         kinematic_validation,
     ],
     jobs=[recordings_job, main_job],

@@ -79,12 +79,26 @@ def default_dagster_home(data: Path) -> Path:
     return data.parent / ".xembody" / "dagster"
 
 
+# The demo's training budget: every method and 5 seeds, but 5 epochs each, and the frames of every 8th
+# tick encoded (every window starts there: training, memory bank and evaluation), so the
+# whole graph stays within 10 minutes on 2 cores. benchmarks/policy_experiment.py runs the full budget.
+DEMO_POLICIES = {
+    "epochs": 5,
+    "fine_tune_epochs": 2,
+    "gate_label_pairs": 100,
+    "rcs_windows_per_robot": 4,
+    "decoded_per_robot": 12,
+}
+DEMO_INPUTS = {"feature_stride": 8, "train_stride": 8, "memory_stride": 8, "eval_stride": 8}
+
+
 def resource_config(data: Path, profile: str) -> dict:
     """Run config pointing every resource at this demo's stores (no environment variables involved)."""
     return {
         "storage": {"config": {"root": str(data)}},
         "dataset": {"config": {"profile": profile}},
         "mlflow": {"config": {"root": str(data / "mlflow")}},
+        "inputs": {"config": DEMO_INPUTS},
     }
 
 
@@ -163,6 +177,7 @@ def run_demo(
     _generate(prof, data, keys)
     loggers = {"console": {"config": {"log_level": "INFO"}}} if verbose else {"progress": {}}
     run_config = {"resources": resource_config(data, profile), "loggers": loggers}
+    main_config = {**run_config, "ops": {"policies": {"config": DEMO_POLICIES}}}
     failed = []
     with DagsterInstance.from_config(str(home)) as instance:
         jobs = {name: defs.resolve_job_def(name) for name in (RECORDINGS_JOB, MAIN_JOB)}
@@ -176,7 +191,10 @@ def run_demo(
             ) as bar:
                 CURRENT = StepBar(bar)
                 result = job.execute_in_process(
-                    partition_key=key, instance=instance, raise_on_error=False, run_config=run_config
+                    partition_key=key,
+                    instance=instance,
+                    raise_on_error=False,
+                    run_config=main_config if name == MAIN_JOB else run_config,
                 )
             for w in CURRENT.warnings[:10]:
                 print(f"      warning: {w}")

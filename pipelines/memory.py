@@ -117,7 +117,7 @@ def memory_bank(
     cfg = inputs.base_config(prepare)
     feats = load_features(_features_path(storage, dataset))
     tensors = [episode_tensors(e, pdata.info, pdata.stats, cfg) for e in pdata.memory]
-    bank = MemoryBank.build(window_set(tensors, inputs.memory_stride, feats, cfg))
+    bank = MemoryBank.build(window_set(tensors, inputs.memory_stride, feats, cfg, kinematic_map=False))
     manifest = bank.save(data.path(MEMORY_DIR), pdata.splits, RetrievalWeights(inputs.alpha, inputs.beta, inputs.gamma))
     context.log.info(f"memory bank: {manifest['items']} items from {manifest['episodes']} episodes")
     return MaterializeResult(

@@ -164,6 +164,30 @@ def _policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
 @asset_check(
     asset=policies,
     blocking=True,
+    description="Every policy run has a finite target APE and CEG (RCS is n/a for methods without retrieval, and "
+    "must be finite for the others).",
+)
+def policy_metrics_finite(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
+    from models.experiments import METHODS
+
+    doc = _policies_doc(storage, dataset)
+    bad = []
+    for r in doc["runs"]:
+        spec = METHODS.get(r["method"])
+        needs_rcs = spec is None or not spec.learned or spec.overrides.get("use_retrieval", True)
+        for name in ("ape", "ceg") + (("rcs",) if needs_rcs else ()):
+            if not math.isfinite(r[name]):
+                bad.append(f"{r['method']} seed {r['seed']}: {name} = {r[name]}")
+    return AssetCheckResult(
+        passed=not bad,
+        severity=AssetCheckSeverity.ERROR,
+        metadata={"runs": len(doc["runs"]), "non_finite": MetadataValue.json(bad[:20])},
+    )
+
+
+@asset_check(
+    asset=policies,
+    blocking=True,
     description="Decoded target actions validated in Drake as decoded (before repair); the best run gets the "
     "MLflow alias `champion` only if that raw executable rate passes the threshold and its target APE beats "
     "the current champion.",
@@ -232,4 +256,11 @@ def experiment_report(
     )
 
 
-__all__ = ["PoliciesConfig", "PolicyResource", "experiment_report", "kinematic_validation", "policies"]
+__all__ = [
+    "PoliciesConfig",
+    "PolicyResource",
+    "experiment_report",
+    "kinematic_validation",
+    "policies",
+    "policy_metrics_finite",
+]

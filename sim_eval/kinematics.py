@@ -156,6 +156,11 @@ class RobotKinematics:
             p_WG[k], R_WG[k] = self.pose(q)
         return p_WG, R_WG
 
+    def jacobian(self, q_arm: np.ndarray) -> np.ndarray:
+        """(6, n_arm) spatial Jacobian of the tool point in the base frame: angular rows, then translational."""
+        self.set_q(q_arm)
+        return self._jacobian_at_current()
+
     def _jacobian_at_current(self) -> np.ndarray:
         J = self.plant.CalcJacobianSpatialVelocity(
             self.context, JacobianWrtVariable.kV, self.ee_frame, self.ee_offset, self.world, self.world

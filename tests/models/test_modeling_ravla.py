@@ -34,9 +34,12 @@ def _batch(cfg: RAVLAConfig, B: int = 6, seed: int = 0, dof: int = 5) -> dict[st
         "action_mask": amask,
         "motion": r(B, C, EE_DELTA_DIM),
         "residual": torch.zeros(B, W),
+        "disp": r(B, C, 3),
+        "jmap": r(B, W, 3),
     }
     for n, t in list(q.items()):
         q["item_" + n] = torch.stack([t.roll(j + 1, 0) for j in range(k)], 1)
+    q["item_dq"] = torch.einsum("bwx,bkcx->bkcw", q["jmap"], q["item_disp"])
     q["item_score"] = r(B, k)
     q["item_label"] = torch.tensor([[1.0, 0.0, math.nan]] * B)[:, :k]
     return q

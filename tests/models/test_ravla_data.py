@@ -71,3 +71,19 @@ def test_sampling_strides_share_the_encoded_frames(synthetic):
     assert ticks["panda/ep0"].tolist() == list(range(0, 20, 2))
     with pytest.raises(ValueError, match="eval_stride must be a positive multiple of feature_stride"):
         WindowSampling(feature_stride=2, eval_stride=3)
+
+
+def test_kinematic_map_moves_the_tool_by_the_displacement_to_first_order():
+    from models.ravla_data import kinematic_map
+    from sim_eval.kinematics import kinematics_for
+
+    kin = kinematics_for("panda")
+    q = kin.home.copy()
+    reach, scale = 0.86, np.full(7, 2.0 / 0.5)  # a 0.5 rad action span per joint
+    M = kinematic_map("panda", q, reach, scale, 8)
+    assert M.shape == (8, 3) and np.all(M[7] == 0)  # the gripper column gets no joint change
+    d = np.array([0.01, -0.005, 0.008])  # tool displacement in units of reach (~1 cm)
+    dq = (M[:7] @ d) / scale  # normalized units back to radians
+    moved = kin.pose(q + dq)[0] - kin.pose(q)[0]
+    assert np.allclose(moved, d * reach, atol=0.1 * np.linalg.norm(d * reach))
+    assert np.all(kinematic_map("ur5", np.zeros(6), 1.0, np.zeros(0), 8) == 0)  # not a joint-position robot

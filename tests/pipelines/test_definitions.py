@@ -88,7 +88,13 @@ def test_cli_errors_are_clear(tmp_path):
 
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
     from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
-    from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
+    from pipelines.policies import (
+        PolicyResource,
+        experiment_report,
+        kinematic_validation,
+        policies,
+        policy_metrics_finite,
+    )
     from pipelines.prepare import (
         PrepareResource,
         dataset_splits,
@@ -136,6 +142,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         memory_bank,
         memory_bank_no_leakage,
         policies,
+        policy_metrics_finite,
         kinematic_validation,
         experiment_report,
     ]
@@ -145,13 +152,13 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         first = materialize(main, resources=resources, instance=instance, run_config=run_config)
         assert first.success
         checks = first.get_asset_check_evaluations()
-        assert len(checks) == 6 and all(c.passed for c in checks)
+        assert len(checks) == 7 and all(c.passed for c in checks)
         from pipelines.demo import _summarize
 
         capsys.readouterr()
         assert _summarize(first, 1.0, "main")  # what `xembody demo` prints for a run: a few lines
         shown = capsys.readouterr().out.splitlines()
-        assert len(shown) <= 12 and "ok, 9 asset(s), 6 check(s) passed" in shown[0]
+        assert len(shown) <= 12 and "ok, 9 asset(s), 7 check(s) passed" in shown[0]
         assert any("synced_episodes: " in line and "kept=" in line for line in shown)
         md = {
             n: first.asset_materializations_for_node(n)[0].metadata

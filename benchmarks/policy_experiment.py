@@ -1,0 +1,86 @@
+"""The full policy experiment on a prepared profile: every method x 5 seeds through the real assets.
+
+Materializes ``frame_features -> memory_bank -> policies -> kinematic_validation -> experiment_report``
+on data prepared by the main job (``xembody demo`` or the Dagster UI), then prints Tables 1 and 2
+and the full method's relative gains against BC-VLA next to the paper's (APE -27 %, CEG -43 %,
+RCS +40 %). Usage::
+
+    uv run python benchmarks/policy_experiment.py --data data --profile small --epochs 30
+
+Needs the recordings and the preparation stage materialized for that profile under ``--data``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+PAPER_GAINS = {"target/ape": -0.27, "target/ceg": -0.43, "target/rcs": 0.40}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default="data")
+    ap.add_argument("--profile", default="small")
+    ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--methods", nargs="*", default=[])
+    ap.add_argument("--gate-label-pairs", type=int, default=400)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args()
+
+    import numpy as np
+    import torch
+    from dagster import DagsterInstance, materialize
+
+    from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
+    from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
+    from pipelines.prepare import PrepareResource
+    from pipelines.resources import DatasetResource, MlflowResource, StorageResource
+    from sim_eval.tracking import TrackingConfig, client, policy_metric_values
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    data = Path(args.data).resolve()
+    resources = {
+        "storage": StorageResource(root=str(data)),
+        "dataset": DatasetResource(profile=args.profile),
+        "prepare": PrepareResource(),
+        "inputs": PolicyInputsResource(cache=str(data / "features")),
+        "mlflow": MlflowResource(root=str(data / "mlflow")),
+        "policy": PolicyResource(),
+    }
+    cfg = {"seeds": list(range(args.seeds)), "epochs": args.epochs, "gate_label_pairs": args.gate_label_pairs}
+    if args.methods:
+        cfg["methods"] = args.methods
+    t0 = time.perf_counter()
+    with DagsterInstance.ephemeral() as instance:
+        res = materialize(
+            [frame_features, memory_bank, memory_bank_no_leakage, policies, kinematic_validation, experiment_report],
+            resources=resources,
+            instance=instance,
+            run_config={"ops": {"policies": {"config": cfg}}},
+        )
+    wall = time.perf_counter() - t0
+    print(f"materialized in {wall:.0f} s: success={res.success}")
+    report = data / "reports" / args.profile
+    for name in ("baselines.txt", "ablations.txt"):
+        if (report / name).is_file():
+            print((report / name).read_text())
+    cl = client(TrackingConfig(data / "mlflow"))
+    doc = json.loads((data / "prepared" / args.profile / "policies.json").read_text())
+    values = policy_metric_values(cl, "xembody", list(PAPER_GAINS), [r["run_id"] for r in doc["runs"]])
+    rows = {**values.get("baselines", {}), **values.get("ablations", {})}
+    full, bc = rows.get("Proposed Method"), rows.get("BC-VLA")
+    if full and bc:
+        print("relative change of the full method against BC-VLA (measured | paper):")
+        for m, paper in PAPER_GAINS.items():
+            a = np.mean(list(full.get(m, {}).values()) or [np.nan])
+            b = np.mean(list(bc.get(m, {}).values()) or [np.nan])
+            print(f"  {m:12s} {a:.3f} vs {b:.3f}: {(a - b) / abs(b):+.1%} | {paper:+.0%}")
+
+
+if __name__ == "__main__":
+    main()
