@@ -77,19 +77,22 @@ class MemoryBank:
             robots=np.array([robot_ids[r] for r in self.robots], np.int64),
         )
 
-    def retrieve(
-        self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(indices (N, k), scores S_i (N, k)) of each window's top-k items, never from the window's own
-        episode, and (by default) never from its own robot: at test time every item comes from another
-        body, so training retrieves the same way."""
+    def search(self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True):
+        """Each window's top-k items as a ``SearchResult`` (indices, S_i, and its per-block cosines), never
+        from the window's own episode and (by default) never from its own robot: at test time every item
+        comes from another body, so training retrieves the same way."""
         index = self.index(weights)
         uid_ids = {u: i for i, u in enumerate(sorted(set(self.uids)))}
         robot_ids = {r: i for i, r in enumerate(sorted(set(self.robots)))}
-        q_uids = [ws.episodes[i].uid for i in ws.episode]
-        groups = np.array([uid_ids.get(u, -1) for u in q_uids], np.int64)
+        groups = np.array([uid_ids.get(ws.episodes[i].uid, -1) for i in ws.episode], np.int64)
         robots = np.array([robot_ids.get(r, -1) for r in ws.robots], np.int64) if exclude_own_robot else None
-        res = index.search(self.blocks(ws), k, exclude_groups=groups, exclude_robots=robots)
+        return index.search(self.blocks(ws), k, exclude_groups=groups, exclude_robots=robots)
+
+    def retrieve(
+        self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(indices (N, k), scores S_i (N, k)) of :meth:`search`."""
+        res = self.search(ws, weights, k, exclude_own_robot)
         return res.indices, res.scores
 
     # -- storage --------------------------------------------------------------------------

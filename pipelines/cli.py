@@ -182,6 +182,24 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return run_compare(experiment=args.experiment, out=args.out, tracking=args.tracking)
 
 
+def cmd_explain(args: argparse.Namespace) -> int:
+    from models.explain import explain, format_explanation
+    from sim_eval.tracking import TrackingConfig, client
+
+    data = Path(args.data)
+    tracking = Path(args.tracking) if args.tracking else data / "mlflow"
+    if not (tracking / "mlflow.db").is_file():
+        raise FileNotFoundError(f"{tracking / 'mlflow.db'}: no MLflow store (run `xembody demo` or pass --tracking)")
+    prepared_root = data / "prepared" / args.profile
+    if not prepared_root.is_dir():
+        raise FileNotFoundError(f"{prepared_root}: no prepared data for profile '{args.profile}' (run `xembody demo`)")
+    episode = args.episode.replace("/", "_")
+    out = Path(args.out) if args.out else Path("reports") / f"explain_{args.run[:8]}_{episode}_t{args.step}.png"
+    result = explain(client(TrackingConfig(tracking)), args.run, prepared_root, args.episode, args.step, out)
+    print(format_explanation(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="xembody", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -238,6 +256,25 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default="reports", help="folder for tables and plots")
     c.add_argument("--tracking", default=None, help="MLflow folder (default data/mlflow or $XEMBODY_MLFLOW)")
     c.set_defaults(func=cmd_compare)
+    x = sub.add_parser(
+        "explain", help="show one window's retrieved items with their scores, gates and fusion weights, as an image"
+    )
+    x.add_argument("run", help="MLflow run id of a policy run that logged a model (Proposed Method)")
+    x.add_argument("episode", help="episode uid, <robot>/<episode_key> (e.g. so101/so101-push-0003)")
+    x.add_argument("step", type=int, help="the window's first tick (one with a frame feature)")
+    x.add_argument(
+        "--data",
+        default=os.environ.get("XEMBODY_DATA") or "data",
+        help="data folder (default $XEMBODY_DATA, else ./data)",
+    )
+    x.add_argument(
+        "--profile",
+        default=os.environ.get("XEMBODY_PROFILE") or "small",
+        help="dataset profile (default $XEMBODY_PROFILE, else small)",
+    )
+    x.add_argument("--tracking", default=None, help="MLflow folder (default <data>/mlflow)")
+    x.add_argument("--out", default=None, help="image file (default reports/explain_<run>_<episode>_t<step>.png)")
+    x.set_defaults(func=cmd_explain)
     r = sub.add_parser("robots", help="list the embodiment registry")
     r.add_argument("names", nargs="*")
     r.add_argument("--json", action="store_true")

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from sim_eval.reports import comparison_table, format_table, strongest
 from sim_eval.tracking import (
@@ -17,6 +21,8 @@ from sim_eval.tracking import (
 
 FULL_BASELINE = "Retrieval + Retargeting (no training)"
 METRICS = ["target/ape", "target/ceg", "target/rcs", "drake/raw_executable_rate", "drake/executable_rate"]
+VAL_LOSS = "val/loss"
+LOG_Y_RATIO = 10.0  # the loss plot uses a log y axis when its curves span more than this factor
 
 
 def build_tables(
@@ -47,7 +53,6 @@ def ape_per_robot_plot(cl, experiment: str, run_ids: list[str] | None = None):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     runs = policy_runs(cl, experiment, run_ids)
     by: dict[str, dict[str, list[float]]] = {}
@@ -76,6 +81,78 @@ def ape_per_robot_plot(cl, experiment: str, run_ids: list[str] | None = None):
     return fig
 
 
+@dataclass(frozen=True)
+class Band:
+    """Mean over seeds per step with a t-interval; ``lo``/``hi`` are NaN where fewer than 2 seeds logged it."""
+
+    steps: np.ndarray  # (S,) every step any seed logged, ascending
+    mean: np.ndarray  # (S,)
+    lo: np.ndarray  # (S,)
+    hi: np.ndarray  # (S,)
+    n: np.ndarray  # (S,) seeds with a value at that step
+
+
+def mean_band(histories: Sequence[Mapping[int, float]], level: float = 0.95) -> Band:
+    """Per-step mean of several seeds' histories (step -> value) and its two-sided ``level`` t-interval,
+    ``mean ± t_{(1+level)/2, n-1} · sd / sqrt(n)`` with the sample SD (ddof 1) of the n seeds at that step."""
+    from scipy import stats
+
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must lie in (0, 1); got {level}")
+    steps = np.array(sorted({int(s) for h in histories for s in h}), np.int64)
+    mean, lo, hi, n = (np.full(len(steps), np.nan) for _ in range(4))
+    for j, s in enumerate(steps):
+        v = np.array([h[s] for h in histories if s in h], float)
+        n[j], mean[j] = len(v), v.mean()
+        if len(v) > 1:
+            half = stats.t.ppf(0.5 + level / 2, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v))
+            lo[j], hi[j] = mean[j] - half, mean[j] + half
+    return Band(steps, mean, lo, hi, n.astype(np.int64))
+
+
+def metric_histories(cl, experiment: str, metric: str = VAL_LOSS, run_ids: list[str] | None = None):
+    """method -> one {step: value} per run (seed) that logged ``metric``; runs without it are left out.
+
+    A step logged twice keeps its latest value."""
+    out: dict[str, list[dict[int, float]]] = {}
+    for r in policy_runs(cl, experiment, run_ids):
+        hist = sorted(cl.get_metric_history(r.info.run_id, metric), key=lambda m: (m.step, m.timestamp))
+        if hist:
+            out.setdefault(r.data.tags.get(METHOD_TAG, "?"), []).append({int(m.step): float(m.value) for m in hist})
+    return out
+
+
+def val_loss_plot(cl, experiment: str, run_ids: list[str] | None = None):
+    """Validation loss per epoch and method: mean over seeds with a 95% t-interval band (seed 000
+    Figure 2). None when no run logged a ``val/loss`` history (e.g. only the training-free method ran)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by = metric_histories(cl, experiment, VAL_LOSS, run_ids)
+    if not by:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    values = []
+    colors = plt.get_cmap("tab10").colors
+    for i, (method, hists) in enumerate(sorted(by.items())):
+        b = mean_band(hists)
+        color, style = colors[i % len(colors)], "-" if i < len(colors) else "--"  # 11 methods: no two alike
+        ax.plot(b.steps, b.mean, style, color=color, label=f"{method} (n={len(hists)})", lw=1.4)
+        ax.fill_between(b.steps, b.lo, b.hi, color=color, alpha=0.15, lw=0)
+        values.extend(v for v in (*b.mean, *b.lo, *b.hi) if np.isfinite(v))
+    pos = [v for v in values if v > 0]
+    if len(pos) == len(values) and pos and max(pos) / min(pos) > LOG_Y_RATIO:
+        ax.set_yscale("log")
+    ax.set_xlabel("epoch (MLflow step)")
+    ax.set_ylabel("val/loss (masked MSE, normalized)")
+    ax.set_title("Validation loss, mean and 95% CI over seeds")
+    ax.legend(fontsize=7, ncol=2 if len(by) > 5 else 1)
+    fig.tight_layout()
+    return fig
+
+
 def write_report(
     cl, experiment: str, out: Path, parent_run: str | None = None, run_ids: list[str] | None = None
 ) -> list[Path]:
@@ -86,10 +163,19 @@ def write_report(
         p = out / f"{name}.txt"
         p.write_text(format_table(header, rows, title) + "\n")
         files.append(p)
+    import matplotlib.pyplot as plt
+
     fig = ape_per_robot_plot(cl, experiment, run_ids)
     p = out / "ape_per_target_robot.png"
     fig.savefig(p, dpi=110, bbox_inches="tight")
+    plt.close(fig)
     files.append(p)
+    fig = val_loss_plot(cl, experiment, run_ids)
+    if fig is not None:  # no learned method ran: no loss curve to draw
+        p = out / "val_loss.png"
+        fig.savefig(p, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        files.append(p)
     return files
 
 
