@@ -29,6 +29,7 @@ from torch.nn import functional as F
 from models.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
 
 GATE_FLOOR = 1e-6  # keeps the fusion's denominator positive when every gate closes
+STATE_KEYS = ("v", "l", "e_vec", "e_prompt", "state", "state_mask", "ee")  # StateEncoder.forward's inputs, in order
 
 
 def _mlp(d_in: int, d_hidden: int, d_out: int, dropout: float) -> nn.Sequential:
@@ -117,20 +118,34 @@ class RAVLAPolicy(nn.Module):
             self.decoder = ChunkDecoder(cfg, d)
         else:  # velocity field v(x_tau, tau | z, b) of a conditional flow from noise to the chunk
             self.decoder = ChunkDecoder(cfg, d + flat + 1)
+        # Speed only: the query windows and their retrieved items go through the state encoder in one
+        # pass (B + B k rows), which halves its per-op overhead. False: one pass each, the same values
+        # (to float rounding in the weights' gradients); benchmarks/policy_training.py checks the two agree.
+        self.one_pass_items = True
 
     # -- pieces ---------------------------------------------------------------------------
     def encode_state(self, batch: dict[str, Tensor], prefix: str = "") -> tuple[Tensor, Tensor]:
-        g = lambda k: batch[prefix + k]  # noqa: E731
-        return self.state_encoder(g("v"), g("l"), g("e_vec"), g("e_prompt"), g("state"), g("state_mask"), g("ee"))
+        return self.state_encoder(*(batch[prefix + n] for n in STATE_KEYS))
 
-    def retrieve(self, batch: dict[str, Tensor], s_t: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(r_t (B, d_item), gate g (B, k), fusion weights (B, k)) from the retrieved items."""
+    def encode_with_items(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+        """(s_t, b) of the query windows and (s_i, b_i) (B k rows) of their items, in one state-encoder pass."""
+        B, k = batch["item_score"].shape
+        x = [torch.cat([batch[n], batch["item_" + n].reshape(B * k, *batch[n].shape[1:])]) for n in STATE_KEYS]
+        s, b = self.state_encoder(*x)
+        return s[:B], b[:B], (s[B:], b[B:])
+
+    def retrieve(
+        self, batch: dict[str, Tensor], s_t: Tensor, b: Tensor, items: tuple[Tensor, Tensor] | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """(r_t (B, d_item), gate g (B, k), fusion weights (B, k)) from the retrieved items; ``items``: their
+        (s_i, b_i) as ``encode_with_items`` returns them (None: encoded here)."""
         B, k = batch["item_score"].shape
         C, W = self.cfg.chunk_size, self.cfg.action_width
         flat = {n[5:]: t.reshape(B * k, *t.shape[2:]) for n, t in batch.items() if n.startswith("item_")}
-        s_i, b_i = self.state_encoder(
-            flat["v"], flat["l"], flat["e_vec"], flat["e_prompt"], flat["state"], flat["state_mask"], flat["ee"]
-        )
+        if items is None:
+            s_i, b_i = self.state_encoder(*(flat[n] for n in STATE_KEYS))
+        else:
+            s_i, b_i = items
         acts = flat["actions"] * flat["action_mask"]
         h = self.item_encoder(
             torch.cat(
@@ -153,10 +168,14 @@ class RAVLAPolicy(nn.Module):
         return r_t, g, w
 
     def condition(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        s_t, b = self.encode_state(batch)
         if self.cfg.use_retrieval:
-            r_t, g, w = self.retrieve(batch, s_t, b)
+            if self.one_pass_items:
+                s_t, b, items = self.encode_with_items(batch)
+            else:
+                (s_t, b), items = self.encode_state(batch), None
+            r_t, g, w = self.retrieve(batch, s_t, b, items)
         else:  # no retrieval: the generator sees s_t alone (r_t = 0), at the same width
+            s_t, b = self.encode_state(batch)
             r_t = s_t.new_zeros(s_t.shape[0], self.cfg.d_item)
             g = w = s_t.new_zeros(s_t.shape[0], 0)
         z = self.generator(torch.cat([s_t, r_t], -1))
