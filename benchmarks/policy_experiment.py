@@ -36,7 +36,13 @@ def main() -> None:
     from dagster import DagsterInstance, materialize
 
     from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
-    from pipelines.policies import PolicyResource, experiment_report, kinematic_validation, policies
+    from pipelines.policies import (
+        PolicyResource,
+        experiment_report,
+        kinematic_validation,
+        policies,
+        policy_metrics_finite,
+    )
     from pipelines.prepare import PrepareResource
     from pipelines.resources import DatasetResource, MlflowResource, StorageResource
     from sim_eval.tracking import TrackingConfig, client, policy_metric_values
@@ -58,7 +64,15 @@ def main() -> None:
     t0 = time.perf_counter()
     with DagsterInstance.ephemeral() as instance:
         res = materialize(
-            [frame_features, memory_bank, memory_bank_no_leakage, policies, kinematic_validation, experiment_report],
+            [
+                frame_features,
+                memory_bank,
+                memory_bank_no_leakage,
+                policies,
+                policy_metrics_finite,
+                kinematic_validation,
+                experiment_report,
+            ],
             resources=resources,
             instance=instance,
             run_config={"ops": {"policies": {"config": cfg}}},
@@ -73,13 +87,15 @@ def main() -> None:
     doc = json.loads((data / "prepared" / args.profile / "policies.json").read_text())
     values = policy_metric_values(cl, "xembody", list(PAPER_GAINS), [r["run_id"] for r in doc["runs"]])
     rows = {**values.get("baselines", {}), **values.get("ablations", {})}
-    full, bc = rows.get("Proposed Method"), rows.get("BC-VLA")
-    if full and bc:
-        print("relative change of the full method against BC-VLA (measured | paper):")
+    full = rows.get("Proposed Method")
+    if full:
+        print("relative change of the full method (measured | paper, against BC-VLA):")
         for m, paper in PAPER_GAINS.items():
+            # BC-VLA retrieves nothing, so its RCS is n/a: RCS is compared with vision-language retrieval
+            ref = "BC-VLA" if m != "target/rcs" else "VLA + Vision-Language Retrieval"
             a = np.mean(list(full.get(m, {}).values()) or [np.nan])
-            b = np.mean(list(bc.get(m, {}).values()) or [np.nan])
-            print(f"  {m:12s} {a:.3f} vs {b:.3f}: {(a - b) / abs(b):+.1%} | {paper:+.0%}")
+            b = np.mean(list(rows.get(ref, {}).get(m, {}).values()) or [np.nan])
+            print(f"  {m:12s} {a:.3f} vs {b:.3f} ({ref}): {(a - b) / abs(b):+.1%} | {paper:+.0%}")
 
 
 if __name__ == "__main__":

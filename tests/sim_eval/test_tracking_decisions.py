@@ -52,6 +52,10 @@ class FakeClient:
     def log_metric(self, rid, key, value):
         self.runs[rid].data.metrics[key] = value
 
+    def log_batch(self, rid, metrics=()):
+        for m in metrics:
+            self.runs[rid].data.metrics[m.key] = m.value
+
     def search_runs(self, experiment_ids, filter_string="", max_results=1000):
         assert filter_string == "tags.`xembody.kind` = 'policy'" and max_results == 5000
         return [r for r in self.runs.values() if r.data.tags.get(T.POLICY_TAG) == "policy"]

@@ -13,9 +13,11 @@ def test_splits_are_70_15_15_per_robot_disjoint_and_seeded():
     eps = _eps(20)
     a = assign_splits(eps, SplitConfig(seed=3, target_robots=("pepper_arm",)))
     assert set(a) == {u for _, u in eps}  # every episode exactly once
-    for robot in ("ur5", "panda", "pepper_arm"):
+    for robot in ("ur5", "panda"):
         splits = [v["split"] for v in a.values() if v["robot"] == robot]
         assert (splits.count("train"), splits.count("val"), splits.count("test")) == (14, 3, 3)
+    held_out = [v["split"] for v in a.values() if v["robot"] == "pepper_arm"]  # 10 % few-shot, the rest test
+    assert (held_out.count("train"), held_out.count("val"), held_out.count("test")) == (2, 0, 18)
     assert {v["platform"] for v in a.values() if v["robot"] == "pepper_arm"} == {"target"}
     assert {v["platform"] for v in a.values() if v["robot"] != "pepper_arm"} == {"source"}
     # Order of reading does not matter; the seed does.
@@ -24,8 +26,24 @@ def test_splits_are_70_15_15_per_robot_disjoint_and_seeded():
 
 
 def test_tiny_robots_still_get_val_and_test():
-    a = assign_splits([("so101", f"so101/{i}") for i in range(3)], SplitConfig())
+    a = assign_splits([("ur5", f"ur5/{i}") for i in range(3)], SplitConfig())
     assert sorted(v["split"] for v in a.values()) == ["test", "train", "val"]
+
+
+@pytest.mark.parametrize(
+    ("n", "share", "few_shot"),
+    [(1, 0.1, 0), (2, 0.1, 1), (10, 0.1, 1), (14, 0.1, 1), (15, 0.1, 2), (20, 0.0, 0), (3, 0.9, 2)],
+)
+def test_target_robots_are_test_data_but_for_a_few_shot_share(n, share, few_shot):
+    a = assign_splits([("so101", f"so101/{i}") for i in range(n)], SplitConfig(target_few_shot=share))
+    splits = [v["split"] for v in a.values()]
+    assert splits.count("train") == few_shot and splits.count("val") == 0 and splits.count("test") == n - few_shot
+    assert {v["platform"] for v in a.values()} == {"target"}
+
+
+def test_few_shot_share_is_validated():
+    with pytest.raises(ValueError, match="target_few_shot must lie in"):
+        SplitConfig(target_few_shot=1.0)
 
 
 def test_bad_fractions_are_rejected():

@@ -44,7 +44,7 @@ def test_duplicate_uids_are_assigned_once_and_robots_apart():
     a = assign_splits([("ur5", "x"), ("ur5", "x"), ("so101", "y")], SplitConfig())
     assert a == {
         "x": {"split": "train", "platform": "source", "robot": "ur5"},
-        "y": {"split": "train", "platform": "target", "robot": "so101"},
+        "y": {"split": "test", "platform": "target", "robot": "so101"},  # one held-out episode: test, no few-shot
     }
 
 
