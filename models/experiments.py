@@ -332,6 +332,54 @@ def run_policy_experiment(
     return parent, records
 
 
+def experiment_inputs(
+    pdata: PreparedData,
+    methods: Mapping[str, Method],
+    base: RAVLAConfig,
+    sampling: WindowSampling,
+    features_path,
+    memory_dir: str,
+    log_models: str = "proposed",
+):
+    """(policy data, the learned methods' prepared inputs or None if no method learns, a model logger
+    ``log_model(cl, run_id, model, cfg, method) -> bool`` or None) from what the earlier assets wrote."""
+    from models.features import load_features
+
+    data = policy_data(pdata)
+    if not any(spec.learned for spec in methods.values()):
+        return data, None, None
+    feats = load_features(features_path)
+    tensors = {e.uid: episode_tensors(e, data.info, data.stats, base) for e in data.memory}
+    bank = MemoryBank.load(pdata.path(memory_dir), tensors)
+    oracle = CompatibilityOracle(base.chunk_size, pdata.path(memory_dir) / "compat.json")
+    p = prepare_experiment(data, feats, bank, base, sampling, oracle)
+    prompts = embodiment_prompts(feats)
+
+    def log_model(cl, rid: str, model, cfg: RAVLAConfig, method: str) -> bool:
+        from models.ravla_pyfunc import log_policy_model
+
+        if log_models == "none" or (log_models == "proposed" and method != T.PROPOSED):
+            return False
+        bank_ = bank if cfg.use_retrieval else None
+        log_policy_model(cl, rid, model, cfg, data.stats, bank_, prompts, policy_input_example(p.targets))
+        return True
+
+    return data, p, log_model
+
+
+def embodiment_prompts(features: Features) -> dict[str, np.ndarray]:
+    """robot -> the sentence features of its embodiment prompt, for every registered robot encoded."""
+    from sim_eval.robots.descriptor import descriptor_for
+    from sim_eval.robots.registry import robot_names
+
+    out = {}
+    for r in robot_names():
+        t = descriptor_for(r).to_prompt()
+        if t in features.text:
+            out[r] = features.text[t]
+    return out
+
+
 def policy_input_example(ws: WindowSet, n: int = 2):
     """A few rows of the MLflow model's input (``models.ravla_pyfunc.INPUT_COLUMNS``) from real windows."""
     import pandas as pd

@@ -167,8 +167,14 @@ def save_policy_folder(
 
 def log_policy_model(cl, run_id: str, model, cfg: RAVLAConfig, stats: dict, bank, prompts, input_example) -> str:
     """Log the policy as an MLflow pyfunc model of ``run_id``; returns its model URI."""
+    import logging
+
     import mlflow
 
+    # MLflow warns on every call that a Python object is pickled (this model's code is the installed
+    # package) and that pip's version is unknown (uv manages the environment): quiet, not lost.
+    for name in ("mlflow.pyfunc", "mlflow.utils.environment"):
+        logging.getLogger(name).setLevel(logging.ERROR)
     with tempfile.TemporaryDirectory() as d:
         folder = Path(d) / "policy"
         save_policy_folder(folder, model, cfg, stats, bank, prompts)

@@ -213,16 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quiet", action="store_true")
     g.set_defaults(func=cmd_generate)
     d = sub.add_parser("demo", help="materialize the whole Dagster DAG on the built-in dataset")
-    d.add_argument(
-        "--profile",
-        default=os.environ.get("XEMBODY_PROFILE") or "small",
-        help="dataset profile (default $XEMBODY_PROFILE, else small)",
-    )
-    d.add_argument(
-        "--data",
-        default=os.environ.get("XEMBODY_DATA") or "data",
-        help="data folder (default $XEMBODY_DATA, else ./data)",
-    )
+    _data_and_profile(d)
     d.add_argument(
         "--dagster-home",
         default=os.environ.get("DAGSTER_HOME") or None,
@@ -262,16 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("run", help="MLflow run id of a policy run that logged a model (Proposed Method)")
     x.add_argument("episode", help="episode uid, <robot>/<episode_key> (e.g. so101/so101-push-0003)")
     x.add_argument("step", type=int, help="the window's first tick (one with a frame feature)")
-    x.add_argument(
-        "--data",
-        default=os.environ.get("XEMBODY_DATA") or "data",
-        help="data folder (default $XEMBODY_DATA, else ./data)",
-    )
-    x.add_argument(
-        "--profile",
-        default=os.environ.get("XEMBODY_PROFILE") or "small",
-        help="dataset profile (default $XEMBODY_PROFILE, else small)",
-    )
+    _data_and_profile(x)
     x.add_argument("--tracking", default=None, help="MLflow folder (default <data>/mlflow)")
     x.add_argument("--out", default=None, help="image file (default reports/explain_<run>_<episode>_t<step>.png)")
     x.set_defaults(func=cmd_explain)
@@ -280,6 +262,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=cmd_robots)
     return p
+
+
+def _data_and_profile(p: argparse.ArgumentParser) -> None:
+    """The ``--profile`` and ``--data`` options every command on the project's stores shares."""
+    p.add_argument(
+        "--profile",
+        default=os.environ.get("XEMBODY_PROFILE") or "small",
+        help="dataset profile (default $XEMBODY_PROFILE, else small)",
+    )
+    p.add_argument(
+        "--data",
+        default=os.environ.get("XEMBODY_DATA") or "data",
+        help="data folder (default $XEMBODY_DATA, else ./data)",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -79,15 +79,15 @@ def default_dagster_home(data: Path) -> Path:
     return data.parent / ".xembody" / "dagster"
 
 
-# The demo's training budget: every method and 5 seeds, but 5 epochs each, and the frames of every 8th
+# The demo's training budget: every method and 5 seeds, but 3 epochs each, and the frames of every 8th
 # tick encoded (every window starts there: training, memory bank and evaluation), so the
 # whole graph stays within 10 minutes on 2 cores. benchmarks/policy_experiment.py runs the full budget.
 DEMO_POLICIES = {
-    "epochs": 5,
+    "epochs": 3,
     "fine_tune_epochs": 2,
-    "gate_label_pairs": 100,
-    "rcs_windows_per_robot": 4,
-    "decoded_per_robot": 12,
+    "gate_label_pairs": 60,
+    "rcs_windows_per_robot": 3,
+    "decoded_per_robot": 8,
 }
 DEMO_INPUTS = {"feature_stride": 8, "train_stride": 8, "memory_stride": 8, "eval_stride": 8}
 

@@ -66,7 +66,7 @@ def policies(
     inputs: PolicyInputsResource,
     mlflow: MlflowResource,
 ) -> MaterializeResult:
-    from models.experiments import METHODS, Budgets, run_policy_experiment
+    from models.experiments import METHODS, Budgets, experiment_inputs, run_policy_experiment
 
     unknown = sorted(set(config.methods) - set(METHODS))
     if unknown:
@@ -74,7 +74,17 @@ def policies(
     if config.log_models not in ("proposed", "all", "none"):
         raise ValueError(f'policies: log_models must be "proposed", "all" or "none"; got {config.log_models!r}')
     methods = {m: spec for m, spec in METHODS.items() if not config.methods or m in config.methods}
-    data, p, log_model = _experiment_inputs(config, storage, dataset, prepare, inputs, methods)
+    from pipelines.memory import _features_path
+
+    data, p, log_model = experiment_inputs(
+        prepared(storage, dataset),
+        methods,
+        inputs.base_config(prepare, epochs=config.epochs, fine_tune_epochs=config.fine_tune_epochs),
+        inputs.sampling(),
+        _features_path(storage, dataset),
+        MEMORY_DIR,
+        config.log_models,
+    )
     cl = mlflow.client()
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": data.version}
     budgets = Budgets(config.gate_label_pairs, config.rcs_windows_per_robot, config.decoded_per_robot)
@@ -100,61 +110,6 @@ def policies(
     return MaterializeResult(
         metadata={"runs": len(runs), "parent_run": parent, "target_ape": MetadataValue.json(mean_ape)}
     )
-
-
-def _experiment_inputs(config, storage, dataset, prepare, inputs, methods):
-    """Policy data, the learned methods' prepared inputs (None if none is learned) and the model logger."""
-    from models.compat import CompatibilityOracle
-    from models.experiments import policy_data, prepare_experiment
-    from models.features import load_features
-    from models.memory_bank import MemoryBank
-    from models.ravla_data import episode_tensors
-
-    pdata = prepared(storage, dataset)
-    data = policy_data(pdata)
-    if not any(spec.learned for spec in methods.values()):
-        return data, None, None
-    from pipelines.memory import _features_path
-
-    base = inputs.base_config(prepare, epochs=config.epochs, fine_tune_epochs=config.fine_tune_epochs)
-    feats = load_features(_features_path(storage, dataset))
-    tensors = {e.uid: episode_tensors(e, data.info, data.stats, base) for e in data.memory}
-    bank = MemoryBank.load(pdata.path(MEMORY_DIR), tensors)
-    oracle = CompatibilityOracle(base.chunk_size, pdata.path(MEMORY_DIR) / "compat.json")
-    p = prepare_experiment(data, feats, bank, base, inputs.sampling(), oracle)
-
-    def log_model(cl, rid, model, cfg, method):
-        from models.experiments import policy_input_example
-        from models.ravla_pyfunc import log_policy_model
-        from sim_eval.tracking import PROPOSED
-
-        if config.log_models == "none" or (config.log_models == "proposed" and method != PROPOSED):
-            return False
-        log_policy_model(
-            cl,
-            rid,
-            model,
-            cfg,
-            data.stats,
-            bank if cfg.use_retrieval else None,
-            _prompts(feats),
-            policy_input_example(p.targets),
-        )
-        return True
-
-    return data, p, log_model
-
-
-def _prompts(feats) -> dict:
-    from sim_eval.robots.descriptor import descriptor_for
-    from sim_eval.robots.registry import robot_names
-
-    out = {}
-    for r in robot_names():
-        t = descriptor_for(r).to_prompt()
-        if t in feats.text:
-            out[r] = feats.text[t]
-    return out
 
 
 def _policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
