@@ -45,7 +45,8 @@ class PolicyInputsResource(ConfigurableResource):
         )
 
 
-def _features_path(storage: StorageResource, dataset: DatasetResource):
+def features_path(storage: StorageResource, dataset: DatasetResource):
+    """Where ``frame_features`` writes the features of the configured profile."""
     from models.features import FEATURES_FILE
 
     return prepared(storage, dataset).path(FEATURES_FILE)
@@ -78,7 +79,7 @@ def frame_features(
             inputs.image_px,
             progress=bar.update,
         )
-    sha = save_features(_features_path(storage, dataset), feats)
+    sha = save_features(features_path(storage, dataset), feats)
     context.log.info(f"{rep.frames} frames ({rep.image_misses} newly encoded), {rep.texts} texts")
     return MaterializeResult(
         metadata={
@@ -115,7 +116,7 @@ def memory_bank(
     data = prepared(storage, dataset)
     pdata = policy_data(data)
     cfg = inputs.base_config(prepare)
-    feats = load_features(_features_path(storage, dataset))
+    feats = load_features(features_path(storage, dataset))
     tensors = [episode_tensors(e, pdata.info, pdata.stats, cfg) for e in pdata.memory]
     bank = MemoryBank.build(window_set(tensors, inputs.memory_stride, feats, cfg, kinematic_map=False))
     manifest = bank.save(data.path(MEMORY_DIR), pdata.splits, RetrievalWeights(inputs.alpha, inputs.beta, inputs.gamma))
@@ -147,4 +148,11 @@ def memory_bank_no_leakage(storage: StorageResource, dataset: DatasetResource) -
     )
 
 
-__all__ = ["MEMORY_DIR", "PolicyInputsResource", "frame_features", "memory_bank", "memory_bank_no_leakage"]
+__all__ = [
+    "MEMORY_DIR",
+    "PolicyInputsResource",
+    "features_path",
+    "frame_features",
+    "memory_bank",
+    "memory_bank_no_leakage",
+]

@@ -16,7 +16,7 @@ from dagster import (
 )
 from pydantic import Field
 
-from pipelines.memory import MEMORY_DIR, PolicyInputsResource, frame_features, memory_bank
+from pipelines.memory import MEMORY_DIR, PolicyInputsResource, features_path, frame_features, memory_bank
 from pipelines.prepare import PrepareResource, dataset_splits, normalization_stats, synced_episodes
 from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared
 from pipelines.validation import recorded_validation
@@ -74,14 +74,12 @@ def policies(
     if config.log_models not in ("proposed", "all", "none"):
         raise ValueError(f'policies: log_models must be "proposed", "all" or "none"; got {config.log_models!r}')
     methods = {m: spec for m, spec in METHODS.items() if not config.methods or m in config.methods}
-    from pipelines.memory import _features_path
-
     data, p, log_model = experiment_inputs(
         prepared(storage, dataset),
         methods,
         inputs.base_config(prepare, epochs=config.epochs, fine_tune_epochs=config.fine_tune_epochs),
         inputs.sampling(),
-        _features_path(storage, dataset),
+        features_path(storage, dataset),
         MEMORY_DIR,
         config.log_models,
     )
