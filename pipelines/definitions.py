@@ -10,6 +10,7 @@ import os
 
 from dagster import AssetSelection, Definitions, EnvVar, ScheduleDefinition, define_asset_job
 
+from pipelines.curation import CURATION_ASSETS, CURATION_CHECKS, CurationResource
 from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
 from pipelines.policies import (
     PolicyResource,
@@ -65,6 +66,7 @@ def default_resources() -> dict:
         "inputs": PolicyInputsResource(),
         "mlflow": MlflowResource(**mlflow),
         "policy": PolicyResource(),
+        "curation": CurationResource(),
     }
 
 
@@ -73,6 +75,7 @@ defs = Definitions(
         raw_recordings,
         synced_episodes,
         dataset_splits,
+        *CURATION_ASSETS,
         normalization_stats,
         episode_windows,
         recorded_validation,
@@ -85,6 +88,7 @@ defs = Definitions(
         recordings_match_manifest,
         synced_conservation,
         splits_disjoint,
+        *CURATION_CHECKS,
         stats_from_train_only,
         windows_normalize_finite,
         memory_bank_no_leakage,

@@ -89,6 +89,9 @@ DEMO_POLICIES = {
     "rcs_windows_per_robot": 3,
     "decoded_per_robot": 8,
 }
+# The demo evaluates the judge at one frame count (both layouts); the full sweep n = 2..10 is the
+# asset's default (docs/curation.md has its measured figures).
+DEMO_EVALUATION = {"frames": [6], "layouts": ["tile", "stream"], "baselines": True}
 DEMO_INPUTS = {"feature_stride": 8, "train_stride": 8, "memory_stride": 8, "eval_stride": 8}
 
 
@@ -177,7 +180,10 @@ def run_demo(
     _generate(prof, data, keys)
     loggers = {"console": {"config": {"log_level": "INFO"}}} if verbose else {"progress": {}}
     run_config = {"resources": resource_config(data, profile), "loggers": loggers}
-    main_config = {**run_config, "ops": {"policies": {"config": DEMO_POLICIES}}}
+    main_config = {
+        **run_config,
+        "ops": {"policies": {"config": DEMO_POLICIES}, "curation_evaluation": {"config": DEMO_EVALUATION}},
+    }
     failed = []
     with DagsterInstance.from_config(str(home)) as instance:
         jobs = {name: defs.resolve_job_def(name) for name in (RECORDINGS_JOB, MAIN_JOB)}

@@ -53,7 +53,7 @@ def features_path(storage: StorageResource, dataset: DatasetResource):
 
 
 @asset(
-    deps=[synced_episodes, dataset_splits],
+    deps=[synced_episodes, dataset_splits, "curated_episodes"],
     group_name="policy",
     automation_condition=AutomationCondition.eager(),
     description="Frozen EfficientNet-Lite0 features of the frames the windows read and MiniLM features of every "

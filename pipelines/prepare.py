@@ -169,7 +169,7 @@ def splits_disjoint(storage: StorageResource, dataset: DatasetResource) -> Asset
 
 
 @asset(
-    deps=[synced_episodes, dataset_splits],
+    deps=[synced_episodes, dataset_splits, "curated_episodes"],
     group_name="prepare",
     automation_condition=AutomationCondition.eager(),
     description="Mergeable normalization statistics per (robot, action convention, feature) from the train "
@@ -201,7 +201,7 @@ def stats_from_train_only(storage: StorageResource, dataset: DatasetResource) ->
 
 
 @asset(
-    deps=[synced_episodes, dataset_splits],
+    deps=[synced_episodes, dataset_splits, "curated_episodes"],
     group_name="prepare",
     automation_condition=AutomationCondition.eager(),
     description="Window index (episode, start): n_obs_steps of history + an action chunk, masked past the end.",

@@ -177,3 +177,27 @@ def _image_frames(dataset_dir: Path, info: dict, row: dict, key: str, t: np.ndar
             data = (dataset_dir / cell["path"]).read_bytes()
         out.append(decode_rgb(data))
     return out
+
+
+def read_episode_columns(dataset_dir: Path, episode_index: int, columns: list[str]) -> dict[str, np.ndarray]:
+    """Numeric columns of one episode (rows in tick order), read from its own data file with a row
+    filter, so the cost does not grow with the dataset. A missing column raises FrameReadError."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    dataset_dir = Path(dataset_dir)
+    info = _info(dataset_dir)
+    row = episode_row(dataset_dir, episode_index)
+    where = f"{dataset_dir}: episode {episode_index}"
+    missing = [c for c in columns if c not in info["features"]]
+    if missing:
+        raise FrameReadError(f"{where}: no column {missing[0]} (meta/info.json)")
+    path = _data_file(dataset_dir, info, row, where)
+    table = pq.read_table(path, columns=[*columns, "episode_index", "frame_index"])
+    table = table.filter(pc.equal(table["episode_index"], int(episode_index)))
+    order = np.argsort(table["frame_index"].to_numpy())
+    out = {}
+    for c in columns:
+        values = table[c].to_pylist()
+        out[c] = np.asarray([values[i] for i in order], dtype=float).reshape(len(order), -1)
+    return out

@@ -6,6 +6,7 @@ Layout under ``<data>/prepared/<profile>/``::
     synced/<robot>/               one LeRobot v3.0 dataset per robot
     splits.json                   trajectory-level splits and platforms
     normalization_stats.json      train-split statistics per (robot, action convention, feature)
+    curated_episodes.json         the curation mask (kept / filtered per episode, with provenance)
     windows.parquet               the window index
 
 ``PreparedData`` is the one reader (and writer of the JSON documents) that every later stage
@@ -29,6 +30,7 @@ from assets.windows.prepare import EpisodeArrays, load_episode_info, load_episod
 SPLITS_FILE = "splits.json"
 STATS_FILE = "normalization_stats.json"
 WINDOWS_FILE = "windows.parquet"
+CURATED_FILE = "curated_episodes.json"
 
 
 class NotMaterializedError(FileNotFoundError):
@@ -81,9 +83,26 @@ class PreparedData:
     def splits_doc(self) -> dict:
         return self.read_json(SPLITS_FILE, "dataset_splits")
 
-    def splits(self) -> dict[str, dict[str, str]]:
-        """uid -> {"split": train|val|test, "platform": source|target}."""
-        return self.splits_doc()["episodes"]
+    def splits(self, curated: bool = True) -> dict[str, dict[str, str]]:
+        """uid -> {"split": train|val|test, "platform": source|target}; with ``curated`` (the default)
+        only the episodes the curation mask keeps, once ``curated_episodes`` has been materialized."""
+        splits = self.splits_doc()["episodes"]
+        mask = self.curated_mask() if curated else None
+        if mask is None:
+            return splits
+        kept = {uid for uid, e in mask["episodes"].items() if e["status"] == "kept"}
+        unknown = sorted(set(mask["episodes"]) ^ set(splits))
+        if unknown:
+            raise ValueError(
+                f"{self.root / CURATED_FILE}: the mask does not cover the same episodes as {SPLITS_FILE} "
+                f"(e.g. {unknown[0]}); re-materialize 'curated_episodes'"
+            )
+        return {uid: s for uid, s in splits.items() if uid in kept}
+
+    def curated_mask(self) -> dict | None:
+        """The curation mask, or None where curation has not run."""
+        p = self.root / CURATED_FILE
+        return json.loads(p.read_text()) if p.is_file() else None
 
     def stats(self) -> dict:
         return self.read_json(STATS_FILE, "normalization_stats")
