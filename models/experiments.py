@@ -88,7 +88,7 @@ class PolicyData:
 
 
 def policy_data(prepared: PreparedData) -> PolicyData:
-    episodes = prepared.episodes()
+    episodes = prepared.curated_episodes()
     splits = prepared.splits()
 
     def pick(platform: str, split: str) -> list[EpisodeArrays]:

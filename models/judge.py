@@ -91,7 +91,8 @@ class LogisticHead:
         if len(set(y.tolist())) < 2:
             raise ValueError(f"the labelled share needs both classes to train a head (got {len(y)} of one class)")
         mu, sd = X.mean(0), X.std(0) + 1e-6
-        clf = LogisticRegression(class_weight="balanced", max_iter=5000).set_params(C=1.0 / l2)
+        kw = {} if l2 == 1.0 else {"alpha": l2}  # sklearn >= 1.10 names the L2 strength alpha (= 1 / C)
+        clf = LogisticRegression(class_weight="balanced", max_iter=5000, **kw)
         clf.fit((X - mu) / sd, y)
         return cls(clf.coef_[0].astype(float), float(clf.intercept_[0]), mu, sd)
 
@@ -196,18 +197,14 @@ class EmbeddedJudge:
 
     def save(self, folder: Path) -> Path:
         folder = Path(folder)
-        if self.success is None:
-            raise ValueError("an untrained judge cannot be saved")
+        head = self.success
         doc = {
             "version": JUDGE_VERSION,
             "model": self.model,
             "features": list(SUCCESS_FEATURES),
-            "success": {
-                "w": self.success.w.tolist(),
-                "b": self.success.b,
-                "mu": self.success.mu.tolist(),
-                "sd": self.success.sd.tolist(),
-            },
+            "success": None
+            if head is None
+            else {"w": head.w.tolist(), "b": head.b, "mu": head.mu.tolist(), "sd": head.sd.tolist()},
             "trained_on": self.trained_on,
         }
         path = folder / "judge.json"
@@ -223,5 +220,7 @@ class EmbeddedJudge:
         if doc.get("version") != JUDGE_VERSION:
             raise ValueError(f"{path}: judge checkpoint version {doc.get('version')} != {JUDGE_VERSION}; retrain")
         s = doc["success"]
-        head = LogisticHead(np.array(s["w"]), float(s["b"]), np.array(s["mu"]), np.array(s["sd"]))
+        head = (
+            None if s is None else LogisticHead(np.array(s["w"]), float(s["b"]), np.array(s["mu"]), np.array(s["sd"]))
+        )
         return cls(head, list(doc.get("trained_on", [])), model=doc.get("model", cls.model))

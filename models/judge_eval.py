@@ -29,8 +29,7 @@ def evaluate(
     progress: Callable[[str], None] | None = None,
 ) -> dict:
     """Metrics of failure and calibration-error detection on every episode outside the labelled share."""
-    from assets.curation.calibration import calibration_residual
-    from assets.curation.overlay import Calibration
+    from assets.curation.engine import residual
     from assets.episodes.frame_reader import read_tick_frames
 
     share = set(trained.share)
@@ -60,15 +59,15 @@ def evaluate(
         residuals, emb = [], []
         for r in evals:
             item = _load(r, EngineConfig(frames=n))
-            for lay in layouts:
+            for lay in layouts if trained.judge.success is not None else ():
                 req = _decode(item, SUCCESS_QUERY, EngineConfig(frames=n, layout=lay)).requests[0][1]
                 probs[lay].append(trained.judge.success_prob(req))
             raw = read_tick_frames(r.dataset_dir, r.episode_index, item.ticks)
-            cal = Calibration.from_record(r.calibration) if r.calibration else None
-            residuals.append(calibration_residual(r.robot, raw, item.q, item.gripper, cal).score if cal else np.nan)
+            cal = r.calibration
+            residuals.append(residual(r.robot, raw, item.q, item.gripper, cal).score if cal else np.nan)
             if encoder is not None:
                 emb.append(encoder.encode(raw).mean(0))
-        for lay in layouts:
+        for lay in layouts if trained.judge.success is not None else ():
             pred = np.array(probs[lay]) < 0.5
             out["failure"][f"judge/{lay}/n{n}"] = binary_metrics(failed, pred)
             if lay == layouts[0]:
@@ -97,7 +96,7 @@ def evaluate(
             if share_miscal.any():
                 out["calibration"][f"vectordb/n{n}"] = topk_baseline(np.stack(emb), share_emb[share_miscal], miscal)
         if progress is not None:
-            f1 = out["failure"][f"judge/{layouts[0]}/n{n}"]["f1"]
+            f1 = out["failure"].get(f"judge/{layouts[0]}/n{n}", {}).get("f1", float("nan"))
             progress(f"n={n}: failure F1 {f1:.3f}, calibration F1 {out['calibration'][f'residual/n{n}']['f1']:.3f}")
     for name, y in (("failure", failed), ("calibration", miscal)):
         rate = (

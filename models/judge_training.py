@@ -15,7 +15,7 @@
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -75,12 +75,12 @@ class TrainedJudge:
     residual_threshold: float
     share: list[str]
     positives: int  # failures in the share
+    notes: list[str] = field(default_factory=list)  # what could not be learned from the share
 
 
 def train_judge(refs: list[EpisodeRef], labels: dict[str, dict], share: list[str], cfg: EngineConfig) -> TrainedJudge:
     """Fit the success head and choose the residual threshold on the labelled share."""
-    from assets.curation.calibration import calibration_residual
-    from assets.curation.overlay import Calibration
+    from assets.curation.engine import residual
 
     by_uid = {r.uid: r for r in refs}
     reqs, success, residuals, miscal = [], [], [], []
@@ -94,18 +94,21 @@ def train_judge(refs: list[EpisodeRef], labels: dict[str, dict], share: list[str
             from assets.episodes.frame_reader import read_tick_frames
 
             frames = read_tick_frames(ref.dataset_dir, ref.episode_index, item.ticks)
-            res = calibration_residual(
-                ref.robot, frames, item.q, item.gripper, Calibration.from_record(ref.calibration)
-            )
+            res = residual(ref.robot, frames, item.q, item.gripper, ref.calibration)
             residuals.append(res.score)
             miscal.append("miscalibration" in labels[uid].get("defects", []))
-    judge = EmbeddedJudge().fit(reqs, success, share)
-    if len(set(miscal)) < 2:
-        raise ValueError(
-            f"the labelled share ({len(share)} episodes) has no {'mis' if not any(miscal) else 'correctly '}"
-            "calibrated episode: the residual threshold cannot be chosen; raise the share or the dataset size"
-        )
-    return TrainedJudge(judge, residual_threshold(np.array(residuals), np.array(miscal)), share, success.count(False))
+    judge = EmbeddedJudge(trained_on=sorted(share))
+    notes = []
+    if len(set(success)) == 2:
+        judge.fit(reqs, success, share)
+    else:
+        notes.append(f"success head not trained: the share's {len(share)} episodes hold one class only")
+    if len(set(miscal)) == 2:
+        threshold = residual_threshold(np.array(residuals), np.array(miscal))
+    else:
+        threshold = EngineConfig().residual_threshold
+        notes.append(f"residual threshold {threshold} is the default: the share holds one calibration class only")
+    return TrainedJudge(judge, threshold, share, success.count(False), notes)
 
 
 def binary_metrics(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:

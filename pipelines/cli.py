@@ -257,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--tracking", default=None, help="MLflow folder (default <data>/mlflow)")
     x.add_argument("--out", default=None, help="image file (default reports/explain_<run>_<episode>_t<step>.png)")
     x.set_defaults(func=cmd_explain)
+    from pipelines.cli_curation import add_commands
+
+    add_commands(sub, _data_and_profile)
     r = sub.add_parser("robots", help="list the embodiment registry")
     r.add_argument("names", nargs="*")
     r.add_argument("--json", action="store_true")

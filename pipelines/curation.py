@@ -102,7 +102,14 @@ def curation_judge(
     trained = train_judge(refs, labels, share, _engine_cfg(6, "tile", curation))
     folder = _dir(storage, dataset) / "judge"
     trained.judge.save(folder)
-    doc = {"residual_threshold": trained.residual_threshold, "share": share, "positives": trained.positives}
+    doc = {
+        "residual_threshold": trained.residual_threshold,
+        "share": share,
+        "positives": trained.positives,
+        "notes": trained.notes,
+    }
+    for note in trained.notes:
+        context.log.warning(note)
     atomic_write_bytes(folder / "training.json", json.dumps(doc, indent=1).encode())
     run_id = log_judge(mlflow.client(), mlflow.config(), folder, doc)
     context.log.info(f"judge trained on {len(share)} episodes ({trained.positives} failures); run {run_id}")
@@ -112,6 +119,7 @@ def curation_judge(
             "failures_in_share": trained.positives,
             "residual_threshold": trained.residual_threshold,
             "mlflow_run": run_id,
+            "notes": MetadataValue.json(trained.notes),
         }
     )
 
@@ -278,7 +286,7 @@ def curation_evaluation(
     resid = f"residual/n{6 if 6 in config.frames else config.frames[-1]}"
     return MaterializeResult(
         metadata={
-            "failure_f1": res["failure"][head]["f1"],
+            "failure_f1": res["failure"].get(head, {}).get("f1", float("nan")),
             "calibration_f1": res["calibration"][resid]["f1"],
             "episodes": res["episodes"],
             "mlflow_run": run_id,

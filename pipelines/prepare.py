@@ -179,7 +179,7 @@ def normalization_stats(
     context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource
 ) -> MaterializeResult:
     data = prepared(storage, dataset)
-    stats = build_stats(data.episodes(), data.splits(), data.report()["fingerprint"])
+    stats = build_stats(data.curated_episodes(), data.splits(), data.report()["fingerprint"])
     h = data.write_json(STATS_FILE, stats)
     return MaterializeResult(
         metadata={"groups": MetadataValue.json({k: len(g["episodes"]) for k, g in stats["groups"].items()}), "sha": h},
@@ -210,7 +210,7 @@ def episode_windows(
     context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, prepare: PrepareResource
 ) -> MaterializeResult:
     data = prepared(storage, dataset)
-    table = build_window_index(data.episodes(), data.splits(), prepare.window_config())
+    table = build_window_index(data.curated_episodes(), data.splits(), prepare.window_config())
     data.write_windows(table)
     h = hashlib.sha256(json.dumps(table.to_pydict(), sort_keys=True).encode()).hexdigest()[:16]
     by_split: dict[str, int] = {}

@@ -14,6 +14,7 @@ The queues hold at most ``queue_size`` episodes each, so memory does not grow wi
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import queue
 import threading
@@ -34,6 +35,19 @@ from assets.episodes.sidecars import read_episode_meta
 
 GRIPPER = "observation.gripper"
 _DONE = object()
+# Every Drake render of the process runs on this one thread: VTK's EGL context belongs to the thread
+# that made it, and the stages that render (judge training, the decode stage, the evaluation) run
+# on different threads.
+_RENDER_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="drake-render")
+
+
+def residual(robot: str, frames: list[np.ndarray], q: np.ndarray, gripper: np.ndarray, calibration: dict):
+    """The deterministic calibration residual of sampled frames (``assets/curation/calibration.py``)."""
+    from assets.curation.calibration import calibration_residual
+    from assets.curation.overlay import Calibration
+
+    cal = Calibration.from_record(calibration)
+    return _RENDER_THREAD.submit(calibration_residual, robot, frames, q, gripper, cal).result()
 
 
 @dataclass(frozen=True)
@@ -104,7 +118,10 @@ class EngineConfig:
     layout: str = "tile"
     concurrency: int = 2
     queue_size: int = 4
-    residual_threshold: float = 3.0  # calibration residual above which the calibration is wrong
+    # Calibration residual above which the calibration is wrong. The curation stage uses the value
+    # chosen on its labelled share; this default (the one chosen on `small`'s share) applies only
+    # where a share holds a single calibration class (docs/curation.md).
+    residual_threshold: float = 0.05
     annotate_deterministic: bool = False  # also ask the backend where a deterministic verdict decides
 
 
@@ -188,12 +205,7 @@ def _decode(item: _Loaded, query: Query, cfg: EngineConfig) -> _Decoded:
             if ref.calibration is None:
                 item.answers.errors[cond.name] = "no_calibration: the recording carries no camera calibration"
                 continue
-            from assets.curation.calibration import calibration_residual
-            from assets.curation.overlay import Calibration
-
-            res = calibration_residual(
-                ref.robot, frames, item.q, item.gripper, Calibration.from_record(ref.calibration)
-            )
+            res = residual(ref.robot, frames, item.q, item.gripper, ref.calibration)
             item.answers.residual = float(res.score)
             ok = res.score <= cfg.residual_threshold
             item.answers.values[cond.name] = 1.0 if ok else 0.0

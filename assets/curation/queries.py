@@ -151,8 +151,12 @@ def apply_operator(mode: str, scored: list[Scored], tau: float = 0.5, k: int = 1
     and ``sort`` keep every episode with a score, sort best first with ties broken by uid."""
     if mode not in MODES:
         raise ValueError(f"unknown mode '{mode}'; one of {', '.join(MODES)}")
-    filtered = {s.uid: s.reason or "no score" for s in scored if s.score is None}
-    have = [s for s in scored if s.score is not None]
+
+    def missing(s: Scored) -> bool:
+        return s.score is None or s.score != s.score  # None or NaN: no usable score
+
+    filtered = {s.uid: s.reason or "no score" if s.score is None else "score is NaN" for s in scored if missing(s)}
+    have = [s for s in scored if not missing(s)]
     ranked = sorted(have, key=lambda s: (-s.score, s.uid))
     if mode == "filter":
         kept = [s.uid for s in have if s.score >= tau]

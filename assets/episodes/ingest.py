@@ -27,7 +27,7 @@ from assets.episodes.sidecars import EPISODES_FILE
 from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode
 from sim_eval.robots.registry import robot_names
 
-INGEST_VERSION = "2"
+INGEST_VERSION = "3"  # part of the fingerprint: bump when the written datasets change (3: calibration sidecar)
 REPORT_FILE = "ingest_report.json"
 LOCK_FILE = ".ingest.lock"
 

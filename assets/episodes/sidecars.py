@@ -1,7 +1,7 @@
 """xembody's own files inside each LeRobot dataset, beside LeRobot's.
 
 ``meta/xembody_episodes.jsonl`` holds per-episode provenance (source file and its sha256,
-instruction, embodiment descriptor, sync counts, flags); ``meta/xembody_labels.jsonl`` holds the
+instruction, embodiment descriptor, recorded camera calibration, sync counts, flags); ``meta/xembody_labels.jsonl`` holds the
 ground-truth labels, kept apart from anything a model reads. One JSON object per line, one line
 per episode, in episode order.
 """
@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from assets.episodes.features import camera_key
 from assets.episodes.sync import SyncedEpisode
 
 EPISODES_FILE = "meta/xembody_episodes.jsonl"
@@ -18,7 +19,9 @@ LABELS_FILE = "meta/xembody_labels.jsonl"
 
 
 def episode_record(ep: SyncedEpisode, episode_index: int, robot: str) -> dict:
-    """The provenance line of one written episode."""
+    """The provenance line of one written episode. ``calibration`` maps the dataset's camera feature
+    keys (``observation.images.<cam>``) to the calibration the source recorded
+    (``RawEpisode.calibration``: width, height, K, X_BC in the robot base frame, ...)."""
     raw = ep.raw
     return {
         "episode_index": episode_index,
@@ -30,6 +33,7 @@ def episode_record(ep: SyncedEpisode, episode_index: int, robot: str) -> dict:
         "control_rate_hz": raw.control_rate_hz,
         "action_convention": raw.action_convention,
         "embodiment": raw.embodiment,
+        "calibration": {camera_key(cam): cal for cam, cal in sorted(raw.calibration.items())},
         "counts": ep.counts,
         "flags": ep.flags,
         "reader_notes": raw.problems,

@@ -16,6 +16,12 @@ ROS 2 bags carry no notion of "state" or "action": a mapping says which topic is
         fields: [position]
       /wrist/image/compressed:
         feature: observation.images.wrist
+        camera_info: /wrist/camera_info  # optional (images): sensor_msgs/msg/CameraInfo -> intrinsics
+        extrinsics:                  # optional, needs camera_info: X_BC, the camera pose in the robot
+          xyz: [0.5, 0.0, 0.6]       #   base frame, camera axes +z forward, +x right, +y down
+          quat_wxyz: [0.0, 0.7071, -0.7071, 0.0]
+        # or: extrinsics: {tf: /tf_static, base_frame: base_link, camera_frame: cam_optical_frame}
+        #     (camera_frame defaults to the CameraInfo header's frame_id)
       /tf:
         feature: ee_pose
         child_frame: tool0           # required for tf2_msgs/msg/TFMessage
@@ -30,6 +36,7 @@ origin) and the key.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +61,18 @@ class MappingError(ValueError):
 
 
 @dataclass(frozen=True)
+class CameraExtrinsics:
+    """A camera's pose X_BC in the robot base frame (camera axes +z forward, +x right, +y down):
+    a fixed pose from the mapping, or the chain of transforms from ``base_frame`` to
+    ``camera_frame`` in a TF topic (``tf2_msgs/msg/TFMessage``, e.g. /tf_static)."""
+
+    pose: tuple[float, ...] | None = None  # [x y z qw qx qy qz], quaternion normalized
+    tf_topic: str | None = None
+    base_frame: str | None = None
+    camera_frame: str | None = None  # None: the CameraInfo header's frame_id
+
+
+@dataclass(frozen=True)
 class TopicMapping:
     topic: str
     feature: str
@@ -63,6 +82,8 @@ class TopicMapping:
     child_frame: str | None = None  # TFMessage: the transform to take
     parent_frame: str | None = None
     stamp: str = "auto"
+    camera_info: str | None = None  # images: the sensor_msgs/msg/CameraInfo topic of this camera
+    extrinsics: CameraExtrinsics | None = None  # images: where X_BC comes from
 
 
 @dataclass(frozen=True)
@@ -76,10 +97,32 @@ class Ros2Mapping:
     def for_feature(self, feature: str) -> list[TopicMapping]:
         return [t for t in self.topics if t.feature == feature]
 
+    def wanted_topics(self) -> set[str]:
+        """Every topic whose messages the reader keeps: mapped ones, camera info and TF topics."""
+        out = {t.topic for t in self.topics}
+        for t in self.topics:
+            if t.camera_info:
+                out.add(t.camera_info)
+            if t.extrinsics is not None and t.extrinsics.tf_topic:
+                out.add(t.extrinsics.tf_topic)
+        return out
+
 
 EMPTY_MAPPING = Ros2Mapping()
 _TOP_KEYS = {"topics", "robot", "control_rate_hz", "instruction", "action_convention"}
-_TOPIC_KEYS = {"feature", "fields", "names", "joints", "child_frame", "parent_frame", "stamp"}
+_TOPIC_KEYS = {
+    "feature",
+    "fields",
+    "names",
+    "joints",
+    "child_frame",
+    "parent_frame",
+    "stamp",
+    "camera_info",
+    "extrinsics",
+}
+_POSE_KEYS = {"xyz", "quat_wxyz"}
+_TF_KEYS = {"tf", "base_frame", "camera_frame"}
 
 
 def load_mapping(path: str | Path) -> Ros2Mapping:
@@ -176,10 +219,60 @@ def _parse_topic(origin, topic: str, spec) -> TopicMapping:
     stamp = spec.get("stamp", "auto")
     if stamp not in STAMP_MODES:
         raise MappingError(origin, f"topic '{topic}': 'stamp' must be one of {list(STAMP_MODES)}, got {stamp!r}")
-    for k in ("child_frame", "parent_frame"):
-        if spec.get(k) is not None and not isinstance(spec[k], str):
+    for k in ("child_frame", "parent_frame", "camera_info"):
+        if spec.get(k) is not None and not (isinstance(spec[k], str) and spec[k]):
             raise MappingError(origin, f"topic '{topic}': '{k}' must be a string, got {spec[k]!r}")
-    return TopicMapping(topic, feat, fields, names, joints, spec.get("child_frame"), spec.get("parent_frame"), stamp)
+    camera_info, extrinsics = spec.get("camera_info"), None
+    if (camera_info is not None or spec.get("extrinsics") is not None) and not feat.startswith(OBS_IMAGES_PREFIX):
+        raise MappingError(origin, f"topic '{topic}': 'camera_info' and 'extrinsics' belong to camera features only")
+    if spec.get("extrinsics") is not None:
+        if camera_info is None:
+            raise MappingError(origin, f"topic '{topic}': 'extrinsics' needs 'camera_info' (the intrinsics)")
+        extrinsics = _parse_extrinsics(origin, topic, spec["extrinsics"])
+    return TopicMapping(
+        topic,
+        feat,
+        fields,
+        names,
+        joints,
+        spec.get("child_frame"),
+        spec.get("parent_frame"),
+        stamp,
+        camera_info,
+        extrinsics,
+    )
+
+
+def _numbers(origin, topic: str, key: str, value, n: int) -> list[float]:
+    ok = isinstance(value, list) and len(value) == n
+    ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    if not ok:
+        raise MappingError(origin, f"topic '{topic}': extrinsics '{key}' must be a list of {n} numbers, got {value!r}")
+    return [float(v) for v in value]
+
+
+def _parse_extrinsics(origin, topic: str, spec) -> CameraExtrinsics:
+    """``{xyz: [3], quat_wxyz: [4]}`` or ``{tf: <topic>, base_frame: .., camera_frame: ..}``."""
+    if not isinstance(spec, dict):
+        raise MappingError(origin, f"topic '{topic}': 'extrinsics' must be a mapping, got {spec!r}")
+    if "tf" in spec:
+        _reject_unknown_keys(origin, f"topic '{topic}': extrinsics: ", spec, _TF_KEYS)
+        for k in ("tf", "base_frame", "camera_frame"):
+            if (k != "camera_frame" or spec.get(k) is not None) and not (isinstance(spec.get(k), str) and spec[k]):
+                raise MappingError(origin, f"topic '{topic}': extrinsics '{k}' must be a string, got {spec.get(k)!r}")
+        return CameraExtrinsics(None, spec["tf"], spec["base_frame"], spec.get("camera_frame"))
+    _reject_unknown_keys(origin, f"topic '{topic}': extrinsics: ", spec, _POSE_KEYS)
+    missing = sorted(_POSE_KEYS - set(spec))
+    if missing:
+        raise MappingError(
+            origin, f"topic '{topic}': extrinsics need {missing} (or 'tf', 'base_frame' for a TF lookup)"
+        )
+    xyz = _numbers(origin, topic, "xyz", spec["xyz"], 3)
+    quat = _numbers(origin, topic, "quat_wxyz", spec["quat_wxyz"], 4)
+    norm = math.sqrt(sum(v * v for v in quat))
+    if norm < 1e-9:
+        raise MappingError(origin, f"topic '{topic}': extrinsics 'quat_wxyz' is the zero quaternion")
+    return CameraExtrinsics(tuple(xyz + [v / norm for v in quat]))
 
 
 def as_mapping(mapping) -> Ros2Mapping:

@@ -9,7 +9,9 @@ Without ``fields``, standard messages get defaults: ``JointState`` → ``positio
 ``std_msgs/String`` → ``data``. Poses are ``[x y z qw qx qy qz]`` as in the project's own
 schema. ``sensor_msgs/Image`` frames are decoded to RGB arrays (``rgb8``); ``CompressedImage``
 frames stay JPEG/PNG bytes (their magic bytes are checked, and fully decoded with
-``verify_images=True``).
+``verify_images=True``). A camera mapped with ``camera_info`` (and ``extrinsics``) gets a
+``RawEpisode.calibration`` entry from its ``sensor_msgs/CameraInfo`` (``k``, width, height) and
+its pose from the mapping or a TF topic.
 
 Every file that opens gives one ``RawEpisode`` (keyed by the file stem) whose ``declared``
 holds the per-topic message counts of the file's statistics record; decoder failures, CRC
@@ -35,6 +37,7 @@ from assets.readers.ros2_messages import (
     _apply,
     _MapError,
     _Topic,
+    camera_calibration,
 )
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -80,13 +83,13 @@ def read_ros2_mcap(
     try:
         mp = as_mapping(mapping)
         _check_file(path)
-        scan = _scan(path, {t.topic for t in mp.topics})
+        scan = _scan(path, mp.wanted_topics())
     except MappingError as exc:
         return _with_problem(result, path, exc.reason, f"{path}: {exc}")
     except _FileError as exc:
         return _with_problem(result, path, exc.reason, str(exc))
     notes = _scan_notes(scan)
-    decoded = _decode_topics(path, scan, {t.topic for t in mp.topics}, result, notes)
+    decoded = _decode_topics(path, scan, mp.wanted_topics(), result, notes)
     ep = RawEpisode(
         source=path,
         source_sha256=sha256_file(path),
@@ -101,6 +104,7 @@ def read_ros2_mcap(
         problems=notes,
     )
     _apply_mapping(ep, mp, scan, decoded, verify_images, result, notes)
+    _apply_calibration(ep, mp, scan, decoded, notes)
     _declare_counts(ep, mp, scan.declared_counts)
     result.episodes.append(ep)
     return result
@@ -343,6 +347,44 @@ def _apply_mapping(
     for feat in (OBS_STATE, ACTION):
         if not mp.for_feature(feat):
             notes.append(f"no topic mapped to {feat}")
+
+
+def _apply_calibration(
+    ep: RawEpisode,
+    mp: Ros2Mapping,
+    scan: _Scan,
+    decoded: dict[str, tuple[_Topic, list]],
+    notes: list[str],
+) -> None:
+    """Each camera mapped with ``camera_info``: intrinsics (and extrinsics) into ``ep.calibration``.
+    A calibration that cannot be read is a note, not a problem: the episode stays usable."""
+    counts = scan.counts
+    for tm in mp.topics:
+        if not tm.camera_info:
+            continue
+        if tm.camera_info not in counts:
+            notes.append(f"camera info topic {tm.camera_info} (of {tm.topic}) is not in the file")
+            continue
+        if tm.camera_info not in decoded:
+            continue  # reported as a SourceProblem while decoding
+        tf_topic = tm.extrinsics.tf_topic if tm.extrinsics is not None else None
+        if tf_topic and tf_topic not in counts:
+            notes.append(f"TF topic {tf_topic} (extrinsics of {tm.topic}) is not in the file")
+        tf_msgs = decoded[tf_topic][1] if tf_topic in decoded else []
+        info, msgs = decoded[tm.camera_info]
+        try:
+            cal = camera_calibration(tm, info, msgs, tf_msgs, notes)
+        except _MapError as exc:
+            notes.append(f"{tm.camera_info}: {exc}; no calibration for {tm.topic}")
+            continue
+        except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:  # a message unlike its type
+            notes.append(
+                f"{tm.camera_info} (schema {info.schema_name}): messages do not have the fields of a CameraInfo / "
+                f"TFMessage ({type(exc).__name__}: {exc}); no calibration for {tm.topic}"
+            )
+            continue
+        if cal is not None:
+            ep.calibration[tm.feature[len(OBS_IMAGES_PREFIX) :]] = cal
 
 
 def _declare_counts(ep: RawEpisode, mp: Ros2Mapping, declared_counts: dict[str, int] | None) -> None:

@@ -1,7 +1,7 @@
 """ROS 2 messages to episode streams (the ROS 2 MCAP reader's per-topic half).
 
 Field access by dotted path, header stamps, and the conversion of one mapped topic's messages
-into a state/action array, a transform track or a camera stream.
+into a state/action array, a transform track, a camera stream or a camera calibration.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from assets.core.feature_keys import ACTION, OBS_IMAGES_PREFIX, OBS_STATE
-from assets.core.types import RawEpisode, TimedArray, TimedImages
-from assets.readers.ros2_mapping import TopicMapping
+from assets.core.types import RawEpisode, TimedArray, TimedImages, calibration_record
+from assets.readers.ros2_mapping import CameraExtrinsics, TopicMapping
 
 _TOKEN_RE = re.compile(r"([A-Za-z_]\w*)|\[(-?\d*)(?::(-?\d*))?\]")
 
@@ -340,3 +340,72 @@ def _raw_image(m) -> np.ndarray:
     elif channels == 1:
         img = np.repeat(img, 3, axis=2)
     return np.ascontiguousarray(img)
+
+
+# ---------------------------------------------------------------------------------------------
+# camera calibration: CameraInfo intrinsics, extrinsics from the mapping or a TF topic
+
+
+def camera_calibration(tm: TopicMapping, info: _Topic, info_msgs: list, tf_msgs: list | None, notes: list[str]):
+    """The ``RawEpisode.calibration`` entry of a camera from its CameraInfo messages (the first
+    decodable one; a later different K is noted) and its extrinsics; None (noted) when the
+    camera is uncalibrated (K all zero)."""
+    short = _short_type(info.schema_name)
+    if short != "sensor_msgs/CameraInfo":
+        raise _MapError(f"'camera_info' of {tm.topic} must be a sensor_msgs/msg/CameraInfo topic, got {short}")
+    msgs = [m for m in info_msgs if m is not None]
+    if not msgs:
+        notes.append(f"{info.topic} (camera info of {tm.topic}): no decodable messages; no calibration")
+        return None
+    m = msgs[0]
+    k = np.asarray(list(m.k), dtype=float)
+    if k.size != 9 or not np.any(k):
+        notes.append(f"{info.topic}: K is {'all zero' if k.size == 9 else f'{k.size} values'} (uncalibrated camera)")
+        return None
+    if any(not np.allclose(list(o.k), k) or (o.width, o.height) != (m.width, m.height) for o in msgs[1:]):
+        notes.append(f"{info.topic}: the intrinsics change during the recording; the first message's are used")
+    ext = tm.extrinsics
+    pose, pose_source = None, None
+    if ext is not None and ext.pose is not None:
+        pose, pose_source = list(ext.pose), "mapping"
+    elif ext is not None:
+        camera_frame = ext.camera_frame or m.header.frame_id
+        pose = _tf_lookup(ext, camera_frame, tf_msgs or [], notes)
+        pose_source = f"tf:{ext.tf_topic}" if pose is not None else None
+    try:
+        return calibration_record(m.width, m.height, k.reshape(3, 3), pose, "camera_info", pose_source)
+    except ValueError as exc:
+        raise _MapError(f"camera info {info.topic}: {exc}") from exc
+
+
+def _tf_lookup(ext: CameraExtrinsics, camera_frame: str, tf_msgs: list, notes: list[str]) -> list[float] | None:
+    """X_base_camera as [x y z qw qx qy qz], composed along the TF tree (either direction); None if unconnected."""
+    from scipy.spatial.transform import Rotation
+
+    edges: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for msg in tf_msgs:
+        for tr in getattr(msg, "transforms", []) if msg is not None else []:
+            t, r = tr.transform.translation, tr.transform.rotation
+            X = np.eye(4)
+            X[:3, :3] = Rotation.from_quat([r.x, r.y, r.z, r.w]).as_matrix()
+            X[:3, 3] = [t.x, t.y, t.z]
+            parent, child = tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/")
+            edges.setdefault(parent, []).append((child, X))
+            edges.setdefault(child, []).append((parent, np.linalg.inv(X)))
+    start, goal = ext.base_frame.lstrip("/"), camera_frame.lstrip("/")
+    found, todo = {start: np.eye(4)}, [start]
+    while todo and goal not in found:
+        frame = todo.pop(0)
+        for nxt, X in edges.get(frame, []):
+            if nxt not in found:
+                found[nxt] = found[frame] @ X
+                todo.append(nxt)
+    if goal not in found:
+        notes.append(
+            f"{ext.tf_topic}: no transform chain from '{start}' to '{goal}' "
+            f"(frames present: {sorted(edges) or 'none'}); camera pose unknown"
+        )
+        return None
+    X = found[goal]
+    x, y, z, w = Rotation.from_matrix(X[:3, :3]).as_quat()
+    return [*map(float, X[:3, 3]), float(w), float(x), float(y), float(z)]

@@ -23,7 +23,15 @@ import numpy as np
 
 from assets.core import mcap_schema as S
 from assets.core.files import sha256_file
-from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.core.types import (
+    CAMERA_CONVENTION,
+    RawEpisode,
+    ReadResult,
+    SourceProblem,
+    TimedArray,
+    TimedImages,
+    calibration_record,
+)
 from assets.readers.lerobot_local import is_lerobot_folder, read_lerobot
 from assets.readers.own_mcap import Recording, RecordingError, read_recording
 from assets.readers.rlds import read_rlds
@@ -183,7 +191,7 @@ def read_own_mcap(path: str | Path) -> ReadResult:
 
 
 def recording_to_raw(rec: Recording) -> RawEpisode:
-    """``own_mcap.Recording`` -> ``RawEpisode`` (state, action, camera, ee_pose, gripper, labels)."""
+    """``own_mcap.Recording`` -> ``RawEpisode`` (state, action, camera and its calibration, ee_pose, gripper, labels)."""
     path = rec.path
     md = rec.episode
     notes: list[str] = []
@@ -234,6 +242,11 @@ def recording_to_raw(rec: Recording) -> RawEpisode:
         )
     else:
         notes.append(f"no {S.TOPIC_CAMERA} topic")
+    calibration = {}
+    if images:
+        cal = _own_calibration(rec.calibration, notes)
+        if cal is not None:
+            calibration["rgb"] = cal
 
     declared = {}
     for k in ("n_ticks", "n_frames"):
@@ -256,4 +269,24 @@ def recording_to_raw(rec: Recording) -> RawEpisode:
         labels=rec.labels,
         action_convention=convention,
         problems=notes,
+        calibration=calibration,
     )
+
+
+def _own_calibration(msg: dict, notes: list[str]) -> dict | None:
+    """The ``/camera/calibration`` message as a ``RawEpisode.calibration`` entry (None and a note if malformed)."""
+    if not isinstance(msg, dict):
+        notes.append(f"{S.TOPIC_CALIBRATION}: message is not a JSON object; no calibration recorded")
+        return None
+    convention = msg.get("convention") or CAMERA_CONVENTION
+    if convention != CAMERA_CONVENTION:
+        notes.append(
+            f"{S.TOPIC_CALIBRATION}: convention '{convention}' is not '{CAMERA_CONVENTION}' (kept as recorded)"
+        )
+    try:
+        return calibration_record(
+            msg["width"], msg["height"], msg["K"], msg.get("X_BC"), "recording", "recording", convention
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        notes.append(f"{S.TOPIC_CALIBRATION}: calibration not usable ({type(exc).__name__}: {exc}); none recorded")
+        return None

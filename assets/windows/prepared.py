@@ -74,6 +74,11 @@ class PreparedData:
             out.extend(load_episodes(d))
         return out
 
+    def curated_episodes(self) -> list[EpisodeArrays]:
+        """The kept episodes that curation kept too (all of them before curation has run)."""
+        keep = self.splits()
+        return [e for e in self.episodes() if e.uid in keep]
+
     def episode_info(self) -> dict[str, dict]:
         info: dict[str, dict] = {}
         for d in self.dataset_dirs():

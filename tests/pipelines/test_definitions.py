@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pyarrow.parquet as pq
 from dagster import DagsterInstance, Definitions, materialize
 
 from assets.generator.build import verify_manifest
@@ -87,6 +88,7 @@ def test_cli_errors_are_clear(tmp_path):
 
 
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
+    from pipelines.curation import CURATION_ASSETS, CURATION_CHECKS, CurationResource
     from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
     from pipelines.policies import (
         PolicyResource,
@@ -116,6 +118,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         "inputs": PolicyInputsResource(cache=str(tmp_path / "features")),
         "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
         "policy": PolicyResource(min_executable_rate=0.0),
+        "curation": CurationResource(),
     }
     methods = ["BC-VLA", "Proposed Method", "Retrieval + Retargeting (no training)"]
     policy_config = {
@@ -127,10 +130,20 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         "rcs_windows_per_robot": 2,
         "decoded_per_robot": 4,
     }
-    run_config = {"ops": {"policies": {"config": policy_config}}}
+    # tiny's labelled share (2 episodes) is too small to train the success head: curate by the
+    # deterministic calibration verdict, evaluate at one frame count.
+    run_config = {
+        "ops": {
+            "policies": {"config": policy_config},
+            "semantic_scores": {"config": {"query": "calibration_correct"}},
+            "curation_evaluation": {"config": {"frames": [4], "layouts": ["tile"], "baselines": False}},
+        }
+    }
     main = [
         synced_episodes,
         dataset_splits,
+        *CURATION_ASSETS,
+        *CURATION_CHECKS,
         normalization_stats,
         episode_windows,
         synced_conservation,
@@ -152,13 +165,13 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         first = materialize(main, resources=resources, instance=instance, run_config=run_config)
         assert first.success
         checks = first.get_asset_check_evaluations()
-        assert len(checks) == 7 and all(c.passed for c in checks)
+        assert len(checks) == 9 and all(c.passed for c in checks)
         from pipelines.demo import _summarize
 
         capsys.readouterr()
         assert _summarize(first, 1.0, "main")  # what `xembody demo` prints for a run: a few lines
         shown = capsys.readouterr().out.splitlines()
-        assert len(shown) <= 12 and "ok, 9 asset(s), 7 check(s) passed" in shown[0]
+        assert len(shown) <= 12 and "ok, 13 asset(s), 9 check(s) passed" in shown[0]
         assert any("synced_episodes: " in line and "kept=" in line for line in shown)
         md = {
             n: first.asset_materializations_for_node(n)[0].metadata
@@ -185,7 +198,16 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         champ = cl.get_model_version_by_alias("xembody-policy", "champion")
         m = cl.get_run(champ.run_id).data.metrics
         assert "drake/executable_rate" in m and "target/ape" in m and "drake/pepper_arm/executable_rate" in m
-        second = materialize(main[:8], resources=resources, instance=instance)
+        cur = first.asset_materializations_for_node("curated_episodes")[0].metadata
+        assert cur["kept"].value + cur["filtered"].value == md["synced_episodes"]["kept"].value
+        mask = json.loads((tmp_path / "prepared/tiny/curated_episodes.json").read_text())
+        filtered = {u for u, e in mask["episodes"].items() if e["status"] == "filtered"}
+        windows_eps = set(pq.read_table(tmp_path / "prepared/tiny/windows.parquet").column("uid").to_pylist())
+        assert not filtered & windows_eps  # what curation filtered never reaches the windows
+        again = {"ops": {k: v for k, v in run_config["ops"].items() if k != "policies"}}
+        second = materialize(main[:14], resources=resources, instance=instance, run_config=again)
+        sc = second.asset_materializations_for_node("semantic_scores")[0].metadata
+        assert sc["backend_calls"].value == 0  # unchanged query and data: answers come from the cache
         md2 = {
             n: second.asset_materializations_for_node(n)[0].metadata
             for n in ("dataset_splits", "normalization_stats", "episode_windows")

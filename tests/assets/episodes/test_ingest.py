@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from assets.episodes.ingest import ingest
@@ -57,6 +58,38 @@ def test_datasets_load_unmodified_in_lerobot(ingested):
         assert all(len(m["source_sha256"]) == 64 and m["embodiment"]["robot"] == robot for m in meta)
         labels = (Path(info["path"]) / "meta/xembody_labels.jsonl").read_text()
         assert "defects" in labels and "defects" not in (Path(info["path"]) / "meta/info.json").read_text()
+
+
+def test_sidecar_carries_the_recorded_calibration_not_the_nominal_camera(ingested, tiny_labels):
+    """A miscalibrated episode's sidecar holds the shifted pose the recording carries (nominal pose
+    composed with the labelled offset), keyed by the dataset's camera feature key."""
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    from sim_eval.robots.descriptor import intrinsic_matrix, look_at, pose_from_list
+    from sim_eval.robots.registry import get_spec
+
+    _, out, rep = ingested
+    seen = {"miscalibrated": 0, "nominal": 0}
+    for robot, info in rep.datasets.items():
+        features = json.loads((Path(info["path"]) / "meta/info.json").read_text())["features"]
+        cam = get_spec(robot).camera
+        X_nominal = look_at(cam.eye, cam.target)
+        for meta in map(json.loads, (Path(info["path"]) / "meta/xembody_episodes.jsonl").read_text().splitlines()):
+            cal = meta["calibration"]["observation.images.rgb"]
+            assert "observation.images.rgb" in features and cal["source"] == "recording"
+            assert (cal["width"], cal["height"]) == (cam.width, cam.height)
+            np.testing.assert_allclose(cal["K"], intrinsic_matrix(cam), atol=1e-5)
+            offset = tiny_labels[meta["episode_key"]]["details"].get("calibration_offset")
+            X_recorded = pose_from_list(cal["X_BC"])
+            if offset is None:
+                expected = X_nominal
+                seen["nominal"] += 1
+            else:
+                expected = X_nominal @ RigidTransform(RollPitchYaw(offset["rpy_rad"]), offset["xyz_m"])
+                assert np.linalg.norm(X_recorded.translation() - X_nominal.translation()) > 0.02
+                seen["miscalibrated"] += 1
+            np.testing.assert_allclose(X_recorded.GetAsMatrix4(), expected.GetAsMatrix4(), atol=2e-5)
+    assert seen["miscalibrated"] >= 1 and seen["nominal"] >= 1, seen
 
 
 def test_reingest_is_idempotent_and_skips_work(ingested):

@@ -94,6 +94,16 @@ STANDARD_MSGDEFS: dict[str, str] = {
         *_DEP_HEADER,
         *_DEP_TRANSFORM,
     ),
+    "sensor_msgs/msg/CameraInfo": _msgdef(
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\n"
+        "float64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\n"
+        "sensor_msgs/RegionOfInterest roi",
+        *_DEP_HEADER,
+        (
+            "sensor_msgs/RegionOfInterest",
+            "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify",
+        ),
+    ),
     "std_msgs/msg/String": "string data",
     "std_msgs/msg/Float64MultiArray": _msgdef(
         "std_msgs/MultiArrayLayout layout\nfloat64[] data",

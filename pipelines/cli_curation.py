@@ -1,0 +1,121 @@
+"""``xembody query`` and ``xembody serve-judge``: semantic queries from the shell."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def dataset_dirs(path: Path) -> list[Path]:
+    """A LeRobot dataset folder, or every dataset below a folder (two levels deep), sorted."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such dataset folder")
+    if (path / "meta" / "info.json").is_file():
+        return [path]
+    found = sorted(
+        {p.parent.parent for p in path.glob("*/meta/info.json")}
+        | {p.parent.parent for p in path.glob("*/*/meta/info.json")}
+    )
+    if not found:
+        raise FileNotFoundError(f"{path}: no LeRobot dataset (meta/info.json) in it or one or two levels below")
+    return found
+
+
+def _judge_dir(args: argparse.Namespace) -> Path:
+    return Path(args.judge) if args.judge else Path(args.data) / "prepared" / args.profile / "curation" / "judge"
+
+
+def _threshold(judge: Path, given: float | None) -> float:
+    if given is not None:
+        return given
+    p = judge / "training.json"
+    return float(json.loads(p.read_text())["residual_threshold"]) if p.is_file() else 3.0
+
+
+def cmd_query(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from assets.curation.cache import AnswerCache
+    from assets.curation.engine import EngineConfig, list_episodes, run_query
+    from assets.curation.mask import scored
+    from assets.curation.queries import Predicate, apply_operator
+    from models.judge_backends import make_backend, resolve_query
+
+    refs = list_episodes(dataset_dirs(Path(args.dataset)))
+    pred = Predicate(robots=tuple(args.robots or ()))
+    query = resolve_query(args.question, pred)
+    judge = _judge_dir(args)
+    backend = make_backend(
+        args.backend, judge, args.base_url, args.model or "", concurrency=args.concurrency, timeout_s=args.timeout
+    )
+    cfg = EngineConfig(
+        frames=args.frames, layout=args.layout, concurrency=args.concurrency, residual_threshold=_threshold(judge, None)
+    )
+    cache = AnswerCache(Path(args.cache) if args.cache else None)
+    with tqdm(total=len(refs), desc=f"query {query.name}", unit="ep", file=sys.stderr) as bar:
+        answers, stats = run_query(refs, query, backend, cfg, cache, progress=lambda a: bar.update(1))
+    rows = scored(answers, query)
+    kept, filtered = apply_operator(args.mode, rows, tau=args.tau, k=args.k)
+    by_uid = {s.uid: s for s in rows}
+    order = kept if args.mode in ("sort", "topk") else [s.uid for s in rows]
+    print(f"{'episode':40s} {'score':>6s}  {'kept':4s}  reason")
+    for uid in order:
+        s = by_uid[uid]
+        score = "-" if s.score is None else f"{s.score:.3f}"
+        print(f"{uid:40s} {score:>6s}  {'yes' if uid in kept else 'no':4s}  {filtered.get(uid) or ''}")
+    print(
+        f"{len(kept)} kept, {len(filtered)} filtered of {len(refs)}; {stats.backend_calls} backend calls, "
+        f"{stats.cache_hits} cached, {stats.errors} errors, {stats.wall_s:.1f} s",
+        file=sys.stderr,
+    )
+    if args.out:
+        from assets.core.files import atomic_write_bytes
+
+        doc = [
+            {"uid": s.uid, "score": s.score, "values": s.values, "kept": s.uid in kept, "reason": filtered.get(s.uid)}
+            for s in rows
+        ]
+        atomic_write_bytes(Path(args.out), json.dumps(doc, indent=1).encode())
+    return 0
+
+
+def cmd_serve_judge(args: argparse.Namespace) -> int:
+    from models.judge import EmbeddedJudge
+    from models.judge_server import serve_forever
+
+    serve_forever(EmbeddedJudge.load(_judge_dir(args)), args.host, args.port)
+    return 0
+
+
+def add_commands(sub, data_and_profile) -> None:
+    q = sub.add_parser("query", help="ask a question of every episode of a dataset (filter, score, sort, top-k)")
+    q.add_argument("dataset", help="a LeRobot dataset folder, or a folder of them (e.g. data/prepared/small/synced)")
+    q.add_argument("question", help="a built-in query (clean, quality, task_success, calibration_correct, ...) or text")
+    q.add_argument("--mode", choices=["filter", "score", "sort", "topk"], default="filter")
+    q.add_argument("--tau", type=float, default=0.5, help="filter threshold on the score (default 0.5)")
+    q.add_argument("--k", type=int, default=10, help="top-k (default 10)")
+    q.add_argument("--frames", type=int, default=6, help="frames sampled per episode (default 6)")
+    q.add_argument("--layout", choices=["tile", "stream"], default="tile")
+    q.add_argument("--backend", choices=["embedded", "openai"], default="embedded")
+    q.add_argument("--base-url", default=os.environ.get("OPENAI_BASE_URL", "http://127.0.0.1:8000/v1"))
+    q.add_argument("--model", default=None, help="model name on the OpenAI-compatible server")
+    q.add_argument("--timeout", type=float, default=30.0, help="seconds per backend call")
+    q.add_argument("--concurrency", type=int, default=2, help="backend calls in flight")
+    q.add_argument("--robots", nargs="*", help="only these robots (a metadata predicate: no backend call for others)")
+    q.add_argument(
+        "--judge", default=None, help="embedded judge folder (default <data>/prepared/<profile>/curation/judge)"
+    )
+    q.add_argument("--cache", default=None, help="answer cache file (sqlite); default: none")
+    q.add_argument("--out", default=None, help="write the results as JSON here")
+    data_and_profile(q)
+    q.set_defaults(func=cmd_query)
+    s = sub.add_parser("serve-judge", help="serve the embedded judge as an OpenAI-compatible API")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--judge", default=None, help="judge folder (default <data>/prepared/<profile>/curation/judge)")
+    data_and_profile(s)
+    s.set_defaults(func=cmd_serve_judge)

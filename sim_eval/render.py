@@ -1,0 +1,143 @@
+"""The robot alone (no table, no objects) rendered by Drake (RenderEngineVtk) from a given camera.
+
+``RobotRenderer(robot).silhouette(q, gripper, X_BC, width, height, K)`` returns the boolean
+mask of the pixels the robot covers, seen by a pinhole camera with intrinsics ``K`` at pose
+``X_BC`` in the robot base frame (Drake's camera axes: +z forward, +x right, +y down). One
+``RgbdSensor`` serves every pose and intrinsics: both are parameters stored in the sensor's
+context (``RgbdSensor.SetX_PB``, ``SetColorRenderCamera``), set per call, so one renderer per
+robot (``robot_renderer``, cached) draws any camera. The mask is the label image's non-empty
+pixels (every robot body has its own render label; nothing else is in the scene).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import numpy as np
+from pydrake.geometry import (
+    ClippingRange,
+    ColorRenderCamera,
+    DepthRange,
+    DepthRenderCamera,
+    MakeRenderEngineVtk,
+    RenderCameraCore,
+    RenderEngineVtkParams,
+    RenderLabel,
+)
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
+from pydrake.systems.framework import DiagramBuilder
+from pydrake.systems.sensors import CameraInfo, RgbdSensor
+
+from sim_eval.robots.descriptor import intrinsic_matrix, look_at, pose_from_list
+from sim_eval.robots.plant import add_robot, load_robot
+from sim_eval.robots.registry import get_spec
+
+RENDERER = "xembody_robot_vtk"
+NEAR_M, FAR_M = 0.01, 10.0
+
+
+class RenderError(ValueError):
+    """A render request is malformed (intrinsics, pose, joint vector); names the robot and the problem."""
+
+
+def camera_info(width: int, height: int, K) -> CameraInfo:
+    """Drake ``CameraInfo`` from a pinhole K (fx, fy, cx, cy; skew must be zero)."""
+    k = np.asarray(K, dtype=float)
+    if k.shape != (3, 3) or k[0, 0] <= 0 or k[1, 1] <= 0 or abs(k[0, 1]) > 1e-9:
+        raise RenderError(f"K must be a 3x3 pinhole matrix with fx, fy > 0 and no skew, got {k.tolist()}")
+    if int(width) <= 0 or int(height) <= 0:
+        raise RenderError(f"image size {width}x{height} is not positive")
+    return CameraInfo(int(width), int(height), float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]))
+
+
+def as_transform(X) -> RigidTransform:
+    """A ``RigidTransform`` from a RigidTransform, a 4x4 matrix or a [x y z qw qx qy qz] list."""
+    if isinstance(X, RigidTransform):
+        return X
+    a = np.asarray(X, dtype=float)
+    if a.shape == (4, 4):
+        return RigidTransform(a)
+    if a.shape == (7,):
+        return pose_from_list(a)
+    raise RenderError(f"a pose must be a RigidTransform, a 4x4 matrix or [x y z qw qx qy qz], got shape {a.shape}")
+
+
+class RobotRenderer:
+    """One registry robot in an otherwise empty scene, with one camera whose pose and intrinsics are set per call."""
+
+    def __init__(self, robot_name: str):
+        spec = get_spec(robot_name)
+        self.spec = spec
+        self.robot = load_robot(robot_name)
+        builder = DiagramBuilder()
+        plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.0)
+        self.model = add_robot(plant, spec)
+        plant.Finalize()
+        scene_graph.AddRenderer(
+            RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend=os.environ.get("XEMBODY_VTK_BACKEND", "EGL")))
+        )
+        cam = spec.camera
+        color, depth = self._cameras(camera_info(cam.width, cam.height, intrinsic_matrix(cam)))
+        self.sensor = builder.AddSystem(
+            RgbdSensor(scene_graph.world_frame_id(), look_at(np.array(cam.eye), np.array(cam.target)), color, depth)
+        )
+        builder.Connect(scene_graph.get_query_output_port(), self.sensor.query_object_input_port())
+        self.plant = plant
+        self.diagram = builder.Build()
+        self.context = self.diagram.CreateDefaultContext()
+        self.plant_context = plant.GetMyMutableContextFromRoot(self.context)
+        self.sensor_context = self.sensor.GetMyMutableContextFromRoot(self.context)
+        self._intrinsics: tuple | None = None
+
+    @staticmethod
+    def _cameras(info: CameraInfo) -> tuple[ColorRenderCamera, DepthRenderCamera]:
+        core = RenderCameraCore(RENDERER, info, ClippingRange(NEAR_M, FAR_M), RigidTransform())
+        return ColorRenderCamera(core, False), DepthRenderCamera(core, DepthRange(NEAR_M * 2, FAR_M * 0.9))
+
+    def _set_camera(self, X_BC, width: int, height: int, K) -> None:
+        key = (int(width), int(height), *np.round(np.asarray(K, dtype=float).ravel(), 9))
+        if key != self._intrinsics:  # a new render camera invalidates VTK's cached one: only when it changes
+            color, depth = self._cameras(camera_info(width, height, K))
+            self.sensor.SetColorRenderCamera(self.sensor_context, color)
+            self.sensor.SetDepthRenderCamera(self.sensor_context, depth)
+            self._intrinsics = key
+        self.sensor.SetX_PB(self.sensor_context, as_transform(X_BC))
+
+    def _set_robot(self, q_arm, gripper: float) -> None:
+        q_arm = np.asarray(q_arm, dtype=float).ravel()
+        if q_arm.shape != (self.spec.dof,) or not np.all(np.isfinite(q_arm)):
+            raise RenderError(
+                f"robot '{self.spec.name}': q must be {self.spec.dof} finite joint positions, got {q_arm.tolist()}"
+            )
+        g = float(gripper) if np.isfinite(gripper) else 1.0
+        q_full = self.robot.full_q(q_arm, float(np.clip(g, 0.0, 1.0)))
+        self.plant.SetPositions(
+            self.plant_context, self.model, self.robot.plant.GetPositionsFromArray(self.robot.model, q_full)
+        )
+
+    def label_image(self, q_arm, gripper: float, X_BC, width: int, height: int, K) -> np.ndarray:
+        """(H, W) int render labels: one per robot body, ``RenderLabel.kEmpty`` where nothing is."""
+        self._set_robot(q_arm, gripper)
+        self._set_camera(X_BC, width, height, K)
+        image = self.sensor.label_image_output_port().Eval(self.sensor_context)
+        return np.array(image.data[:, :, 0], dtype=np.int32, copy=True)
+
+    def silhouette(self, q_arm, gripper: float, X_BC, width: int, height: int, K) -> np.ndarray:
+        """(H, W) bool: where the robot is, seen from ``X_BC`` (base frame) with intrinsics ``K``."""
+        labels = self.label_image(q_arm, gripper, X_BC, width, height, K)
+        return labels != int(RenderLabel.kEmpty)
+
+    def depth(self, q_arm, gripper: float, X_BC, width: int, height: int, K) -> np.ndarray:
+        """(H, W) float32 depth along the optical axis [m]; +inf where nothing is."""
+        self._set_robot(q_arm, gripper)
+        self._set_camera(X_BC, width, height, K)
+        image = self.sensor.depth_image_32F_output_port().Eval(self.sensor_context)
+        return np.array(image.data[:, :, 0], dtype=np.float32, copy=True)
+
+
+@functools.cache
+def robot_renderer(robot_name: str) -> RobotRenderer:
+    """The renderer of a registry robot, built once per process (not thread-safe: one caller at a time)."""
+    return RobotRenderer(robot_name)
