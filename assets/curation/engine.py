@@ -261,8 +261,8 @@ def run_query(
 ) -> tuple[list[EpisodeAnswers], RunStats]:
     """Answers of every episode (input order) and the run's counters. Never raises for one bad
     episode: a read, decode or backend failure is recorded in that episode's ``errors``."""
-    cfg = cfg or EngineConfig()
-    cache = cache or AnswerCache(None)
+    cfg = EngineConfig() if cfg is None else cfg
+    cache = AnswerCache(None) if cache is None else cache  # an empty cache is falsy (len 0): test for None
     stats = RunStats()
     t_start = time.perf_counter()
     results: dict[str, EpisodeAnswers] = {}
