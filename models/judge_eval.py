@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
 
 import numpy as np
 
 from assets.curation.engine import EngineConfig, EpisodeRef, _decode, _load
 from models.judge_training import (
+    EVAL_FRAMES,
     SUCCESS_QUERY,
     TrainedJudge,
     binary_metrics,
@@ -23,7 +23,7 @@ def evaluate(
     refs: list[EpisodeRef],
     labels: dict[str, dict],
     trained: TrainedJudge,
-    frames: tuple[int, ...] = (2, 4, 6, 8, 10),
+    frames: tuple[int, ...] = EVAL_FRAMES,
     layouts: tuple[str, ...] = ("tile", "stream"),
     baselines: bool = True,
     progress: Callable[[str], None] | None = None,
@@ -59,10 +59,10 @@ def evaluate(
         residuals, emb = [], []
         for r in evals:
             item = _load(r, EngineConfig(frames=n))
-            for lay in layouts if trained.judge.success is not None else ():
-                req = _decode(item, SUCCESS_QUERY, EngineConfig(frames=n, layout=lay)).requests[0][1]
-                probs[lay].append(trained.judge.success_prob(req))
             raw = read_tick_frames(r.dataset_dir, r.episode_index, item.ticks)
+            for lay in layouts if trained.judge.success is not None else ():
+                req = _decode(item, SUCCESS_QUERY, EngineConfig(frames=n, layout=lay), raw).requests[0][1]
+                probs[lay].append(trained.judge.success_prob(req))
             cal = r.calibration
             residuals.append(residual(r.robot, raw, item.q, item.gripper, cal).score if cal else np.nan)
             if encoder is not None:
@@ -136,7 +136,3 @@ def f1_plot(result: dict):
         ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
-
-
-def with_frames(cfg: EngineConfig, n: int) -> EngineConfig:
-    return replace(cfg, frames=n)

@@ -81,21 +81,18 @@ class TrainedJudge:
 def train_judge(refs: list[EpisodeRef], labels: dict[str, dict], share: list[str], cfg: EngineConfig) -> TrainedJudge:
     """Fit the success head and choose the residual threshold on the labelled share."""
     from assets.curation.engine import residual
+    from assets.episodes.frame_reader import read_tick_frames
 
     by_uid = {r.uid: r for r in refs}
     reqs, success, residuals, miscal = [], [], [], []
     for uid in share:
-        item = _load(by_uid[uid], cfg)
-        dec = _decode(item, SUCCESS_QUERY, cfg)
-        reqs.append(dec.requests[0][1])
-        success.append(bool(labels[uid]["success"]))
         ref = by_uid[uid]
+        item = _load(ref, cfg)
+        frames = read_tick_frames(ref.dataset_dir, ref.episode_index, item.ticks)
+        reqs.append(_decode(item, SUCCESS_QUERY, cfg, frames).requests[0][1])
+        success.append(bool(labels[uid]["success"]))
         if ref.calibration is not None:
-            from assets.episodes.frame_reader import read_tick_frames
-
-            frames = read_tick_frames(ref.dataset_dir, ref.episode_index, item.ticks)
-            res = residual(ref.robot, frames, item.q, item.gripper, ref.calibration)
-            residuals.append(res.score)
+            residuals.append(residual(ref.robot, frames, item.q, item.gripper, ref.calibration).score)
             miscal.append("miscalibration" in labels[uid].get("defects", []))
     judge = EmbeddedJudge(trained_on=sorted(share))
     notes = []

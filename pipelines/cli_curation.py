@@ -29,11 +29,12 @@ def _judge_dir(args: argparse.Namespace) -> Path:
     return Path(args.judge) if args.judge else Path(args.data) / "prepared" / args.profile / "curation" / "judge"
 
 
-def _threshold(judge: Path, given: float | None) -> float:
-    if given is not None:
-        return given
+def _threshold(judge: Path) -> float:
+    """The residual threshold the judge's labelled share chose (the engine's default without one)."""
+    from assets.curation.engine import EngineConfig
+
     p = judge / "training.json"
-    return float(json.loads(p.read_text())["residual_threshold"]) if p.is_file() else 3.0
+    return float(json.loads(p.read_text())["residual_threshold"]) if p.is_file() else EngineConfig().residual_threshold
 
 
 def cmd_query(args: argparse.Namespace) -> int:
@@ -53,7 +54,7 @@ def cmd_query(args: argparse.Namespace) -> int:
         args.backend, judge, args.base_url, args.model or "", concurrency=args.concurrency, timeout_s=args.timeout
     )
     cfg = EngineConfig(
-        frames=args.frames, layout=args.layout, concurrency=args.concurrency, residual_threshold=_threshold(judge, None)
+        frames=args.frames, layout=args.layout, concurrency=args.concurrency, residual_threshold=_threshold(judge)
     )
     cache = AnswerCache(Path(args.cache) if args.cache else None)
     with tqdm(total=len(refs), desc=f"query {query.name}", unit="ep", file=sys.stderr) as bar:

@@ -46,7 +46,14 @@ class CurationResource(ConfigurableResource):
         from models.judge_backends import make_backend
 
         return make_backend(
-            self.backend, judge_dir, self.base_url, self.model, self.api_key_env, self.timeout_s, self.max_retries
+            self.backend,
+            judge_dir,
+            self.base_url,
+            self.model,
+            self.api_key_env,
+            self.timeout_s,
+            self.max_retries,
+            self.concurrency,
         )
 
 

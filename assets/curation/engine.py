@@ -188,9 +188,12 @@ def _tool_pixels(ref: EpisodeRef, q: np.ndarray) -> list[list[float]] | None:
     return [[round(float(u), 2), round(float(v), 2)] if ok else None for (u, v), ok in zip(uv, front)]
 
 
-def _decode(item: _Loaded, query: Query, cfg: EngineConfig) -> _Decoded:
+def _decode(item: _Loaded, query: Query, cfg: EngineConfig, frames: list[np.ndarray] | None = None) -> _Decoded:
+    """The requests of one loaded episode; ``frames`` (its sampled frames, already decoded) spare a
+    second decode where a caller builds requests for several layouts."""
     ref = item.ref
-    frames = read_tick_frames(ref.dataset_dir, ref.episode_index, item.ticks)
+    if frames is None:
+        frames = read_tick_frames(ref.dataset_dir, ref.episode_index, item.ticks)
     tool_px = _tool_pixels(ref, item.q)
     ctx = {
         "robot": ref.robot,
@@ -210,7 +213,7 @@ def _decode(item: _Loaded, query: Query, cfg: EngineConfig) -> _Decoded:
             ok = res.score <= cfg.residual_threshold
             item.answers.values[cond.name] = 1.0 if ok else 0.0
             item.answers.texts[cond.name] = (
-                f"deterministic: calibration residual {res.score:.2f} {'<=' if ok else '>'} {cfg.residual_threshold}"
+                f"deterministic: calibration residual {res.score:.3f} {'<=' if ok else '>'} {cfg.residual_threshold}"
             )
             if not cfg.annotate_deterministic:
                 continue

@@ -91,8 +91,13 @@ def build_mask(
 def prompt_hash(query: Query, cfg: EngineConfig) -> str:
     """Hash of the questions as a model reads them (the prompt template's version included)."""
     from assets.curation.backend import JudgeRequest
+    from assets.curation.sampling import grid_shape
 
-    prompts = [JudgeRequest(c.question, c.kind, "<instruction>", cfg.layout, [], {}).prompt() for c in query.conditions]
+    # The layout's own sentence is part of the prompt (per-episode context is not).
+    ctx = {"n_frames": cfg.frames, "grid": list(grid_shape(cfg.frames))} if cfg.layout == "tile" else {}
+    prompts = [
+        JudgeRequest(c.question, c.kind, "<instruction>", cfg.layout, [], ctx).prompt() for c in query.conditions
+    ]
     return hashlib.sha256("\n---\n".join(prompts).encode()).hexdigest()[:16]
 
 
