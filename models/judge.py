@@ -32,35 +32,37 @@ from assets.curation.queries import LIBRARY
 from models.judge_evidence import EVIDENCE_NAMES, blob_center, color_mask, evidence, ground_instruction, split_tiles
 
 ROUTE_MIN_COS = 0.6
-JUDGE_VERSION = "1"
+JUDGE_VERSION = "2"
 SUCCESS_FEATURES = (
     "object_seen",
-    "moved_per_reach",
-    "along_per_reach",
-    "sideways_per_reach",
-    "plate_per_reach",
+    "log_moved_per_reach",
+    "direction_error_rad",
+    "log_plate_per_reach",
     "has_plate",
     "log_tail_change",
     "log_half_to_end_change",
 )
+LOG_FLOOR = 0.01  # of distances per reach: below this an object has not moved (or sits on its plate)
 
 
 def success_features(ev: np.ndarray, reach_m: float | None) -> np.ndarray:
-    """The success head's inputs from an evidence vector (``EVIDENCE_NAMES`` order)."""
+    """The success head's inputs from an evidence vector (``EVIDENCE_NAMES`` order).
+
+    Distances are divided by the robot's reach and taken in log scale (a missed grasp moves the
+    object by millimetres, a task by decimetres); the direction error is the angle between the
+    object's motion and the instructed one (0: straight as asked, pi: backwards)."""
     e = dict(zip(EVIDENCE_NAMES, ev))
     r = float(reach_m) if reach_m else 1.0
     measured = e["object_moved_m"] >= 0
-
-    def per_reach(name: str) -> float:
-        return float(e[name]) / r if measured else 0.0
-
-    plate = float(e["plate_distance_m"]) / r if e["plate_distance_m"] >= 0 else 0.0
+    moved = np.log(max(float(e["object_moved_m"]), 0.0) / r + LOG_FLOOR) if measured else np.log(LOG_FLOOR)
+    angle = float(np.arctan2(e["moved_sideways_m"], e["moved_along_m"])) if measured else 0.0
+    has_plate = e["has_plate"] > 0 and e["plate_distance_m"] >= 0
+    plate = np.log(float(e["plate_distance_m"]) / r + LOG_FLOOR) if has_plate else np.log(LOG_FLOOR)
     return np.array(
         [
             e["object_seen_first"] * e["object_seen_last"],
-            per_reach("object_moved_m"),
-            per_reach("moved_along_m"),
-            per_reach("moved_sideways_m"),
+            moved,
+            angle,
             plate,
             e["has_plate"],
             np.log(e["tail_change"] + 1e-3),

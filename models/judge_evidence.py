@@ -105,11 +105,16 @@ def color_mask(image: np.ndarray, color: str) -> np.ndarray:
     return ok & in_hue
 
 
-def blob_center(image: np.ndarray, color: str | None) -> tuple[np.ndarray | None, int]:
-    """(u, v) centroid of the colour's pixels and their count; (None, 0) when absent."""
+def blob_center(
+    image: np.ndarray, color: str | None, exclude: np.ndarray | None = None
+) -> tuple[np.ndarray | None, int]:
+    """(u, v) centroid of the colour's pixels outside ``exclude`` (e.g. the robot) and their count;
+    (None, 0) when absent."""
     if color is None:
         return None, 0
     m = color_mask(image, color)
+    if exclude is not None:
+        m &= ~exclude
     n = int(m.sum())
     if n == 0:
         return None, 0
@@ -156,14 +161,36 @@ def _change(a: np.ndarray, b: np.ndarray) -> float:
     return float((d > 24).mean())
 
 
+ROBOT_MARGIN_PX = 2  # the rendered robot is grown by this much before its pixels are left out
+
+
+def robot_mask(request: JudgeRequest, i: int) -> np.ndarray | None:
+    """Where the robot is in frame ``i``: Drake renders it at the recorded joint state from the
+    recorded camera pose (grown by ``ROBOT_MARGIN_PX``); None without joints or calibration in the
+    context. A robot painted the instructed object's colour is then not taken for the object."""
+    ctx = request.context
+    calib, joints, robot = ctx.get("calibration"), ctx.get("joints"), ctx.get("robot")
+    if not calib or not joints or not robot:
+        return None
+    from scipy import ndimage
+
+    from sim_eval.render import robot_silhouette
+
+    grip = (ctx.get("gripper") or [0.0] * len(joints))[i]
+    m = robot_silhouette(
+        robot, np.asarray(joints[i]), float(grip), calib["X_BC"], calib["width"], calib["height"], calib["K"]
+    )
+    return ndimage.binary_dilation(m, iterations=ROBOT_MARGIN_PX)
+
+
 def evidence(request: JudgeRequest) -> np.ndarray:
     """The evidence vector (``EVIDENCE_NAMES``) of one request."""
     frames = split_tiles(request)
     g = ground_instruction(request.instruction)
     calib = request.context.get("calibration")
     first, last = frames[0], frames[-1]
-    c0, a0 = blob_center(first, g.object_color)
-    c1, a1 = blob_center(last, g.object_color)
+    c0, a0 = blob_center(first, g.object_color, robot_mask(request, 0))
+    c1, a1 = blob_center(last, g.object_color, robot_mask(request, len(frames) - 1))
     moved = along = sideways = plate = MISSING
     p0 = table_point(c0, calib, OBJECT_HEIGHT_M) if c0 is not None and calib else None
     p1 = table_point(c1, calib, OBJECT_HEIGHT_M) if c1 is not None and calib else None

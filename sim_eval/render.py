@@ -11,7 +11,9 @@ pixels (every robot body has its own render label; nothing else is in the scene)
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
+import threading
 import os
 
 import numpy as np
@@ -141,3 +143,21 @@ class RobotRenderer:
 def robot_renderer(robot_name: str) -> RobotRenderer:
     """The renderer of a registry robot, built once per process (not thread-safe: one caller at a time)."""
     return RobotRenderer(robot_name)
+
+
+# Every render of the process runs on this one thread: a renderer is not thread-safe, and VTK's EGL
+# context belongs to the thread that made it, while the curation stages that render (judge training,
+# the engine's decode stage, the judge answering requests, the evaluation) run on different threads.
+_RENDER_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="drake-render")
+
+
+def on_render_thread(fn, *args, **kwargs):
+    """``fn(*args, **kwargs)`` run on the process's render thread; returns its result."""
+    if threading.current_thread().name.startswith("drake-render"):
+        return fn(*args, **kwargs)
+    return _RENDER_THREAD.submit(fn, *args, **kwargs).result()
+
+
+def robot_silhouette(robot_name: str, q_arm, gripper: float, X_BC, width: int, height: int, K) -> np.ndarray:
+    """``RobotRenderer.silhouette`` of a registry robot, rendered on the render thread."""
+    return on_render_thread(lambda: robot_renderer(robot_name).silhouette(q_arm, gripper, X_BC, width, height, K))

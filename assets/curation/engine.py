@@ -14,7 +14,6 @@ The queues hold at most ``queue_size`` episodes each, so memory does not grow wi
 
 from __future__ import annotations
 
-import concurrent.futures
 import hashlib
 import queue
 import threading
@@ -35,10 +34,6 @@ from assets.episodes.sidecars import read_episode_meta
 
 GRIPPER = "observation.gripper"
 _DONE = object()
-# Every Drake render of the process runs on this one thread: VTK's EGL context belongs to the thread
-# that made it, and the stages that render (judge training, the decode stage, the evaluation) run
-# on different threads.
-_RENDER_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="drake-render")
 
 
 def residual(robot: str, frames: list[np.ndarray], q: np.ndarray, gripper: np.ndarray, calibration: dict):
@@ -47,7 +42,9 @@ def residual(robot: str, frames: list[np.ndarray], q: np.ndarray, gripper: np.nd
     from assets.curation.overlay import Calibration
 
     cal = Calibration.from_record(calibration)
-    return _RENDER_THREAD.submit(calibration_residual, robot, frames, q, gripper, cal).result()
+    from sim_eval.render import on_render_thread
+
+    return on_render_thread(calibration_residual, robot, frames, q, gripper, cal)
 
 
 @dataclass(frozen=True)
@@ -201,6 +198,8 @@ def _decode(item: _Loaded, query: Query, cfg: EngineConfig, frames: list[np.ndar
         "calibration": {k: ref.calibration[k] for k in ("K", "X_BC", "width", "height")} if ref.calibration else None,
         "reach_m": ref.reach_m,
         "tool_px": tool_px,
+        "joints": np.round(item.q, 5).tolist(),  # the recorded joint state at the sampled ticks
+        "gripper": np.round(item.gripper, 5).tolist(),
     }
     requests = []
     for cond in query.conditions:

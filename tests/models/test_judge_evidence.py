@@ -8,7 +8,7 @@ import pytest
 from assets.curation.backend import BackendError, JudgeRequest
 from assets.curation.queries import LIBRARY
 from assets.curation.sampling import layout_images, tile
-from models.judge import SUCCESS_FEATURES, EmbeddedJudge, LogisticHead, success_features
+from models.judge import JUDGE_VERSION, LOG_FLOOR, SUCCESS_FEATURES, EmbeddedJudge, LogisticHead, success_features
 from models.judge_evidence import (
     COLOR_HUES,
     EVIDENCE_NAMES,
@@ -355,16 +355,21 @@ def test_evidence_no_direction_measures_motion_only():
 # -- judge: success features and the logistic head ------------------------------------------------
 
 
-def test_success_features_divide_by_reach():
+def test_success_features_divide_by_reach_in_log_scale():
     frames = [_scene((20, 30)), _scene((30, 30))]
     ev = evidence(_request(frames, "push the red cube forward"))
     x1 = dict(zip(SUCCESS_FEATURES, success_features(ev, None)))
     x2 = dict(zip(SUCCESS_FEATURES, success_features(ev, 0.5)))
-    assert len(x1) == len(SUCCESS_FEATURES) == 8
+    assert len(x1) == len(SUCCESS_FEATURES) == 7
     assert x1["object_seen"] == 1.0
-    assert x1["moved_per_reach"] == pytest.approx(MOVED_M)  # no reach: divided by 1
-    assert x2["moved_per_reach"] == pytest.approx(MOVED_M / 0.5)
-    assert x2["plate_per_reach"] == 0.0  # no plate: 0, not MISSING / reach
+    assert x1["log_moved_per_reach"] == pytest.approx(np.log(MOVED_M + LOG_FLOOR))  # no reach: divided by 1
+    assert x2["log_moved_per_reach"] == pytest.approx(np.log(MOVED_M / 0.5 + LOG_FLOOR))
+    assert x1["direction_error_rad"] == pytest.approx(0.0, abs=0.05)  # moved forward, as instructed
+    assert x2["log_plate_per_reach"] == pytest.approx(np.log(LOG_FLOOR))  # no plate: the floor, not MISSING
+    backward = evidence(_request(frames[::-1], "push the red cube forward"))
+    assert dict(zip(SUCCESS_FEATURES, success_features(backward, None)))["direction_error_rad"] == pytest.approx(
+        np.pi, abs=0.05
+    )
 
 
 def test_logistic_head_separable_1d():
@@ -415,9 +420,10 @@ def test_embedded_judge_fit_save_load_round_trip(tmp_path):
 def test_embedded_judge_storage_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         EmbeddedJudge.load(tmp_path / "nothing")
-    head = LogisticHead(np.ones(8), 0.0, np.zeros(8), np.ones(8))
+    k = len(SUCCESS_FEATURES)
+    head = LogisticHead(np.ones(k), 0.0, np.zeros(k), np.ones(k))
     path = EmbeddedJudge(head).save(tmp_path)
-    path.write_text(path.read_text().replace('"version": "1"', '"version": "0"'))
+    path.write_text(path.read_text().replace(f'"version": "{JUDGE_VERSION}"', '"version": "0"'))
     with pytest.raises(ValueError, match="version"):
         EmbeddedJudge.load(tmp_path)
 
