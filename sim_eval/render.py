@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import concurrent.futures
 import functools
-import threading
 import os
+import threading
 
 import numpy as np
 from pydrake.geometry import (
