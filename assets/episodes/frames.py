@@ -20,10 +20,17 @@ class FrameDecodeError(ValueError):
     """A camera frame could not be decoded; names the source and frame."""
 
 
-def decode_video_frames(path: Path, frame_indices) -> list[np.ndarray]:
-    """Frames ``frame_indices`` (numbered from the video's first frame; all if None) of an mp4,
-    decoding only the span they cover: seek to the keyframe before the first, stop after the
-    last. An episode inside a LeRobot v3 file that holds many costs its own frames, not the file."""
+SPARSE_SPAN = 4  # span / frames wanted above which each frame is reached by its own seek
+
+
+def decode_video_frames(path: Path, frame_indices, sparse: bool | None = None) -> list[np.ndarray]:
+    """Frames ``frame_indices`` (numbered from the video's first frame; all if None) of an mp4.
+
+    Dense requests decode only the span they cover (seek to the keyframe before the first, stop
+    after the last). Sparse ones (the span is over ``SPARSE_SPAN`` times the frames wanted, or
+    ``sparse=True``), such as a judge's few frames of a long episode, seek to each frame's own
+    keyframe: the cost follows the frames wanted, not the episode's length. An episode inside a
+    LeRobot v3 file that holds many costs its own frames, not the file."""
     import av
 
     got: dict[int, np.ndarray] = {}
@@ -35,26 +42,39 @@ def decode_video_frames(path: Path, frame_indices) -> list[np.ndarray]:
             idx = np.asarray(frame_indices, dtype=int)
             if idx.size == 0:
                 return []
-            wanted, lo, hi = set(idx.tolist()), int(idx.min()), int(idx.max())
+            wanted = sorted(set(idx.tolist()))
             fps = float(stream.average_rate or stream.guessed_rate or 0)
             t0 = float(stream.start_time * stream.time_base) if stream.start_time is not None else 0.0
-            seek = fps > 0 and lo > 0
-            if seek:
-                container.seek(int((t0 + lo / fps) / stream.time_base), stream=stream, backward=True)
-            for n, f in enumerate(container.decode(stream)):
-                k = int(round((f.time - t0) * fps)) if seek and f.time is not None else n
-                if k > hi:
-                    break
-                if k in wanted:
-                    got[k] = f.to_ndarray(format="rgb24")
+            if sparse is None:
+                sparse = wanted[-1] - wanted[0] + 1 > SPARSE_SPAN * len(wanted)
+            runs = [[k] for k in wanted] if sparse and fps > 0 else [wanted]
+            for run in runs:
+                _decode_run(container, stream, fps, t0, run, got)
     except (av.error.FFmpegError, OSError, IndexError) as exc:
         raise FrameDecodeError(f"{path}: cannot decode video ({exc})") from exc
-    missing = sorted(wanted - set(got))
+    missing = sorted(set(idx.tolist()) - set(got))
     if missing:
         raise FrameDecodeError(
-            f"{path}: needs frame {missing[0]}, the video has none such ({len(missing)} of {len(wanted)} frames missing)"
+            f"{path}: needs frame {missing[0]}, the video has none such ({len(missing)} of {len(set(idx.tolist()))} frames missing)"
         )
     return [got[int(i)] for i in idx]
+
+
+def _decode_run(container, stream, fps: float, t0: float, run: list[int], got: dict[int, np.ndarray]) -> None:
+    """Decode the span of ``run`` (sorted frame numbers) into ``got``: seek to the keyframe before
+    its first frame, stop after its last."""
+    lo, hi, wanted = run[0], run[-1], set(run)
+    seek = fps > 0 and lo > 0
+    if seek:
+        container.seek(int((t0 + lo / fps) / stream.time_base), stream=stream, backward=True)
+    elif fps > 0:
+        container.seek(0, stream=stream)
+    for n, f in enumerate(container.decode(stream)):
+        k = int(round((f.time - t0) * fps)) if fps > 0 and f.time is not None else n
+        if k > hi:
+            break
+        if k in wanted:
+            got[k] = f.to_ndarray(format="rgb24")
 
 
 def decode_frames(images: TimedImages, source: str) -> list[np.ndarray]:

@@ -84,6 +84,29 @@ def test_only_the_requested_span_is_decoded(synced, monkeypatch):
     assert read_tick_frames(synced, 1, np.array([], dtype=int)) == []
 
 
+def test_sparse_frames_are_reached_by_their_own_seek_and_decode_the_same(synced, monkeypatch):
+    from assets.episodes import frames
+
+    path, start, length = _video_file(synced, 1)
+    ticks = [start, start + length // 2, start + length - 1]  # a judge's first / middle / last frame
+    assert ticks[-1] - ticks[0] + 1 > frames.SPARSE_SPAN * len(ticks)  # sparse: each frame gets its own seek
+    runs = []
+    real = frames._decode_run
+    monkeypatch.setattr(
+        frames, "_decode_run", lambda c, s, fps, t0, run, got: runs.append(run) or real(c, s, fps, t0, run, got)
+    )
+    sparse = frames.decode_video_frames(path, ticks)
+    assert runs == [[t] for t in ticks]
+    runs.clear()
+    span = frames.decode_video_frames(path, ticks, sparse=False)
+    assert runs == [ticks]  # the dense way: one span from the first to the last
+    assert all(np.array_equal(a, b) for a, b in zip(sparse, span))
+    dense = [start + 1, start + 2, start + 4]  # close together: one span
+    runs.clear()
+    frames.decode_video_frames(path, dense)
+    assert runs == [dense]
+
+
 def test_frame_ids_name_positions_in_the_file_without_decoding(synced, monkeypatch, tmp_path):
     from assets.episodes import frame_reader
 
