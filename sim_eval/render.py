@@ -11,6 +11,7 @@ pixels (every robot body has its own render label; nothing else is in the scene)
 
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import functools
 import os
@@ -140,9 +141,14 @@ class RobotRenderer:
 
 
 @functools.cache
-def robot_renderer(robot_name: str) -> RobotRenderer:
-    """The renderer of a registry robot, built once per process (not thread-safe: one caller at a time)."""
+def _renderer(robot_name: str, thread_id: int) -> RobotRenderer:
     return RobotRenderer(robot_name)
+
+
+def robot_renderer(robot_name: str) -> RobotRenderer:
+    """The renderer of a registry robot, built once per thread (VTK's EGL context works only on the
+    thread that made it; the curation stages render through ``on_render_thread``, one thread)."""
+    return _renderer(robot_name, threading.get_ident())
 
 
 # Every render of the process runs on this one thread: a renderer is not thread-safe, and VTK's EGL
@@ -158,6 +164,34 @@ def on_render_thread(fn, *args, **kwargs):
     return _RENDER_THREAD.submit(fn, *args, **kwargs).result()
 
 
+SILHOUETTE_CACHE = 256  # renders kept: the residual and the judge ask for the same frames' robot
+_silhouettes: collections.OrderedDict = collections.OrderedDict()
+
+
 def robot_silhouette(robot_name: str, q_arm, gripper: float, X_BC, width: int, height: int, K) -> np.ndarray:
-    """``RobotRenderer.silhouette`` of a registry robot, rendered on the render thread."""
-    return on_render_thread(lambda: robot_renderer(robot_name).silhouette(q_arm, gripper, X_BC, width, height, K))
+    """``RobotRenderer.silhouette`` of a registry robot, rendered on the render thread; the last
+    ``SILHOUETTE_CACHE`` renders are kept (keyed by robot, joints to 1e-4 rad, gripper, pose and
+    intrinsics), so a second caller asking for the same frame's robot costs no render."""
+    X = as_transform(X_BC).GetAsMatrix4()
+    key = (
+        robot_name,
+        np.round(np.asarray(q_arm, float), 4).tobytes(),
+        round(float(gripper), 4) if np.isfinite(gripper) else None,
+        np.round(X, 6).tobytes(),
+        int(width),
+        int(height),
+        np.round(np.asarray(K, float), 6).tobytes(),
+    )
+
+    def render() -> np.ndarray:
+        hit = _silhouettes.get(key)
+        if hit is None:
+            hit = robot_renderer(robot_name).silhouette(q_arm, gripper, X_BC, width, height, K)
+            _silhouettes[key] = hit
+            while len(_silhouettes) > SILHOUETTE_CACHE:
+                _silhouettes.popitem(last=False)
+        else:
+            _silhouettes.move_to_end(key)
+        return hit.copy()
+
+    return on_render_thread(render)

@@ -129,13 +129,12 @@ def calibration_residual(
         gripper: (n,) recorded gripper opening in [0, 1] (NaN: open).
         calib: the RECORDED calibration.
     """
-    from sim_eval.render import robot_renderer
+    from sim_eval.render import robot_silhouette
 
     q = np.atleast_2d(np.asarray(q, dtype=float))
     gripper = np.asarray(gripper, dtype=float).reshape(-1)
     if not (len(frames) == q.shape[0] == gripper.size):
         raise ValueError(f"{len(frames)} frames, {q.shape[0]} joint states and {gripper.size} gripper values differ")
-    renderer = robot_renderer(robot)
     fits: list[FrameFit] = []
     skipped = {"no joint state": 0, "robot not in view": 0}
     for frame, q_i, g_i in zip(frames, q, gripper):
@@ -146,7 +145,7 @@ def calibration_residual(
             continue
         same_size = (frame.shape[1], frame.shape[0]) == (calib.width, calib.height)
         cam = calib if same_size else calib.resized(frame.shape[1], frame.shape[0])
-        fit = frame_fit(renderer.silhouette(q_i, g_i, cam.X_BC, cam.width, cam.height, cam.K), frame)
+        fit = frame_fit(robot_silhouette(robot, q_i, g_i, cam.X_BC, cam.width, cam.height, cam.K), frame)
         skipped["robot not in view"] += fit.best_shift is None
         fits.append(fit)
     per_frame = [f.off_edge for f in fits]
