@@ -175,12 +175,12 @@ def robot_silhouette(robot_name: str, q_arm, gripper: float, X_BC, width: int, h
     X = as_transform(X_BC).GetAsMatrix4()
     key = (
         robot_name,
-        np.round(np.asarray(q_arm, float), 4).tobytes(),
+        (np.round(np.asarray(q_arm, float), 4) + 0.0).tobytes(),  # + 0.0: -0.0 keys as 0.0
         round(float(gripper), 4) if np.isfinite(gripper) else None,
-        np.round(X, 6).tobytes(),
+        (np.round(X, 6) + 0.0).tobytes(),
         int(width),
         int(height),
-        np.round(np.asarray(K, float), 6).tobytes(),
+        (np.round(np.asarray(K, float), 6) + 0.0).tobytes(),
     )
 
     def render() -> np.ndarray:

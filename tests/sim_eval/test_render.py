@@ -92,3 +92,28 @@ def test_bad_requests_name_the_problem():
         r.silhouette(np.full(6, np.nan), 1.0, X, w, h, K)
     with pytest.raises(RenderError, match="shape"):
         r.silhouette(r.robot.home, 1.0, [0.0, 0.0, 1.0], w, h, K)
+
+
+def test_robot_silhouette_renders_on_one_thread_and_reuses_a_render(monkeypatch):
+    import threading
+
+    from sim_eval import render
+
+    X, w, h, K = _camera()
+    q = robot_renderer(ROBOT).robot.home
+    direct = robot_renderer(ROBOT).silhouette(q, 1.0, X, w, h, K)
+    threads, real = [], render.RobotRenderer.silhouette
+
+    def counted(self, *a, **kw):
+        threads.append(threading.current_thread().name)
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(render.RobotRenderer, "silhouette", counted)
+    render._silhouettes.clear()
+    first = render.robot_silhouette(ROBOT, q, 1.0, X, w, h, K)
+    again = render.robot_silhouette(ROBOT, q + 1e-6, 1.0, pose_to_list(X), w, h, K)  # same frame, to 1e-4 rad
+    np.testing.assert_array_equal(first, direct)  # the render thread's renderer draws what this thread's does
+    np.testing.assert_array_equal(again, first)
+    assert len(threads) == 1 and threads[0].startswith("drake-render")
+    moved = render.robot_silhouette(ROBOT, q + 1e-3, 1.0, X, w, h, K)  # another joint state: a new render
+    assert len(threads) == 2 and moved.shape == first.shape
