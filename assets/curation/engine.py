@@ -29,7 +29,7 @@ from assets.curation.backend import Backend, BackendError, JudgeRequest
 from assets.curation.cache import AnswerCache, answer_key
 from assets.curation.queries import Condition, Query
 from assets.curation.sampling import layout_images, sample_ticks
-from assets.episodes.frame_reader import camera_keys, frame_ids, read_episode_columns, read_tick_frames
+from assets.episodes.frame_reader import camera_keys, feature_names, frame_ids, read_episode_columns, read_tick_frames
 from assets.episodes.sidecars import read_episode_meta
 
 GRIPPER = "observation.gripper"
@@ -169,11 +169,14 @@ class _Decoded:
 
 def _load(ref: EpisodeRef, cfg: EngineConfig) -> _Loaded:
     ticks = sample_ticks(ref.n_ticks, cfg.frames)
-    cols = read_episode_columns(ref.dataset_dir, ref.episode_index, [OBS_STATE, GRIPPER])
+    # A dataset without a separate gripper column (e.g. a humanoid's hands in its state) reads NaN: open.
+    names = [OBS_STATE] + ([GRIPPER] if GRIPPER in feature_names(ref.dataset_dir) else [])
+    cols = read_episode_columns(ref.dataset_dir, ref.episode_index, names)
     ids = frame_ids(ref.dataset_dir, ref.episode_index, ticks)
     h = hashlib.sha256("|".join([ref.source_sha256, *ids]).encode()).hexdigest()
     ans = EpisodeAnswers(ref.uid, ticks.tolist(), h)
-    return _Loaded(ref, ticks, cols[OBS_STATE][ticks], cols[GRIPPER][ticks, 0], h, ans)
+    gripper = cols[GRIPPER][ticks, 0] if GRIPPER in cols else np.full(len(ticks), np.nan)
+    return _Loaded(ref, ticks, cols[OBS_STATE][ticks], gripper, h, ans)
 
 
 def _tool_pixels(ref: EpisodeRef, q: np.ndarray) -> list[list[float]] | None:

@@ -39,6 +39,11 @@ def _info(dataset_dir: Path) -> dict:
         raise FrameReadError(f"{path}: not JSON ({exc})") from exc
 
 
+def feature_names(dataset_dir: Path) -> set[str]:
+    """The dataset's feature keys (meta/info.json)."""
+    return set(_info(dataset_dir)["features"])
+
+
 def camera_keys(dataset_dir: Path) -> list[str]:
     """The dataset's camera feature keys (dtype video or image in meta/info.json), sorted."""
     features = _info(dataset_dir).get("features", {})
