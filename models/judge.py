@@ -29,11 +29,20 @@ import numpy as np
 from assets.core.files import atomic_write_bytes
 from assets.curation.backend import BackendError, JudgeAnswer, JudgeRequest
 from assets.curation.queries import LIBRARY
-from models.judge_evidence import EVIDENCE_NAMES, blob_center, color_mask, evidence, ground_instruction, split_tiles
+from models.judge_evidence import (
+    EVIDENCE_NAMES,
+    TASK_KINDS,
+    blob_center,
+    color_mask,
+    evidence,
+    ground_instruction,
+    split_tiles,
+    task_kind,
+)
 
 ROUTE_MIN_COS = 0.6
-JUDGE_VERSION = "2"
-SUCCESS_FEATURES = (
+JUDGE_VERSION = "3"
+BASE_FEATURES = (
     "object_seen",
     "log_moved_per_reach",
     "direction_error_rad",
@@ -42,7 +51,38 @@ SUCCESS_FEATURES = (
     "log_tail_change",
     "log_half_to_end_change",
 )
+SUCCESS_FEATURES = (*BASE_FEATURES, "moved_atypical", "direction_atypical")
+TYPICAL_OF = {"moved_atypical": 1, "direction_atypical": 2}  # column of the base feature each one measures
+MIN_GROUP = 3  # successes of a task kind needed for its own typical motion (else: all successes)
 LOG_FLOOR = 0.01  # of distances per reach: below this an object has not moved (or sits on its plate)
+
+
+@dataclass
+class Typicality:
+    """How far and how straight successful episodes of each task kind move the object, learned
+    from the labelled share's successes: mean and spread of the log distance per reach and of the
+    direction error per task kind (``judge_evidence.task_kind``)."""
+
+    mean: dict[str, list[float]]  # kind -> [moved, direction]
+    sd: dict[str, list[float]]
+
+    @classmethod
+    def fit(cls, base: np.ndarray, kinds: list[str], success: np.ndarray) -> Typicality:
+        cols = list(TYPICAL_OF.values())
+        ok = np.asarray(success, bool) & (base[:, 0] > 0)  # successes whose object was seen
+        mean, sd = {}, {}
+        for kind in TASK_KINDS:
+            rows = ok & (np.asarray(kinds) == kind)
+            rows = rows if rows.sum() >= MIN_GROUP else ok
+            if not rows.any():
+                rows = np.ones(len(base), bool)
+            mean[kind] = base[rows][:, cols].mean(0).tolist()
+            sd[kind] = (base[rows][:, cols].std(0) + 0.1).tolist()
+        return cls(mean, sd)
+
+    def __call__(self, base: np.ndarray, kind: str) -> np.ndarray:
+        cols = list(TYPICAL_OF.values())
+        return np.abs(base[cols] - np.array(self.mean[kind])) / np.array(self.sd[kind])
 
 
 def success_features(ev: np.ndarray, reach_m: float | None) -> np.ndarray:
@@ -130,6 +170,7 @@ class EmbeddedJudge:
     """The offline judge. ``name``/``model`` go into cache keys and mask provenance."""
 
     success: LogisticHead | None = None
+    typical: Typicality | None = None
     trained_on: list[str] = field(default_factory=list)  # uids of the labelled share
     name: str = "embedded"
     model: str = f"xembody-judge-v{JUDGE_VERSION}"
@@ -160,11 +201,17 @@ class EmbeddedJudge:
         return self._question_vecs["names"][i]
 
     # -- answering ----------------------------------------------------------------------------------
+    def features(self, request: JudgeRequest) -> np.ndarray:
+        """The success head's input: the evidence features and how typical the motion is."""
+        base = success_features(evidence(request), request.context.get("reach_m"))
+        if self.typical is None:
+            raise BackendError("embedded judge: the success head is not trained (run fit first)", "untrained")
+        return np.concatenate([base, self.typical(base, task_kind(request.instruction))])
+
     def success_prob(self, request: JudgeRequest) -> float:
         if self.success is None:
             raise BackendError("embedded judge: the success head is not trained (run fit first)", "untrained")
-        x = success_features(evidence(request), request.context.get("reach_m"))
-        return float(self.success.prob(x)[0])
+        return float(self.success.prob(self.features(request))[0])
 
     def answer(self, request: JudgeRequest) -> JudgeAnswer:
         head = self.route(request.question)
@@ -192,7 +239,9 @@ class EmbeddedJudge:
     # -- training and storage -----------------------------------------------------------------------
     def fit(self, requests: list[JudgeRequest], success: list[bool], uids: list[str]) -> EmbeddedJudge:
         """Train the success head on a labelled share (requests of the ``task_success`` question)."""
-        X = np.stack([success_features(evidence(r), r.context.get("reach_m")) for r in requests])
+        base = np.stack([success_features(evidence(r), r.context.get("reach_m")) for r in requests])
+        self.typical = Typicality.fit(base, [task_kind(r.instruction) for r in requests], np.asarray(success, bool))
+        X = np.stack([self.features(r) for r in requests])
         self.success = LogisticHead.fit(X, np.asarray(success, int))
         self.trained_on = sorted(uids)
         return self
@@ -207,6 +256,7 @@ class EmbeddedJudge:
             "success": None
             if head is None
             else {"w": head.w.tolist(), "b": head.b, "mu": head.mu.tolist(), "sd": head.sd.tolist()},
+            "typical": None if self.typical is None else {"mean": self.typical.mean, "sd": self.typical.sd},
             "trained_on": self.trained_on,
         }
         path = folder / "judge.json"
@@ -225,4 +275,6 @@ class EmbeddedJudge:
         head = (
             None if s is None else LogisticHead(np.array(s["w"]), float(s["b"]), np.array(s["mu"]), np.array(s["sd"]))
         )
-        return cls(head, list(doc.get("trained_on", [])), model=doc.get("model", cls.model))
+        t = doc.get("typical")
+        typical = None if t is None else Typicality(t["mean"], t["sd"])
+        return cls(head, typical, list(doc.get("trained_on", [])), model=doc.get("model", cls.model))

@@ -73,6 +73,24 @@ class Grounding:
     toward_base: bool
 
 
+TASK_KINDS = ("tool", "place", "pull", "push", "move")
+
+
+def task_kind(text: str) -> str:
+    """What kind of motion an instruction asks for, from its verbs: tool (a stick), place (onto a
+    plate), pull, push, or move (pick up and put down elsewhere)."""
+    t = text.lower()
+    if re.search(r"\b(stick|tool)\b", t):
+        return "tool"
+    if re.search(r"\b(plate|disk|disc|bowl)\b", t):
+        return "place"
+    if re.search(r"\b(pull|drag|closer)\b", t):
+        return "pull"
+    if re.search(r"\b(push|slide|nudge|shove|sweep)\b", t):
+        return "push"
+    return "move"
+
+
 def ground_instruction(text: str) -> Grounding:
     t = text.lower()
     colors = "|".join(COLOR_HUES)

@@ -87,11 +87,11 @@ DEMO_POLICIES = {
     "fine_tune_epochs": 2,
     "gate_label_pairs": 60,
     "rcs_windows_per_robot": 3,
-    "decoded_per_robot": 8,
+    "decoded_per_robot": 4,
 }
-# The demo evaluates the judge at one frame count (both layouts); the full sweep n = 2..10 is the
-# asset's default (docs/curation.md has its measured figures).
-DEMO_EVALUATION = {"frames": [6], "layouts": ["tile", "stream"], "baselines": True}
+# The demo evaluates the judge at one frame count (both layouts) against the random baselines; the
+# sweep n = 2..10 with the embedding top-k baseline is the asset's default (docs/curation.md).
+DEMO_EVALUATION = {"frames": [6], "layouts": ["tile", "stream"], "baselines": False}
 DEMO_INPUTS = {"feature_stride": 8, "train_stride": 8, "memory_stride": 8, "eval_stride": 8}
 
 

@@ -8,7 +8,15 @@ import pytest
 from assets.curation.backend import BackendError, JudgeRequest
 from assets.curation.queries import LIBRARY
 from assets.curation.sampling import layout_images, tile
-from models.judge import JUDGE_VERSION, LOG_FLOOR, SUCCESS_FEATURES, EmbeddedJudge, LogisticHead, success_features
+from models.judge import (
+    BASE_FEATURES,
+    JUDGE_VERSION,
+    LOG_FLOOR,
+    SUCCESS_FEATURES,
+    EmbeddedJudge,
+    LogisticHead,
+    success_features,
+)
 from models.judge_evidence import (
     COLOR_HUES,
     EVIDENCE_NAMES,
@@ -358,16 +366,16 @@ def test_evidence_no_direction_measures_motion_only():
 def test_success_features_divide_by_reach_in_log_scale():
     frames = [_scene((20, 30)), _scene((30, 30))]
     ev = evidence(_request(frames, "push the red cube forward"))
-    x1 = dict(zip(SUCCESS_FEATURES, success_features(ev, None)))
-    x2 = dict(zip(SUCCESS_FEATURES, success_features(ev, 0.5)))
-    assert len(x1) == len(SUCCESS_FEATURES) == 7
+    x1 = dict(zip(BASE_FEATURES, success_features(ev, None)))
+    x2 = dict(zip(BASE_FEATURES, success_features(ev, 0.5)))
+    assert len(x1) == len(BASE_FEATURES) == 7
     assert x1["object_seen"] == 1.0
     assert x1["log_moved_per_reach"] == pytest.approx(np.log(MOVED_M + LOG_FLOOR))  # no reach: divided by 1
     assert x2["log_moved_per_reach"] == pytest.approx(np.log(MOVED_M / 0.5 + LOG_FLOOR))
     assert x1["direction_error_rad"] == pytest.approx(0.0, abs=0.05)  # moved forward, as instructed
     assert x2["log_plate_per_reach"] == pytest.approx(np.log(LOG_FLOOR))  # no plate: the floor, not MISSING
     backward = evidence(_request(frames[::-1], "push the red cube forward"))
-    assert dict(zip(SUCCESS_FEATURES, success_features(backward, None)))["direction_error_rad"] == pytest.approx(
+    assert dict(zip(BASE_FEATURES, success_features(backward, None)))["direction_error_rad"] == pytest.approx(
         np.pi, abs=0.05
     )
 
@@ -511,3 +519,31 @@ def test_trained_judge_answers_success_yes_no(no_text_encoder):
     no = judge.answer(reqs[2])
     assert yes.value > 0.5 and yes.text.startswith("Yes")
     assert no.value < 0.5 and no.text.startswith("No")
+
+
+def test_task_kind_from_the_instruction_verbs():
+    from models.judge_evidence import task_kind
+
+    assert task_kind("with the stick, push the red cube to the left") == "tool"
+    assert task_kind("put the red cube on the yellow plate") == "place"
+    assert task_kind("drag the green cube closer") == "pull"
+    assert task_kind("nudge the blue block backward") == "push"
+    assert task_kind("shift the yellow cube toward the front") == "move"
+
+
+def test_typicality_per_task_kind_and_its_fallback_below_min_group():
+    from models.judge import MIN_GROUP, Typicality
+
+    # base features: [seen, log moved, direction error, ...]; 3 successful pushes, 2 successful pulls.
+    base = np.array(
+        [[1, -2.0, 0.1], [1, -2.2, 0.1], [1, -1.8, 0.1], [1, -1.0, 0.3], [1, -1.2, 0.3], [1, -4.5, 2.0]], float
+    )
+    kinds = ["push", "push", "push", "pull", "pull", "push"]
+    success = np.array([1, 1, 1, 1, 1, 0], bool)  # the failure never shapes what is typical
+    t = Typicality.fit(base, kinds, success)
+    assert MIN_GROUP == 3
+    assert t.mean["push"] == pytest.approx([-2.0, 0.1])  # its own 3 successes
+    assert t.mean["pull"] == pytest.approx([base[:5, 1].mean(), base[:5, 2].mean()])  # 2 < 3: all successes
+    z = t(base[5], "push")
+    assert z[0] == pytest.approx(2.5 / (np.std([-2.0, -2.2, -1.8]) + 0.1))
+    assert z[0] > 5 and z[1] > 5  # the failed push is far from a typical one on both counts
