@@ -41,7 +41,7 @@ from models.judge_evidence import (
 )
 
 ROUTE_MIN_COS = 0.6
-JUDGE_VERSION = "3"
+JUDGE_VERSION = "4"
 BASE_FEATURES = (
     "object_seen",
     "log_moved_per_reach",

@@ -201,6 +201,16 @@ def robot_mask(request: JudgeRequest, i: int) -> np.ndarray | None:
     return ndimage.binary_dilation(m, iterations=ROBOT_MARGIN_PX)
 
 
+def _before_end(request: JudgeRequest, n: int, fraction: float) -> int:
+    """The earlier frame closest to ``fraction`` of the episode (by the sampled ticks in the
+    context), so the motion cues compare the same stretch of time whatever the frame count."""
+    if n < 2:
+        return 0
+    ticks = np.asarray(request.context.get("ticks") or range(n), float)[:n]
+    rel = (ticks - ticks[0]) / max(ticks[-1] - ticks[0], 1.0)
+    return int(np.argmin(np.abs(rel[:-1] - fraction)))
+
+
 def evidence(request: JudgeRequest) -> np.ndarray:
     """The evidence vector (``EVIDENCE_NAMES``) of one request."""
     frames = split_tiles(request)
@@ -229,7 +239,7 @@ def evidence(request: JudgeRequest) -> np.ndarray:
             u = want / np.linalg.norm(want)
             along = float(d @ u)
             sideways = float(abs(d[0] * u[1] - d[1] * u[0]))
-    mid = frames[len(frames) // 2]
+    late, mid = (frames[_before_end(request, len(frames), f)] for f in (0.8, 0.5))
     return np.array(
         [
             float(c0 is not None),
@@ -239,7 +249,7 @@ def evidence(request: JudgeRequest) -> np.ndarray:
             sideways,
             plate,
             float(g.plate_color is not None),
-            _change(frames[-2], last) if len(frames) > 1 else 0.0,
+            _change(late, last) if len(frames) > 1 else 0.0,
             _change(mid, last),
             (a1 / a0) if a0 else 0.0,
         ]

@@ -280,7 +280,7 @@ def test_evidence_push_forward(layout):
     assert e["object_area_ratio"] == 1.0
     # two frames: the tail compares first and last; the 3x3 cube left 9 pixels and covered 9 others
     assert e["tail_change"] == pytest.approx(18 / (H * W))
-    assert e["half_to_end_change"] == 0.0  # frames[1] is the last frame
+    assert e["half_to_end_change"] == pytest.approx(18 / (H * W))  # two frames: the first is the only earlier one
 
 
 def test_evidence_push_left_moves_up_the_image():
@@ -547,3 +547,17 @@ def test_typicality_per_task_kind_and_its_fallback_below_min_group():
     z = t(base[5], "push")
     assert z[0] == pytest.approx(2.5 / (np.std([-2.0, -2.2, -1.8]) + 0.1))
     assert z[0] > 5 and z[1] > 5  # the failed push is far from a typical one on both counts
+
+
+def test_motion_cues_compare_the_same_stretch_of_time_at_any_frame_count():
+    from models.judge_evidence import _before_end
+
+    def req(ticks):
+        return JudgeRequest("q", "yesno", "push the red cube forward", "stream", [], {"ticks": ticks})
+
+    six = [0, 11, 23, 35, 47, 59]  # sample_ticks(60, 6)
+    ten = [0, 6, 13, 19, 26, 32, 39, 45, 52, 59]  # sample_ticks(60, 10)
+    assert six[_before_end(req(six), 6, 0.8)] == 47 and ten[_before_end(req(ten), 10, 0.8)] == 45  # ~80 %
+    assert six[_before_end(req(six), 6, 0.5)] == 35 and ten[_before_end(req(ten), 10, 0.5)] == 32  # ~50 %
+    assert _before_end(req([0, 59]), 2, 0.8) == 0  # two frames: the first is the only earlier one
+    assert _before_end(req([59]), 1, 0.8) == 0
