@@ -116,7 +116,7 @@ class EngineConfig:
     concurrency: int = 2
     queue_size: int = 4
     # Calibration residual above which the calibration is wrong. The curation stage uses the value
-    # chosen on its labelled share; this default (the one chosen on `small`'s share) applies only
+    # chosen on its labelled share; this default (about the 0.053 chosen on `small`'s share) applies only
     # where a share holds a single calibration class (docs/curation.md).
     residual_threshold: float = 0.05
     annotate_deterministic: bool = False  # also ask the backend where a deterministic verdict decides
