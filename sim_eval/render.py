@@ -67,6 +67,11 @@ def as_transform(X) -> RigidTransform:
     raise RenderError(f"a pose must be a RigidTransform, a 4x4 matrix or [x y z qw qx qy qz], got shape {a.shape}")
 
 
+def vtk_engine():
+    """Drake's VTK render engine on the backend ``XEMBODY_VTK_BACKEND`` names (default EGL: headless)."""
+    return MakeRenderEngineVtk(RenderEngineVtkParams(backend=os.environ.get("XEMBODY_VTK_BACKEND", "EGL")))
+
+
 class RobotRenderer:
     """One registry robot in an otherwise empty scene, with one camera whose pose and intrinsics are set per call."""
 
@@ -78,9 +83,7 @@ class RobotRenderer:
         plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.0)
         self.model = add_robot(plant, spec)
         plant.Finalize()
-        scene_graph.AddRenderer(
-            RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend=os.environ.get("XEMBODY_VTK_BACKEND", "EGL")))
-        )
+        scene_graph.AddRenderer(RENDERER, vtk_engine())
         cam = spec.camera
         color, depth = self._cameras(camera_info(cam.width, cam.height, intrinsic_matrix(cam)))
         self.sensor = builder.AddSystem(

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
 
 import numpy as np
 from pydrake.geometry import (
@@ -19,9 +18,7 @@ from pydrake.geometry import (
     Cylinder,
     DepthRange,
     DepthRenderCamera,
-    MakeRenderEngineVtk,
     RenderCameraCore,
-    RenderEngineVtkParams,
 )
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
@@ -29,6 +26,7 @@ from pydrake.multibody.tree import SpatialInertia, UnitInertia
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
+from sim_eval.render import vtk_engine
 from sim_eval.robots.descriptor import look_at
 from sim_eval.robots.plant import add_robot, load_robot
 from sim_eval.robots.registry import get_spec
@@ -87,9 +85,7 @@ class SceneRenderer:
             plant.RegisterVisualGeometry(body, RigidTransform(), shape, name, np.array(color))
             self.bodies[name] = body
         plant.Finalize()
-        scene_graph.AddRenderer(
-            RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend=os.environ.get("XEMBODY_VTK_BACKEND", "EGL")))
-        )
+        scene_graph.AddRenderer(RENDERER, vtk_engine())
         cam = spec.camera
         core = RenderCameraCore(
             RENDERER,
