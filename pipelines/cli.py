@@ -11,11 +11,13 @@ from pathlib import Path
 
 from assets.generator.expert import UnreachableTargetError
 from assets.generator.profiles import PROFILES, UnknownProfileError, get_profile
-from sim_eval.robots.registry import UnknownRobotError, get_spec
+from sim_eval.robots.plant import RobotModelError
+from sim_eval.robots.registry import ROBOTS_ENV, UnknownRobotError, get_spec, register_robots_file
 from sim_eval.validation import InvalidActionError
 
 EXPECTED_ERRORS = (
     UnknownRobotError,
+    RobotModelError,
     UnknownProfileError,
     UnreachableTargetError,
     InvalidActionError,
@@ -38,7 +40,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from assets.generator.build import generate_profile
 
     profile = get_profile(args.profile).with_overrides(seed=args.seed)
-    robots = args.robots or list(profile.robots)
+    robots = args.only or list(profile.robots)
     for r in robots:
         get_spec(r)
         if r not in profile.robots:
@@ -81,26 +83,23 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(
         profile=args.profile,
         data_dir=args.data,
-        robots=args.robots,
+        robots=args.only,
         dagster_home=args.dagster_home,
         verbose=args.verbose,
     )
 
 
-def cmd_robots(args: argparse.Namespace) -> int:
-    from sim_eval.robots.descriptor import descriptor_for
-    from sim_eval.robots.registry import robot_names
-
-    for name in args.names or robot_names():
-        d = descriptor_for(get_spec(name).name)
-        print(d.to_json() if args.json else f"{name:11s} {d.to_prompt()}")
-    return 0
-
-
 def cmd_ingest(args: argparse.Namespace) -> int:
     from assets.episodes.ingest import IngestConfig, ingest
 
-    cfg = IngestConfig(tolerance_s=args.tolerance, use_videos=not args.images, mapping=args.mapping, writer=args.writer)
+    missing = [s for s in args.sources if not Path(s).exists()]
+    cfg = IngestConfig(
+        tolerance_s=args.tolerance,
+        use_videos=not args.images,
+        mapping=args.mapping,
+        writer=args.writer,
+        control_rate_hz=args.control_rate,
+    )
     report = ingest(
         args.sources,
         args.out,
@@ -128,7 +127,14 @@ def cmd_ingest(args: argparse.Namespace) -> int:
             indent=1,
         )
     )
-    return 0 if report.conserved else 1
+    failures = [f"input path does not exist: {m}" for m in missing]
+    if not report.kept:
+        failures.append(f"no episode was kept ({len(report.quarantined)} quarantined; see the report)")
+    if not report.conserved:
+        failures.append("kept + quarantined differs from the input episodes")
+    for f in failures:
+        print(f"xembody: ingest: {f}", file=sys.stderr)
+    return 1 if failures else 0
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -206,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="write the built-in cross-embodiment recordings as MCAP files")
     g.add_argument("--profile", default="tiny", help=f"one of {', '.join(PROFILES)} (default tiny)")
     g.add_argument("--out", default="data/recordings", help="output folder (a <profile>/<robot>/ tree is made)")
-    g.add_argument("--robots", nargs="*", help="only these robots (default: all of the profile)")
+    g.add_argument("--only", nargs="*", metavar="ROBOT", help="only these robots (default: all of the profile)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     g.add_argument("--force", action="store_true", help="regenerate even if files are up to date")
@@ -219,7 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=os.environ.get("DAGSTER_HOME") or None,
         help="Dagster instance folder (default $DAGSTER_HOME, else .xembody/dagster beside the data)",
     )
-    d.add_argument("--robots", nargs="*", help="only these robot partitions")
+    d.add_argument("--only", nargs="*", metavar="ROBOT", help="only these robot partitions")
     d.add_argument("--verbose", action="store_true", help="print Dagster's full run logs instead of progress bars")
     d.set_defaults(func=cmd_demo)
     i = sub.add_parser("ingest", help="read raw logs (MCAP, ROS 2 MCAP, LeRobot, RLDS) into synced LeRobot v3 datasets")
@@ -228,6 +234,13 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--mapping", help="YAML topic mapping for ROS 2 MCAP files")
     i.add_argument("--report", help="write the JSON ingest report here")
     i.add_argument("--tolerance", type=float, default=None, help="sync tolerance [s] (default: half a period)")
+    i.add_argument(
+        "--control-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="control rate of RLDS files that record none (RLDS has no timestamps)",
+    )
     i.add_argument("--images", action="store_true", help="store frames as PNG images instead of video")
     i.add_argument(
         "--writer",
@@ -260,10 +273,18 @@ def build_parser() -> argparse.ArgumentParser:
     from pipelines.cli_curation import add_commands
 
     add_commands(sub, _data_and_profile)
-    r = sub.add_parser("robots", help="list the embodiment registry")
-    r.add_argument("names", nargs="*")
-    r.add_argument("--json", action="store_true")
-    r.set_defaults(func=cmd_robots)
+    from pipelines.cli_robots import add_commands as add_robot_commands
+
+    add_robot_commands(sub)
+    for cmd in sub.choices.values():
+        cmd.add_argument(
+            "--robots",
+            action="append",
+            default=[],
+            metavar="FILE",
+            dest="robots_files",
+            help="a robots YAML file to add to the registry (repeatable; also $XEMBODY_ROBOTS)",
+        )
     return p
 
 
@@ -285,6 +306,15 @@ def main(argv: list[str] | None = None) -> int:
     _setup_env()
     args = build_parser().parse_args(argv)
     try:
+        for f in args.robots_files:
+            register_robots_file(f)
+        if args.robots_files:  # child processes (Dagster runs) see them too
+            os.environ[ROBOTS_ENV] = os.pathsep.join(
+                [
+                    *filter(None, os.environ.get(ROBOTS_ENV, "").split(os.pathsep)),
+                    *(str(Path(f).resolve()) for f in args.robots_files),
+                ]
+            )
         return args.func(args)
     except EXPECTED_ERRORS as exc:
         print(f"xembody: error: {exc}", file=sys.stderr)

@@ -47,7 +47,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     from models.judge_backends import make_backend, resolve_query
 
     refs = list_episodes(dataset_dirs(Path(args.dataset)))
-    pred = Predicate(robots=tuple(args.robots or ()))
+    pred = Predicate(robots=tuple(args.only or ()))
     query = resolve_query(args.question, pred)
     judge = _judge_dir(args)
     backend = make_backend(
@@ -106,7 +106,9 @@ def add_commands(sub, data_and_profile) -> None:
     q.add_argument("--model", default=None, help="model name on the OpenAI-compatible server")
     q.add_argument("--timeout", type=float, default=30.0, help="seconds per backend call")
     q.add_argument("--concurrency", type=int, default=2, help="backend calls in flight")
-    q.add_argument("--robots", nargs="*", help="only these robots (a metadata predicate: no backend call for others)")
+    q.add_argument(
+        "--only", nargs="*", metavar="ROBOT", help="only these robots (a metadata predicate: no backend call for others)"
+    )
     q.add_argument(
         "--judge", default=None, help="embedded judge folder (default <data>/prepared/<profile>/curation/judge)"
     )

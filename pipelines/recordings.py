@@ -13,9 +13,9 @@ from dagster import (
 
 from assets.generator.build import generate_robot, robot_dir, verify_manifest
 from pipelines.resources import DatasetResource, StorageResource
-from sim_eval.robots.registry import robot_names
+from sim_eval.robots.registry import builtin_robot_names
 
-robot_partitions = StaticPartitionsDefinition(robot_names())
+robot_partitions = StaticPartitionsDefinition(builtin_robot_names())
 
 
 @asset(

@@ -25,13 +25,21 @@ class StorageResource(ConfigurableResource):
 
 
 class DatasetResource(ConfigurableResource):
-    """The built-in dataset profile (tiny / small / paper) and its seed."""
+    """The built-in dataset profile (tiny / small / paper), its seed, and the robots files to register."""
 
     profile: str = "small"
     seed: int = 0
+    robots: list[str] = []  # robots YAML files added to the registry before a stage runs (docs/robots.md)
 
     def get(self) -> Profile:
+        self.register_robots()
         return get_profile(self.profile or "small").with_overrides(seed=self.seed)
+
+    def register_robots(self) -> None:
+        from sim_eval.robots.registry import register_robots_file
+
+        for f in self.robots:
+            register_robots_file(f)
 
 
 def prepared(storage: StorageResource, dataset: DatasetResource) -> PreparedData:

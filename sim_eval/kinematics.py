@@ -402,11 +402,14 @@ def collision_filter_pairs(robot: Robot) -> list[tuple[int, int]]:
     return pairs
 
 
-@functools.cache
 def kinematics_for(robot_name: str) -> RobotKinematics:
-    """The validation kinematics of a registry robot, built once per process."""
-    get_spec(robot_name)  # UnknownRobotError for names outside the registry
-    return RobotKinematics(load_robot(robot_name))
+    """The validation kinematics of a registry robot, built once per process (and per definition)."""
+    return _kinematics(get_spec(robot_name))  # UnknownRobotError for names outside the registry
+
+
+@functools.cache
+def _kinematics(spec: RobotSpec) -> RobotKinematics:
+    return RobotKinematics(load_robot(spec.name))
 
 
 # --- tool pose sequences and IK along a chunk -------------------------------------------------

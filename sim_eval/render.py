@@ -35,7 +35,7 @@ from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from sim_eval.robots.descriptor import intrinsic_matrix, look_at, pose_from_list
 from sim_eval.robots.plant import add_robot, load_robot
-from sim_eval.robots.registry import get_spec
+from sim_eval.robots.registry import RobotSpec, get_spec
 
 RENDERER = "xembody_robot_vtk"
 NEAR_M, FAR_M = 0.01, 10.0
@@ -135,6 +135,13 @@ class RobotRenderer:
         labels = self.label_image(q_arm, gripper, X_BC, width, height, K)
         return labels != int(RenderLabel.kEmpty)
 
+    def color(self, q_arm, gripper: float, X_BC, width: int, height: int, K) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image of the robot alone (the colours of its model) from ``X_BC``."""
+        self._set_robot(q_arm, gripper)
+        self._set_camera(X_BC, width, height, K)
+        image = self.sensor.color_image_output_port().Eval(self.sensor_context)
+        return np.array(image.data[:, :, :3], dtype=np.uint8, copy=True)
+
     def depth(self, q_arm, gripper: float, X_BC, width: int, height: int, K) -> np.ndarray:
         """(H, W) float32 depth along the optical axis [m]; +inf where nothing is."""
         self._set_robot(q_arm, gripper)
@@ -144,14 +151,14 @@ class RobotRenderer:
 
 
 @functools.cache
-def _renderer(robot_name: str, thread_id: int) -> RobotRenderer:
-    return RobotRenderer(robot_name)
+def _renderer(spec: RobotSpec, thread_id: int) -> RobotRenderer:
+    return RobotRenderer(spec.name)
 
 
 def robot_renderer(robot_name: str) -> RobotRenderer:
     """The renderer of a registry robot, built once per thread (VTK's EGL context works only on the
     thread that made it; the curation stages render through ``on_render_thread``, one thread)."""
-    return _renderer(robot_name, threading.get_ident())
+    return _renderer(get_spec(robot_name), threading.get_ident())
 
 
 # Every render of the process runs on this one thread: a renderer is not thread-safe, and VTK's EGL

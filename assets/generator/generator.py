@@ -26,7 +26,7 @@ from assets.generator.scene import CUBE_SIZE, TARGET_RADIUS, scene_for
 from assets.generator.tasks import TASK_FAMILIES, Layout, sample_layout, waypoints_for
 from sim_eval.robots.descriptor import descriptor_for, intrinsic_matrix, look_at, pose_to_list
 from sim_eval.robots.plant import Robot, load_robot
-from sim_eval.robots.registry import RobotSpec, get_spec, robot_names
+from sim_eval.robots.registry import RobotSpec, builtin_robot_names, get_spec
 
 GENERATOR_VERSION = "2"
 MAX_LAYOUT_TRIES = 25
@@ -81,7 +81,7 @@ def episode_id(robot: str, family: str, index: int) -> str:
 
 
 def _rng(seed: int, robot: str, family: str, index: int) -> np.random.Generator:
-    r = robot_names().index(robot)
+    r = builtin_robot_names().index(robot)
     f = TASK_FAMILIES.index(family)
     return np.random.default_rng([seed, r, f, index])
 

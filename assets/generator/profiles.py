@@ -7,7 +7,7 @@ import json
 from dataclasses import asdict, dataclass, field, replace
 
 from assets.generator.tasks import TASK_FAMILIES
-from sim_eval.robots.registry import get_spec, robot_names
+from sim_eval.robots.registry import builtin_robot_names, get_spec
 
 
 class UnknownProfileError(ValueError):
@@ -68,8 +68,8 @@ PROFILES: dict[str, Profile] = {
     "tiny": Profile(
         "tiny", ("pepper_arm", "xarm7", "ur5"), TASK_FAMILIES, 1, defects=DefectRates(0.2, 0.2, 0.1, 0.2, 0.1, 0.1)
     ),
-    "small": Profile("small", tuple(robot_names()), TASK_FAMILIES, 6),
-    "paper": Profile("paper", tuple(robot_names()), TASK_FAMILIES, 30),
+    "small": Profile("small", tuple(builtin_robot_names()), TASK_FAMILIES, 6),
+    "paper": Profile("paper", tuple(builtin_robot_names()), TASK_FAMILIES, 30),
 }
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
 
 from sim_eval.robots.plant import Robot, load_robot
-from sim_eval.robots.registry import CameraSpec, RobotSpec
+from sim_eval.robots.registry import CameraSpec, RobotSpec, get_spec
 from sim_eval.robots.workspace import estimate_workspace
 
 MAX_DOF = 7
@@ -154,7 +154,11 @@ def build_descriptor(robot: Robot, samples: int = WORKSPACE_SAMPLES, seed: int =
     )
 
 
-@functools.cache
 def descriptor_for(name: str) -> EmbodimentDescriptor:
     """Descriptor of a registry robot (workspace from 10,000 seeded FK samples), cached per process."""
-    return build_descriptor(load_robot(name))
+    return _descriptor(get_spec(name))
+
+
+@functools.cache
+def _descriptor(spec: RobotSpec) -> EmbodimentDescriptor:
+    return build_descriptor(load_robot(spec.name))

@@ -10,6 +10,7 @@ import functools
 import logging
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from pydrake.math import RigidTransform, RotationMatrix
@@ -21,28 +22,29 @@ from pydrake.solvers import Solve
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 
 from sim_eval.robots.dh import dh_to_urdf
-from sim_eval.robots.registry import (
-    PEPPER_BASE_TO_FRAME0,
-    PEPPER_TORSO_OFFSET,
-    RobotSpec,
-    example_robot_data_dir,
-    get_spec,
-)
-from sim_eval.robots.urdf import prepare_urdf
+from sim_eval.robots.registry import RobotSpec, get_spec
+from sim_eval.robots.urdf import URDFError, prepare_urdf
 
 UNBOUNDED_JOINT_LIMIT = 2.0 * math.pi  # continuous joints are sampled and described within ±2π
 
 
 class RobotModelError(RuntimeError):
-    """A robot model is inconsistent with its registry entry; names the robot."""
+    """A robot model is inconsistent with its registry entry; names the robots file, the robot and the key."""
+
+
+def _where(spec: RobotSpec, key: str) -> str:
+    return f"{spec.defined_in or '<registry>'}: robot '{spec.name}', key '{key}'"
 
 
 def robot_urdf(spec: RobotSpec) -> str:
     """Self-contained URDF text for a registry robot."""
     if spec.source == "dh":
-        return dh_to_urdf(spec.name, list(spec.dh_rows), PEPPER_BASE_TO_FRAME0, torso_offset=PEPPER_TORSO_OFFSET)
-    share = example_robot_data_dir()
-    return prepare_urdf(share / spec.urdf, {"example-robot-data": share}, link_color=spec.rgba)
+        return dh_to_urdf(spec.name, list(spec.dh_rows), spec.dh_base, torso_offset=spec.dh_torso_offset)
+    packages = {k: Path(v) for k, v in spec.packages}
+    try:
+        return prepare_urdf(Path(spec.urdf), packages, link_color=spec.rgba)
+    except (URDFError, OSError, ValueError) as exc:
+        raise RobotModelError(f"{_where(spec, 'urdf')}: {exc}") from None
 
 
 def add_robot(plant: MultibodyPlant, spec: RobotSpec, X_WB: RigidTransform | None = None) -> ModelInstanceIndex:
@@ -55,6 +57,11 @@ def add_robot(plant: MultibodyPlant, spec: RobotSpec, X_WB: RigidTransform | Non
     drake_log.setLevel(logging.ERROR)  # unsupported ROS tags (gazebo, friction) are expected noise
     try:
         (model,) = parser.AddModelsFromString(urdf, "urdf")
+    except (RuntimeError, ValueError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise RobotModelError(
+            f"{_where(spec, 'urdf')}: Drake cannot parse {spec.urdf or 'the D–H model'}: {first}"
+        ) from None
     finally:
         drake_log.setLevel(level)
     # The root body is the one body that no joint of this model has as its child.
@@ -62,7 +69,7 @@ def add_robot(plant: MultibodyPlant, spec: RobotSpec, X_WB: RigidTransform | Non
     children = {plant.get_joint(j).child_body().index() for j in plant.GetJointIndices(model)}
     roots = [b for b in bodies if b not in children]
     if len(roots) != 1:
-        raise RobotModelError(f"robot '{spec.name}': expected one root link, found {len(roots)}")
+        raise RobotModelError(f"{_where(spec, 'urdf')}: expected one root link, found {len(roots)}")
     plant.WeldFrames(plant.world_frame(), plant.get_body(roots[0]).body_frame(), X_WB or RigidTransform())
     return model
 
@@ -89,11 +96,8 @@ class Robot:
         self.diagram_context: Context = self.diagram.CreateDefaultContext()
         self.context: Context = plant.GetMyMutableContextFromRoot(self.diagram_context)
 
-        try:
-            self.arm_joints = [plant.GetJointByName(n, self.model) for n in spec.arm_joints]
-            self.gripper_joints = [plant.GetJointByName(n, self.model) for n in spec.gripper.joints]
-        except RuntimeError as exc:
-            raise RobotModelError(f"robot '{spec.name}': {exc}") from exc
+        self.arm_joints = self._joints(spec.arm_joints, "arm_joints")
+        self.gripper_joints = self._joints(spec.gripper.joints, "gripper.joints")
         self.arm_idx = np.array([j.position_start() for j in self.arm_joints], dtype=int)
         self.gripper_idx = np.array([j.position_start() for j in self.gripper_joints], dtype=int)
         lower = plant.GetPositionLowerLimits()[self.arm_idx]
@@ -104,14 +108,30 @@ class Robot:
             upper=np.where(np.isfinite(upper), upper, UNBOUNDED_JOINT_LIMIT),
             velocity=np.where(np.isfinite(vel), vel, 3.0),
         )
+        if not plant.HasBodyNamed(spec.ee_body, self.model):
+            raise RobotModelError(f"{_where(spec, 'ee_link')}: the model has no link '{spec.ee_body}'")
         self.ee_frame = plant.GetBodyByName(spec.ee_body, self.model).body_frame()
         self.ee_offset = np.asarray(spec.ee_offset, dtype=float)
         self.approach_axis = np.asarray(spec.approach_axis, dtype=float)
-        self.home = np.asarray(spec.home_q, dtype=float)
+        if spec.home_q:
+            self.home = np.asarray(spec.home_q, dtype=float)
+        else:  # zero, moved inside the joint limits
+            self.home = np.clip(np.zeros(spec.dof), self.limits.lower, self.limits.upper)
         if self.home.shape != (spec.dof,):
-            raise RobotModelError(f"robot '{spec.name}': home_q has {self.home.size} values for {spec.dof} joints")
+            raise RobotModelError(f"{_where(spec, 'home_q')}: {self.home.size} values for {spec.dof} joints")
         self._q_nominal = plant.GetDefaultPositions().copy()
         self.set_gripper(self._q_nominal, 1.0)
+
+    def _joints(self, names: tuple[str, ...], key: str) -> list:
+        out = []
+        for n in names:
+            if not self.plant.HasJointNamed(n, self.model):
+                raise RobotModelError(f"{_where(self.spec, key)}: the model has no joint '{n}'")
+            j = self.plant.GetJointByName(n, self.model)
+            if j.num_positions() != 1:
+                raise RobotModelError(f"{_where(self.spec, key)}: joint '{n}' has {j.num_positions()} positions, not 1")
+            out.append(j)
+        return out
 
     @property
     def name(self) -> str:
@@ -206,7 +226,11 @@ class Robot:
         return np.clip(sol, self.limits.lower, self.limits.upper)
 
 
-@functools.cache
 def load_robot(name: str) -> Robot:
-    """The kinematic model of a registry robot, built once per process."""
-    return Robot(get_spec(name))
+    """The kinematic model of a registry robot, built once per process (and per definition)."""
+    return _load(get_spec(name))
+
+
+@functools.cache
+def _load(spec: RobotSpec) -> Robot:
+    return Robot(spec)

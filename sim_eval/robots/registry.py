@@ -1,12 +1,18 @@
 """The embodiment registry: which robots exist, where their models live, how they are driven.
 
-Specs are plain data. ``sim_eval.robots.plant`` turns a spec into a Drake plant and
-``sim_eval.robots.descriptor`` turns a loaded robot into the embodiment descriptor.
+Robots are data. The built-in seven are defined in ``sim_eval/robots/builtin.yaml``; more come
+from robots files (``sim_eval.robots.robots_file`` reads them): the files listed in
+``XEMBODY_ROBOTS`` (separated by ``os.pathsep``), ``--robots FILE`` on the command line and the
+``robots`` field of the Dagster ``DatasetResource`` call ``register_robots_file``.
+``sim_eval.robots.plant`` turns a spec into a Drake plant and ``sim_eval.robots.descriptor``
+turns a loaded robot into the embodiment descriptor.
 """
 
 from __future__ import annotations
 
-import math
+import contextlib
+import os
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -37,6 +43,15 @@ class Pose:
 
     rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
     xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+BUILTIN_FILE = Path(__file__).with_name("builtin.yaml")
+BUILTIN_PACKAGE = "example-robot-data"  # package:// name of the installed example-robot-data share folder
+ROBOTS_ENV = "XEMBODY_ROBOTS"
+
+
+class RobotsFileError(ValueError):
+    """A robots file is malformed or names things its model does not have; names the file and the key."""
 
 
 class UnknownRobotError(KeyError):
@@ -71,7 +86,7 @@ class CameraSpec:
 class RobotSpec:
     name: str
     display: str
-    source: Literal["example-robot-data", "dh"]
+    source: Literal["urdf", "dh"]
     arm_joints: tuple[str, ...]
     ee_body: str
     ee_offset: tuple[float, float, float]  # tool centre point in the ee body frame [m]
@@ -80,15 +95,20 @@ class RobotSpec:
     control_rate_hz: float
     action_convention: ActionConvention
     camera: CameraSpec
-    home_q: tuple[float, ...]
+    home_q: tuple[float, ...]  # empty: chosen when loaded (zero, moved inside the joint limits)
     rgba: tuple[float, float, float, float]
-    urdf: str = ""  # path inside example-robot-data's share folder
+    urdf: str = ""  # absolute path of the URDF file
+    packages: tuple[tuple[str, str], ...] = ()  # package:// name -> folder, for the URDF's mesh URIs
     dh_rows: tuple[DHRow, ...] = ()
+    dh_base: Pose = Pose()  # pose of D–H frame 0 in the robot base frame
+    dh_torso_offset: tuple[float, float] = (0.0, 0.0)  # where a torso pillar is drawn beside the arm (x, y)
     # Largest angle between the approach axis and straight down that IK may use [deg].
     approach_tolerance_deg: float = 20.0
     # For ee_delta control: the action that maps to +1 after scaling (m and rad per tick).
     ee_delta_scale: tuple[float, float] = (0.02, 0.1)
     notes: str = ""
+    defined_in: str = ""  # the robots file
+    builtin: bool = False
 
     @property
     def dof(self) -> int:
@@ -120,187 +140,92 @@ def example_robot_data_dir() -> Path:
     )
 
 
-# --- the 5-DoF arm from a D–H table (Pepper right arm, ../shared/papers/004_…) -------------
-# Paper 004 gives the two link lengths (d3 = 181.2 mm upper arm, d5 = 219.5 mm forearm) and the
-# joint order (shoulder pitch, shoulder roll, elbow yaw, elbow roll, wrist yaw). The twists,
-# offsets, limits and speeds below are our choices, documented in docs/robots.md.
-PEPPER_DH: tuple[DHRow, ...] = (
-    DHRow("RShoulderPitch", d=0.0, a=0.0, alpha=math.pi / 2, offset=0.0, lower=-2.0857, upper=2.0857, velocity=2.0),
-    DHRow(
-        "RShoulderRoll", d=0.0, a=0.0, alpha=math.pi / 2, offset=math.pi / 2, lower=-1.5620, upper=0.0087, velocity=2.0
-    ),
-    DHRow("RElbowYaw", d=0.1812, a=0.0, alpha=-math.pi / 2, offset=0.0, lower=-2.0857, upper=2.0857, velocity=2.0),
-    DHRow("RElbowRoll", d=0.0, a=0.0, alpha=math.pi / 2, offset=0.0, lower=0.0087, upper=1.5620, velocity=2.0),
-    DHRow("RWristYaw", d=0.2195, a=0.0, alpha=0.0, offset=0.0, lower=-1.8239, upper=1.8239, velocity=2.0),
-)
-# Shoulder 0.35 m above the table; frame 0 has z0 (shoulder pitch axis) along the base y axis.
-PEPPER_BASE_TO_FRAME0 = Pose(rpy=(-math.pi / 2, 0.0, 0.0), xyz=(0.0, 0.0, 0.35))
-# Pepper's right shoulder sits about 0.15 m right of the torso's axis: the torso pillar is drawn
-# there (+y, the robot's left) so the arm can work in front of and beside it.
-PEPPER_TORSO_OFFSET = (0.0, 0.15)
-
-
-def _cam(w: int, h: int, fov: float, rate: float, eye, target) -> CameraSpec:
-    return CameraSpec(w, h, fov, rate, tuple(map(float, eye)), tuple(map(float, target)))
-
-
 ROBOTS: dict[str, RobotSpec] = {}
+_FILES: dict[str, tuple[str, ...]] = {}  # robots file (resolved) -> the names it registered
+_LOCK = threading.RLock()
+_ENV_LOADED: set[str] = set()
 
 
-def _register(spec: RobotSpec) -> None:
-    ROBOTS[spec.name] = spec
+def _ensure_loaded() -> dict[str, RobotSpec]:
+    """The registry, with the built-in robots and the files of ``XEMBODY_ROBOTS`` loaded on first use."""
+    with _LOCK:
+        if not ROBOTS:
+            _add(_read(BUILTIN_FILE, builtin=True), str(BUILTIN_FILE))
+        for f in filter(None, os.environ.get(ROBOTS_ENV, "").split(os.pathsep)):
+            if f not in _ENV_LOADED:
+                _ENV_LOADED.add(f)  # once, even when it fails: the error is raised here, not on every lookup
+                _register_file(f)
+    return ROBOTS
 
 
-_register(
-    RobotSpec(
-        name="panda",
-        display="Franka Emika Panda",
-        source="example-robot-data",
-        urdf="robots/panda_description/urdf/panda.urdf",
-        arm_joints=tuple(f"panda_joint{i}" for i in range(1, 8)),
-        ee_body="panda_hand",
-        ee_offset=(0.0, 0.0, 0.1034),
-        approach_axis=(0.0, 0.0, 1.0),
-        gripper=GripperSpec("parallel", 0.08, ("panda_finger_joint1", "panda_finger_joint2"), (0.0, 0.0), (0.04, 0.04)),
-        control_rate_hz=15.0,
-        action_convention="joint_position",
-        camera=_cam(128, 96, 55.0, 10.0, (1.05, 0.45, 0.65), (0.45, 0.0, 0.05)),
-        home_q=(0.0, -0.5, 0.0, -2.3, 0.0, 1.9, 0.785),
-        rgba=(0.92, 0.92, 0.92, 1.0),
-    )
-)
-_register(
-    RobotSpec(
-        name="ur5",
-        display="Universal Robots UR5",
-        source="example-robot-data",
-        urdf="robots/ur_description/urdf/ur5_robot.urdf",
-        arm_joints=(
-            "shoulder_pan_joint",
-            "shoulder_lift_joint",
-            "elbow_joint",
-            "wrist_1_joint",
-            "wrist_2_joint",
-            "wrist_3_joint",
-        ),
-        ee_body="tool0",
-        ee_offset=(0.0, 0.0, 0.15),
-        approach_axis=(0.0, 0.0, 1.0),
-        gripper=GripperSpec("parallel", 0.085),
-        control_rate_hz=10.0,
-        action_convention="ee_delta",
-        camera=_cam(128, 96, 60.0, 10.0, (0.5, -0.85, 0.7), (0.45, 0.0, 0.05)),
-        home_q=(0.0, -1.9, 1.9, -1.57, -1.57, 0.0),
-        rgba=(0.45, 0.6, 0.8, 1.0),
-        ee_delta_scale=(0.03, 0.12),
-    )
-)
-_register(
-    RobotSpec(
-        name="xarm7",
-        display="UFACTORY xArm7",
-        source="example-robot-data",
-        urdf="robots/xarm_description/urdf/xarm7.urdf",
-        arm_joints=tuple(f"joint{i}" for i in range(1, 8)),
-        ee_body="link7",
-        ee_offset=(0.0, 0.0, 0.17),
-        approach_axis=(0.0, 0.0, 1.0),
-        gripper=GripperSpec("parallel", 0.085),
-        control_rate_hz=20.0,
-        action_convention="joint_position",
-        camera=_cam(128, 96, 50.0, 15.0, (1.05, -0.45, 0.6), (0.42, 0.0, 0.05)),
-        home_q=(0.0, -0.3, 0.0, 0.9, 0.0, 1.2, 0.0),
-        rgba=(0.8, 0.8, 0.85, 1.0),
-    )
-)
-_register(
-    RobotSpec(
-        name="kinova",
-        display="Kinova Jaco2 6-DoF (j2s6s200)",
-        source="example-robot-data",
-        urdf="robots/kinova_description/robots/kinova.urdf",
-        arm_joints=tuple(f"j2s6s200_joint_{i}" for i in range(1, 7)),
-        ee_body="j2s6s200_end_effector",
-        ee_offset=(0.0, 0.0, 0.0),
-        approach_axis=(1.0, 0.0, 0.0),
-        gripper=GripperSpec("parallel", 0.10),
-        control_rate_hz=10.0,
-        action_convention="ee_delta",
-        camera=_cam(128, 96, 60.0, 5.0, (0.85, 0.65, 0.7), (0.42, 0.0, 0.05)),
-        home_q=(4.7, 2.9, 1.0, 4.2, 1.45, 1.3),
-        rgba=(0.25, 0.25, 0.3, 1.0),
-        ee_delta_scale=(0.02, 0.1),
-    )
-)
-_register(
-    RobotSpec(
-        name="so101",
-        display="SO-101 (LeRobot)",
-        source="example-robot-data",
-        urdf="robots/so_arm_description/urdf/so101.urdf",
-        arm_joints=("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"),
-        ee_body="gripper_frame_link",
-        ee_offset=(0.0, 0.0, 0.0),
-        approach_axis=(0.0, 0.0, 1.0),
-        gripper=GripperSpec("jaw", 0.06, ("gripper",), (0.0,), (1.2,)),
-        control_rate_hz=30.0,
-        action_convention="joint_position",
-        camera=_cam(96, 96, 60.0, 15.0, (0.42, 0.3, 0.32), (0.2, 0.0, 0.02)),
-        home_q=(0.0, 0.0, 0.0, 0.0, 0.0),
-        rgba=(0.95, 0.75, 0.2, 1.0),
-        approach_tolerance_deg=60.0,
-    )
-)
-_register(
-    RobotSpec(
-        name="z1",
-        display="Unitree Z1",
-        source="example-robot-data",
-        urdf="robots/z1_description/urdf/z1.urdf",
-        arm_joints=tuple(f"joint{i}" for i in range(1, 7)),
-        ee_body="gripperStator",
-        ee_offset=(0.08, 0.0, 0.0),
-        approach_axis=(1.0, 0.0, 0.0),
-        gripper=GripperSpec("jaw", 0.07, ("jointGripper",), (0.0,), (-1.2,)),
-        control_rate_hz=25.0,
-        action_convention="ee_delta",
-        camera=_cam(128, 96, 55.0, 12.5, (0.75, -0.55, 0.55), (0.36, 0.0, 0.05)),
-        home_q=(0.0, 1.0, -1.0, 0.0, 0.0, 0.0),
-        rgba=(0.2, 0.2, 0.2, 1.0),
-        ee_delta_scale=(0.015, 0.08),
-    )
-)
-_register(
-    RobotSpec(
-        name="pepper_arm",
-        display="Pepper right arm (5-DoF, from D–H table)",
-        source="dh",
-        dh_rows=PEPPER_DH,
-        arm_joints=tuple(r.name for r in PEPPER_DH),
-        ee_body="tool",
-        ee_offset=(0.0, 0.0, 0.0),
-        approach_axis=(0.0, 0.0, 1.0),
-        gripper=GripperSpec("hand", 0.07),
-        control_rate_hz=12.0,
-        action_convention="joint_position",
-        camera=_cam(96, 96, 60.0, 6.0, (0.6, -0.45, 0.5), (0.22, -0.05, 0.05)),
-        home_q=(0.5, -0.3, 0.0, 0.5, 0.0),
-        rgba=(0.95, 0.95, 0.97, 1.0),
-        approach_tolerance_deg=180.0,
-        notes="D–H table: paper 004 Table 1 link lengths; other entries chosen (docs/robots.md)",
-    )
-)
+def _read(path: Path, builtin: bool = False) -> list[RobotSpec]:
+    from sim_eval.robots.robots_file import read_robots_file
+
+    return read_robots_file(path, builtin=builtin)
+
+
+def _add(specs: list[RobotSpec], key: str) -> list[str]:
+    for s in specs:
+        old = ROBOTS.get(s.name)
+        if old is not None and old != s:
+            where = "built in" if old.builtin else f"defined in {old.defined_in}"
+            raise RobotsFileError(
+                f"{s.defined_in}: robot '{s.name}', key 'name': a robot of that name is already {where}"
+            )
+    for s in specs:
+        ROBOTS[s.name] = s
+    _FILES[key] = tuple(s.name for s in specs)
+    return [s.name for s in specs]
+
+
+def register_robots_file(path: str | Path) -> list[str]:
+    """Add every robot of a robots YAML file to the registry; returns their names.
+
+    Loading the same file again is a no-op; a name that is already taken by a different robot
+    is a ``RobotsFileError`` naming both files.
+    """
+    with _LOCK:
+        _ensure_loaded()
+        return _register_file(path)
+
+
+def _register_file(path: str | Path) -> list[str]:
+    key = str(Path(path).expanduser().resolve())
+    return _add(_read(Path(key)), key)
+
+
+@contextlib.contextmanager
+def extra_robots(path: str | Path):
+    """The robots of ``path`` registered for the duration of the block (tests, one-off checks)."""
+    with _LOCK:
+        before = dict(_ensure_loaded())
+        files = dict(_FILES)
+    try:
+        yield register_robots_file(path)
+    finally:
+        with _LOCK:
+            ROBOTS.clear()
+            ROBOTS.update(before)
+            _FILES.clear()
+            _FILES.update(files)
 
 
 def get_spec(name: str) -> RobotSpec:
+    robots = _ensure_loaded()
     try:
-        return ROBOTS[name]
+        return robots[name]
     except KeyError:
-        raise UnknownRobotError(f"unknown robot '{name}'; known robots: {', '.join(sorted(ROBOTS))}") from None
+        raise UnknownRobotError(f"unknown robot '{name}'; known robots: {', '.join(sorted(robots))}") from None
 
 
 def robot_names() -> list[str]:
-    return list(ROBOTS)
+    """Every registered robot: the built-in ones, then those of robots files in the order they were added."""
+    return list(_ensure_loaded())
+
+
+def builtin_robot_names() -> list[str]:
+    """The seven robots of ``builtin.yaml``, which the built-in dataset profiles are made of."""
+    return [n for n, s in _ensure_loaded().items() if s.builtin]
 
 
 def home_array(spec: RobotSpec) -> np.ndarray:
@@ -312,8 +237,12 @@ __all__ = [
     "CameraSpec",
     "GripperSpec",
     "RobotSpec",
+    "RobotsFileError",
     "UnknownRobotError",
+    "builtin_robot_names",
     "field",
     "get_spec",
+    "register_robots_file",
     "robot_names",
+    "extra_robots",
 ]

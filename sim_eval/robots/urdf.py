@@ -69,4 +69,10 @@ def prepare_urdf(
                         vis.remove(m)
                     mat = ET.SubElement(vis, "material", name=f"xembody_{link.get('name')}")
                     ET.SubElement(mat, "color", rgba=" ".join(f"{c:g}" for c in link_color))
+    # Other file references (material textures) are resolved the same way, so Drake needs no package map.
+    for el in root.iter():
+        ref = el.get("filename", "")
+        if ref.startswith(("package://", "file://")) or (ref and el.tag != "mesh" and not ref.startswith("/")):
+            if el.tag != "mesh":
+                el.set("filename", resolve_uri(ref, urdf_path, packages).resolve().as_uri())
     return ET.tostring(root, encoding="unicode")

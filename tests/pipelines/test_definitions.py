@@ -61,7 +61,7 @@ def _xembody() -> list[str]:
 def test_cli_generate_tiny(tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     out = subprocess.run(
-        _xembody() + ["generate", "--profile", "tiny", "--out", str(tmp_path), "--robots", "pepper_arm", "--quiet"],
+        _xembody() + ["generate", "--profile", "tiny", "--out", str(tmp_path), "--only", "pepper_arm", "--quiet"],
         capture_output=True,
         text=True,
         env=env,
@@ -77,8 +77,8 @@ def test_cli_generate_tiny(tmp_path):
 def test_cli_errors_are_clear(tmp_path):
     for args, needle in [
         (["generate", "--profile", "huge"], "unknown profile 'huge'"),
-        (["generate", "--robots", "robby"], "unknown robot 'robby'"),
-        (["generate", "--profile", "tiny", "--robots", "panda"], "robot 'panda' is not part of profile 'tiny'"),
+        (["generate", "--only", "robby"], "unknown robot 'robby'"),
+        (["generate", "--profile", "tiny", "--only", "panda"], "robot 'panda' is not part of profile 'tiny'"),
     ]:
         out = subprocess.run(
             _xembody() + args + ["--out", str(tmp_path)], capture_output=True, text=True, cwd=REPO, timeout=120

@@ -9,15 +9,14 @@ from sim_eval.robots.descriptor import VECTOR_DIM, EmbodimentDescriptor, descrip
 from sim_eval.robots.dh import dh_forward
 from sim_eval.robots.plant import UNBOUNDED_JOINT_LIMIT, load_robot
 from sim_eval.robots.registry import (
-    PEPPER_BASE_TO_FRAME0,
-    PEPPER_DH,
     UnknownRobotError,
-    example_robot_data_dir,
     get_spec,
     robot_names,
 )
 
 ALL = robot_names()
+PEPPER_DH = get_spec("pepper_arm").dh_rows
+PEPPER_BASE_TO_FRAME0 = get_spec("pepper_arm").dh_base
 
 
 def test_registry_has_diverse_robots():
@@ -37,7 +36,7 @@ def test_unknown_robot_is_named():
 
 
 def _urdf_limits(spec):
-    root = ET.parse(example_robot_data_dir() / spec.urdf).getroot()
+    root = ET.parse(spec.urdf).getroot()
     out = {}
     for j in root.findall("joint"):
         if j.get("name") in spec.arm_joints:
@@ -49,7 +48,7 @@ def _urdf_limits(spec):
     return out
 
 
-@pytest.mark.parametrize("name", [n for n in ALL if get_spec(n).source == "example-robot-data"])
+@pytest.mark.parametrize("name", [n for n in ALL if get_spec(n).source == "urdf"])
 def test_descriptor_matches_urdf_limits(name):
     spec, d = get_spec(name), descriptor_for(name)
     urdf = _urdf_limits(spec)
