@@ -120,6 +120,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
                     "episodes_quarantined",
                     "frames",
                     "quarantine_reasons",
+                    "flag_counts",
                     "fingerprint",
                     "skipped",
                 )

@@ -107,7 +107,10 @@ def add_commands(sub, data_and_profile) -> None:
     q.add_argument("--timeout", type=float, default=30.0, help="seconds per backend call")
     q.add_argument("--concurrency", type=int, default=2, help="backend calls in flight")
     q.add_argument(
-        "--only", nargs="*", metavar="ROBOT", help="only these robots (a metadata predicate: no backend call for others)"
+        "--only",
+        nargs="*",
+        metavar="ROBOT",
+        help="only these robots (a metadata predicate: no backend call for others)",
     )
     q.add_argument(
         "--judge", default=None, help="embedded judge folder (default <data>/prepared/<profile>/curation/judge)"

@@ -46,12 +46,19 @@ class SyncConfig(Config):
     tolerance_s: float = Field(-1.0, description="sync tolerance [s]; < 0: half a period of each stream")
     use_videos: bool = Field(True, description="store cameras as AV1 video (False: PNG images)")
     writer: str = Field("stream", description='"stream" (fast) or "lerobot" (LeRobotDataset.save_episode)')
+    extra_sources: list[str] = Field(
+        [], description="real logs (MCAP, rosbag2, LeRobot, RLDS files or folders) ingested with the recordings"
+    )
+    mapping: str = Field("", description="ROS 2 topic mapping (YAML) for the ROS 2 bags among extra_sources")
+    control_rate_hz: float = Field(-1.0, description="control rate of RLDS files that record none; < 0: none given")
 
     def ingest_config(self) -> IngestConfig:
         return IngestConfig(
             tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s,
             use_videos=self.use_videos,
             writer=self.writer,
+            mapping=self.mapping or None,
+            control_rate_hz=None if self.control_rate_hz < 0 else self.control_rate_hz,
         )
 
 
@@ -83,7 +90,7 @@ def synced_episodes(
 ) -> MaterializeResult:
     src = storage.path("recordings", dataset.get().name)
     out = prepared(storage, dataset).synced_dir
-    rep = ingest([src], out, config.ingest_config(), progress=context.log.debug)
+    rep = ingest([src, *config.extra_sources], out, config.ingest_config(), progress=context.log.debug)
     d = rep.to_dict()
     return MaterializeResult(
         metadata={

@@ -6,7 +6,7 @@ from pipelines.prepare import PrepareResource, synced_episodes
 from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared
 from sim_eval import tracking as T
 from sim_eval.reports import validation_metrics, validation_plot
-from sim_eval.run_validation import validate_recordings
+from sim_eval.run_validation import replay_metrics, validate_recordings
 
 
 @asset(
@@ -25,8 +25,10 @@ def recorded_validation(
 ) -> MaterializeResult:
     data = prepared(storage, dataset)
     version = data.report()["fingerprint"]
-    results, per_episode = validate_recordings(data.episodes(), prepare.chunk_size)
-    metrics = validation_metrics(results)
+    results, per_episode, skipped = validate_recordings(data.episodes(), prepare.chunk_size)
+    for uid, why in skipped.items():
+        context.log.warning(f"recorded_validation: {uid} skipped ({why})")
+    metrics = validation_metrics(results) | replay_metrics(per_episode)
     cl = mlflow.client()
     tags = {
         T.POLICY_TAG: "recorded_validation",
@@ -40,6 +42,7 @@ def recorded_validation(
             "chunk_size": prepare.chunk_size,
             "metrics": metrics,
             "episodes": per_episode,
+            "skipped": skipped,
         }
         T.log_json_artifact(cl, rid, report, "recorded_validation.json")
         T.log_figure(cl, rid, validation_plot(results, "Recorded actions replayed in Drake"), "recorded_validation.png")
@@ -49,6 +52,8 @@ def recorded_validation(
             "executable_rate": metrics.get("drake/executable_rate", float("nan")),
             "chunks": int(metrics.get("drake/chunks", 0)),
             "per_robot": MetadataValue.json({r: metrics[f"drake/{r}/executable_rate"] for r in results}),
+            "replay": MetadataValue.json({k: v for k, v in metrics.items() if "/replay_" in k}),
+            "skipped": MetadataValue.json(skipped),
             "mlflow_run": rid,
         }
     )

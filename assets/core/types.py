@@ -82,10 +82,14 @@ class SourceProblem:
 class ReadResult:
     episodes: list[RawEpisode] = field(default_factory=list)
     problems: list[SourceProblem] = field(default_factory=list)
+    # Dataset-level lines worth reporting that belong to no one episode (e.g. a LeRobot info.json
+    # declaring a video key without files); ingest copies them into its report with the source.
+    notes: list[str] = field(default_factory=list)
 
     def extend(self, other: ReadResult) -> None:
         self.episodes.extend(other.episodes)
         self.problems.extend(other.problems)
+        self.notes.extend(other.notes)
 
 
 def calibration_record(

@@ -3,6 +3,10 @@
 Every input episode ends in exactly one place: kept (written to a dataset) or quarantined
 (with a reason and a message naming the file). A file that cannot be read at all counts as
 one quarantined input. Re-running on unchanged inputs with the same settings is a no-op.
+
+Robots are treated alike whatever the reader: an episode of a robot outside the embodiment
+registry is kept and flagged ``unregistered_robot`` (the report counts flags by kind); the ROS 2
+mapping must name its robot, and a bad mapping raises ``MappingError`` before any source is read.
 """
 
 from __future__ import annotations
@@ -19,15 +23,16 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from assets.core.files import atomic_write_bytes, sha256_file
-from assets.core.types import RawEpisode
+from assets.core.types import RawEpisode, ReadResult
 from assets.episodes.frames import FrameDecodeError
 from assets.episodes.lerobot_writer import WRITERS, EpisodeWriter, make_writer
 from assets.episodes.publish import remove_stale_builds
 from assets.episodes.sidecars import EPISODES_FILE
 from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode
+from assets.readers.lerobot_local import FOLDER_NOTE_KINDS
 from sim_eval.robots.registry import robot_names
 
-INGEST_VERSION = "3"  # part of the fingerprint: bump when the written datasets change (3: calibration sidecar)
+INGEST_VERSION = "4"  # part of the fingerprint: bump when the written datasets change (4: unregistered robots kept)
 REPORT_FILE = "ingest_report.json"
 LOCK_FILE = ".ingest.lock"
 
@@ -36,15 +41,22 @@ LOCK_FILE = ".ingest.lock"
 class IngestConfig:
     tolerance_s: float | None = None  # None: half a period of each stream
     use_videos: bool = True
-    mapping: str | None = None  # ROS 2 topic mapping (YAML)
+    mapping: str | None = None  # ROS 2 topic mapping (YAML); its content is part of the fingerprint
     writer: str = "stream"  # "stream" (fast, videos) or "lerobot" (LeRobotDataset.save_episode, the reference)
+    control_rate_hz: float | None = None  # control rate of RLDS shards that record none (None: they must record one)
 
     def __post_init__(self) -> None:
         if self.writer not in WRITERS:
             raise ValueError(f"unknown dataset writer '{self.writer}' (choose from {', '.join(WRITERS)})")
+        rate = self.control_rate_hz
+        if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0):
+            raise ValueError(f"control_rate_hz must be a positive number, got {rate!r}")
 
     def key(self) -> dict:
-        return asdict(self)
+        key = asdict(self)
+        if self.mapping is not None and Path(self.mapping).is_file():
+            key["mapping_sha256"] = sha256_file(Path(self.mapping))  # an edited mapping is a new ingest
+        return key
 
 
 @dataclass
@@ -53,6 +65,7 @@ class IngestReport:
     episodes_in: int = 0
     kept: list[dict] = field(default_factory=list)  # source, episode, robot, frames
     quarantined: list[dict] = field(default_factory=list)  # source, episode, reason, detail
+    notes: list[dict] = field(default_factory=list)  # source, note: the readers' dataset-level lines
     frames: int = 0
     datasets: dict[str, dict] = field(default_factory=dict)
     fingerprint: str = ""
@@ -62,25 +75,45 @@ class IngestReport:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["quarantine_reasons"] = dict(Counter(q["reason"] for q in self.quarantined))
+        d["flag_counts"] = self.flag_counts()
+        d["unregistered_robots"] = dict(
+            Counter(k["robot"] for k in self.kept if any(flag_kind(f) == UNREGISTERED for f in k.get("flags", [])))
+        )
         d["episodes_kept"] = len(self.kept)
         d["episodes_quarantined"] = len(self.quarantined)
         return d
+
+    def flag_counts(self) -> dict[str, int]:
+        """Kept episodes per flag kind (``flag_kind``); an episode with two flags of a kind counts once."""
+        return dict(Counter(kind for k in self.kept for kind in sorted({flag_kind(f) for f in k.get("flags", [])})))
 
     @property
     def conserved(self) -> bool:
         return len(self.kept) + len(self.quarantined) == self.episodes_in
 
 
+UNREGISTERED = "unregistered_robot"
+# Reader notes that say the source disagrees with its own metadata: the episode is kept, flagged.
+READER_FLAG_KINDS = FOLDER_NOTE_KINDS
+
+
+def flag_kind(flag: str) -> str:
+    """A flag's kind: the text before its first ':' (``joint_limit``, ``unregistered_robot``, ...)."""
+    return flag.split(":", 1)[0].strip()
+
+
 def expand_sources(sources: Iterable[str | Path]) -> list[Path]:
-    """Files and dataset folders to read. A folder with meta/info.json is one LeRobot dataset;
-    another folder contributes its *.mcap and *.tfrecord* files (recursively)."""
+    """Files and dataset folders to read. A folder with meta/info.json is one LeRobot dataset and a
+    rosbag2 folder (metadata.yaml and its split .mcap files) one bag; another folder contributes
+    its *.mcap and *.tfrecord* files and its rosbag2 bag folders (recursively, ``folder_sources``)."""
+    from assets.readers.rosbag2 import is_rosbag2_folder
+    from assets.readers.sources import folder_sources
+
     out: list[Path] = []
     for s in sources:
         p = Path(s)
-        if p.is_dir() and not (p / "meta" / "info.json").is_file():
-            out.extend(
-                sorted(q for q in p.rglob("*") if q.is_file() and (q.suffix == ".mcap" or ".tfrecord" in q.name))
-            )
+        if p.is_dir() and not (p / "meta" / "info.json").is_file() and not is_rosbag2_folder(p):
+            out.extend(folder_sources(p))
         else:
             out.append(p)
     return out
@@ -101,16 +134,27 @@ def fingerprint_inputs(paths: list[Path], cfg: IngestConfig) -> str:
     return h.hexdigest()[:20]
 
 
-def _requires_registry(raw: RawEpisode) -> bool:
-    # Our own recordings and mapped ROS 2 bags name registry robots; foreign datasets keep theirs.
-    return raw.source.suffix == ".mcap"
+def registry_flags(raw: RawEpisode, known: set[str] | None = None) -> list[str]:
+    """``unregistered_robot`` when the episode's robot is not in the embodiment registry (every
+    reader alike): the episode is kept, the Drake stages skip it."""
+    known = set(robot_names()) if known is None else known
+    if raw.robot in known:
+        return []
+    if not raw.robot:
+        return [f"{UNREGISTERED}: the source names no robot (its episodes go to the 'unknown' dataset)"]
+    return [
+        f"{UNREGISTERED}: robot '{raw.robot}' is not in the embodiment registry "
+        f"(register it in a robots YAML: docs/robots.md)"
+    ]
 
 
 def gate_and_sync(raws: list[RawEpisode], cfg: IngestConfig) -> tuple[list[SyncedEpisode], list[Quarantine]]:
+    """The quality gate and sync of a source's episodes: (kept, quarantined). A robot outside the
+    registry is no reason to quarantine: its episodes are kept with an ``unregistered_robot`` flag."""
     known = set(robot_names())
     kept, quarantined = [], []
     for raw in raws:
-        issues = quality_issues(raw, known if _requires_registry(raw) else None)
+        issues = quality_issues(raw)
         if issues:
             reason, detail = issues[0]
             quarantined.append(
@@ -127,6 +171,8 @@ def gate_and_sync(raws: list[RawEpisode], cfg: IngestConfig) -> tuple[list[Synce
         if post:
             quarantined.append(Quarantine(str(raw.source), raw.episode_key, post[0][0], post[0][1]))
             continue
+        ep.flags.extend(registry_flags(raw, known))
+        ep.flags.extend(p for p in raw.problems if flag_kind(p) in READER_FLAG_KINDS)
         ep.flags.extend(joint_limit_flags(ep))
         kept.append(ep)
     return kept, quarantined
@@ -141,7 +187,7 @@ def joint_limit_flags(ep: SyncedEpisode) -> list[str]:
     lo = np.asarray(ep.raw.embodiment["joint_lower"])
     hi = np.asarray(ep.raw.embodiment["joint_upper"])
     if ep.state.shape[1] != lo.size:
-        return [f"state width {ep.state.shape[1]} differs from the robot's {lo.size} joints"]
+        return [f"state_width: state width {ep.state.shape[1]} differs from the robot's {lo.size} joints"]
     bad = (ep.state < lo - 1e-6) | (ep.state > hi + 1e-6)
     if bad.any():
         k, j = map(int, np.argwhere(bad)[0])
@@ -165,12 +211,23 @@ def ingest(
     settings through the same path); the fingerprint does not know about it, so use a fresh folder."""
     cfg = cfg or IngestConfig()
     out_dir = Path(out_dir)
+    mapping = _checked_mapping(cfg)  # before anything is read or written
 
     def configured_writer(root: Path, robot: str) -> EpisodeWriter:
         return make_writer(root, robot, cfg.use_videos, cfg.writer, progress)
 
     with _exclusive(out_dir):
-        return _ingest(sources, out_dir, cfg, progress, force, writer_factory or configured_writer)
+        return _ingest(sources, out_dir, cfg, progress, force, writer_factory or configured_writer, mapping)
+
+
+def _checked_mapping(cfg: IngestConfig):
+    """The ROS 2 mapping, parsed and checked once before any source is read: a mapping that does
+    not name its robot, or is otherwise malformed, raises ``MappingError`` naming the file and key."""
+    if cfg.mapping is None:
+        return None
+    from assets.readers.ros2_mapping import load_mapping
+
+    return load_mapping(cfg.mapping, require_robot=True)
 
 
 class IngestBusyError(RuntimeError):
@@ -207,6 +264,7 @@ def _unchanged_report(report_path: Path, fp: str, progress) -> IngestReport | No
         episodes_in=old["episodes_in"],
         kept=old["kept"],
         quarantined=old["quarantined"],
+        notes=old.get("notes", []),
         frames=old["frames"],
         datasets=old["datasets"],
         fingerprint=fp,
@@ -220,11 +278,15 @@ def _ingest_source(
     report: IngestReport,
     writers: dict[str, EpisodeWriter],
     new_writer: Callable[[str], EpisodeWriter],
+    mapping=None,
 ) -> None:
     """Read, gate and sync one source and write its kept episodes; every episode lands in the report."""
     from assets.readers.sources import read_source
 
-    result = read_source(path, mapping=cfg.mapping)
+    result = read_source(
+        path, mapping=mapping if mapping is not None else cfg.mapping, control_rate_hz=cfg.control_rate_hz
+    )
+    add_read_notes(report, path, result)
     kept, quarantined = gate_and_sync(result.episodes, cfg)
     # A file with no readable episode is one quarantined input.
     for prob in result.problems:
@@ -263,6 +325,12 @@ def _ingest_source(
         report.frames += ep.n_ticks
 
 
+def add_read_notes(report: IngestReport, path: Path, result: ReadResult) -> None:
+    """Copy a source's dataset-level reader notes (``ReadResult.notes``) into the report."""
+    for note in getattr(result, "notes", None) or []:
+        report.notes.append({"source": str(path), "note": str(note)})
+
+
 def _remove_orphan_datasets(datasets_root: Path, current: dict) -> None:
     """Datasets of robots that no longer have kept episodes would be read as current: remove them."""
     if datasets_root.is_dir():
@@ -272,7 +340,7 @@ def _remove_orphan_datasets(datasets_root: Path, current: dict) -> None:
 
 
 def _ingest(
-    sources, out_dir: Path, cfg: IngestConfig, progress, force: bool, writer_factory: WriterFactory
+    sources, out_dir: Path, cfg: IngestConfig, progress, force: bool, writer_factory: WriterFactory, mapping=None
 ) -> IngestReport:
     t0 = time.perf_counter()
     paths = expand_sources(sources)
@@ -294,7 +362,7 @@ def _ingest(
     # one is written measured no faster on two cores: SVT-AV1 already keeps both busy.)
     try:
         for i, path in enumerate(paths):
-            _ingest_source(path, cfg, report, writers, lambda robot: writer_factory(datasets_root, robot))
+            _ingest_source(path, cfg, report, writers, lambda robot: writer_factory(datasets_root, robot), mapping)
             if progress and (i % 10 == 0 or i == len(paths) - 1):
                 progress(
                     f"ingest: read {i + 1}/{len(paths)} sources, {len(report.kept)} kept, "

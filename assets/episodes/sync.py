@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from assets.core.timebase import median_period_ns, nearest_within
 from assets.core.types import RawEpisode, TimedArray
 
 CLOCK_JUMP_FACTOR = 5.0  # a step > 5x the median period (or <= 0) is a clock jump
@@ -46,12 +47,6 @@ class Quarantine:
     detail: str
 
 
-def median_period_ns(t_ns: np.ndarray) -> float:
-    d = np.diff(t_ns)
-    d = d[d > 0]
-    return float(np.median(d)) if d.size else float("nan")
-
-
 def find_clock_jumps(t_ns: np.ndarray, factor: float = CLOCK_JUMP_FACTOR) -> list[int]:
     """Indices i where t[i+1] - t[i] is non-positive or more than ``factor`` median periods."""
     if t_ns.size < 3:
@@ -59,20 +54,6 @@ def find_clock_jumps(t_ns: np.ndarray, factor: float = CLOCK_JUMP_FACTOR) -> lis
     d = np.diff(t_ns.astype(np.int64))
     med = median_period_ns(t_ns)
     return [int(i) for i in np.where((d <= 0) | (d > factor * med))[0]]
-
-
-def nearest_within(ticks_ns: np.ndarray, sample_ns: np.ndarray, tol_ns: float) -> np.ndarray:
-    """For each tick, the index of the nearest sample within ``tol_ns`` (or -1)."""
-    if sample_ns.size == 0:
-        return np.full(ticks_ns.size, -1, dtype=np.int64)
-    pos = np.searchsorted(sample_ns, ticks_ns)
-    lo = np.clip(pos - 1, 0, sample_ns.size - 1)
-    hi = np.clip(pos, 0, sample_ns.size - 1)
-    d_lo = np.abs(ticks_ns - sample_ns[lo])
-    d_hi = np.abs(sample_ns[hi] - ticks_ns)
-    best = np.where(d_hi < d_lo, hi, lo)
-    dist = np.minimum(d_lo, d_hi)
-    return np.where(dist <= tol_ns, best, -1).astype(np.int64)
 
 
 def _align(ticks: np.ndarray, stream: TimedArray, tol_ns: float) -> tuple[np.ndarray, int, int]:
@@ -85,7 +66,10 @@ def _align(ticks: np.ndarray, stream: TimedArray, tol_ns: float) -> tuple[np.nda
 
 
 def quality_issues(raw: RawEpisode, known_robots: set[str] | None = None) -> list[tuple[str, str]]:
-    """Checks on the raw episode that quarantine it: (reason, detail) pairs, empty when fine."""
+    """Checks on the raw episode that quarantine it: (reason, detail) pairs, empty when fine.
+
+    ``known_robots`` adds an ``unknown_robot`` check for callers that want it; the ingest gate
+    passes none: an unregistered robot's episode is kept and flagged (``ingest.registry_flags``)."""
     src = f"{raw.source} [{raw.episode_key}]"
     out: list[tuple[str, str]] = []
     if known_robots is not None and raw.robot not in known_robots:

@@ -18,6 +18,16 @@ Videos are not decoded. Each camera becomes ``TimedImages(encoding="video:<mp4 p
 ``frame_indices[i]`` is the frame number inside the mp4 (``round(time * fps)``). The mp4 is
 probed (container metadata and packet timestamps, no decoding) so that a missing file, a frame
 count that differs from the rows, or an offset between row and video timestamps is reported.
+
+What ``info.json`` declares but the folder does not hold never costs an episode: each quirk is
+one dataset-level line, repeated in every episode's ``problems`` and prefixed by a stable kind
+so that it can be counted:
+
+- ``declared_video_missing:`` a declared video key without files (or, for one episode, its
+  missing file; ``lerobot_video.DECLARED_VIDEO_MISSING``);
+- ``declared_totals_mismatch:`` a total (``total_episodes``, ``total_frames``, ``total_tasks``,
+  and for v2 ``total_chunks``, ``total_videos``) that disagrees with the episode index, the
+  tasks table or the files.
 """
 
 from __future__ import annotations
@@ -36,14 +46,19 @@ from assets.core.feature_keys import ACTION, OBS_STATE
 from assets.core.files import sha256_file
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 from assets.readers.lerobot_video import (
+    DECLARED_VIDEO_MISSING,
     _embedded_images,
     _format_path,
     _video,
+    video_key_missing_note,
 )
 
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 # Bookkeeping columns: not signals.
 INDEX_COLUMNS = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+# Kind of the notes on an info.json total that disagrees with the folder (see the module docstring).
+DECLARED_TOTALS_MISMATCH = "declared_totals_mismatch"
+FOLDER_NOTE_KINDS = (DECLARED_VIDEO_MISSING, DECLARED_TOTALS_MISMATCH)
 
 
 class LeRobotFolderError(ValueError):
@@ -213,7 +228,10 @@ def read_lerobot(root: str | Path, probe_videos: bool = True) -> ReadResult:
 
     Returns:
         ``ReadResult``; unreadable metadata gives one ``SourceProblem`` for the folder, an
-        episode whose data cannot be read gives one for that episode.
+        episode whose data cannot be read gives one for that episode. What ``info.json``
+        declares but the folder lacks (video keys without files, totals that disagree) keeps
+        the episodes: one line per quirk in ``ReadResult.notes`` (``dataset_notes``), and the
+        same quirk, without the folder, in every episode's ``problems``.
     """
     root = Path(root)
     result = ReadResult()
@@ -249,17 +267,17 @@ def read_lerobot(root: str | Path, probe_videos: bool = True) -> ReadResult:
             )
             continue
         result.episodes.append(raw)
-    declared = ds.info.get("total_episodes")
-    if declared is not None and int(declared) != len(episodes):
-        result.problems.append(
-            SourceProblem(
-                root,
-                None,
-                "count_mismatch",
-                f"{root}: info.json declares {declared} episodes, the episode index lists {len(episodes)}",
-            )
-        )
+    result.notes.extend(dataset_notes(root, folder_notes))
     return result
+
+
+def dataset_notes(root: Path | str, folder_notes: list[str]) -> list[str]:
+    """One line per dataset-level quirk for the ingest report: ``<kind>: <root>: <what>``."""
+    out = []
+    for note in folder_notes:
+        kind, sep, what = note.partition(": ")
+        out.append(f"{kind}: {root}: {what}" if sep and kind in FOLDER_NOTE_KINDS else f"{root}: {note}")
+    return out
 
 
 def _open_dataset(root: Path, probe_videos: bool) -> tuple[_Dataset, list[dict], list[str]]:
@@ -272,7 +290,7 @@ def _open_dataset(root: Path, probe_videos: bool) -> tuple[_Dataset, list[dict],
     features = info["features"]
     video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
     image_keys = [k for k, f in features.items() if f.get("dtype") == "image"]
-    folder_notes = _folder_notes(root, info, version, episodes, video_keys)
+    folder_notes = _folder_notes(root, info, version, episodes, video_keys, tasks)
     if not fps > 0:
         raise LeRobotFolderError(root, f"meta/info.json: fps must be positive, got {info['fps']!r}")
     return _Dataset(root, info, version, fps, tasks, video_keys, image_keys, probe_videos), episodes, folder_notes
@@ -284,28 +302,57 @@ class _EpisodeError(ValueError):
         super().__init__(message)
 
 
-def _folder_notes(root: Path, info: dict, version: str, episodes: list[dict], video_keys: list[str]) -> list[str]:
-    """Dataset-level quirks, repeated in every episode's ``problems``."""
+def _folder_notes(
+    root: Path, info: dict, version: str, episodes: list[dict], video_keys: list[str], tasks: dict[int, str]
+) -> list[str]:
+    """Dataset-level quirks, repeated in every episode's ``problems`` (each starts with its kind)."""
     notes = []
     videos_dir = root / "videos"
     for vk in video_keys:
         pattern = f"{vk}/**/*.mp4" if version == "v3.0" else f"**/{vk}/*.mp4"
         if not (videos_dir.is_dir() and any(videos_dir.glob(pattern))):
-            notes.append(f"declared video key {vk} has no files")
-    if version != "v3.0":
-        expected_chunks = -(-len(episodes) // int(info.get("chunks_size") or 1000)) if episodes else 0
-        if "total_chunks" in info and int(info["total_chunks"]) != expected_chunks:
-            notes.append(
-                f"info.json declares total_chunks={info['total_chunks']} for {len(episodes)} episodes "
-                f"(expected {expected_chunks})"
-            )
-        if "total_videos" in info:
-            n_mp4 = sum(1 for _ in videos_dir.glob("**/*.mp4")) if videos_dir.is_dir() else 0
-            if int(info["total_videos"]) != n_mp4:
-                notes.append(
-                    f"info.json declares total_videos={info['total_videos']}; the folder has {n_mp4} mp4 files"
-                )
+            notes.append(video_key_missing_note(vk))
+    notes.extend(f"{DECLARED_TOTALS_MISMATCH}: {n}" for n in _totals_notes(root, info, version, episodes, tasks))
     return notes
+
+
+def _totals_notes(root: Path, info: dict, version: str, episodes: list[dict], tasks: dict[int, str]) -> list[str]:
+    """Each ``total_*`` of info.json that disagrees with the episode index, the tasks or the files."""
+    found: dict[str, tuple[int, str]] = {
+        "total_episodes": (len(episodes), f"the episode index lists {len(episodes)} episodes"),
+        "total_tasks": (len(tasks), f"the tasks table lists {len(tasks)} tasks"),
+    }
+    lengths = [ep.get("length") for ep in episodes]
+    if all(isinstance(n, int) and not isinstance(n, bool) for n in lengths):
+        found["total_frames"] = (sum(lengths), f"the episodes' lengths add up to {sum(lengths)} frames")
+    if version != "v3.0":
+        chunks_size = _count(info.get("chunks_size")) or 1000
+        chunks = -(-len(episodes) // chunks_size)
+        found["total_chunks"] = (chunks, f"{len(episodes)} episodes of {chunks_size} a chunk need {chunks}")
+        videos_dir = root / "videos"
+        n_mp4 = sum(1 for _ in videos_dir.glob("**/*.mp4")) if videos_dir.is_dir() else 0
+        found["total_videos"] = (n_mp4, f"the folder has {n_mp4} mp4 files")
+    notes = []
+    for key, (actual, what) in found.items():
+        if key not in info:
+            continue
+        declared = _count(info[key])
+        if declared is None:
+            notes.append(f"info.json declares {key}={info[key]!r}, not a count; {what}")
+        elif declared != actual:
+            notes.append(f"info.json declares {key}={declared}; {what}")
+    return notes
+
+
+def _count(value) -> int | None:
+    """A non-negative integer count (an int, or a float / string holding one), else None."""
+    if isinstance(value, bool):
+        return None
+    try:
+        n = float(value)
+    except (TypeError, ValueError):
+        return None
+    return int(n) if n.is_integer() and n >= 0 else None
 
 
 def _data_file_v2(root: Path, info: dict, idx: int, notes: list[str]) -> Path:

@@ -18,6 +18,21 @@ from assets.core.types import TimedImages
 if TYPE_CHECKING:  # the reader's per-dataset state, used here as a type only
     from assets.readers.lerobot_local import _Dataset
 
+# The kind that starts every note about a declared video an episode does not have (stable, so
+# the flags can be counted): the whole key without files, or this episode's file missing.
+DECLARED_VIDEO_MISSING = "declared_video_missing"
+
+
+def video_key_missing_note(vk: str) -> str:
+    """The dataset-level note for a declared video key with no files at all."""
+    return f"{DECLARED_VIDEO_MISSING}: declared video key {vk} has no files"
+
+
+def _episode_video_missing(vk: str, what: str, notes: list[str]) -> None:
+    """Note that this episode lacks its video for ``vk``, unless the whole key has no files (noted already)."""
+    if video_key_missing_note(vk) not in notes:
+        notes.append(f"{DECLARED_VIDEO_MISSING}: {what}")
+
 
 def probe_video(path: Path) -> dict:
     """Frame count, first/last packet time (s), fps, size of an mp4 — from its packets, not decoded."""
@@ -80,20 +95,19 @@ def _video_location(
     if ds.version != "v3.0":
         vpath = _video_file_v2(root, ds.info, idx, vk, notes)
         if vpath is None:
-            if not any(n == f"declared video key {vk} has no files" for n in notes):
-                notes.append(f"video file for {vk} episode {idx} not found")
+            _episode_video_missing(vk, f"video file for {vk} episode {idx} not found", notes)
             return None
         return vpath, 0.0, None
     ck = f"videos/{vk}/chunk_index"
     if ep.get(ck) is None:
-        notes.append(f"declared video key {vk} has no entry in the episode index")
+        _episode_video_missing(vk, f"declared video key {vk} has no entry in the episode index", notes)
         return None
     template = ds.info.get("video_path") or "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
     vpath = root / _format_path(
         template, video_key=vk, chunk_index=int(ep[ck]), file_index=int(ep[f"videos/{vk}/file_index"])
     )
     if not vpath.is_file():
-        notes.append(f"video file {vpath.relative_to(root)} for {vk} not found")
+        _episode_video_missing(vk, f"video file {vpath.relative_to(root)} for {vk} not found", notes)
         return None
     return vpath, float(ep.get(f"videos/{vk}/from_timestamp") or 0.0), ep.get(f"videos/{vk}/to_timestamp")
 

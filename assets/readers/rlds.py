@@ -1,28 +1,52 @@
 """Reader for RLDS / TFDS TFRecord episodes, without TensorFlow.
 
-Each record of an RLDS shard (``tfrecord.iter_tfrecord``: framing and CRC32C) is one
+Each record of an RLDS shard (``tfrecord.iter_records``: framing and CRC32C) is one
 ``tf.train.Example`` (``tf_example.parse_example``) holding one episode, whose feature keys are
 the flattened TFDS feature paths (``steps/observation/state`` holds ``n_steps * 7`` floats);
 ``features.json`` beside the file gives the per-step shapes. This module turns those features
-into ``RawEpisode`` records: steps, state and action, instruction, cameras, extras.
+into ``RawEpisode`` records: steps, state and action, instruction, cameras, extras; what the
+files beside the shard say (shapes, the dataset, the control rate) is ``rlds_meta``'s.
 
-RLDS has no timestamps: they are synthesized from the step index at the dataset's control
-rate (``KNOWN_DATASETS``; BridgeData V2 is recorded at 5 Hz), and every episode says so in
-``RawEpisode.problems``.
+RLDS has no timestamps: they are synthesized from the step index at the control rate, which
+comes from the dataset or from the caller, never from an assumption:
+
+1. a rate the dataset records: ``episode_metadata/<key>`` of the episode, else a top-level (or
+   ``metadata``) ``<key>`` of ``dataset_info.json`` or TFDS's ``metadata.json`` beside the
+   shard, ``<key>`` one of ``rlds_meta.RATE_KEYS`` (BridgeData V2 records none: its
+   ``dataset_info.json``, ``features.json`` and ``episode_metadata`` were searched);
+2. the caller's ``control_rate_hz`` (the user's ``--control-rate``);
+3. else the file's episodes are not read: one ``SourceProblem`` (``no_control_rate``) names
+   the file and says to pass ``--control-rate HZ``, with the published rate of a dataset in
+   ``rlds_meta.KNOWN_DATASETS`` as a hint (``KNOWN_DATASETS`` still gives the robot and the
+   action convention).
+
+Every episode says where its rate came from in ``RawEpisode.problems``.
+
+A record whose payload CRC fails is one ``bad_crc`` problem and reading goes on at the next
+record; damage to the framing itself (a bad length CRC, a cut) ends the file there, keeping
+the episodes read before it.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from assets.core.files import sha256_file
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
+from assets.readers.rlds_meta import (
+    _declared_shard_length,
+    _episode_rate,
+    _metadata,
+    _MetadataError,
+    _no_rate_detail,
+    _positive,
+    _Shard,
+    _shard,
+)
 from assets.readers.tf_example import ExampleError, FeatureValue, parse_example
-from assets.readers.tfrecord import TFRecordError, iter_tfrecord
+from assets.readers.tfrecord import TFRecordError, iter_records
 
 STEPS = "steps/"
 STATE_KEY = "steps/observation/state"
@@ -37,89 +61,8 @@ BLANK_PTP = 2  # a camera whose decoded frames vary by at most this many grey le
 ExampleDict = dict[str, FeatureValue]  # parse_example's result
 
 
-@dataclass(frozen=True)
-class DatasetDefaults:
-    """What the files of a known dataset do not carry themselves."""
-
-    robot: str
-    control_rate_hz: float
-    note: str
-    action_convention: str | None = None
-    action_note: str | None = None
-
-
-# Control rates are not stored in RLDS; these are the datasets' published values.
-KNOWN_DATASETS: dict[str, DatasetDefaults] = {
-    "bridge_dataset": DatasetDefaults(
-        robot="widowx_250",
-        control_rate_hz=5.0,
-        note="BridgeData V2 (WidowX 250) is recorded at 5 Hz (Walke et al. 2023; Open X-Embodiment table)",
-        action_convention="ee_delta",
-        action_note="action taken as end-effector delta (dx, dy, dz, droll, dpitch, dyaw, gripper): the rotation "
-        "part is a roll-pitch-yaw delta, not a rotation vector",
-    ),
-}
-
-
-# ---------------------------------------------------------------------------------------------
-# features.json: per-step shapes of the flattened keys
-
-
-def step_shapes(features_json: dict) -> dict[str, dict]:
-    """{flattened key: {"shape": [...], "kind": "tensor" | "image" | "text" | "scalar", "dtype": ...}}."""
-    out: dict[str, dict] = {}
-
-    def walk(node: dict, prefix: str) -> None:
-        if "featuresDict" in node:
-            for k, v in node["featuresDict"]["features"].items():
-                walk(v, f"{prefix}{k}/")
-        elif "sequence" in node:
-            walk(node["sequence"]["feature"], prefix)
-        else:
-            out[prefix.rstrip("/")] = _leaf_shape(node)
-
-    walk(features_json, "")
-    return out
-
-
-def _leaf_shape(node: dict) -> dict:
-    if "image" in node:
-        dims = [int(d) for d in node["image"]["shape"]["dimensions"]]
-        return {
-            "kind": "image",
-            "shape": dims,
-            "dtype": node["image"].get("dtype"),
-            "encoding": node["image"].get("encodingFormat", "png"),
-        }
-    if "tensor" in node:
-        dims = [int(d) for d in node["tensor"].get("shape", {}).get("dimensions", [])]
-        return {"kind": "tensor" if dims else "scalar", "shape": dims, "dtype": node["tensor"].get("dtype")}
-    if node.get("pythonClassName", "").endswith("Text") or "text" in node:
-        return {"kind": "text", "shape": [], "dtype": "string"}
-    return {"kind": "unknown", "shape": [], "dtype": None}
-
-
 # ---------------------------------------------------------------------------------------------
 # one shard
-
-
-@dataclass(frozen=True)
-class _Shard:
-    """What every episode of one file shares."""
-
-    path: Path
-    sha256: str
-    shapes: dict[str, dict]
-    rate: float | None
-    period_ns: int
-    robot: str | None
-    known: DatasetDefaults | None
-    notes: tuple[str, ...]  # repeated in every episode's problems
-    check_images: bool
-
-
-class _MetadataError(ValueError):
-    pass
 
 
 def read_rlds(
@@ -134,15 +77,26 @@ def read_rlds(
     Args:
         path: the ``*.tfrecord-XXXXX-of-YYYYY`` file; ``features.json`` and ``dataset_info.json``
             are looked up beside it.
-        control_rate_hz: rate used to synthesize timestamps; defaults to the dataset's known rate.
+        control_rate_hz: the user's ``--control-rate``: used to synthesize timestamps when the
+            dataset records no rate of its own (a recorded rate wins, and a different one given
+            here is noted). With neither, the file's episodes are not read: one
+            ``no_control_rate`` problem says so.
         robot: robot name to record; defaults to the dataset's known robot.
         check_crc: verify both CRC32Cs of every record.
         check_images: decode every frame (undecodable frames are dropped and reported; blank
             cameras are reported).
 
     Returns:
-        ``ReadResult``; a file that cannot be framed or parsed gives a ``SourceProblem``.
+        ``ReadResult``. A record whose payload CRC fails is one ``bad_crc`` problem for that
+        record and the records after it are read; a record that cannot be parsed is one
+        problem for that record; damaged framing (bad length CRC, truncation) ends the file
+        with one problem saying where, keeping the episodes before it.
+
+    Raises:
+        ValueError: ``control_rate_hz`` is not a positive number.
     """
+    if control_rate_hz is not None and not _positive(control_rate_hz):
+        raise ValueError(f"control_rate_hz must be a positive number, got {control_rate_hz!r}")
     path = Path(path)
     result = ReadResult()
     if not path.is_file():
@@ -150,26 +104,43 @@ def read_rlds(
     if path.stat().st_size == 0:
         return _with_problem(result, path, "empty_file", f"{path}: empty file")
     try:
-        features, info = _metadata(path)
-        shard = _shard(path, features, info, control_rate_hz, robot, check_images)
+        features, info, extra = _metadata(path)
+        shard = _shard(path, features, info, extra, control_rate_hz, robot, check_images)
     except _MetadataError as exc:
         return _with_problem(result, path, "bad_metadata", str(exc))
+    declared = _declared_shard_length(info, path)
+    progress = _Progress()
     try:
-        _read_records(shard, check_crc, result)
+        _read_records(shard, check_crc, result, progress)
     except TFRecordError as exc:
-        _with_problem(result, path, exc.reason, str(exc))
+        _with_problem(result, path, exc.reason, _framing_detail(exc, progress, declared))
     except OSError as exc:
         _with_problem(result, path, "unreadable_file", f"{path}: cannot read ({exc})")
-    declared = _declared_shard_length(info, path)
-    if declared is not None and not result.problems and declared != len(result.episodes):
-        _with_problem(
-            result,
-            path,
-            "count_mismatch",
-            f"{path}: dataset_info.json declares {declared} episodes "
-            f"in this shard, the file holds {len(result.episodes)}",
-        )
+    else:
+        if declared is not None and declared != progress.records:
+            _with_problem(
+                result,
+                path,
+                "count_mismatch",
+                f"{path}: dataset_info.json declares {declared} episodes "
+                f"in this shard, the file holds {progress.records} records",
+            )
+    if progress.no_rate:
+        _with_problem(result, path, "no_control_rate", _no_rate_detail(shard, progress.no_rate))
     return result
+
+
+@dataclass
+class _Progress:
+    records: int = 0  # records framed (read or quarantined)
+    no_rate: int = 0  # episodes not read for want of a control rate
+
+
+def _framing_detail(exc: TFRecordError, progress: _Progress, declared: int | None) -> str:
+    """The framing error, where it leaves the file and what was read before it."""
+    where = f"record {exc.index}" if exc.index is not None else "a record"
+    of = f" of the {declared} dataset_info.json declares for this shard" if declared is not None else ""
+    return f"{exc} ({where}); the file cannot be read past it: the {progress.records} record(s) before it{of} were read"
 
 
 def _with_problem(result: ReadResult, path: Path, reason: str, detail: str, key: str | None = None) -> ReadResult:
@@ -177,87 +148,36 @@ def _with_problem(result: ReadResult, path: Path, reason: str, detail: str, key:
     return result
 
 
-def _load_json(path: Path) -> dict | None:
-    if not path.is_file():
-        return None
-    return json.loads(path.read_text())
-
-
-def _metadata(path: Path) -> tuple[dict | None, dict]:
-    """``features.json`` (or None) and ``dataset_info.json`` (or {}) beside the shard."""
-    try:
-        return _load_json(path.parent / "features.json"), _load_json(path.parent / "dataset_info.json") or {}
-    except (json.JSONDecodeError, OSError, UnicodeDecodeError) as exc:
-        raise _MetadataError(
-            f"{path}: unreadable features.json / dataset_info.json beside it ({type(exc).__name__}: {exc})"
-        ) from exc
-
-
-def _shard(
-    path: Path, features: dict | None, info: dict, control_rate_hz: float | None, robot: str | None, check_images: bool
-) -> _Shard:
-    try:
-        shapes = step_shapes(features) if features else {}
-    except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise _MetadataError(
-            f"{path}: unreadable features.json / dataset_info.json beside it ({type(exc).__name__}: {exc})"
-        ) from exc
-    known = KNOWN_DATASETS.get(str(info.get("name", "")))
-    notes: list[str] = []
-    if not features:
-        notes.append(f"no features.json beside {path.name}: state/action widths are inferred from the step count")
-    rate = control_rate_hz or (known.control_rate_hz if known else None)
-    if rate is None:
-        notes.append(
-            "control rate unknown (not in the file, dataset not in KNOWN_DATASETS, none given): "
-            "timestamps are the step index in seconds (1 Hz placeholder)"
-        )
-        period_ns = 1_000_000_000
-    else:
-        period_ns = int(round(1e9 / rate))
-        why = known.note if (known and not control_rate_hz) else "rate given by the caller"
-        notes.append(f"RLDS carries no timestamps: synthesized from the step index at {rate:g} Hz ({why})")
-    return _Shard(
-        path=path,
-        sha256=sha256_file(path),
-        shapes=shapes,
-        rate=rate,
-        period_ns=period_ns,
-        robot=robot or (known.robot if known else None),
-        known=known,
-        notes=tuple(notes),
-        check_images=check_images,
-    )
-
-
-def _read_records(shard: _Shard, check_crc: bool, result: ReadResult) -> None:
-    """One episode (or one problem) per record; framing errors raise ``TFRecordError``."""
+def _read_records(shard: _Shard, check_crc: bool, result: ReadResult, progress: _Progress) -> None:
+    """One episode (or one problem) per record, a record with a bad payload CRC included;
+    framing errors raise ``TFRecordError`` (``progress`` says how far it got)."""
     path = shard.path
-    for index, (offset, payload) in enumerate(iter_tfrecord(path, check_crc=check_crc)):
+    for rec in iter_records(path, check_crc=check_crc):
+        progress.records += 1
+        index, offset = rec.index, rec.offset
         key = f"episode_{index:06d}"
+        if rec.error is not None:
+            _with_problem(
+                result,
+                path,
+                rec.error.reason,
+                f"{path}: record {index} at byte {offset}: {rec.error.problem}; record skipped, "
+                f"reading resumed at the next record (byte {rec.end})",
+                key,
+            )
+            continue
         try:
-            ex = parse_example(payload, path)
+            ex = parse_example(rec.payload, path)
         except ExampleError as exc:
             _with_problem(result, path, exc.reason, f"{path}: record {index} at byte {offset}: {exc.problem}", key)
             continue
         ep = _episode(shard, key, ex)
-        if isinstance(ep, SourceProblem):
+        if ep is None:
+            progress.no_rate += 1
+        elif isinstance(ep, SourceProblem):
             result.problems.append(ep)
         else:
             result.episodes.append(ep)
-
-
-def _declared_shard_length(info: dict, path: Path) -> int | None:
-    """The shard length dataset_info.json declares for this file (split + shard index from its name)."""
-    for split in info.get("splits", []):
-        tag = f"-{split.get('name')}.tfrecord-"
-        if tag in path.name:
-            try:
-                shard = int(path.name.rsplit("-", 3)[-3])
-                return int(split["shardLengths"][shard])
-            except (ValueError, IndexError, KeyError):
-                return None
-    return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -268,15 +188,20 @@ class _ShapeError(ValueError):
     pass
 
 
-def _episode(shard: _Shard, key: str, ex: ExampleDict) -> RawEpisode | SourceProblem:
+def _episode(shard: _Shard, key: str, ex: ExampleDict) -> RawEpisode | SourceProblem | None:
+    """The record's episode, or the problem that keeps it out; None: no control rate for it."""
     path, src = shard.path, f"{shard.path} [{key}]"
+    notes = list(shard.notes)
+    meta = {k[len(METADATA_PREFIX) :]: v for k, v in ex.items() if k.startswith(METADATA_PREFIX)}
+    rate = _episode_rate(shard, meta, notes)
+    if rate is None:
+        return None
     if STATE_KEY not in ex and ACTION_KEY not in ex:
         return SourceProblem(path, key, "missing_modality", f"{src}: no {STATE_KEY} or {ACTION_KEY} feature")
     n_steps = _n_steps(ex)
     if n_steps is None:
         return SourceProblem(path, key, "bad_shape", f"{src}: cannot tell the number of steps")
-    t_ns = np.arange(n_steps, dtype=np.int64) * shard.period_ns
-    notes = list(shard.notes)
+    t_ns = np.arange(n_steps, dtype=np.int64) * int(round(1e9 / rate))
     try:
         state = _step_tensor(ex, STATE_KEY, t_ns, shard.shapes, notes, src)
         action = _step_tensor(ex, ACTION_KEY, t_ns, shard.shapes, notes, src)
@@ -284,7 +209,6 @@ def _episode(shard: _Shard, key: str, ex: ExampleDict) -> RawEpisode | SourcePro
         return SourceProblem(path, key, "bad_shape", str(exc))
     _name_state(state, notes)
     instruction = _instruction(ex, notes)
-    meta = {k[len(METADATA_PREFIX) :]: v for k, v in ex.items() if k.startswith(METADATA_PREFIX)}
     images = _cameras(ex, t_ns, shard, meta, notes, src)
     extras = _extras(ex, t_ns, shard.shapes, notes)
     known = shard.known
@@ -295,7 +219,7 @@ def _episode(shard: _Shard, key: str, ex: ExampleDict) -> RawEpisode | SourcePro
         source_sha256=shard.sha256,
         episode_key=key,
         robot=shard.robot,
-        control_rate_hz=shard.rate,
+        control_rate_hz=rate,
         instruction=instruction,
         state=state,
         action=action,

@@ -2,10 +2,14 @@
 
 ROS 2 bags carry no notion of "state" or "action": a mapping says which topic is which::
 
-    robot: panda                 # optional: registry name or the source's robot type
+    robot: panda                 # the robot the bag records: a registry name (`xembody robots`) or
+                                 #   the robot's own name (ingested and flagged unregistered_robot)
     control_rate_hz: 15          # optional
     instruction: "pick up the red cube"   # optional; a topic mapped to `instruction` wins
     action_convention: joint_position     # optional: joint_position | ee_delta
+    action_from: next_state      # optional, for bags without a command topic: the action of tick t
+                                 #   is the state of tick t+1 (joint positions, then the gripper if
+                                 #   mapped); the last tick has no next state and is dropped
     topics:
       /joint_states:
         feature: observation.state   # observation.state | action | observation.images.<cam>
@@ -31,7 +35,9 @@ ROS 2 bags carry no notion of "state" or "action": a mapping says which topic is
         stamp: log_time              # auto (header.stamp when set, else log time) | header | log_time
 Feature names are LeRobot's feature keys (``feature_keys``) plus ``ee_pose``, ``gripper``,
 ``instruction`` and ``extras.<name>``. Every problem raises ``MappingError`` naming the file (or
-origin) and the key.
+origin) and the key. ``robot`` is required where the mapping is used to ingest
+(``load_mapping(path, require_robot=True)``, as ``ingest`` does before reading any bag); the
+readers also accept a mapping without it (to inspect a bag).
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ FEATURES = (OBS_STATE, ACTION, "ee_pose", "gripper", "instruction")
 FEATURE_PREFIXES = (OBS_IMAGES_PREFIX, "extras.")
 STAMP_MODES = ("auto", "header", "log_time")
 ACTION_CONVENTIONS = ("joint_position", "ee_delta")
+ACTION_FROM = ("next_state",)  # derived actions: the next tick's observation.state (LeRobot's convention)
 _PATH_RE = re.compile(r"^[A-Za-z_]\w*(\[-?\d*(:-?\d*)?\])*(\.[A-Za-z_]\w*(\[-?\d*(:-?\d*)?\])*)*$")
 
 
@@ -93,6 +100,7 @@ class Ros2Mapping:
     control_rate_hz: float | None = None
     instruction: str | None = None
     action_convention: str | None = None
+    action_from: str | None = None  # "next_state": the action is derived from the state (ACTION_FROM)
 
     def for_feature(self, feature: str) -> list[TopicMapping]:
         return [t for t in self.topics if t.feature == feature]
@@ -109,7 +117,11 @@ class Ros2Mapping:
 
 
 EMPTY_MAPPING = Ros2Mapping()
-_TOP_KEYS = {"topics", "robot", "control_rate_hz", "instruction", "action_convention"}
+_ROBOT_NEEDED = (
+    "name the robot the bag records, e.g. 'robot: panda' (a registry name, see `xembody robots`; "
+    "another name is ingested and flagged unregistered_robot)"
+)
+_TOP_KEYS = {"topics", "robot", "control_rate_hz", "instruction", "action_convention", "action_from"}
 _TOPIC_KEYS = {
     "feature",
     "fields",
@@ -125,8 +137,9 @@ _POSE_KEYS = {"xyz", "quat_wxyz"}
 _TF_KEYS = {"tf", "base_frame", "camera_frame"}
 
 
-def load_mapping(path: str | Path) -> Ros2Mapping:
-    """Load a YAML topic mapping; raises ``MappingError`` naming the file and the bad key."""
+def load_mapping(path: str | Path, require_robot: bool = False) -> Ros2Mapping:
+    """Load a YAML topic mapping; raises ``MappingError`` naming the file and the bad key
+    (``require_robot``: a mapping without ``robot`` is one, as ingest needs it)."""
     import yaml
 
     path = Path(path)
@@ -140,19 +153,24 @@ def load_mapping(path: str | Path) -> Ros2Mapping:
         raise MappingError(path, f"not valid YAML{where} ({getattr(exc, 'problem', exc)})") from exc
     except (OSError, UnicodeDecodeError) as exc:
         raise MappingError(path, f"cannot read the mapping ({exc})") from exc
-    return parse_mapping(data, origin=path)
+    return parse_mapping(data, origin=path, require_robot=require_robot)
 
 
-def parse_mapping(data, origin: Path | str = "<mapping>") -> Ros2Mapping:
-    """Validate a mapping given as a dict (the YAML document); see the module docstring."""
+def parse_mapping(data, origin: Path | str = "<mapping>", require_robot: bool = False) -> Ros2Mapping:
+    """Validate a mapping given as a dict (the YAML document); see the module docstring.
+    ``require_robot``: a missing ``robot`` key is a ``MappingError`` too."""
     if data is None:
+        if require_robot:
+            raise MappingError(origin, f"the mapping is empty; it needs at least {_ROBOT_NEEDED}")
         return EMPTY_MAPPING
     if not isinstance(data, dict):
         raise MappingError(origin, f"the mapping must be a YAML mapping (key: value), got {type(data).__name__}")
     _reject_unknown_keys(origin, "", data, _TOP_KEYS, "top-level ")
     robot = data.get("robot")
-    if robot is not None and not isinstance(robot, str):
-        raise MappingError(origin, f"'robot' must be a string, got {robot!r}")
+    if robot is not None and not (isinstance(robot, str) and robot.strip()):
+        raise MappingError(origin, f"'robot' must be a non-empty string, got {robot!r}")
+    if robot is None and require_robot:
+        raise MappingError(origin, f"key 'robot' is missing: {_ROBOT_NEEDED}")
     rate = data.get("control_rate_hz")
     if rate is not None:
         if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0:
@@ -164,6 +182,17 @@ def parse_mapping(data, origin: Path | str = "<mapping>") -> Ros2Mapping:
     conv = data.get("action_convention")
     if conv is not None and conv not in ACTION_CONVENTIONS:
         raise MappingError(origin, f"'action_convention' must be one of {list(ACTION_CONVENTIONS)}, got {conv!r}")
+    action_from = data.get("action_from")
+    if action_from is not None and action_from not in ACTION_FROM:
+        raise MappingError(
+            origin,
+            f"'action_from' must be one of {list(ACTION_FROM)} (the next tick's {OBS_STATE}), got {action_from!r}; "
+            f"leave it out to map the action from a topic",
+        )
+    if action_from is not None and conv not in (None, "joint_position"):
+        raise MappingError(
+            origin, f"'action_from: {action_from}' gives joint-position actions; 'action_convention' is {conv!r}"
+        )
     topics_raw = data.get("topics") or {}
     if not isinstance(topics_raw, dict):
         raise MappingError(origin, f"'topics' must map topic names to settings, got {type(topics_raw).__name__}")
@@ -177,7 +206,25 @@ def parse_mapping(data, origin: Path | str = "<mapping>") -> Ros2Mapping:
     cams = [t.feature for t in topics if t.feature.startswith(OBS_IMAGES_PREFIX)]
     if len(cams) != len(set(cams)):
         raise MappingError(origin, f"a camera feature is mapped from several topics: {sorted(cams)}")
-    return Ros2Mapping(tuple(topics), robot, rate, instruction, conv)
+    if action_from is not None:
+        commanded = [t.topic for t in topics if t.feature == ACTION]
+        if commanded:
+            raise MappingError(
+                origin,
+                f"'action_from: {action_from}' derives the action, but topic '{commanded[0]}' is mapped to "
+                f"{ACTION} too; keep one of them",
+            )
+        if not any(t.feature == OBS_STATE for t in topics):
+            raise MappingError(origin, f"'action_from: {action_from}' needs a topic mapped to {OBS_STATE}")
+        conv = "joint_position"
+    return Ros2Mapping(
+        tuple(topics),
+        robot=robot,
+        control_rate_hz=rate,
+        instruction=instruction,
+        action_convention=conv,
+        action_from=action_from,
+    )
 
 
 def _reject_unknown_keys(origin, where: str, data: dict, allowed: frozenset | set, kind: str = "") -> None:

@@ -16,6 +16,14 @@ its pose from the mapping or a TF topic.
 Every file that opens gives one ``RawEpisode`` (keyed by the file stem) whose ``declared``
 holds the per-topic message counts of the file's statistics record; decoder failures, CRC
 errors and truncation become ``SourceProblem`` records naming the file, topic and schema.
+
+A rosbag2 folder (``metadata.yaml`` + split files, one episode) is read by ``rosbag2.read_rosbag2``
+with the scanning and decoding of this module.
+
+``action_from: next_state`` in the mapping derives the action from the state (bags without a
+command topic): action[t] = state[t+1] (the gripper's value at tick t+1 appended when a topic is
+mapped to ``gripper``), convention ``joint_position``; the last tick has no next state and is
+dropped (``declared["n_ticks"]`` says so too), noted in ``RawEpisode.problems``.
 """
 
 from __future__ import annotations
@@ -25,9 +33,12 @@ import io
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from assets.core.feature_keys import ACTION, OBS_IMAGES_PREFIX, OBS_STATE
 from assets.core.files import sha256_file
-from assets.core.types import RawEpisode, ReadResult, SourceProblem
+from assets.core.timebase import median_period_ns, nearest_within
+from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray
 from assets.readers.ros2_mapping import (
     MappingError,
     Ros2Mapping,
@@ -79,39 +90,77 @@ def read_ros2_mcap(
         undecodable schemas become ``SourceProblem`` records.
     """
     path = Path(path)
-    result = ReadResult()
     try:
         mp = as_mapping(mapping)
-        _check_file(path)
-        scan = _scan(path, mp.wanted_topics())
     except MappingError as exc:
-        return _with_problem(result, path, exc.reason, f"{path}: {exc}")
-    except _FileError as exc:
-        return _with_problem(result, path, exc.reason, str(exc))
+        return _with_problem(ReadResult(), path, exc.reason, f"{path}: {exc}")
+    wanted = mp.wanted_topics()
+    scans, bad = _scan_files([path], wanted)
+    if bad:
+        return _with_problem(ReadResult(), path, bad[0].reason, str(bad[0]))
+    result = ReadResult()
+    scan = scans[0][1]
     notes = _scan_notes(scan)
-    decoded = _decode_topics(path, scan, mp.wanted_topics(), result, notes)
+    decoded = _decode_topics(path, scan, wanted, result, notes, path.stem)
+    sha = sha256_file(path)
+    return _episode(result, path, path.stem, sha, mp, scan.counts, scan.declared_counts, decoded, verify_images, notes)
+
+
+def _scan_files(files: list[Path], wanted: set[str]) -> tuple[list[tuple[Path, _Scan]], list[_FileError]]:
+    """The scans of one recording's files (one file, or a bag's split files in order), and the
+    errors that keep them out: the cheap checks first, naming every missing or cut file at once."""
+    scans: list[tuple[Path, _Scan]] = []
+    bad = []
+    for f in files:
+        try:
+            _check_file(f)
+        except _FileError as exc:
+            bad.append(exc)
+    for f in files if not bad else []:
+        try:
+            scans.append((f, _scan(f, wanted)))
+        except _FileError as exc:
+            bad.append(exc)
+            break
+    return scans, bad
+
+
+def _episode(
+    result: ReadResult,
+    source: Path,
+    key: str,
+    sha256: str,
+    mp: Ros2Mapping,
+    counts: dict[str, int],
+    declared: dict[str, int] | None,
+    decoded: dict[str, tuple[_Topic, list]],
+    verify_images: bool,
+    notes: list[str],
+) -> ReadResult:
+    """One recording's episode from its decoded topics (of one file, or merged from a bag's files)."""
     ep = RawEpisode(
-        source=path,
-        source_sha256=sha256_file(path),
-        episode_key=path.stem,
+        source=source,
+        source_sha256=sha256,
+        episode_key=key,
         robot=mp.robot,
         control_rate_hz=mp.control_rate_hz,
         instruction=mp.instruction or "",
         state=None,
         action=None,
-        declared={"message_counts": scan.declared_counts if scan.declared_counts is not None else scan.counts},
+        declared={"message_counts": declared if declared is not None else counts},
         action_convention=mp.action_convention,
         problems=notes,
     )
-    _apply_mapping(ep, mp, scan, decoded, verify_images, result, notes)
-    _apply_calibration(ep, mp, scan, decoded, notes)
-    _declare_counts(ep, mp, scan.declared_counts)
+    _apply_mapping(ep, mp, counts, decoded, verify_images, result, notes)
+    _apply_calibration(ep, mp, counts, decoded, notes)
+    derived = _derive_action(ep, mp, notes)
+    _declare_counts(ep, mp, declared, derived)
     result.episodes.append(ep)
     return result
 
 
-def _with_problem(result: ReadResult, path: Path, reason: str, detail: str) -> ReadResult:
-    result.problems.append(SourceProblem(path, None, reason, detail))
+def _with_problem(result: ReadResult, path: Path, reason: str, detail: str, key: str | None = None) -> ReadResult:
+    result.problems.append(SourceProblem(path, key, reason, detail))
     return result
 
 
@@ -226,11 +275,7 @@ def _scan_notes(scan: _Scan) -> list[str]:
     if scan.profile not in ("ros2", None):
         notes.append(f"MCAP profile is '{scan.profile}', not 'ros2'")
     counts, declared = scan.counts, scan.declared_counts
-    summary = ", ".join(
-        f"{ch.topic} ({scan.schemas[ch.schema_id].name if ch.schema_id in scan.schemas else 'no schema'}): "
-        f"{counts[ch.topic]}"
-        for ch in scan.channels.values()
-    )
+    summary = ", ".join(f"{ch.topic} ({_schema_name(scan, ch)}): {counts[ch.topic]}" for ch in scan.channels.values())
     notes.append(f"topics: {summary or 'none'}")
     for t, n in (declared or {}).items():
         if counts.get(t, 0) != n:
@@ -238,8 +283,12 @@ def _scan_notes(scan: _Scan) -> list[str]:
     return notes
 
 
+def _schema_name(scan: _Scan, ch) -> str:
+    return scan.schemas[ch.schema_id].name if ch.schema_id in scan.schemas else "no schema"
+
+
 def _decode_topics(
-    path: Path, scan: _Scan, wanted: set[str], result: ReadResult, notes: list[str]
+    path: Path, scan: _Scan, wanted: set[str], result: ReadResult, notes: list[str], key: str | None = None
 ) -> dict[str, tuple[_Topic, list]]:
     """Decode every kept message: {mapped topic: (topic, messages with None for undecodable ones)}."""
     from mcap_ros2.decoder import DecoderFactory
@@ -249,7 +298,7 @@ def _decode_topics(
     for cid, tp in scan.topics.items():
         ch = scan.channels[cid]
         where = f"{path}: topic {tp.topic} (schema {tp.schema_name or 'none'}, {tp.schema_encoding or 'no'} encoding)"
-        dec = _decoder(factory, path, ch, scan.schemas.get(ch.schema_id), tp, where, wanted, result, notes)
+        dec = _decoder(factory, path, ch, scan.schemas.get(ch.schema_id), tp, where, wanted, result, notes, key)
         if dec is None:
             continue
         msgs, bad, first_err = [], [], None
@@ -264,7 +313,7 @@ def _decode_topics(
             result.problems.append(
                 SourceProblem(
                     path,
-                    path.stem,
+                    key or path.stem,
                     "undecodable_message",
                     f"{where}: {len(bad)} of {len(tp.data)} messages do not decode "
                     f"(first at #{bad[0]}: {first_err}); they are dropped",
@@ -276,7 +325,16 @@ def _decode_topics(
 
 
 def _decoder(
-    factory, path: Path, ch, sc, tp: _Topic, where: str, wanted: set[str], result: ReadResult, notes: list[str]
+    factory,
+    path: Path,
+    ch,
+    sc,
+    tp: _Topic,
+    where: str,
+    wanted: set[str],
+    result: ReadResult,
+    notes: list[str],
+    key: str | None = None,
 ):
     """The channel's CDR decoder, or None (a rejected schema or a non-CDR encoding is reported)."""
     err = io.StringIO()
@@ -288,7 +346,7 @@ def _decoder(
         result.problems.append(
             SourceProblem(
                 path,
-                path.stem,
+                key or path.stem,
                 "undecodable_schema",
                 f"{where}: the ROS 2 decoder rejects the schema "
                 f"({type(exc).__name__}: {exc}{'; ' + said if said else ''}); "
@@ -301,7 +359,7 @@ def _decoder(
             result.problems.append(
                 SourceProblem(
                     path,
-                    path.stem,
+                    key or path.stem,
                     "undecodable_schema",
                     f"{where}: no ROS 2 decoder for message encoding "
                     f"'{ch.message_encoding}'; its {tp.n} messages are not read",
@@ -315,14 +373,14 @@ def _decoder(
 def _apply_mapping(
     ep: RawEpisode,
     mp: Ros2Mapping,
-    scan: _Scan,
+    counts: dict[str, int],
     decoded: dict[str, tuple[_Topic, list]],
     verify_images: bool,
     result: ReadResult,
     notes: list[str],
 ) -> None:
     """Fill the episode's features from the mapped topics; a topic whose fields do not fit is a problem."""
-    path, counts = ep.source, scan.counts
+    path, key = ep.source, ep.episode_key
     for tm in mp.topics:
         if tm.topic not in counts:
             notes.append(f"mapped topic {tm.topic} ({tm.feature}) is not in the file")
@@ -334,31 +392,30 @@ def _apply_mapping(
         try:
             _apply(ep, tm, tp, msgs, verify_images, notes)
         except _MapError as exc:
-            result.problems.append(SourceProblem(path, path.stem, exc.reason, f"{where}: {exc}"))
+            result.problems.append(SourceProblem(path, key, exc.reason, f"{where}: {exc}"))
         except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:  # a message unlike its type
             result.problems.append(
                 SourceProblem(
                     path,
-                    path.stem,
+                    key,
                     "bad_field",
                     f"{where}: messages do not have the fields of a {tp.schema_name} ({type(exc).__name__}: {exc})",
                 )
             )
     for feat in (OBS_STATE, ACTION):
-        if not mp.for_feature(feat):
+        if not mp.for_feature(feat) and not (feat == ACTION and mp.action_from):
             notes.append(f"no topic mapped to {feat}")
 
 
 def _apply_calibration(
     ep: RawEpisode,
     mp: Ros2Mapping,
-    scan: _Scan,
+    counts: dict[str, int],
     decoded: dict[str, tuple[_Topic, list]],
     notes: list[str],
 ) -> None:
     """Each camera mapped with ``camera_info``: intrinsics (and extrinsics) into ``ep.calibration``.
     A calibration that cannot be read is a note, not a problem: the episode stays usable."""
-    counts = scan.counts
     for tm in mp.topics:
         if not tm.camera_info:
             continue
@@ -387,13 +444,51 @@ def _apply_calibration(
             ep.calibration[tm.feature[len(OBS_IMAGES_PREFIX) :]] = cal
 
 
-def _declare_counts(ep: RawEpisode, mp: Ros2Mapping, declared_counts: dict[str, int] | None) -> None:
-    """Ticks and frames the statistics record declares for the state topic and the one camera."""
+def _derive_action(ep: RawEpisode, mp: Ros2Mapping, notes: list[str]) -> bool:
+    """``action_from: next_state``: action[t] = state[t+1] (plus the gripper at tick t+1 when mapped);
+    the last tick, which has no next state, is dropped. True when the action was derived."""
+    if mp.action_from != "next_state":
+        return False
+    st = ep.state
+    if st is None or st.values.shape[0] < 2:
+        n = 0 if st is None else st.values.shape[0]
+        notes.append(f"action_from next_state: the state has {n} ticks, too few to derive an action from")
+        return False
+    values, names = st.values[1:], list(st.names) if st.names else None
+    grip = ep.extras.get("gripper")
+    with_gripper = ""
+    if grip is not None and grip.values.size:
+        tol = 0.5 * np.nanmax([median_period_ns(st.t_ns), median_period_ns(grip.t_ns), 0.0]) + 1e6
+        idx = nearest_within(st.t_ns[1:], grip.t_ns, tol)
+        g = np.where(idx >= 0, grip.values[np.clip(idx, 0, None), 0], np.nan)
+        values = np.column_stack([values, g])
+        names = names + ["gripper"] if names is not None else None
+        with_gripper = " and the gripper's"
+        if (idx < 0).any():
+            notes.append(
+                f"action_from next_state: no gripper value within {tol / 1e6:.1f} ms of {int((idx < 0).sum())} "
+                f"ticks (NaN in the action)"
+            )
+    ep.action = TimedArray(st.t_ns[:-1].copy(), np.array(values, dtype=np.float64), names)
+    ep.state = TimedArray(st.t_ns[:-1].copy(), st.values[:-1].copy(), st.names)
+    ep.action_convention = "joint_position"
+    notes.append(
+        f"action derived from {OBS_STATE} (action_from: next_state): action[t] = the state{with_gripper} at tick "
+        f"t+1; the last of {st.values.shape[0]} ticks has no next state and is dropped"
+    )
+    return True
+
+
+def _declare_counts(
+    ep: RawEpisode, mp: Ros2Mapping, declared_counts: dict[str, int] | None, derived: bool = False
+) -> None:
+    """Ticks and frames the statistics record declares for the state topic and the one camera (one
+    tick fewer when the action is derived from the next state: the last tick is dropped)."""
     if declared_counts is None:
         return
     st = mp.for_feature(OBS_STATE)
     if st and st[0].topic in declared_counts:
-        ep.declared["n_ticks"] = declared_counts[st[0].topic]
+        ep.declared["n_ticks"] = declared_counts[st[0].topic] - (1 if derived else 0)
     cams = [t for t in mp.topics if t.feature.startswith(OBS_IMAGES_PREFIX)]
     if len(cams) == 1 and cams[0].topic in declared_counts:
         ep.declared["n_frames"] = declared_counts[cams[0].topic]

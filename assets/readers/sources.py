@@ -3,12 +3,14 @@
 Detection, in order:
 
 - a folder with ``meta/info.json``: a LeRobot dataset (``lerobot_local.read_lerobot``);
+- a rosbag2 folder (``metadata.yaml`` listing the bag's split ``.mcap`` files, or only
+  ``<folder>_<n>.mcap`` files): ONE episode through ``mapping`` (``rosbag2.read_rosbag2``);
 - a file whose name contains ``.tfrecord``: an RLDS / TFDS shard (``rlds.read_rlds``);
 - an MCAP file (``.mcap`` or MCAP magic): the project's own schema when the header profile is
   ``xembody`` (``own_mcap.read_recording``, converted here), else ROS 2 through ``mapping``
   (``ros2_mcap.read_ros2_mcap``);
-- a folder of such files (an RLDS dataset folder, a rosbag2 folder, a folder of recordings):
-  each file in name order.
+- a folder of such files (an RLDS dataset folder, a folder of recordings or of rosbag2 bags):
+  each file, and each rosbag2 bag folder as one source, in name order (``folder_sources``).
 
 Every failure is a ``SourceProblem`` (file, reason kind, a message naming the file); no
 exception escapes from inside a library.
@@ -37,15 +39,18 @@ from assets.readers.own_mcap import Recording, RecordingError, read_recording
 from assets.readers.rlds import read_rlds
 from assets.readers.ros2_mapping import MappingError, Ros2Mapping, as_mapping
 from assets.readers.ros2_mcap import MCAP_MAGIC, mcap_profile, read_ros2_mcap
+from assets.readers.rosbag2 import is_rosbag2_folder, read_rosbag2
 
 MCAP_SUFFIX = ".mcap"
 
 
 def detect_format(path: str | Path) -> str | None:
-    """'lerobot' | 'rlds' | 'xembody_mcap' | 'ros2_mcap' | 'mcap' (other profile) | 'folder' | None."""
+    """'lerobot' | 'rosbag2' | 'rlds' | 'xembody_mcap' | 'ros2_mcap' | 'mcap' (other profile) | 'folder' | None."""
     path = Path(path)
     if path.is_dir():
-        return "lerobot" if is_lerobot_folder(path) else "folder"
+        if is_lerobot_folder(path):
+            return "lerobot"
+        return "rosbag2" if is_rosbag2_folder(path) else "folder"
     if not path.is_file():
         return None
     if ".tfrecord" in path.name:
@@ -63,13 +68,20 @@ def detect_format(path: str | Path) -> str | None:
     return None
 
 
-def read_source(path: str | Path, mapping: Ros2Mapping | dict | str | Path | None = None) -> ReadResult:
+def read_source(
+    path: str | Path,
+    mapping: Ros2Mapping | dict | str | Path | None = None,
+    control_rate_hz: float | None = None,
+) -> ReadResult:
     """Read any supported source into ``RawEpisode`` records.
 
     Args:
         path: a file or a dataset folder.
         mapping: the ROS 2 topic mapping (``Ros2Mapping``, dict or YAML path); used for ROS 2
-            MCAP files only.
+            MCAP files and rosbag2 folders only.
+        control_rate_hz: the control rate of RLDS shards (which record none; their timestamps
+            are synthesized from it); None: the reader's default for the dataset. Other formats
+            carry their own rate (ROS 2: the mapping's).
 
     Returns:
         ``ReadResult``: episodes plus a ``SourceProblem`` for every file or episode that could
@@ -77,7 +89,7 @@ def read_source(path: str | Path, mapping: Ros2Mapping | dict | str | Path | Non
     """
     path = Path(path)
     try:
-        return _read(path, mapping)
+        return _read(path, mapping, control_rate_hz)
     except Exception as exc:  # the last line of defence: report, never raise from deep inside a library
         return ReadResult(
             problems=[SourceProblem(path, None, "reader_error", f"{path}: reader failed ({type(exc).__name__}: {exc})")]
@@ -88,26 +100,34 @@ def _problem(path: Path, reason: str, detail: str) -> ReadResult:
     return ReadResult(problems=[SourceProblem(path, None, reason, detail)])
 
 
-def _read(path: Path, mapping) -> ReadResult:
+def _ros2_mapping(path: Path, mapping) -> Ros2Mapping | ReadResult:
+    try:
+        return as_mapping(mapping)
+    except MappingError as exc:
+        return _problem(path, exc.reason, f"{path}: {exc}")
+
+
+def _read(path: Path, mapping, control_rate_hz: float | None = None) -> ReadResult:
     if not path.exists():
         return _problem(path, "missing_file", f"{path}: file not found")
     if path.is_dir():
         if is_lerobot_folder(path):
             return read_lerobot(path)
-        return _read_folder(path, mapping)
+        if is_rosbag2_folder(path):
+            mp = _ros2_mapping(path, mapping)
+            return mp if isinstance(mp, ReadResult) else read_rosbag2(path, mp)
+        return _read_folder(path, mapping, control_rate_hz)
     if path.stat().st_size == 0:
         return _problem(path, "empty_file", f"{path}: empty file")
     fmt = detect_format(path)
     if fmt == "rlds":
-        return read_rlds(path)
+        # The keyword only when set, so a reader without it (or a stand-in) keeps working.
+        return read_rlds(path, control_rate_hz=control_rate_hz) if control_rate_hz is not None else read_rlds(path)
     if fmt == "xembody_mcap":
         return read_own_mcap(path)
     if fmt == "ros2_mcap":
-        try:
-            mp = as_mapping(mapping)
-        except MappingError as exc:
-            return _problem(path, exc.reason, f"{path}: {exc}")
-        return read_ros2_mcap(path, mp)
+        mp = _ros2_mapping(path, mapping)
+        return mp if isinstance(mp, ReadResult) else read_ros2_mcap(path, mp)
     if fmt == "mcap":
         return _problem(
             path,
@@ -121,15 +141,38 @@ def _read(path: Path, mapping) -> ReadResult:
     )
 
 
-def _read_folder(path: Path, mapping) -> ReadResult:
-    files = sorted(p for p in path.rglob("*") if p.is_file() and (".tfrecord" in p.name or p.suffix == MCAP_SUFFIX))
-    if not files:
+def folder_sources(path: str | Path) -> list[Path]:
+    """The sources inside a folder that is no dataset itself, in name order (recursively): every
+    ``*.mcap`` and ``*.tfrecord*`` file, except that a rosbag2 bag folder is one source (its
+    files are parts of one recording)."""
+    return _folder_sources(Path(path), set())
+
+
+def _folder_sources(path: Path, seen: set[Path]) -> list[Path]:
+    seen.add(path.resolve())
+    out: list[Path] = []
+    for p in sorted(path.iterdir()):
+        if p.is_dir():
+            if is_rosbag2_folder(p):
+                out.append(p)
+            elif p.resolve() not in seen:  # a link back up the tree is not walked twice
+                out.extend(_folder_sources(p, seen))
+        elif p.is_file() and (".tfrecord" in p.name or p.suffix == MCAP_SUFFIX):
+            out.append(p)
+    return out
+
+
+def _read_folder(path: Path, mapping, control_rate_hz: float | None = None) -> ReadResult:
+    sources = folder_sources(path)
+    if not sources:
         return _problem(
-            path, "unknown_format", f"{path}: folder holds no LeRobot meta/info.json, *.tfrecord* or *.mcap files"
+            path,
+            "unknown_format",
+            f"{path}: folder holds no LeRobot meta/info.json, rosbag2 metadata.yaml, *.tfrecord* or *.mcap files",
         )
     result = ReadResult()
-    for f in files:
-        result.extend(read_source(f, mapping))
+    for f in sources:
+        result.extend(read_source(f, mapping, control_rate_hz))
     note_duplicates(result.episodes)
     return result
 

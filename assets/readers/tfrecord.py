@@ -6,12 +6,22 @@ A TFRecord file is a sequence of records framed as::
 
 CRC32C (Castagnoli) comes from ``google_crc32c``; its C extension is used when present
 (``CRC32C_IMPLEMENTATION == "c"``), else the package's own pure-Python fallback (correct, slow).
+
+Damage is told apart by what it leaves readable (``iter_records``):
+
+- a bad payload CRC (or a damaged payload CRC field) spoils that record only: its length was
+  good (its own CRC matched), so the next record starts at a known offset. The record is
+  yielded with ``error`` set and reading goes on;
+- an unreadable length (bad length CRC, a header cut short, a length running past the end of
+  the file) leaves no next offset: ``TFRecordError`` is raised there, after the records before
+  it were yielded.
 """
 
 from __future__ import annotations
 
 import struct
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
@@ -24,16 +34,43 @@ _MASK_DELTA = 0xA282EAD8
 
 
 class TFRecordError(ValueError):
-    """A TFRecord file cannot be read; names the file, the byte offset and the problem.
+    """A TFRecord file (or one record of it) cannot be read; names the file, the byte offset and the problem.
 
     ``reason`` is the ``SourceProblem`` reason: ``bad_crc``, ``truncated_tfrecord`` or
-    ``corrupt_tfrecord``.
+    ``corrupt_tfrecord``. ``index`` is the record's number in the file (0-based) where known;
+    it is not part of the message.
     """
 
-    def __init__(self, path: Path | str, problem: str, reason: str = "corrupt_tfrecord", offset: int | None = None):
-        self.path, self.problem, self.reason, self.offset = Path(path), problem, reason, offset
+    def __init__(
+        self,
+        path: Path | str,
+        problem: str,
+        reason: str = "corrupt_tfrecord",
+        offset: int | None = None,
+        index: int | None = None,
+    ):
+        self.path, self.problem, self.reason, self.offset, self.index = Path(path), problem, reason, offset, index
         where = f" at byte {offset}" if offset is not None else ""
         super().__init__(f"{path}: {problem}{where}")
+
+
+@dataclass(frozen=True)
+class TFRecord:
+    """One framed record: its number in the file, its byte offset and its payload.
+
+    ``error`` is set (reason ``bad_crc``) when the payload's CRC32C does not match: the payload
+    is then the bytes as found, not to be trusted, and the next record was still reachable.
+    """
+
+    index: int
+    offset: int
+    payload: bytes
+    error: TFRecordError | None = None
+
+    @property
+    def end(self) -> int:
+        """Byte offset of the next record."""
+        return self.offset + HEADER_BYTES + len(self.payload) + FOOTER_BYTES
 
 
 def crc32c(data: bytes | bytearray | memoryview) -> int:
@@ -47,40 +84,61 @@ def masked_crc32c(data: bytes | bytearray | memoryview) -> int:
     return (((c >> 15) | (c << 17)) + _MASK_DELTA) & 0xFFFFFFFF
 
 
-def iter_tfrecord(path: Path | str, check_crc: bool = True) -> Iterator[tuple[int, bytes]]:
-    """Yield ``(byte offset, payload)`` per record; raises ``TFRecordError`` naming the file."""
+def iter_records(path: Path | str, check_crc: bool = True) -> Iterator[TFRecord]:
+    """Yield every record of the file, a record whose payload CRC fails included (``error`` set).
+
+    Raises ``TFRecordError`` (naming the file, the byte offset and the record index) where the
+    framing itself cannot be read: a header cut short, a bad length CRC, a length running past
+    the end of the file. The records before it have been yielded by then.
+    """
     path = Path(path)
     size = path.stat().st_size
     with open(path, "rb") as f:
-        pos = 0
+        pos, index = 0, 0
         while pos < size:
-            payload = _read_record(f, path, pos, size, check_crc)
-            yield pos, payload
-            pos += HEADER_BYTES + len(payload) + FOOTER_BYTES
+            f.seek(pos)
+            rec = _read_record(f, path, pos, size, check_crc, index)
+            yield rec
+            pos, index = rec.end, index + 1
 
 
-def _read_record(f: BinaryIO, path: Path, pos: int, size: int, check_crc: bool) -> bytes:
+def iter_tfrecord(path: Path | str, check_crc: bool = True) -> Iterator[tuple[int, bytes]]:
+    """Yield ``(byte offset, payload)`` per record; raises ``TFRecordError`` naming the file at the
+    first damaged record (a bad payload CRC included: ``iter_records`` reads past those)."""
+    for rec in iter_records(path, check_crc=check_crc):
+        if rec.error is not None:
+            raise rec.error
+        yield rec.offset, rec.payload
+
+
+def _read_record(f: BinaryIO, path: Path, pos: int, size: int, check_crc: bool, index: int) -> TFRecord:
     """Read the record starting at ``pos`` (the file is positioned there) and check its CRCs."""
     head = f.read(HEADER_BYTES)
     if len(head) < HEADER_BYTES:
         raise TFRecordError(
-            path, f"truncated record header ({len(head)} of {HEADER_BYTES} bytes)", "truncated_tfrecord", pos
+            path,
+            f"truncated record header ({len(head)} of {HEADER_BYTES} bytes)",
+            "truncated_tfrecord",
+            pos,
+            index,
         )
     (length,) = struct.unpack_from("<Q", head)
     (len_crc,) = struct.unpack_from("<I", head, 8)
     if check_crc and masked_crc32c(head[:8]) != len_crc:
-        raise TFRecordError(path, "bad CRC32C of the record length", "bad_crc", pos)
+        raise TFRecordError(path, "bad CRC32C of the record length", "bad_crc", pos, index)
     if pos + HEADER_BYTES + length + FOOTER_BYTES > size:
         raise TFRecordError(
             path,
             f"truncated record: length {length} runs past the end of the file ({size} bytes)",
             "truncated_tfrecord",
             pos,
+            index,
         )
     payload = f.read(length)
     tail = f.read(FOOTER_BYTES)
     if len(payload) != length or len(tail) != FOOTER_BYTES:
-        raise TFRecordError(path, "file ended inside a record", "truncated_tfrecord", pos)
+        raise TFRecordError(path, "file ended inside a record", "truncated_tfrecord", pos, index)
+    error = None
     if check_crc and masked_crc32c(payload) != struct.unpack("<I", tail)[0]:
-        raise TFRecordError(path, "bad CRC32C of the record payload", "bad_crc", pos)
-    return payload
+        error = TFRecordError(path, "bad CRC32C of the record payload", "bad_crc", pos, index)
+    return TFRecord(index, pos, payload, error)

@@ -32,6 +32,7 @@ class EpisodeArrays:
     episode_index: int
     convention: str
     features: dict[str, np.ndarray]  # name -> (T, D)
+    state_names: tuple[str, ...] = ()  # the names of the state columns where the dataset gives them
 
     @property
     def n_ticks(self) -> int:
@@ -47,6 +48,7 @@ def load_episodes(dataset_dir: Path) -> list[EpisodeArrays]:
         raise FileNotFoundError(f"{dataset_dir}: no parquet data files")
     table = pa.concat_tables([pq.read_table(f) for f in files])
     cols = [c for c in LOADED_FEATURES if c in table.column_names]
+    state_names = _column_names(dataset_dir, OBS_STATE)
     out = []
     ep_col = table.column("episode_index")
     for idx in sorted(meta):
@@ -61,9 +63,19 @@ def load_episodes(dataset_dir: Path) -> list[EpisodeArrays]:
                 episode_index=idx,
                 convention=m.get("action_convention") or "unknown",
                 features=feats,
+                state_names=state_names,
             )
         )
     return out
+
+
+def _column_names(dataset_dir: Path, key: str) -> tuple[str, ...]:
+    """A feature's column names from meta/info.json (a list, or LeRobot's ``{"motors": [...]}``)."""
+    info = dataset_dir / "meta" / "info.json"
+    names = json.loads(info.read_text()).get("features", {}).get(key, {}).get("names") if info.is_file() else None
+    if isinstance(names, dict):
+        names = next(iter(names.values()), None)
+    return tuple(str(n) for n in names) if isinstance(names, list) else ()
 
 
 def load_episode_info(dataset_dir: Path) -> dict[str, dict]:

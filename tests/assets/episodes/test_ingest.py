@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from assets.episodes.ingest import ingest
+from assets.episodes.ingest import IngestConfig, ingest
 from assets.generator.generator import episode_to_mcap, generate_episode
 from assets.generator.profiles import DefectRates, Profile
 
@@ -169,8 +169,8 @@ def test_undecodable_frames_are_quarantined_not_crashed_on(tmp_path, monkeypatch
 
     real = readers.read_source
 
-    def corrupt(path, mapping=None):
-        res = real(path, mapping)
+    def corrupt(path, mapping=None, **kw):
+        res = real(path, mapping, **kw)
         if Path(path).name == "b.mcap":
             for ep in res.episodes:
                 ep.images["rgb"].frames[3] = b"\xff\xd8garbage"
@@ -189,8 +189,10 @@ def test_real_bridge_rlds_ingests_to_lerobot_and_lerobot_edits_it(tmp_path, shar
     import sys
 
     src = shared_data("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
-    rep = ingest([src], tmp_path / "out")
+    rep = ingest([src], tmp_path / "out", IngestConfig(control_rate_hz=5.0))  # Bridge records no rate
     assert rep.episodes_in == 25 and len(rep.kept) == 25 and rep.frames == 250
+    # WidowX 250 is not a registry robot: kept and flagged, like every reader's unregistered robots.
+    assert rep.to_dict()["flag_counts"]["unregistered_robot"] == 25
     info = rep.datasets["widowx_250"]
     meta = json.loads((Path(info["path"]) / "meta/info.json").read_text())
     assert meta["codebase_version"] == "v3.0" and meta["total_episodes"] == 25 and meta["fps"] == 5

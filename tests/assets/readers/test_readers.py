@@ -142,7 +142,7 @@ def test_bad_protobuf_record_is_a_problem_naming_the_record(tmp_path):
     path = tmp_path / "x.tfrecord-00000-of-00001"
     good = encode_example({"steps/action": np.zeros(14, np.float32), "steps/is_first": np.array([1, 0])})
     write_tfrecord(path, [good, b"\x0a\x05\x0a"])
-    res = rlds.read_rlds(path)
+    res = rlds.read_rlds(path, control_rate_hz=10.0)
     assert len(res.episodes) == 1 and _reasons(res) == ["bad_protobuf"]
     p = res.problems[0]
     assert p.episode_key == "episode_000001" and p.detail.startswith(f"{path}: record 1 at byte ")
@@ -259,10 +259,10 @@ def read_rlds_checked(path, **kw):
     return res
 
 
-def test_rlds_unknown_rate_is_a_placeholder_that_says_so(rlds_file):
-    e = rlds.read_rlds(rlds_file).episodes[0]
-    assert e.control_rate_hz is None
-    assert any("control rate unknown" in p for p in e.problems)
+def test_rlds_without_a_rate_is_not_read_and_says_how_to_give_one(rlds_file):
+    res = rlds.read_rlds(rlds_file)
+    assert res.episodes == [] and _reasons(res) == ["no_control_rate"]
+    assert "--control-rate HZ" in res.problems[0].detail and str(rlds_file) in res.problems[0].detail
 
 
 def test_rlds_bad_crc_truncation_and_empty_file(rlds_file, tmp_path):
@@ -271,7 +271,7 @@ def test_rlds_bad_crc_truncation_and_empty_file(rlds_file, tmp_path):
     bad.parent.mkdir()
     data[200] ^= 0xFF  # inside the first payload
     bad.write_bytes(bytes(data))
-    res = read_source(bad)
+    res = read_source(bad, control_rate_hz=10.0)
     assert _reasons(res) == ["bad_crc"] and "payload" in res.problems[0].detail and bad.name in res.problems[0].detail
     data = bytearray(rlds_file.read_bytes())
     data[9] ^= 0x01  # the length CRC
@@ -289,7 +289,7 @@ def test_rlds_bad_crc_truncation_and_empty_file(rlds_file, tmp_path):
 @pytest.mark.shared
 def test_bridge_rlds_real_file(shared_data):
     path = shared_data("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
-    res = read_source(path)
+    res = read_source(path, control_rate_hz=5.0)
     assert res.problems == []
     assert len(res.episodes) == 25
     assert {e.declared["n_ticks"] for e in res.episodes} == {10}
@@ -326,7 +326,7 @@ def test_bridge_records_parse_and_reencode_to_the_same_features(shared_data):
 @pytest.mark.shared
 def test_bridge_folder_reads_both_shards_and_notes_the_duplicates(shared_data):
     folder = shared_data("bridge_widowx_rlds")
-    res = read_source(folder)
+    res = read_source(folder, control_rate_hz=5.0)
     assert res.problems == [] and len(res.episodes) == 50
     val = [e for e in res.episodes if "-val." in e.source.name]
     assert len(val) == 25 and all(any("likely a duplicate episode" in p for p in e.problems) for e in val)
@@ -436,7 +436,7 @@ def test_lerobot_v21_synthetic_folder(tmp_path):
     assert cam.encoding.startswith("video:") and Path(cam.encoding[len("video:") :]).is_file()
     assert len(cam.frames) == 6 and cam.frame_indices.tolist() == list(range(6))
     np.testing.assert_allclose(cam.frames, np.arange(6) / 10, atol=1e-6)
-    assert "declared video key observation.images.top has no files" in e0.problems
+    assert "declared_video_missing: declared video key observation.images.top has no files" in e0.problems
     assert "observation.images.wrist" not in e2.images
     assert any("video file for observation.images.wrist episode 2 not found" in p for p in e2.problems)
     assert e0.declared == {"n_ticks": 6, "n_frames": 6} and "next.done" in e0.extras
@@ -562,7 +562,7 @@ def test_gr1_lerobot_v2_real_folder(shared_data):
     for e in res.episodes:
         assert e.robot == "GR1ArmsOnly" and e.control_rate_hz == 20.0
         assert e.state.values.shape[1] == 44 and e.action.values.shape[1] == 44
-        assert "declared video key observation.images.egoview has no files" in e.problems
+        assert "declared_video_missing: declared video key observation.images.egoview has no files" in e.problems
         assert set(e.images) == {"observation.images.ego_view"}
         cam = e.images["observation.images.ego_view"]
         assert Path(cam.encoding[len("video:") :]).is_file() and (cam.height, cam.width) == (256, 256)
@@ -851,8 +851,8 @@ def test_ros2_real_samples_open_and_report_topic_counts(shared_data):
         for i in range(3)
     ]
     assert [r.episodes[0].declared["message_counts"]["/chatter"] for r in split] == [1324, 1324, 529]
-    wbag = read_source(root / "rosbag2_py/test/resources/mcap/wbag")  # a rosbag2 folder of 5 files
-    assert wbag.problems == [] and len(wbag.episodes) == 5
+    wbag = read_source(root / "rosbag2_py/test/resources/mcap/wbag")  # a rosbag2 folder of 5 files: one bag
+    assert wbag.problems == [] and [e.episode_key for e in wbag.episodes] == ["wbag"]
     assert sum(sum(e.declared["message_counts"].values()) for e in wbag.episodes) == 6074
     for e in talker.episodes + wbag.episodes:
         assert e.state is None and "no topic mapped to observation.state" in e.problems
