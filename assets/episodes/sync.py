@@ -75,9 +75,9 @@ def quality_issues(raw: RawEpisode, known_robots: set[str] | None = None) -> lis
     if known_robots is not None and raw.robot not in known_robots:
         out.append(("unknown_robot", f"{src}: robot '{raw.robot}' is not in the embodiment registry"))
     if raw.state is None or raw.state.values.size == 0:
-        out.append(("missing_modality", f"{src}: no state stream"))
+        out.append(("missing_modality", f"{src}: no state stream{_reader_note(raw, 'observation.state')}"))
     if raw.action is None or raw.action.values.size == 0:
-        out.append(("missing_modality", f"{src}: no action stream"))
+        out.append(("missing_modality", f"{src}: no action stream{_reader_note(raw, 'action')}"))
     if out:
         return out
     n = raw.state.values.shape[0]
@@ -103,6 +103,12 @@ def quality_issues(raw: RawEpisode, known_robots: set[str] | None = None) -> lis
         elif n >= 2 and np.all(np.ptp(arr, axis=0) < CONSTANT_EPS):
             out.append((f"constant_{name}", f"{src}: {name} never changes over {n} ticks"))
     return out
+
+
+def _reader_note(raw: RawEpisode, feature: str) -> str:
+    """The reader's own note on why a feature is missing (a ROS 2 mapping without it), after a colon."""
+    note = next((p for p in raw.problems if p.startswith(f"no topic mapped to {feature}")), None)
+    return f": {note}" if note else ""
 
 
 def sync_episode(raw: RawEpisode, tolerance_s: float | None = None) -> SyncedEpisode:

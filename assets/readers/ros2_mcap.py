@@ -404,7 +404,8 @@ def _apply_mapping(
             )
     for feat in (OBS_STATE, ACTION):
         if not mp.for_feature(feat) and not (feat == ACTION and mp.action_from):
-            notes.append(f"no topic mapped to {feat}")
+            hint = "" if mp.topics else "; no mapping given: pass --mapping FILE (docs/ingestion.md)"
+            notes.append(f"no topic mapped to {feat}{hint}")
 
 
 def _apply_calibration(

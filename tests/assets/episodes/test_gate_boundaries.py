@@ -335,3 +335,31 @@ def test_a_long_explicit_tolerance_is_exact_to_the_nanosecond():
     late = episode(n, action_t=ticks(n) + 10 * 1_000_000_000 + 5)  # the first sample 10 s + 5 ns after tick 0
     ep = sync_episode(late, tolerance_s=10.0)
     assert ep.counts["action_ticks_missing"] == 1 and ep.image_index == {}  # only tick 0 is 5 ns too far
+
+
+def test_a_missing_stream_says_what_the_reader_knows():
+    import numpy as np
+
+    from assets.core.types import RawEpisode, TimedArray
+
+    t = np.arange(10, dtype=np.int64) * 10_000_000
+    raw = RawEpisode(
+        source=Path("bag.mcap"),
+        source_sha256="0",
+        episode_key="bag",
+        robot="panda",
+        control_rate_hz=100.0,
+        instruction="",
+        state=TimedArray(t, np.random.default_rng(0).normal(size=(10, 7))),
+        action=None,
+        problems=["no topic mapped to action; no mapping given: pass --mapping FILE (docs/ingestion.md)"],
+    )
+    assert quality_issues(raw) == [
+        (
+            "missing_modality",
+            "bag.mcap [bag]: no action stream: no topic mapped to action; no mapping given: pass --mapping FILE "
+            "(docs/ingestion.md)",
+        )
+    ]
+    raw.problems = []
+    assert quality_issues(raw) == [("missing_modality", "bag.mcap [bag]: no action stream")]

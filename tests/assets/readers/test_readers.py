@@ -855,7 +855,8 @@ def test_ros2_real_samples_open_and_report_topic_counts(shared_data):
     assert wbag.problems == [] and [e.episode_key for e in wbag.episodes] == ["wbag"]
     assert sum(sum(e.declared["message_counts"].values()) for e in wbag.episodes) == 6074
     for e in talker.episodes + wbag.episodes:
-        assert e.state is None and "no topic mapped to observation.state" in e.problems
+        assert e.state is None
+        assert "no topic mapped to observation.state; no mapping given: pass --mapping FILE" in " ".join(e.problems)
 
 
 @pytest.mark.shared
