@@ -88,7 +88,7 @@ class PolicyData:
 
 
 def policy_data(prepared: PreparedData) -> PolicyData:
-    episodes = prepared.curated_episodes()
+    episodes = prepared.registered_episodes()
     splits = prepared.splits()
 
     def pick(platform: str, split: str) -> list[EpisodeArrays]:

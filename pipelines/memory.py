@@ -67,7 +67,7 @@ def frame_features(
     from models.features import compute_features, save_features
 
     data = prepared(storage, dataset)
-    episodes = data.curated_episodes()
+    episodes = data.registered_episodes()
     total = sum(len(range(0, e.n_ticks, inputs.feature_stride)) for e in episodes)
     with tqdm(total=total, desc="frame features", unit="frame", disable=None) as bar:
         feats, rep = compute_features(

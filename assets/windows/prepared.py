@@ -79,6 +79,14 @@ class PreparedData:
         keep = self.splits()
         return [e for e in self.episodes() if e.uid in keep]
 
+    def registered_episodes(self) -> list[EpisodeArrays]:
+        """``curated_episodes`` of robots in the embodiment registry: the learning stages need each
+        robot's descriptor (Drake), so an ``unregistered_robot`` episode stays out of them."""
+        from sim_eval.robots.registry import robot_names
+
+        known = set(robot_names())
+        return [e for e in self.curated_episodes() if e.robot in known]
+
     def episode_info(self) -> dict[str, dict]:
         info: dict[str, dict] = {}
         for d in self.dataset_dirs():

@@ -23,7 +23,7 @@ BRIDGE = ("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
 pytestmark = pytest.mark.shared
 
 
-def _run(tmp_path: Path, bridge: Path, robots: list[str]):
+def _run(tmp_path: Path, bridge: Path, robots: list[str], extra=()):
     (tmp_path / "recordings" / "tiny").mkdir(parents=True)  # no built-in recordings: the real log alone
     resources = {
         "storage": StorageResource(root=str(tmp_path)),
@@ -34,7 +34,7 @@ def _run(tmp_path: Path, bridge: Path, robots: list[str]):
     run_config = {"ops": {"synced_episodes": {"config": {"extra_sources": [str(bridge)], "control_rate_hz": 5.0}}}}
     with DagsterInstance.ephemeral() as instance:
         result = materialize(
-            [synced_episodes, synced_conservation, recorded_validation],
+            [synced_episodes, synced_conservation, recorded_validation, *extra],
             resources=resources,
             instance=instance,
             run_config=run_config,
@@ -72,7 +72,9 @@ def test_bridge_sample_is_replayed_in_drake_on_a_robot_registered_from_yaml(tmp_
 def test_an_unregistered_robot_is_ingested_flagged_and_skipped_by_drake(tmp_path, shared_data):
     bridge = shared_data(*BRIDGE)
     assert "widowx_250" not in robot_names()
-    result, meta, report = _run(tmp_path, bridge, [])
+    from pipelines.prepare import dataset_splits
+
+    result, meta, report = _run(tmp_path, bridge, [], extra=[dataset_splits])
     assert meta["synced_episodes"]["kept"] == 25
     ingest = json.loads((tmp_path / "prepared" / "tiny" / "synced" / "ingest_report.json").read_text())
     assert all(any(f.startswith("unregistered_robot") for f in k["flags"]) for k in ingest["kept"])
@@ -80,3 +82,8 @@ def test_an_unregistered_robot_is_ingested_flagged_and_skipped_by_drake(tmp_path
     assert rv["chunks"] == 0 and len(rv["skipped"]) == 25
     assert all(r.startswith("unregistered_robot: robot 'widowx_250'") for r in rv["skipped"].values())
     assert report["skipped"] == rv["skipped"]
+    # The learning stages need each robot's descriptor: they leave the unregistered robot out.
+    from assets.windows.prepared import PreparedData
+
+    data = PreparedData(tmp_path / "prepared" / "tiny")
+    assert len(data.episodes()) == 25 and data.registered_episodes() == []

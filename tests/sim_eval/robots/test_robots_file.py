@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -209,6 +210,8 @@ def test_cli_lists_checks_and_validates_a_robot_that_exists_only_in_a_file(tmp_p
     assert ok.returncode == 0, ok.stdout + ok.stderr
     unknown = _xembody("validate", "my_ur3", str(tmp_path / "a.npz"))
     assert unknown.returncode == 2 and "unknown robot 'my_ur3'" in unknown.stderr
+    via_env = _xembody("robots", "my_ur3", env={**os.environ, "XEMBODY_ROBOTS": str(f)})
+    assert via_env.returncode == 0 and via_env.stdout.startswith("my_ur3 "), via_env.stderr
     bad = write(tmp_path, {**UR3, "ee_link": "tool9"}, name="bad.yaml")
     err = _xembody("robots", "--robots", str(bad))
     assert err.returncode == 2 and "key 'ee_link': link 'tool9'" in err.stderr and "Traceback" not in err.stderr
