@@ -65,7 +65,15 @@ class PreparedData:
         return self.read_json(f"synced/{REPORT_FILE}", "synced_episodes")
 
     def dataset_dirs(self) -> list[Path]:
-        return [Path(info["path"]) for info in self.report()["datasets"].values()]
+        """The synced LeRobot datasets, one per robot. The report records absolute paths; where the
+        prepared folder has moved (another machine's cache of an object store), the same dataset is
+        found under this folder's ``synced/lerobot/<robot>``."""
+        out = []
+        for robot, info in self.report()["datasets"].items():
+            p = Path(info["path"])
+            moved = self.synced_dir / "lerobot" / robot
+            out.append(p if p.is_dir() or not moved.is_dir() else moved)
+        return out
 
     def episodes(self) -> list[EpisodeArrays]:
         """Numeric columns of every kept episode, all robots."""
