@@ -2,10 +2,19 @@
 
 ``train`` takes a ``log_metrics(metrics, step)`` callable (per-epoch ``train/loss`` and
 ``val/loss``), so the same function backs the Dagster asset, the benchmarks and the tests.
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) ``train`` is data-parallel: it starts the gloo process group
+(once; the caller ends it), wraps the loss in ``DistributedDataParallel`` (rank 0's initial
+parameters broadcast, gradients averaged in every backward pass), gives each rank its share of every
+epoch's shuffled windows (``DistributedSampler``'s split, padded to equal length), averages the
+epoch losses over the ranks and calls ``log_metrics`` on rank 0 only; every rank ends with the same
+parameters. Validation is not split: each rank scores the whole set. Without torchrun nothing of this
+runs and training is what it always was.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -108,21 +117,85 @@ def training_step(model, opt, cfg: RAVLAConfig, batch: dict) -> float:
     return out["loss"].item()
 
 
-def _epochs(model, opt, cfg: RAVLAConfig, ws, ret, bank, rows: np.ndarray, epochs: int, rng, val, hist, log, step0):
+def distributed() -> tuple[int, int]:
+    """(rank, world size): under torchrun (``WORLD_SIZE`` > 1) with the gloo process group started if it
+    was not; otherwise (0, 1), and torch.distributed is not touched."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")  # CPU tensors; rendezvous from torchrun's MASTER_ADDR / MASTER_PORT
+    return dist.get_rank(), dist.get_world_size()
+
+
+class _DataParallel:
+    """``model`` as ``training_step`` sees it, its loss through DistributedDataParallel (torchrun only)."""
+
+    def __init__(self, model, rank: int, world: int):
+        import torch
+        from torch.nn.parallel import DistributedDataParallel
+
+        class LossModule(torch.nn.Module):  # DDP syncs gradients of what runs through its forward
+            def __init__(self, m):
+                super().__init__()
+                self.m = m
+
+            def forward(self, batch):
+                return self.m.loss(batch)
+
+        self.model, self.rank, self.world = model, rank, world
+        # find_unused_parameters: a batch may leave a branch unused (e.g. the gate without known labels)
+        self.ddp = DistributedDataParallel(LossModule(model), find_unused_parameters=True)
+
+    def loss(self, batch):
+        return self.ddp(batch)
+
+    def parameters(self):
+        return self.model.parameters()
+
+    def train(self, mode: bool = True):
+        self.model.train(mode)
+        return self
+
+    def shard(self, order: np.ndarray) -> np.ndarray:
+        """This rank's share of an epoch's order, as ``DistributedSampler`` (no shuffle: ``order`` is)."""
+        from torch.utils.data import DistributedSampler
+
+        return order[list(DistributedSampler(order, num_replicas=self.world, rank=self.rank, shuffle=False))]
+
+    def mean(self, value: float) -> float:
+        import torch
+        import torch.distributed as dist
+
+        t = torch.tensor([value], dtype=torch.float64)
+        dist.all_reduce(t)
+        return float(t.item()) / self.world
+
+
+def _epochs(
+    model, opt, cfg: RAVLAConfig, ws, ret, bank, rows: np.ndarray, epochs: int, rng, val, hist, log, step0, dp=None
+):
+    net = model if dp is None else dp
     for ep in range(epochs):
-        model.train()
+        net.train()
         order = rng.permutation(rows)
+        if dp is not None:
+            order = dp.shard(order)
         losses = []
         for b in range(0, len(order), cfg.batch_size):
             batch = as_torch(batch_arrays(ws, order[b : b + cfg.batch_size], bank, ret))
-            losses.append(training_step(model, opt, cfg, batch))
+            losses.append(training_step(net, opt, cfg, batch))
             hist.steps += 1
         hist.train_loss.append(float(np.mean(losses)) if losses else float("nan"))
+        if dp is not None:
+            hist.train_loss[-1] = dp.mean(hist.train_loss[-1])
         metrics = {"train/loss": hist.train_loss[-1]}
         if val is not None:
             hist.val_loss.append(validation_loss(model, *val, bank))
             metrics["val/loss"] = hist.val_loss[-1]
-        if log is not None:
+        if log is not None and (dp is None or dp.rank == 0):
             log(metrics, step0 + ep)
 
 
@@ -137,7 +210,8 @@ def train(
     log_metrics: LogFn | None = None,
 ):
     """A fresh policy trained on ``train_ws`` (seed: initialization, data order and the 90 % sample),
-    then fine-tuned on ``fine_tune`` for ``cfg.fine_tune_epochs`` when given. Returns (model, history)."""
+    then fine-tuned on ``fine_tune`` for ``cfg.fine_tune_epochs`` when given. Returns (model, history).
+    Under torchrun: data-parallel over the ranks, ``log_metrics`` called on rank 0 (module docstring)."""
     import torch
 
     from models.modeling_ravla import RAVLAPolicy
@@ -147,12 +221,14 @@ def train(
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = RAVLAPolicy(cfg)
+    rank, world = distributed()
+    dp = _DataParallel(model, rank, world) if world > 1 else None
     opt = make_optimizer(model, cfg)
     n = len(train_ws)
     rows = np.sort(rng.permutation(n)[: max(1, int(round(cfg.train_fraction * n)))])
     hist = History()
     t0 = time.perf_counter()
-    _epochs(model, opt, cfg, train_ws, train_ret, bank, rows, cfg.epochs, rng, val, hist, log_metrics, 0)
+    _epochs(model, opt, cfg, train_ws, train_ret, bank, rows, cfg.epochs, rng, val, hist, log_metrics, 0, dp)
     if fine_tune is not None and cfg.fine_tune_epochs > 0:
         ft_ws, ft_ret = fine_tune
         if len(ft_ws) == 0:
@@ -171,6 +247,7 @@ def train(
             hist,
             log_metrics,
             cfg.epochs,
+            dp,
         )
     hist.seconds = time.perf_counter() - t0
     model.eval()

@@ -7,21 +7,56 @@ and a run may override any field in its run config (``xembody demo`` does).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from dagster import ConfigurableResource
+from pydantic import Field
 
+from assets.core.store import PushResult, Store
 from assets.generator.profiles import Profile, get_profile
 from assets.windows.prepared import PreparedData
 
 
 class StorageResource(ConfigurableResource):
-    """Root of the project's data (a local folder, relative to the working directory unless absolute)."""
+    """Root of the project's data: a local folder (relative to the working directory unless absolute), or an
+    fsspec URI (``s3://bucket/prefix``, ``file:///mnt/share``, ...) that stages reach through a local cache
+    with ``pull`` / ``push`` / ``synced`` (``assets.core.store``, docs/scale-out.md)."""
 
-    root: str = "data"
+    root: str = Field("data", description="a local folder, or an fsspec URI such as s3://bucket/prefix")
+    cache: str = Field(
+        "", description="URI roots: the local working copy (empty: .xembody/cache/<protocol>/<bucket>/<prefix>)"
+    )
+    storage_options: dict[str, Any] = Field(
+        {}, description='fsspec options of a URI root, e.g. {"endpoint_url": "http://127.0.0.1:9000"} for S3'
+    )
+
+    def store(self) -> Store:
+        return Store(self.root or "data", self.cache, self.storage_options)
 
     def path(self, *parts: str) -> Path:
-        return Path(self.root or "data").resolve().joinpath(*parts)
+        """The local path of ``parts``: under the root folder, or for a URI root under the cache."""
+        return self.store().local(*parts)
+
+    def uri(self, *parts: str) -> str:
+        """Where ``parts`` live: the local path, or the URI under a remote root."""
+        return self.store().uri(*parts)
+
+    def pull(self, *parts: str) -> Path:
+        """A URI root: bring ``parts`` (file or folder) into the cache, unchanged files skipped. Local: nothing."""
+        return self.store().pull(*parts)
+
+    def push(self, *parts: str) -> PushResult:
+        """A URI root: send ``parts`` from the cache to the root, its manifest last. Local: nothing."""
+        return self.store().push(*parts)
+
+    @contextmanager
+    def synced(self, *parts: str, pull: bool = True, push: bool = True) -> Iterator[Path]:
+        """Pull ``parts`` before the block and push them after it (not when it raises); yields the local path."""
+        with self.store().synced(*parts, pull=pull, push=push) as p:
+            yield p
 
 
 class DatasetResource(ConfigurableResource):
@@ -48,14 +83,25 @@ def prepared(storage: StorageResource, dataset: DatasetResource) -> PreparedData
 
 
 class MlflowResource(ConfigurableResource):
-    """The MLflow tracking store: sqlite database and local artifacts (default ``<data>/mlflow``)."""
+    """The MLflow tracking store: a tracking server (``tracking_uri``), or by default a sqlite database and
+    local artifacts under ``root`` (``<data>/mlflow``)."""
 
     root: str = "data/mlflow"
     experiment: str = "xembody"
+    tracking_uri: str = Field(
+        "", description="an MLflow tracking server, e.g. http://mlflow:5000 (empty: the sqlite store under root)"
+    )
 
     def config(self):
         from sim_eval.tracking import TrackingConfig
 
+        if self.tracking_uri:
+            return TrackingConfig(uri=self.tracking_uri)
+        if "://" in (self.root or ""):
+            raise ValueError(
+                f"mlflow.root '{self.root}' is a URI, but the default store is a sqlite file in a local folder: "
+                "set mlflow.tracking_uri to a tracking server instead (docs/scale-out.md)"
+            )
         return TrackingConfig(Path(self.root or "data/mlflow").resolve())
 
     def client(self):
@@ -67,3 +113,29 @@ class MlflowResource(ConfigurableResource):
         from sim_eval.tracking import experiment_id
 
         return experiment_id(cl, self.experiment, self.config())
+
+
+EXECUTORS = ("multiprocess", "in_process", "k8s", "celery")
+
+
+def executor_def(kind: str):
+    """The Dagster executor a deployment names (``XEMBODY_EXECUTOR`` in ``pipelines.definitions``):
+    ``k8s`` (dagster-k8s: each step a Kubernetes Job), ``celery`` (dagster-celery: each step a task on a
+    worker), ``multiprocess`` or ``in_process``; empty: None, Dagster's default (docs/scale-out.md)."""
+    import dagster as dg
+
+    if not kind:
+        return None
+    if kind == "multiprocess":
+        return dg.multiprocess_executor
+    if kind == "in_process":
+        return dg.in_process_executor
+    if kind == "k8s":
+        from dagster_k8s import k8s_job_executor
+
+        return k8s_job_executor
+    if kind == "celery":
+        from dagster_celery import celery_executor
+
+        return celery_executor
+    raise ValueError(f"XEMBODY_EXECUTOR '{kind}': expected one of {', '.join(EXECUTORS)} (or unset)")

@@ -1,7 +1,10 @@
-"""MLflow tracking for xembody: a local sqlite store, validation metrics, and the `champion` alias.
+"""MLflow tracking for xembody: the tracking store, validation metrics, and the `champion` alias.
 
-Everything here talks to a real MLflow tracking store (``sqlite:///...`` with a local artifact
-folder). The Dagster layer wraps it in a resource; notebooks and the CLI call it directly.
+Everything here talks to a real MLflow tracking store: by default a local one (``sqlite:///...``
+with a local artifact folder), or a tracking server (``TrackingConfig(uri="http://host:5000")``,
+e.g. ``mlflow server --backend-store-uri ... --artifacts-destination ... --serve-artifacts``), which
+then decides where artifacts go. The Dagster layer wraps it in a resource; notebooks and the CLI
+call it directly.
 """
 
 from __future__ import annotations
@@ -22,14 +25,31 @@ CHAMPION = "champion"
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    root: Path  # holds mlflow.db and artifacts/
+    """A local store (``root`` holds mlflow.db and artifacts/) or, when ``uri`` is set, that tracking URI."""
+
+    root: Path | None = None
+    uri: str = ""  # e.g. http://127.0.0.1:5000; the server's own artifact store takes the artifacts
+
+    def __post_init__(self) -> None:
+        if self.root is None and not self.uri:
+            raise ValueError("TrackingConfig needs a local store folder (root) or a tracking URI (uri), got neither")
+
+    @property
+    def local(self) -> bool:
+        """True for the local sqlite store under ``root``."""
+        return not self.uri
 
     @property
     def tracking_uri(self) -> str:
+        if self.uri:
+            return self.uri
         return f"sqlite:///{(self.root / 'mlflow.db').resolve()}"
 
     @property
-    def artifact_root(self) -> str:
+    def artifact_root(self) -> str | None:
+        """The local store's artifact folder as a URI; None for a tracking URI (its server decides)."""
+        if self.uri:
+            return None
         return (self.root / "artifacts").resolve().as_uri()
 
 
@@ -38,21 +58,26 @@ def default_tracking_root() -> Path:
 
 
 def client(cfg: TrackingConfig):
-    """An MlflowClient on the sqlite store; creates the database once (before any parallel step)."""
+    """An MlflowClient on the store; a local store's database is created once (before any parallel step)."""
     import mlflow
     from mlflow.tracking import MlflowClient
 
-    cfg.root.mkdir(parents=True, exist_ok=True)
-    (cfg.root / "artifacts").mkdir(exist_ok=True)
+    if cfg.local:
+        cfg.root.mkdir(parents=True, exist_ok=True)
+        (cfg.root / "artifacts").mkdir(exist_ok=True)
     mlflow.set_tracking_uri(cfg.tracking_uri)
     mlflow.set_registry_uri(cfg.tracking_uri)
     return MlflowClient(tracking_uri=cfg.tracking_uri, registry_uri=cfg.tracking_uri)
 
 
 def experiment_id(cl, name: str, cfg: TrackingConfig) -> str:
+    """The id of experiment ``name``, created if missing: with its artifacts under the local store's folder,
+    or wherever a tracking server puts them (``--artifacts-destination``)."""
     exp = cl.get_experiment_by_name(name)
     if exp is not None:
         return exp.experiment_id
+    if cfg.artifact_root is None:
+        return cl.create_experiment(name)
     return cl.create_experiment(name, artifact_location=f"{cfg.artifact_root}/{name}")
 
 

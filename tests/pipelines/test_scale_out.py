@@ -1,0 +1,389 @@
+"""Scale-out for real: storage behind a URI (a real S3-compatible server on 127.0.0.1), and the example
+Kubernetes / Celery configuration of docs/scale-out.md validated by Dagster against the real jobs."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+import yaml
+
+from assets.core.store import Store, StoreError
+from pipelines.resources import MlflowResource, StorageResource
+
+REPO = Path(__file__).resolve().parents[2]
+EXAMPLES = REPO / "docs" / "examples"
+BUCKET = "xembody-test"
+
+
+def _tree(folder: Path) -> dict[str, str]:
+    """{relative path: sha256} of every file under ``folder``."""
+    return {
+        p.relative_to(folder).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+# -- the protocol, on fsspec's in-memory and local filesystems (no server) ------------------------------
+def _write(folder: Path, files: dict[str, bytes]) -> None:
+    for rel, data in files.items():
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+        (folder / rel).write_bytes(data)
+
+
+@pytest.mark.parametrize("scheme", ["memory", "file"])
+def test_push_then_pull_mirrors_a_folder_and_skips_what_is_unchanged(tmp_path, scheme):
+    root = f"memory://xembody-{tmp_path.name}/data" if scheme == "memory" else (tmp_path / "remote").as_uri()
+    a, b = Store(root, str(tmp_path / "a")), Store(root, str(tmp_path / "b"))
+    _write(a.local("recordings", "tiny"), {"panda/e0.mcap": b"0" * 1000, "ur5/e1.mcap": b"1" * 10})
+    first = a.push("recordings", "tiny")
+    assert (first.uploaded, first.unchanged) == (2, 0) and first.manifest.endswith(
+        ".xembody/manifests/recordings/tiny.json"
+    )
+    got = b.pull_result("recordings", "tiny")
+    assert got.path == tmp_path / "b" / "recordings" / "tiny" and got.fetched == 2
+    assert _tree(got.path) == _tree(a.local("recordings", "tiny"))
+    assert b.pull_result("recordings", "tiny").fetched == 0  # nothing changed: nothing downloaded
+    assert a.push("recordings", "tiny").uploaded == 0  # nor uploaded
+    # One file changes, one goes away, one appears; a pull mirrors exactly that.
+    _write(a.local("recordings", "tiny"), {"panda/e0.mcap": b"new", "panda/e2.mcap": b"2"})
+    a.local("recordings", "tiny", "ur5", "e1.mcap").unlink()
+    assert a.push("recordings", "tiny").uploaded == 2
+    got = b.pull_result("recordings", "tiny")
+    assert (got.fetched, got.unchanged, got.removed) == (2, 0, 1)
+    assert _tree(got.path) == _tree(a.local("recordings", "tiny"))
+    # A partition pushes its own sub-folder (one robot); the parent's pull sees it, nothing else refetched.
+    _write(a.local("recordings", "tiny"), {"panda/e0.mcap": b"newer"})
+    assert a.push("recordings", "tiny", "panda").uploaded == 1
+    got = b.pull_result("recordings", "tiny")
+    assert got.fetched == 1 and b.local("recordings", "tiny", "panda", "e0.mcap").read_bytes() == b"newer"
+    # A single file.
+    _write(a.local("prepared", "tiny"), {"splits.json": b"{}"})
+    a.push("prepared", "tiny", "splits.json")
+    assert b.pull("prepared", "tiny", "splits.json").read_bytes() == b"{}"
+    assert b.pull_result("prepared", "tiny").fetched == 0  # the cache knows it already, whichever path pulled it
+
+
+def test_a_pull_never_takes_a_half_pushed_folder_for_a_whole_one(tmp_path):
+    root = f"memory://xembody-{tmp_path.name}/data"
+    a, b = Store(root, str(tmp_path / "a")), Store(root, str(tmp_path / "b"))
+    _write(a.local("prepared", "tiny"), {"report.json": b"v1", "lerobot/x.parquet": b"x1"})
+    a.push("prepared", "tiny")
+    # A push in flight has uploaded a new file but not yet its manifest: the pull leaves it out.
+    a.upath("prepared", "tiny", "lerobot", "y.parquet").write_bytes(b"y")
+    assert sorted(_tree(b.pull("prepared", "tiny"))) == ["lerobot/x.parquet", "report.json"]
+    # ... and has overwritten a listed file: the pull says so instead of mixing versions.
+    a.upath("prepared", "tiny", "report.json").write_bytes(b"v2")
+    with pytest.raises(StoreError, match=r"report\.json: sha256 .* differs from its manifest"):
+        b.pull("prepared", "tiny")
+    assert b.local("prepared", "tiny", "report.json").read_bytes() == b"v1"  # the cache kept the whole old copy
+    a.upath("prepared", "tiny", "report.json").unlink()
+    with pytest.raises(StoreError, match="listed in the manifest of 'prepared/tiny' but missing"):
+        b.pull("prepared", "tiny")
+    # synced(): pushes only when the block succeeds.
+    with pytest.raises(RuntimeError), a.synced("prepared", "other", pull=False) as out:
+        _write(out, {"half.bin": b"h"})
+        raise RuntimeError("stage failed")
+    assert not a.upath("prepared", "other").exists()
+    with a.synced("prepared", "other", pull=False) as out:
+        _write(out, {"whole.bin": b"w"})
+    assert b.pull("prepared", "other", "whole.bin").read_bytes() == b"w"
+    with pytest.raises(ValueError, match="'..'"):
+        a.pull("..", "etc")
+
+
+def test_a_local_root_is_unchanged_and_has_no_cache(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    storage = StorageResource(root=str(tmp_path / "data"))
+    assert storage.path("recordings", "tiny") == tmp_path / "data" / "recordings" / "tiny"
+    assert storage.pull("recordings", "tiny") == tmp_path / "data" / "recordings" / "tiny"
+    with storage.synced("prepared", "tiny") as out:
+        assert out == tmp_path / "data" / "prepared" / "tiny"
+    assert storage.push("prepared", "tiny").uploaded == 0
+    assert storage.uri("a") == str(tmp_path / "data" / "a")
+    assert not (tmp_path / ".xembody").exists() and not (tmp_path / "data").exists()  # nothing written
+    remote = StorageResource(root="s3://bucket/prefix")
+    assert remote.path("prepared") == tmp_path / ".xembody" / "cache" / "s3" / "bucket" / "prefix" / "prepared"
+    assert remote.uri("prepared", "tiny") == "s3://bucket/prefix/prepared/tiny"
+    with pytest.raises(ValueError, match="mlflow.root 's3://b/mlflow' is a URI"):
+        MlflowResource(root="s3://b/mlflow").config()
+
+
+# -- a real S3-compatible server: moto's, as its own process on a free loopback port ----------------------
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """End the server's whole process group, then check that no process of it is left."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=20)
+    except ProcessLookupError:
+        pass
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=20)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    raise AssertionError(f"process group {proc.pid} outlived its server")
+
+
+@pytest.fixture(scope="module")
+def s3_options(tmp_path_factory):
+    """storage_options of a bucket on a real S3-compatible server (moto) on 127.0.0.1."""
+    port = _free_port()
+    log = tmp_path_factory.mktemp("s3") / "moto.log"
+    server = str(Path(sys.executable).with_name("moto_server"))
+    with open(log, "w") as out:
+        proc = subprocess.Popen(
+            [server, "-H", "127.0.0.1", "-p", str(port)], stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+        )
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                urllib.request.urlopen(f"http://127.0.0.1:{port}/moto-api/", timeout=2).close()
+                break
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"moto_server did not start: {log.read_text()[-2000:]}") from None
+                time.sleep(0.1)
+        opts = {"key": "testing", "secret": "testing", "endpoint_url": f"http://127.0.0.1:{port}"}
+        import s3fs
+
+        s3fs.S3FileSystem(**opts).mkdir(BUCKET)
+        yield opts
+    finally:
+        _stop(proc)
+
+
+@pytest.mark.slow
+def test_recordings_through_s3_then_ingested_and_the_datasets_pushed_back(
+    s3_options, tiny_dataset, tmp_path, monkeypatch
+):
+    from assets.episodes.ingest import IngestConfig, fingerprint_inputs, ingest
+
+    def machine(name: str) -> StorageResource:
+        return StorageResource(root=f"s3://{BUCKET}/xembody", cache=str(tmp_path / name), storage_options=s3_options)
+
+    # Machine A (where the recordings were made) pushes them.
+    a = machine("a")
+    shutil.copytree(tiny_dataset, a.path("recordings", "tiny"))
+    t0 = time.perf_counter()
+    pushed = a.push("recordings", "tiny")
+    push_s = time.perf_counter() - t0
+    want = _tree(a.path("recordings", "tiny"))
+    assert pushed.uploaded == len(want) > 10
+    # The bytes are on the server, read back with a client of its own.
+    import s3fs
+
+    fs = s3fs.S3FileSystem(**s3_options)
+    some = sorted(want)[:3]
+    for rel in some:
+        assert hashlib.sha256(fs.cat_file(f"{BUCKET}/xembody/recordings/tiny/{rel}")).hexdigest() == want[rel]
+    assert fs.exists(f"{BUCKET}/xembody/.xembody/manifests/recordings/tiny.json")
+
+    # Machine B (an ingestion worker) pulls them, byte for byte, and ingests what it pulled.
+    b = machine("b")
+    t0 = time.perf_counter()
+    src = b.pull("recordings", "tiny")
+    pull_s = time.perf_counter() - t0
+    assert src == tmp_path / "b" / "recordings" / "tiny" and _tree(src) == want
+    assert b.store().pull_result("recordings", "tiny").fetched == 0
+    cfg = IngestConfig()
+    assert fingerprint_inputs([src], cfg) == fingerprint_inputs([tiny_dataset], cfg)  # same content, same version
+    with b.synced("prepared", "tiny", "synced", pull=False) as out:
+        rep = ingest([src], out, cfg)
+    n_files = sum(1 for p in tiny_dataset.rglob("*.mcap"))
+    assert rep.episodes_in == n_files and len(rep.kept) + len(rep.quarantined) == n_files and rep.kept
+
+    # Machine C (a later stage) pulls the LeRobot datasets that B pushed, configured by the environment
+    # alone (as the pods of docs/examples/dagster_k8s_instance.yaml are): no storage_options.
+    monkeypatch.setenv("AWS_ACCESS_KEY_ID", s3_options["key"])
+    monkeypatch.setenv("AWS_SECRET_ACCESS_KEY", s3_options["secret"])
+    monkeypatch.setenv("AWS_ENDPOINT_URL", s3_options["endpoint_url"])
+    c = StorageResource(root=f"s3://{BUCKET}/xembody", cache=str(tmp_path / "c"))
+    assert _tree(c.pull("prepared", "tiny", "synced")) == _tree(b.path("prepared", "tiny", "synced"))
+    print(f"\ns3 round trip of {len(want)} files: push {push_s:.2f} s, pull {pull_s:.2f} s")
+
+
+# -- executors: the example configuration, validated by Dagster against the real jobs ------------------
+def _job(job_name: str, executor):
+    """The code location's job ``job_name`` with ``executor``: the same assets, checks and resources."""
+    import dagster as dg
+
+    import pipelines.definitions as D
+
+    job = {j.name: j for j in D.defs.jobs}[job_name]
+    defs = dg.Definitions(
+        assets=list(D.defs.assets),
+        asset_checks=list(D.defs.asset_checks),
+        jobs=[job],
+        resources=dict(D.defs.resources),
+        executor=executor,
+    )
+    return defs.resolve_job_def(job_name)
+
+
+def _example(name: str) -> dict:
+    return yaml.safe_load((EXAMPLES / name).read_text())
+
+
+@pytest.mark.parametrize("kind", ["k8s", "celery"])
+def test_example_run_config_validates_for_the_real_jobs(kind, monkeypatch):
+    import dagster as dg
+    from dagster._core.errors import DagsterInvalidConfigError
+
+    from pipelines.resources import executor_def
+
+    monkeypatch.setenv("XEMBODY_CELERY_BROKER", "pyamqp://guest@127.0.0.1:5672//")
+    monkeypatch.setenv("XEMBODY_CELERY_BACKEND", "rpc://")
+    run_config = _example(f"dagster_{kind}.yaml")
+    for job_name in ("xembody_recordings", "xembody_main"):
+        job = _job(job_name, executor_def(kind))
+        assert job.executor_def.name == kind
+        resolved = dg.validate_run_config(job, run_config)
+        assert resolved["resources"]["storage"]["config"]["root"] == "s3://xembody-data/xembody"
+        without = {k: v for k, v in run_config.items() if k != "execution"}
+        dg.validate_run_config(job, without)  # a backfill's runs: the executor's defaults
+    assert _job("xembody_recordings", executor_def(kind)).partitions_def.get_partition_keys()[:2] == [
+        "panda",
+        "ur5",
+    ]
+    # The validation is real: a misspelt executor field fails it.
+    bad = {**run_config, "execution": {"config": {**run_config["execution"]["config"], "max_concurent": 2}}}
+    with pytest.raises(DagsterInvalidConfigError, match="max_concurent"):
+        dg.validate_run_config(_job("xembody_recordings", executor_def(kind)), bad)
+
+
+@pytest.mark.parametrize("kind", ["k8s", "celery"])
+def test_example_instance_config_validates(kind, tmp_path, monkeypatch):
+    from dagster._config import validate_config
+    from dagster._core.instance.config import dagster_instance_config
+
+    doc = _example(f"dagster_{kind}_instance.yaml")
+    shutil.copy(EXAMPLES / f"dagster_{kind}_instance.yaml", tmp_path / "dagster.yaml")
+    monkeypatch.setenv("DAGSTER_PG_PASSWORD", "secret")
+    config, _ = dagster_instance_config(str(tmp_path))  # the instance schema (run queue, postgres storage)
+    assert config["run_queue"]["max_concurrent_runs"] == 7
+    assert config["storage"]["postgres"]["postgres_db"]["db_name"] == "dagster"
+    if kind == "k8s":
+        from dagster_k8s import K8sRunLauncher
+
+        launcher = doc["run_launcher"]
+        assert (launcher["module"], launcher["class"]) == ("dagster_k8s", "K8sRunLauncher")
+        result = validate_config(K8sRunLauncher.config_type(), launcher["config"])
+        assert result.success, result.errors
+    else:  # the worker reads the executor block of the run config file the same way
+        from dagster_celery.cli import get_validated_config
+
+        monkeypatch.setenv("XEMBODY_CELERY_BROKER", "pyamqp://guest@127.0.0.1:5672//")
+        monkeypatch.setenv("XEMBODY_CELERY_BACKEND", "rpc://")
+        worker = get_validated_config(str(EXAMPLES / "dagster_celery.yaml"))
+        assert worker["broker"] == "pyamqp://guest@127.0.0.1:5672//" and worker["config_source"]["task_acks_late"]
+
+
+def test_executor_def_names_each_kind():
+    import dagster as dg
+
+    from pipelines.resources import executor_def
+
+    assert executor_def("") is None  # Dagster's default (multiprocess; in-process for execute_in_process)
+    assert executor_def("multiprocess") is dg.multiprocess_executor
+    with pytest.raises(ValueError, match="XEMBODY_EXECUTOR 'slurm'"):
+        executor_def("slurm")
+
+
+# -- torchrun: the training entry, data-parallel over two CPU processes -------------------------------------
+DDP_WORKER = r"""
+import hashlib, json, sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from benchmarks.policy_training import FULL, setup
+from models.modeling_ravla import RAVLAPolicy
+from models.train_ravla import distributed, train
+
+out = Path(sys.argv[1])
+ws, bank, ret = setup(0)  # synthetic windows with the real shapes, a real memory bank and top-k retrieval
+rows = np.arange(0, len(ws), 41)[:100]
+cfg = replace(FULL, epochs=2, batch_size=16)
+
+
+def digest(model):
+    return hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in model.parameters())).hexdigest()
+
+
+torch.manual_seed(3)
+initial = digest(RAVLAPolicy(cfg))
+logged = []
+model, hist = train(
+    cfg, ws.subset(rows), ret.subset(rows), bank, seed=3, val=(ws.subset(rows[:20]), ret.subset(rows[:20])),
+    log_metrics=lambda m, step: logged.append([step, m]),
+)
+rank, world = distributed()
+doc = {"world": world, "initial": initial, "final": digest(model), "loss": hist.train_loss,
+       "val": hist.val_loss, "steps": hist.steps, "logged": logged}
+(out / f"rank{rank}.json").write_text(json.dumps(doc))
+dist.destroy_process_group()
+"""
+
+
+@pytest.mark.slow
+def test_torchrun_trains_data_parallel_and_every_rank_ends_with_the_same_parameters(tmp_path):
+    import json
+
+    script = tmp_path / "ddp_worker.py"
+    script.write_text(DDP_WORKER)
+    cmd = [
+        str(Path(sys.executable).with_name("torchrun")),
+        "--standalone",
+        "--nproc_per_node=2",
+        str(script),
+        str(tmp_path),
+    ]
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    try:
+        output, _ = proc.communicate(timeout=300)
+    finally:
+        _stop(proc)
+    assert proc.returncode == 0, output.decode()[-4000:]
+    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
+    assert r0["world"] == r1["world"] == 2
+    assert r0["final"] == r1["final"] != r0["initial"]  # trained, and the ranks agree bit for bit
+    assert r0["loss"] == r1["loss"] and all(
+        math.isfinite(v) for v in r0["loss"]
+    )  # the epoch loss averaged over the ranks
+    # 90 of the 100 windows (train_fraction) split over 2 ranks at batch 16: 3 steps per epoch on each
+    assert r0["steps"] == r1["steps"] == 2 * 3
+    assert [s for s, _ in r0["logged"]] == [0, 1] and r1["logged"] == []  # only rank 0 logs
+    assert r0["logged"][1][1]["train/loss"] == r0["loss"][1] and r0["val"] == r1["val"]
+    print(f"\ntorchrun, 2 ranks, 2 epochs: {time.perf_counter() - t0:.1f} s")
