@@ -4,13 +4,36 @@ Resources read their settings from the environment through ``dg.EnvVar`` where a
 set (``XEMBODY_DATA``, ``XEMBODY_PROFILE``, ``XEMBODY_MLFLOW``), so the UI shows where a value
 comes from; otherwise the defaults apply (``data/`` under the working directory, profile
 ``small``). Any run may override them in its run config.
+
+The inbox (docs/operations.md): ``XEMBODY_INBOX`` (folder, default ``<data>/inbox``),
+``XEMBODY_INBOX_SETTLE_S``, ``XEMBODY_RETRAIN_THRESHOLD`` and ``XEMBODY_INBOX_MAPPING`` bind the
+``inbox`` resource; ``XEMBODY_INBOX_INTERVAL_S`` (default 30) and ``XEMBODY_INBOX_SENSOR``
+(``running``/``stopped``, default running) set the sensor. ``XEMBODY_REBUILD_CRON`` (default
+``0 3 * * 1``), ``XEMBODY_REBUILD_TZ`` (default UTC) and ``XEMBODY_REBUILD_SCHEDULE`` (default
+running) set the ``weekly_rebuild`` schedule.
 """
 
 import os
 
-from dagster import AssetSelection, Definitions, EnvVar, ScheduleDefinition, define_asset_job
+from dagster import (
+    AssetSelection,
+    DefaultScheduleStatus,
+    DefaultSensorStatus,
+    Definitions,
+    EnvVar,
+    define_asset_job,
+)
 
 from pipelines.curation import CURATION_ASSETS, CURATION_CHECKS, CurationResource
+from pipelines.inbox import (
+    INBOX_JOB,
+    STAGE_TAG,
+    InboxResource,
+    inbox_job,
+    inbox_recordings,
+    inbox_sensor,
+    rebuild_schedule,
+)
 from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
 from pipelines.policies import (
     PolicyResource,
@@ -44,15 +67,55 @@ recordings_job = define_asset_job(
 )
 main_job = define_asset_job(
     MAIN_JOB,
-    selection=AssetSelection.all() - AssetSelection.assets(raw_recordings),
+    # Not the partitioned assets: a job has one partitions definition (the inbox's are dynamic).
+    selection=AssetSelection.all() - AssetSelection.assets(raw_recordings, inbox_recordings),
+    tags={STAGE_TAG: "main"},
     description="Everything downstream of the recordings (ingestion, preparation, ...), for all robots at once.",
 )
-weekly_rebuild = ScheduleDefinition(job=main_job, cron_schedule="0 3 * * 1", name="weekly_rebuild")
 
 
 def _from_env(field: str, var: str) -> dict:
     """``{field: EnvVar(var)}`` when ``var`` is set, else nothing (the field keeps its default)."""
     return {field: EnvVar(var)} if os.environ.get(var) else {}
+
+
+def _int_from_env(field: str, var: str) -> dict:
+    return {field: EnvVar.int(var)} if os.environ.get(var) else {}
+
+
+def _status(var: str, default: str) -> str:
+    """``running`` or ``stopped`` from ``var`` (default ``default``)."""
+    value = os.environ.get(var, "").strip().lower() or default
+    if value not in ("running", "stopped"):
+        raise ValueError(f"{var} must be 'running' or 'stopped', got {os.environ[var]!r}")
+    return value
+
+
+def _interval(var: str, default: int) -> int:
+    raw = os.environ.get(var, "").strip()
+    try:
+        value = int(raw) if raw else default
+    except ValueError:
+        raise ValueError(f"{var} must be a whole number of seconds, got {raw!r}") from None
+    if value < 1:
+        raise ValueError(f"{var} must be >= 1 second, got {value}")
+    return value
+
+
+# Both start running (docs/operations.md): the schedule's ticks skip when no recording arrived
+# since the last main run, so running costs nothing idle and the UI shows its next tick; the sensor
+# only lists the inbox folder while nothing arrives.
+weekly_rebuild = rebuild_schedule(
+    main_job,
+    cron_schedule=os.environ.get("XEMBODY_REBUILD_CRON", "").strip() or "0 3 * * 1",
+    execution_timezone=os.environ.get("XEMBODY_REBUILD_TZ", "").strip() or "UTC",
+    default_status=DefaultScheduleStatus(_status("XEMBODY_REBUILD_SCHEDULE", "running").upper()),
+)
+watch_inbox = inbox_sensor(
+    main_job,
+    minimum_interval_seconds=_interval("XEMBODY_INBOX_INTERVAL_S", 30),
+    default_status=DefaultSensorStatus(_status("XEMBODY_INBOX_SENSOR", "running").upper()),
+)
 
 
 def default_resources() -> dict:
@@ -67,12 +130,19 @@ def default_resources() -> dict:
         "mlflow": MlflowResource(**mlflow),
         "policy": PolicyResource(),
         "curation": CurationResource(),
+        "inbox": InboxResource(
+            **_from_env("folder", "XEMBODY_INBOX"),
+            **_int_from_env("settle_s", "XEMBODY_INBOX_SETTLE_S"),
+            **_int_from_env("retrain_threshold", "XEMBODY_RETRAIN_THRESHOLD"),
+            **_from_env("mapping", "XEMBODY_INBOX_MAPPING"),
+        ),
     }
 
 
 defs = Definitions(
     assets=[
         raw_recordings,
+        inbox_recordings,
         synced_episodes,
         dataset_splits,
         *CURATION_ASSETS,
@@ -95,9 +165,10 @@ defs = Definitions(
         policy_metrics_finite,
         kinematic_validation,
     ],
-    jobs=[recordings_job, main_job],
+    jobs=[recordings_job, inbox_job, main_job],
     schedules=[weekly_rebuild],
+    sensors=[watch_inbox],
     resources=default_resources(),
 )
 
-__all__ = ["MAIN_JOB", "RECORDINGS_JOB", "defs", "robot_partitions"]
+__all__ = ["INBOX_JOB", "MAIN_JOB", "RECORDINGS_JOB", "defs", "robot_partitions"]

@@ -9,6 +9,7 @@ from dagster import (
     AssetCheckSeverity,
     AssetDep,
     AssetExecutionContext,
+    AssetSelection,
     AutomationCondition,
     Config,
     ConfigurableResource,
@@ -20,13 +21,15 @@ from dagster import (
 )
 from pydantic import Field
 
+from assets.episodes.inbox import accepted_recordings, with_inbox_settings
 from assets.episodes.ingest import REPORT_FILE, IngestConfig, ingest
 from assets.windows.prepare import build_splits, build_stats, build_window_index, normalized_range
-from assets.windows.prepared import SPLITS_FILE, STATS_FILE
+from assets.windows.prepared import SPLITS_FILE, STATS_FILE, WINDOWS_FILE
 from assets.windows.splits import SplitConfig
 from assets.windows.windowing import WindowConfig
+from pipelines.inbox import inbox_out_root, inbox_recordings
 from pipelines.recordings import raw_recordings
-from pipelines.resources import DatasetResource, StorageResource, prepared
+from pipelines.resources import DatasetResource, StorageResource, prepared, publish
 
 
 class PrepareResource(ConfigurableResource):
@@ -78,22 +81,33 @@ class SplitsConfig(Config):
 
 
 @asset(
-    deps=[AssetDep(raw_recordings, partition_mapping=AllPartitionMapping())],
+    deps=[
+        AssetDep(raw_recordings, partition_mapping=AllPartitionMapping()),
+        AssetDep(inbox_recordings, partition_mapping=AllPartitionMapping()),
+    ],
     group_name="ingest",
     kinds={"lerobot"},
-    automation_condition=AutomationCondition.eager(),
-    description="Every recording time-synced to its control ticks and quality-gated; kept episodes written as "
-    "LeRobot v3.0 datasets (one per robot), quarantined ones listed with the reason.",
+    # New inbox recordings retrain through the inbox sensor's threshold, not one by one.
+    automation_condition=AutomationCondition.eager().ignore(AssetSelection.assets(inbox_recordings)),
+    description="Every recording (the built-in ones and the accepted inbox recordings) time-synced to its "
+    "control ticks and quality-gated; kept episodes written as LeRobot v3.0 datasets (one per robot), "
+    "quarantined ones listed with the reason.",
 )
 def synced_episodes(
     context: AssetExecutionContext, config: SyncConfig, storage: StorageResource, dataset: DatasetResource
 ) -> MaterializeResult:
-    src = storage.path("recordings", dataset.get().name)
+    src = storage.pull("recordings", dataset.get().name)  # an object-store root: into the local cache
     out = prepared(storage, dataset).synced_dir
-    rep = ingest([src, *config.extra_sources], out, config.ingest_config(), progress=context.log.debug)
+    accepted = accepted_recordings(inbox_out_root(storage, dataset))
+    cfg = with_inbox_settings(config.ingest_config(), accepted)
+    sources = [src, *config.extra_sources, *(a.source for a in accepted)]
+    rep = ingest(sources, out, cfg, progress=context.log.debug)
+    publish(storage, dataset, "synced")
     d = rep.to_dict()
+    inbox = {"inbox_recordings": len(accepted)} if accepted else {}  # unchanged metadata without an inbox
     return MaterializeResult(
         metadata={
+            **inbox,
             "inputs": rep.episodes_in,
             "kept": len(rep.kept),
             "quarantined": len(rep.quarantined),
@@ -149,6 +163,7 @@ def dataset_splits(
         "episodes": splits,
     }
     h = data.write_json(SPLITS_FILE, doc)
+    publish(storage, dataset, SPLITS_FILE)
     counts: dict[str, int] = {}
     for s in splits.values():
         key = f"{s['platform']}/{s['split']}"
@@ -188,6 +203,7 @@ def normalization_stats(
     data = prepared(storage, dataset)
     stats = build_stats(data.curated_episodes(), data.splits(), data.report()["fingerprint"])
     h = data.write_json(STATS_FILE, stats)
+    publish(storage, dataset, STATS_FILE)
     return MaterializeResult(
         metadata={"groups": MetadataValue.json({k: len(g["episodes"]) for k, g in stats["groups"].items()}), "sha": h},
         data_version=DataVersion(h),
@@ -219,6 +235,7 @@ def episode_windows(
     data = prepared(storage, dataset)
     table = build_window_index(data.curated_episodes(), data.splits(), prepare.window_config())
     data.write_windows(table)
+    publish(storage, dataset, WINDOWS_FILE)
     h = hashlib.sha256(json.dumps(table.to_pydict(), sort_keys=True).encode()).hexdigest()[:16]
     by_split: dict[str, int] = {}
     for s in table.column("split").to_pylist():
