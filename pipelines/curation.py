@@ -24,7 +24,7 @@ from pydantic import Field
 
 from assets.core.files import atomic_write_bytes
 from pipelines.prepare import dataset_splits, synced_episodes
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared
+from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
 
 CURATION_DIR = "curation"
 
@@ -119,6 +119,7 @@ def curation_judge(
         context.log.warning(note)
     atomic_write_bytes(folder / "training.json", json.dumps(doc, indent=1).encode())
     run_id = log_judge(mlflow.client(), mlflow.config(), folder, doc)
+    publish(storage, dataset, f"{CURATION_DIR}/judge")
     context.log.info(f"judge trained on {len(share)} episodes ({trained.positives} failures); run {run_id}")
     return MaterializeResult(
         metadata={
@@ -159,7 +160,7 @@ def semantic_scores(
     dataset: DatasetResource,
     curation: CurationResource,
 ) -> MaterializeResult:
-    from models.judge_backends import run_scores
+    from models.judge_backends import SCORES_FILE, run_scores
 
     out = _dir(storage, dataset)
     cfg = _engine_cfg(config.frames, config.layout, curation, _threshold(storage, dataset))
@@ -167,6 +168,7 @@ def semantic_scores(
     summary = run_scores(
         _refs(storage, dataset), config.query, backend, cfg, storage.path(curation.cache), out, log=context.log.info
     )
+    publish(storage, dataset, f"{CURATION_DIR}/{SCORES_FILE}")
     return MaterializeResult(
         metadata={k: MetadataValue.json(v) if isinstance(v, dict) else v for k, v in summary.items()}
     )
@@ -213,6 +215,7 @@ def curated_episodes(
     data = prepared(storage, dataset)
     mask = mask_from_scores(_dir(storage, dataset), config.mode, config.tau, config.k, data.report()["fingerprint"])
     h = data.write_json(CURATED_FILE, mask)
+    publish(storage, dataset, CURATED_FILE)
     c = mask["counts"]
     context.log.info(f"curation kept {c['kept']} of {len(mask['episodes'])} episodes ({c['filtered']} filtered)")
     reasons: dict[str, int] = {}
@@ -289,6 +292,7 @@ def curation_evaluation(
         mlflow.config(),
         log=context.log.info,
     )
+    publish(storage, dataset, f"{CURATION_DIR}/evaluation.json", f"{CURATION_DIR}/curation_f1.png")
     head = f"judge/{config.layouts[0]}/n{6 if 6 in config.frames else config.frames[-1]}"
     resid = f"residual/n{6 if 6 in config.frames else config.frames[-1]}"
     return MaterializeResult(

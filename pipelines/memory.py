@@ -13,7 +13,7 @@ from dagster import (
 )
 
 from pipelines.prepare import PrepareResource, dataset_splits, normalization_stats, synced_episodes
-from pipelines.resources import DatasetResource, StorageResource, prepared
+from pipelines.resources import DatasetResource, StorageResource, prepared, publish
 
 MEMORY_DIR = "memory_bank"
 
@@ -80,6 +80,7 @@ def frame_features(
             progress=bar.update,
         )
     sha = save_features(features_path(storage, dataset), feats)
+    publish(storage, dataset, features_path(storage, dataset).name)
     context.log.info(f"{rep.frames} frames ({rep.image_misses} newly encoded), {rep.texts} texts")
     return MaterializeResult(
         metadata={
@@ -120,6 +121,7 @@ def memory_bank(
     tensors = [episode_tensors(e, pdata.info, pdata.stats, cfg) for e in pdata.memory]
     bank = MemoryBank.build(window_set(tensors, inputs.memory_stride, feats, cfg, kinematic_map=False))
     manifest = bank.save(data.path(MEMORY_DIR), pdata.splits, RetrievalWeights(inputs.alpha, inputs.beta, inputs.gamma))
+    publish(storage, dataset, MEMORY_DIR)
     context.log.info(f"memory bank: {manifest['items']} items from {manifest['episodes']} episodes")
     return MaterializeResult(
         metadata={

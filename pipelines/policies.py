@@ -18,7 +18,7 @@ from pydantic import Field
 
 from pipelines.memory import MEMORY_DIR, PolicyInputsResource, features_path, frame_features, memory_bank
 from pipelines.prepare import PrepareResource, dataset_splits, normalization_stats, synced_episodes
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared
+from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
 from pipelines.validation import recorded_validation
 
 POLICIES_FILE = "policies.json"
@@ -102,6 +102,7 @@ def policies(
     )
     doc = {"parent_run": parent, "runs": [r.__dict__ for r in runs], "dataset_version": data.version}
     prepared(storage, dataset).write_json(POLICIES_FILE, doc, allow_nan=True)
+    publish(storage, dataset, POLICIES_FILE)
     mean_ape = {
         m: sum(r.ape for r in runs if r.method == m) / max(1, sum(r.method == m for r in runs)) for m in methods
     }
@@ -198,6 +199,7 @@ def experiment_report(
     files = write_report(
         cl, mlflow.experiment, out, parent_run=doc["parent_run"], run_ids=[r["run_id"] for r in doc["runs"]]
     )
+    storage.push("reports", dataset.get().name)
     for f in files:
         cl.log_artifact(doc["parent_run"], str(f), "report")
     text = (out / "baselines.txt").read_text() if (out / "baselines.txt").is_file() else ""

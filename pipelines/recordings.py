@@ -33,7 +33,8 @@ def raw_recordings(
     if robot not in profile.robots:
         context.log.info(f"profile '{profile.name}' has no episodes for {robot}; nothing to generate")
         return MaterializeResult(metadata={"episodes": 0, "profile": profile.name})
-    res = generate_robot(profile, robot, storage.path("recordings"), progress=context.log.info)
+    with storage.synced("recordings", profile.name, robot):  # an object-store root: pulled, then pushed
+        res = generate_robot(profile, robot, storage.path("recordings"), progress=context.log.info)
     return MaterializeResult(
         metadata={
             "profile": profile.name,
@@ -61,6 +62,7 @@ def recordings_match_manifest(context, storage: StorageResource, dataset: Datase
     robots = [r for r in robots if r in profile.robots]  # a robot outside the profile has no files
     bad, n = [], 0
     for r in robots:
+        storage.pull("recordings", profile.name, r)
         checked, problems = verify_manifest(robot_dir(storage.path("recordings"), profile, r))
         n += checked
         bad += problems

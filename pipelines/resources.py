@@ -78,8 +78,17 @@ class DatasetResource(ConfigurableResource):
 
 
 def prepared(storage: StorageResource, dataset: DatasetResource) -> PreparedData:
-    """The prepared data of the configured profile (``<data>/prepared/<profile>``)."""
+    """The prepared data of the configured profile (``<data>/prepared/<profile>``). Under an object-store
+    root it is pulled into the local cache first (unchanged files are skipped; a no-op for a local root)."""
+    storage.pull("prepared", dataset.get().name)
     return PreparedData(storage.path("prepared", dataset.get().name))
+
+
+def publish(storage: StorageResource, dataset: DatasetResource, *outputs: str) -> None:
+    """Push a stage's own outputs (files or folders under ``prepared/<profile>``) to an object-store root;
+    a no-op for a local root. A stage pushes only what it wrote, never a folder another stage writes into."""
+    for rel in outputs:
+        storage.push("prepared", dataset.get().name, *rel.split("/"))
 
 
 class MlflowResource(ConfigurableResource):

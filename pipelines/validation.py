@@ -3,7 +3,7 @@
 from dagster import AssetExecutionContext, AutomationCondition, MaterializeResult, MetadataValue, asset
 
 from pipelines.prepare import PrepareResource, synced_episodes
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared
+from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
 from sim_eval import tracking as T
 from sim_eval.reports import validation_metrics, validation_plot
 from sim_eval.run_validation import replay_metrics, validate_recordings
@@ -47,6 +47,7 @@ def recorded_validation(
         T.log_json_artifact(cl, rid, report, "recorded_validation.json")
         T.log_figure(cl, rid, validation_plot(results, "Recorded actions replayed in Drake"), "recorded_validation.png")
     data.write_json("recorded_validation.json", report, allow_nan=True)
+    publish(storage, dataset, "recorded_validation.json")
     return MaterializeResult(
         metadata={
             "executable_rate": metrics.get("drake/executable_rate", float("nan")),

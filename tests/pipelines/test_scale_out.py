@@ -227,6 +227,58 @@ def test_recordings_through_s3_then_ingested_and_the_datasets_pushed_back(
     print(f"\ns3 round trip of {len(want)} files: push {push_s:.2f} s, pull {pull_s:.2f} s")
 
 
+@pytest.mark.slow
+def test_the_graph_runs_on_an_object_store_root_one_machine_per_stage(s3_options, tmp_path):
+    """Each stage on its own empty cache: what it reads comes from the S3 server, what it writes goes back."""
+    import json
+
+    import s3fs
+    from dagster import DagsterInstance, materialize
+
+    from pipelines.prepare import PrepareResource, dataset_splits, splits_disjoint, synced_conservation, synced_episodes
+    from pipelines.recordings import raw_recordings
+    from pipelines.resources import DatasetResource
+    from pipelines.validation import recorded_validation
+
+    root = f"s3://{BUCKET}/graph"
+
+    def machine(name: str) -> dict:
+        return {
+            "storage": StorageResource(root=root, cache=str(tmp_path / name), storage_options=s3_options),
+            "dataset": DatasetResource(profile="tiny"),
+            "prepare": PrepareResource(),
+            "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
+        }
+
+    with DagsterInstance.ephemeral() as instance:
+        for robot in ("pepper_arm", "xarm7"):
+            run = materialize(
+                [raw_recordings], partition_key=robot, resources=machine(f"gen-{robot}"), instance=instance
+            )
+            assert run.success
+        prep = materialize(
+            [synced_episodes, synced_conservation, dataset_splits, splits_disjoint],
+            resources=machine("prepare"),
+            instance=instance,
+        )
+        assert prep.success and all(c.passed for c in prep.get_asset_check_evaluations())
+        shutil.rmtree(tmp_path / "prepare")  # the preparing machine is gone: only the store has its outputs
+        val = materialize([recorded_validation], resources=machine("validate"), instance=instance)
+        assert val.success
+    fs = s3fs.S3FileSystem(**s3_options)
+    base = f"{BUCKET}/graph"
+    for robot in ("pepper_arm", "xarm7"):  # each generator pushed its own partition
+        assert any(p.endswith(".mcap") for p in fs.find(f"{base}/recordings/tiny/{robot}"))
+    report = json.loads(fs.cat_file(f"{base}/prepared/tiny/synced/ingest_report.json"))
+    assert set(report["datasets"]) == {"pepper_arm", "xarm7"} and report["kept"]
+    splits = json.loads(fs.cat_file(f"{base}/prepared/tiny/splits.json"))
+    validation = json.loads(fs.cat_file(f"{base}/prepared/tiny/recorded_validation.json"))
+    # The validating machine started empty: it read the datasets the preparing machine pushed.
+    assert set(validation["episodes"]) == {k["robot"] + "/" + k["episode"] for k in report["kept"]}
+    assert (tmp_path / "validate" / "prepared" / "tiny" / "synced" / "lerobot" / "xarm7").is_dir()
+    assert len(splits["episodes"]) == len(report["kept"])
+
+
 # -- executors: the example configuration, validated by Dagster against the real jobs ------------------
 def _job(job_name: str, executor):
     """The code location's job ``job_name`` with ``executor``: the same assets, checks and resources."""
