@@ -54,7 +54,7 @@ from pipelines.prepare import (
     windows_normalize_finite,
 )
 from pipelines.recordings import raw_recordings, recordings_match_manifest, robot_partitions
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource
+from pipelines.resources import DatasetResource, MlflowResource, StorageResource, executor_def
 from pipelines.validation import recorded_validation
 
 RECORDINGS_JOB = "xembody_recordings"
@@ -119,11 +119,12 @@ watch_inbox = inbox_sensor(
 
 
 def default_resources() -> dict:
-    mlflow = _from_env("root", "XEMBODY_MLFLOW")
-    if not mlflow and os.environ.get("XEMBODY_DATA"):  # the tracking store lives with the data
-        mlflow = {"root": os.path.join(os.environ["XEMBODY_DATA"], "mlflow")}
+    mlflow = _from_env("root", "XEMBODY_MLFLOW") | _from_env("tracking_uri", "XEMBODY_MLFLOW_URI")
+    data = os.environ.get("XEMBODY_DATA", "")
+    if "root" not in mlflow and data and "://" not in data:  # the tracking store lives with local data
+        mlflow["root"] = os.path.join(data, "mlflow")
     return {
-        "storage": StorageResource(**_from_env("root", "XEMBODY_DATA")),
+        "storage": StorageResource(**_from_env("root", "XEMBODY_DATA"), **_from_env("cache", "XEMBODY_CACHE")),
         "dataset": DatasetResource(**_from_env("profile", "XEMBODY_PROFILE")),
         "prepare": PrepareResource(),
         "inputs": PolicyInputsResource(),
@@ -169,6 +170,7 @@ defs = Definitions(
     schedules=[weekly_rebuild],
     sensors=[watch_inbox],
     resources=default_resources(),
+    executor=executor_def(os.environ.get("XEMBODY_EXECUTOR", "")),
 )
 
 __all__ = ["INBOX_JOB", "MAIN_JOB", "RECORDINGS_JOB", "defs", "robot_partitions"]
