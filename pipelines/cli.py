@@ -1,4 +1,4 @@
-"""The `xembody` command line: generate the built-in dataset, run the demo DAG."""
+"""The `xembody` command line: generate the built-in dataset, run the demo DAG, open its UIs."""
 
 from __future__ import annotations
 
@@ -277,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     from pipelines.cli_robots import add_commands as add_robot_commands
 
     add_robot_commands(sub)
+    from pipelines.cli_ui import add_commands as add_ui_commands
+
+    add_ui_commands(sub)
     for cmd in sub.choices.values():
         cmd.add_argument(
             "--robots",
