@@ -81,14 +81,29 @@ class PolicyData:
     few_shot: list[EpisodeArrays]  # target train share
     targets: list[EpisodeArrays]  # target test
     source_test: list[EpisodeArrays]
+    left_out: dict[str, str] = field(default_factory=dict)  # uid -> why it is not used (``normalizable``)
 
     @property
     def all_episodes(self) -> list[EpisodeArrays]:
         return self.memory + self.val + self.few_shot + self.targets + self.source_test
 
 
+def normalizable(episodes: list[EpisodeArrays], stats: dict) -> tuple[list[EpisodeArrays], dict[str, str]]:
+    """The episodes whose (robot, action convention) has normalization statistics, and the others with
+    the reason: a robot none of whose episodes is in the train split (one or two new episodes, say,
+    arriving through the inbox) cannot be normalized, so it stays out of training and evaluation."""
+    groups = stats.get("groups", {})
+    left_out = {
+        e.uid: f"no normalization statistics for {e.robot} ({e.convention}): none of its episodes is in the train split"
+        for e in episodes
+        if f"{e.robot}|{e.convention}" not in groups
+    }
+    return [e for e in episodes if e.uid not in left_out], left_out
+
+
 def policy_data(prepared: PreparedData) -> PolicyData:
-    episodes = prepared.registered_episodes()
+    stats = prepared.stats()
+    episodes, left_out = normalizable(prepared.registered_episodes(), stats)
     splits = prepared.splits()
 
     def pick(platform: str, split: str) -> list[EpisodeArrays]:
@@ -96,7 +111,7 @@ def policy_data(prepared: PreparedData) -> PolicyData:
 
     data = PolicyData(
         version=prepared.report()["fingerprint"],
-        stats=prepared.stats(),
+        stats=stats,
         info=prepared.episode_info(),
         splits=splits,
         memory=pick("source", "train"),
@@ -104,6 +119,7 @@ def policy_data(prepared: PreparedData) -> PolicyData:
         few_shot=pick("target", "train"),
         targets=pick("target", "test"),
         source_test=pick("source", "test"),
+        left_out=left_out,
     )
     if not data.targets:
         raise ValueError(

@@ -83,6 +83,8 @@ def policies(
         MEMORY_DIR,
         config.log_models,
     )
+    for uid, why in sorted(data.left_out.items()):
+        context.log.warning(f"policies: {uid} left out ({why})")
     cl = mlflow.client()
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": data.version}
     budgets = Budgets(config.gate_label_pairs, config.rcs_windows_per_robot, config.decoded_per_robot)
@@ -107,7 +109,12 @@ def policies(
         m: sum(r.ape for r in runs if r.method == m) / max(1, sum(r.method == m for r in runs)) for m in methods
     }
     return MaterializeResult(
-        metadata={"runs": len(runs), "parent_run": parent, "target_ape": MetadataValue.json(mean_ape)}
+        metadata={
+            "runs": len(runs),
+            "parent_run": parent,
+            "target_ape": MetadataValue.json(mean_ape),
+            "left_out": MetadataValue.json(data.left_out),
+        }
     )
 
 
