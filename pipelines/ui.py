@@ -243,6 +243,13 @@ def mlflow_answers(port: int) -> bool:
         return False
 
 
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def port_in_use(port: int) -> bool:
     with socket.socket() as s:
         return s.connect_ex((HOST, port)) == 0
@@ -308,7 +315,8 @@ def processes_with_env(name: str, value: str) -> list[Proc]:
     return out
 
 
-def _group_alive(pgid: int) -> bool:
+def group_alive(pgid: int) -> bool:
+    """Whether any live (not zombie) process is left in process group ``pgid``."""
     table = proc_table()
     if table:
         return any(p.pgid == pgid and p.state != "Z" for p in table.values())
@@ -339,7 +347,7 @@ def stop_groups(procs: list[subprocess.Popen], timeout_s: float = 20.0) -> None:
     while time.monotonic() < deadline:
         for proc in procs:
             proc.poll()  # reap the leader, or it stays a zombie in its group
-        if not any(_group_alive(proc.pid) for proc in procs) and not alive(below):
+        if not any(group_alive(proc.pid) for proc in procs) and not alive(below):
             break
         time.sleep(0.2)
     for proc in procs:

@@ -7,8 +7,6 @@ import hashlib
 import math
 import os
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +18,7 @@ import yaml
 
 from assets.core.store import Store, StoreError
 from pipelines.resources import MlflowResource, StorageResource
+from pipelines.ui import free_port, group_alive, stop_groups
 
 REPO = Path(__file__).resolve().parents[2]
 EXAMPLES = REPO / "docs" / "examples"
@@ -121,37 +120,16 @@ def test_a_local_root_is_unchanged_and_has_no_cache(tmp_path, monkeypatch):
 
 
 # -- a real S3-compatible server: moto's, as its own process on a free loopback port ----------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _stop(proc: subprocess.Popen) -> None:
     """End the server's whole process group, then check that no process of it is left."""
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=20)
-    except ProcessLookupError:
-        pass
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=20)
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline:
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            return
-        time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGKILL)
-    raise AssertionError(f"process group {proc.pid} outlived its server")
+    stop_groups([proc], timeout_s=30)
+    assert not group_alive(proc.pid), f"process group {proc.pid} outlived its server"
 
 
 @pytest.fixture(scope="module")
 def s3_options(tmp_path_factory):
     """storage_options of a bucket on a real S3-compatible server (moto) on 127.0.0.1."""
-    port = _free_port()
+    port = free_port()
     log = tmp_path_factory.mktemp("s3") / "moto.log"
     server = str(Path(sys.executable).with_name("moto_server"))
     with open(log, "w") as out:

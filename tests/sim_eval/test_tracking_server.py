@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,43 +14,23 @@ import numpy as np
 import pytest
 
 from pipelines.resources import MlflowResource
+from pipelines.ui import free_port, group_alive, stop_groups
 from sim_eval import tracking as T
 
 pytestmark = pytest.mark.slow
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _stop(proc: subprocess.Popen) -> None:
-    """End the server's whole process group (uvicorn and its workers), then check that none is left."""
-    try:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=30)
-    except ProcessLookupError:
-        pass
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            return
-        time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGKILL)
-    raise AssertionError(f"process group {proc.pid} outlived the MLflow server")
+    """End the server's whole process group, then check that no process of it is left."""
+    stop_groups([proc], timeout_s=30)
+    assert not group_alive(proc.pid), f"process group {proc.pid} outlived the MLflow server"
 
 
 @pytest.fixture(scope="module")
 def mlflow_server(tmp_path_factory):
     """(tracking URI, artifacts destination) of `mlflow server` on a free 127.0.0.1 port."""
     d = tmp_path_factory.mktemp("mlflow-server")
-    port, artifacts = _free_port(), d / "artifacts"
+    port, artifacts = free_port(), d / "artifacts"
     cmd = [
         str(Path(sys.executable).with_name("mlflow")),
         "server",
