@@ -334,6 +334,17 @@ def _killpg(pgid: int, sig: int) -> None:
         pass
 
 
+def kill_now(procs: Iterable[Proc]) -> None:
+    """SIGKILL each process and its process group at once (those already gone are skipped): the last
+    resort that leaves nothing behind, whatever state the processes are in."""
+    for p in procs:
+        for kill, target in ((os.killpg, p.pgid), (os.kill, p.pid)):
+            try:
+                kill(target, signal.SIGKILL)
+            except OSError:
+                pass
+
+
 def stop_groups(procs: list[subprocess.Popen], timeout_s: float = 20.0) -> None:
     """SIGTERM each child's process group, wait up to ``timeout_s`` for all of them, then SIGKILL what is left.
 

@@ -26,6 +26,12 @@ def shared_data():
     return lambda *parts: shared_path("data", *parts)
 
 
+@pytest.fixture
+def shared_robots():
+    """``shared_robots(*parts)``: a path under ../shared/robots, or skip the test."""
+    return lambda *parts: shared_path("robots", *parts)
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
     from assets.generator.build import generate_profile

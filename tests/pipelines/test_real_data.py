@@ -48,10 +48,9 @@ def _run(tmp_path: Path, bridge: Path, robots: list[str], extra=()):
     return result, meta, report
 
 
-def test_bridge_sample_is_replayed_in_drake_on_a_robot_registered_from_yaml(tmp_path, shared_data):
+def test_bridge_sample_is_replayed_in_drake_on_a_robot_registered_from_yaml(tmp_path, shared_data, shared_robots):
     bridge = shared_data(*BRIDGE)
-    if not (REPO.parent / "shared" / "robots" / "interbotix_xsarm_descriptions").is_dir():
-        pytest.skip("needs ../shared/robots/interbotix_xsarm_descriptions")
+    shared_robots("interbotix_xsarm_descriptions")  # the URDF the robots file names
     with extra_robots(ROBOTS_FILE):
         result, meta, report = _run(tmp_path, bridge, [str(ROBOTS_FILE)])
     assert "widowx_250" not in robot_names()

@@ -19,6 +19,7 @@ from pipelines.ui import (
     DemoRecord,
     dagster_answers,
     descendants,
+    kill_now,
     last_demo_path,
     mlflow_answers,
     processes_with_env,
@@ -124,12 +125,7 @@ def _wait_for(lines: list[str], proc: subprocess.Popen, needle: str, timeout_s: 
 
 def _kill_marked(proc: subprocess.Popen, mark: str) -> None:
     """Whatever happened: nothing the test started may outlive it."""
-    for p in [*processes_with_env(MARK, mark), *descendants(proc.pid)]:
-        for kill, target in ((os.killpg, p.pgid), (os.kill, p.pid)):
-            try:
-                kill(target, signal.SIGKILL)
-            except OSError:
-                pass
+    kill_now([*processes_with_env(MARK, mark), *descendants(proc.pid)])
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.ui import processes_with_env
+from pipelines.ui import kill_now, processes_with_env
 
 REPO = Path(__file__).resolve().parents[2]
 QUERY = "{ assetNodes { assetKey { path } partitionKeys } }"
@@ -94,12 +94,7 @@ def dagster_dev(tmp_path_factory):
         deadline = time.time() + 30
         while (left := processes_with_env(MARK, mark)) and time.time() < deadline:
             time.sleep(0.5)
-        for p in processes_with_env(MARK, mark):  # whatever the outcome: none may outlive the module
-            for kill, target in ((os.killpg, p.pgid), (os.kill, p.pid)):
-                try:
-                    kill(target, signal.SIGKILL)
-                except OSError:
-                    pass
+        kill_now(processes_with_env(MARK, mark))  # whatever the outcome: none may outlive the module
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=30)
