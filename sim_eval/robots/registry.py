@@ -142,6 +142,7 @@ def example_robot_data_dir() -> Path:
 
 ROBOTS: dict[str, RobotSpec] = {}
 _FILES: dict[str, tuple[str, ...]] = {}  # robots file (resolved) -> the names it registered
+_READ: dict[str, tuple[int, int]] = {}  # robots file -> (size, mtime_ns) when it was last read and registered
 _LOCK = threading.RLock()
 _ENV_LOADED: set[str] = set()
 
@@ -190,8 +191,17 @@ def register_robots_file(path: str | Path) -> list[str]:
 
 
 def _register_file(path: str | Path) -> list[str]:
-    key = str(Path(path).expanduser().resolve())
-    return _add(_read(Path(key)), key)
+    """Register a robots file; one already registered and unchanged since is not read again (the
+    Dagster resources register their files at every stage)."""
+    p = Path(path).expanduser().resolve()
+    key = str(p)
+    sig = (p.stat().st_size, p.stat().st_mtime_ns) if p.is_file() else None
+    if sig is not None and key in _FILES and _READ.get(key) == sig and all(n in ROBOTS for n in _FILES[key]):
+        return list(_FILES[key])
+    names = _add(_read(p), key)
+    if sig is not None:
+        _READ[key] = sig
+    return names
 
 
 @contextlib.contextmanager

@@ -215,3 +215,19 @@ def test_cli_lists_checks_and_validates_a_robot_that_exists_only_in_a_file(tmp_p
     bad = write(tmp_path, {**UR3, "ee_link": "tool9"}, name="bad.yaml")
     err = _xembody("robots", "--robots", str(bad))
     assert err.returncode == 2 and "key 'ee_link': link 'tool9'" in err.stderr and "Traceback" not in err.stderr
+
+
+def test_an_unchanged_file_is_not_read_again_but_an_edited_one_is(tmp_path, monkeypatch):
+    from sim_eval.robots import registry
+
+    f = write(tmp_path, UR3)
+    reads = []
+    real = registry._read
+    monkeypatch.setattr(registry, "_read", lambda p, builtin=False: reads.append(p) or real(p, builtin))
+    with extra_robots(f):
+        registry.register_robots_file(f)
+        assert len(reads) == 1  # the second registration found it unchanged
+        f.write_text(f.read_text().replace("control_rate_hz: 12.5", "control_rate_hz: 12.5\n  notes: edited"))
+        with pytest.raises(RobotsFileError, match="already defined in"):  # re-read: now a different robot
+            registry.register_robots_file(f)
+        assert len(reads) == 2
