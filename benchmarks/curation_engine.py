@@ -52,8 +52,8 @@ class CountingBackend:
 
 
 def _judge(args, refs):
-    from models.judge import EmbeddedJudge
-    from models.judge_training import episode_labels, judge_share, train_judge
+    from models.judge.model import EmbeddedJudge
+    from models.judge.training import episode_labels, judge_share, train_judge
 
     if args.judge:
         return EmbeddedJudge.load(Path(args.judge)), float(

@@ -20,8 +20,8 @@ from pathlib import Path
 
 from assets.curation.engine import EngineConfig, list_episodes
 from assets.windows.splits import SplitConfig, assign_splits
-from models.judge_eval import evaluate, f1_plot
-from models.judge_training import episode_labels, judge_share, train_judge
+from models.judge.evaluation import evaluate, f1_plot
+from models.judge.training import episode_labels, judge_share, train_judge
 from pipelines.cli_curation import dataset_dirs
 
 

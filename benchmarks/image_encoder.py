@@ -35,7 +35,7 @@ import numpy as np
 from assets.core.feature_keys import EE_POSE
 from assets.episodes.frame_reader import read_tick_frames
 from assets.windows.prepare import load_episode_info, load_episodes
-from models.encoders import ImageEncoder
+from models.encoders.frozen import ImageEncoder
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 

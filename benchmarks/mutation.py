@@ -2,7 +2,7 @@
 
     uv run python benchmarks/mutation.py                 # run (incremental), then report
     uv run python benchmarks/mutation.py --report-only   # report the last run
-    uv run python benchmarks/mutation.py "sim_eval.reports*" --max-children 1
+    uv run python benchmarks/mutation.py "models.experiment.reports*" --max-children 1
 
 The modules and the tests each mutant runs are configured in setup.cfg ([mutmut]); mutmut keeps
 its working copy and results in mutants/ (git-ignored) and re-tests only mutants whose function

@@ -35,6 +35,7 @@ def main() -> None:
     import torch
     from dagster import DagsterInstance, materialize
 
+    from models.experiment.tracking import TrackingConfig, client, policy_metric_values
     from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
     from pipelines.policies import (
         PolicyResource,
@@ -45,7 +46,6 @@ def main() -> None:
     )
     from pipelines.prepare import PrepareResource
     from pipelines.resources import DatasetResource, MlflowResource, StorageResource
-    from sim_eval.tracking import TrackingConfig, client, policy_metric_values
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -2,7 +2,7 @@
 
 Run: ``uv run python benchmarks/policy_training.py [--rounds 15] [--steps 6] [--skip-single-thread]``
 
-A step is what ``models/train_ravla.py:train`` does per batch: gather the batch (``batch_arrays`` +
+A step is what ``models/ravla/training.py:train`` does per batch: gather the batch (``batch_arrays`` +
 ``as_torch``: the query windows and, for the full method, their retrieved memory items) from a
 ``WindowSet`` and a ``MemoryBank``, then ``training_step`` (loss, backward, gradient clipping, AdamW)
 at batch 32. The data are synthetic with the real shapes (1280-d visual, 384-d language and
@@ -31,11 +31,11 @@ import time
 import numpy as np
 import torch
 
-from models.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
-from models.memory_bank import EpisodeStub, MemoryBank
-from models.modeling_ravla import RAVLAPolicy
-from models.ravla_data import WindowSet, as_torch
-from models.train_ravla import Retrieved, batch_arrays, make_optimizer, retrieve, training_step
+from models.ravla.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
+from models.ravla.modeling_ravla import RAVLAPolicy
+from models.ravla.training import Retrieved, batch_arrays, make_optimizer, retrieve, training_step
+from models.ravla.windows import WindowSet, as_torch
+from models.retrieval.memory_bank import EpisodeStub, MemoryBank
 
 N_ROBOTS, N_TARGET, N_TASKS, EPISODES_PER_TASK, TICKS = 7, 2, 5, 6, 44
 TRAIN_STRIDE, MEMORY_STRIDE = 2, 4

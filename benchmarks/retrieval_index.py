@@ -35,7 +35,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits  # installed with the project's dependencies (via scikit-learn)
 
-from models.retrieval_index import BLOCKS, RetrievalWeights, WeightedCosineIndex
+from models.retrieval.index import BLOCKS, RetrievalWeights, WeightedCosineIndex
 
 DIMS = {"visual": 1280, "language": 384, "embodiment": 64}
 N_ROBOTS, N_TASKS, PARAPHRASES, EPISODE_LEN = 7, 5, 6, 50

@@ -184,14 +184,14 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from sim_eval.comparison import run_compare
+    from models.experiment.comparison import run_compare
 
     return run_compare(experiment=args.experiment, out=args.out, tracking=args.tracking)
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
-    from models.explain import explain, format_explanation
-    from sim_eval.tracking import TrackingConfig, client
+    from models.experiment.tracking import TrackingConfig, client
+    from models.ravla.explain import explain, format_explanation
 
     data = Path(args.data)
     tracking = Path(args.tracking) if args.tracking else data / "mlflow"

@@ -44,7 +44,7 @@ def cmd_query(args: argparse.Namespace) -> int:
     from assets.curation.engine import EngineConfig, list_episodes, run_query
     from assets.curation.mask import scored
     from assets.curation.queries import Predicate, apply_operator
-    from models.judge_backends import make_backend, resolve_query
+    from models.judge.curation_stage import make_backend, resolve_query
 
     refs = list_episodes(dataset_dirs(Path(args.dataset)))
     pred = Predicate(robots=tuple(args.only or ()))
@@ -85,8 +85,8 @@ def cmd_query(args: argparse.Namespace) -> int:
 
 
 def cmd_serve_judge(args: argparse.Namespace) -> int:
-    from models.judge import EmbeddedJudge
-    from models.judge_server import serve_forever
+    from models.judge.model import EmbeddedJudge
+    from models.judge.server import serve_forever
 
     serve_forever(EmbeddedJudge.load(_judge_dir(args)), args.host, args.port)
     return 0

@@ -43,7 +43,7 @@ class CurationResource(ConfigurableResource):
     cache: str = "curation_cache.sqlite"  # under the storage root: answers are content-addressed
 
     def build(self, judge_dir):
-        from models.judge_backends import make_backend
+        from models.judge.curation_stage import make_backend
 
         return make_backend(
             self.backend,
@@ -99,8 +99,8 @@ def curation_judge(
     curation: CurationResource,
     mlflow: MlflowResource,
 ) -> MaterializeResult:
-    from models.judge_backends import log_judge
-    from models.judge_training import episode_labels, judge_share, train_judge
+    from models.judge.curation_stage import log_judge
+    from models.judge.training import episode_labels, judge_share, train_judge
 
     data = prepared(storage, dataset)
     refs = _refs(storage, dataset)
@@ -160,7 +160,7 @@ def semantic_scores(
     dataset: DatasetResource,
     curation: CurationResource,
 ) -> MaterializeResult:
-    from models.judge_backends import SCORES_FILE, run_scores
+    from models.judge.curation_stage import SCORES_FILE, run_scores
 
     out = _dir(storage, dataset)
     cfg = _engine_cfg(config.frames, config.layout, curation, _threshold(storage, dataset))
@@ -180,7 +180,7 @@ def semantic_scores(
     description="Every episode has an answer to every condition or a recorded error (or a predicate's reason).",
 )
 def scores_complete(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    from models.judge_backends import read_scores
+    from models.judge.curation_stage import read_scores
 
     doc = read_scores(_dir(storage, dataset))
     conds = [c["name"] for c in doc["query"]["conditions"]]
@@ -210,7 +210,7 @@ def curated_episodes(
     context: AssetExecutionContext, config: CuratedConfig, storage: StorageResource, dataset: DatasetResource
 ) -> MaterializeResult:
     from assets.windows.prepared import CURATED_FILE
-    from models.judge_backends import mask_from_scores
+    from models.judge.curation_stage import mask_from_scores
 
     data = prepared(storage, dataset)
     mask = mask_from_scores(_dir(storage, dataset), config.mode, config.tau, config.k, data.report()["fingerprint"])
@@ -279,7 +279,7 @@ def curation_evaluation(
     dataset: DatasetResource,
     mlflow: MlflowResource,
 ) -> MaterializeResult:
-    from models.judge_backends import run_evaluation
+    from models.judge.curation_stage import run_evaluation
 
     folder = _dir(storage, dataset)
     res, run_id = run_evaluation(

@@ -26,8 +26,8 @@ from dagster import DagsterInstance, logger
 from tqdm import tqdm
 
 from assets.generator.profiles import get_profile
+from models.experiment.tracking import PROPOSED
 from sim_eval.robots.registry import get_spec
-from sim_eval.tracking import PROPOSED
 
 # Materialization metadata shown in the per-run summary, in this order.
 SHOWN = (

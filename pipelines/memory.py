@@ -33,12 +33,12 @@ class PolicyInputsResource(ConfigurableResource):
     cache: str = "features"  # under the storage root; content-hash keyed, shared by profiles
 
     def sampling(self):
-        from models.ravla_data import WindowSampling
+        from models.ravla.windows import WindowSampling
 
         return WindowSampling(self.feature_stride, self.train_stride, self.memory_stride, self.eval_stride)
 
     def base_config(self, prepare: PrepareResource, **overrides):
-        from models.configuration_ravla import RAVLAConfig
+        from models.ravla.configuration_ravla import RAVLAConfig
 
         return RAVLAConfig(
             chunk_size=prepare.chunk_size, alpha=self.alpha, beta=self.beta, gamma=self.gamma, **overrides
@@ -47,7 +47,7 @@ class PolicyInputsResource(ConfigurableResource):
 
 def features_path(storage: StorageResource, dataset: DatasetResource):
     """Where ``frame_features`` writes the features of the configured profile."""
-    from models.features import FEATURES_FILE
+    from models.encoders.dataset_features import FEATURES_FILE
 
     return prepared(storage, dataset).path(FEATURES_FILE)
 
@@ -64,7 +64,7 @@ def frame_features(
 ) -> MaterializeResult:
     from tqdm import tqdm
 
-    from models.features import compute_features, save_features
+    from models.encoders.dataset_features import compute_features, save_features
 
     data = prepared(storage, dataset)
     episodes = data.registered_episodes()
@@ -108,11 +108,11 @@ def memory_bank(
     prepare: PrepareResource,
     inputs: PolicyInputsResource,
 ) -> MaterializeResult:
-    from models.experiments import policy_data
-    from models.features import load_features
-    from models.memory_bank import MemoryBank
-    from models.ravla_data import episode_tensors, window_set
-    from models.retrieval_index import RetrievalWeights
+    from models.encoders.dataset_features import load_features
+    from models.experiment.policy_experiment import policy_data
+    from models.ravla.windows import episode_tensors, window_set
+    from models.retrieval.index import RetrievalWeights
+    from models.retrieval.memory_bank import MemoryBank
 
     data = prepared(storage, dataset)
     pdata = policy_data(data)
@@ -139,7 +139,7 @@ def memory_bank(
     description="No item of a target robot, or of a val/test episode, is in the memory bank.",
 )
 def memory_bank_no_leakage(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    from models.memory_bank import leakage
+    from models.retrieval.memory_bank import leakage
 
     data = prepared(storage, dataset)
     problems = leakage(data.path(MEMORY_DIR), data.splits())

@@ -36,7 +36,9 @@ class PoliciesConfig(Config):
     """Run config of ``policies``."""
 
     seeds: list[int] = Field([0, 1, 2, 3, 4], description="one run per method and seed")
-    methods: list[str] = Field([], description="methods to run (empty: all of models.experiments.METHODS)")
+    methods: list[str] = Field(
+        [], description="methods to run (empty: all of models.experiment.policy_experiment.METHODS)"
+    )
     epochs: int = Field(30, description="training epochs of every learned method (AdamW, lr 1e-4, batch 32)")
     fine_tune_epochs: int = Field(10, description="epochs on the target few-shot share (fine-tuning baseline)")
     gate_label_pairs: int = Field(400, description="(query, item) pairs labelled in Drake to supervise the gate")
@@ -66,7 +68,7 @@ def policies(
     inputs: PolicyInputsResource,
     mlflow: MlflowResource,
 ) -> MaterializeResult:
-    from models.experiments import METHODS, Budgets, experiment_inputs, run_policy_experiment
+    from models.experiment.policy_experiment import METHODS, Budgets, experiment_inputs, run_policy_experiment
 
     unknown = sorted(set(config.methods) - set(METHODS))
     if unknown:
@@ -129,7 +131,7 @@ def _policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
     "must be finite for the others).",
 )
 def policy_metrics_finite(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    from models.experiments import METHODS
+    from models.experiment.policy_experiment import METHODS
 
     doc = _policies_doc(storage, dataset)
     bad = []
@@ -156,8 +158,8 @@ def policy_metrics_finite(storage: StorageResource, dataset: DatasetResource) ->
 def kinematic_validation(
     storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource, policy: PolicyResource
 ) -> AssetCheckResult:
-    from sim_eval import tracking as T
-    from sim_eval.run_validation import validate_policy_run
+    from models.experiment import tracking as T
+    from models.experiment.validation_runs import validate_policy_run
 
     doc = _policies_doc(storage, dataset)
     cl = mlflow.client()
@@ -198,7 +200,7 @@ def kinematic_validation(
 def experiment_report(
     context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource
 ) -> MaterializeResult:
-    from sim_eval.comparison import write_report
+    from models.experiment.comparison import write_report
 
     cl = mlflow.client()
     doc = _policies_doc(storage, dataset)

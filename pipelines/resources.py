@@ -102,7 +102,7 @@ class MlflowResource(ConfigurableResource):
     )
 
     def config(self):
-        from sim_eval.tracking import TrackingConfig
+        from models.experiment.tracking import TrackingConfig
 
         if self.tracking_uri:
             return TrackingConfig(uri=self.tracking_uri)
@@ -114,12 +114,12 @@ class MlflowResource(ConfigurableResource):
         return TrackingConfig(Path(self.root or "data/mlflow").resolve())
 
     def client(self):
-        from sim_eval.tracking import client
+        from models.experiment.tracking import client
 
         return client(self.config())
 
     def experiment_id(self, cl) -> str:
-        from sim_eval.tracking import experiment_id
+        from models.experiment.tracking import experiment_id
 
         return experiment_id(cl, self.experiment, self.config())
 

@@ -188,7 +188,7 @@ def dagster_command(port: int, workspace: Path) -> list[str]:
 
 
 def mlflow_command(tracking_root: Path, port: int) -> list[str]:
-    from sim_eval.tracking import TrackingConfig
+    from models.experiment.tracking import TrackingConfig
 
     cfg = TrackingConfig(Path(tracking_root))
     return [
@@ -209,7 +209,7 @@ def mlflow_command(tracking_root: Path, port: int) -> list[str]:
 
 def shell_commands(s: UiSettings, port: int = DAGSTER_PORT, mlflow_port: int = MLFLOW_PORT) -> list[str]:
     """The two commands ``xembody ui`` runs, as a person would type them from the repository root."""
-    from sim_eval.tracking import TrackingConfig
+    from models.experiment.tracking import TrackingConfig
 
     cfg = TrackingConfig(s.mlflow)
     env = f"DAGSTER_HOME={s.dagster_home} XEMBODY_DATA={s.data} XEMBODY_PROFILE={s.profile} XEMBODY_MLFLOW={s.mlflow}"

@@ -2,11 +2,12 @@
 
 from dagster import AssetExecutionContext, AutomationCondition, MaterializeResult, MetadataValue, asset
 
+from models.experiment import tracking as T
+from models.experiment.reports import validation_metrics, validation_plot
+from models.experiment.validation_runs import validate_recordings
 from pipelines.prepare import PrepareResource, synced_episodes
 from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
-from sim_eval import tracking as T
-from sim_eval.reports import validation_metrics, validation_plot
-from sim_eval.run_validation import replay_metrics, validate_recordings
+from sim_eval.replay import replay_metrics
 
 
 @asset(

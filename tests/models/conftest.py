@@ -7,7 +7,7 @@ import pytest
 
 from assets.core.feature_keys import ACTION, EE_DELTA, EE_POSE, OBS_STATE
 from assets.windows.prepare import EpisodeArrays, build_stats
-from models.ravla_data import Features, texts_needed
+from models.ravla.windows import Features, texts_needed
 
 ROBOTS = {"panda": ("joint_position", 7, 8), "ur5": ("ee_delta", 6, 7), "so101": ("joint_position", 5, 6)}
 

@@ -192,7 +192,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         assert kv.metadata["champion_moved"].value is True
         assert (tmp_path / "reports/tiny/baselines.txt").read_text().count("±") >= 3
         assert (tmp_path / "reports/tiny/ape_per_target_robot.png").stat().st_size > 1000
-        from sim_eval.tracking import TrackingConfig, client
+        from models.experiment.tracking import TrackingConfig, client
 
         cl = client(TrackingConfig(tmp_path / "mlflow"))
         champ = cl.get_model_version_by_alias("xembody-policy", "champion")

@@ -4,14 +4,14 @@ from dataclasses import replace
 
 from dagster import DagsterInstance, materialize
 
+from models.experiment.comparison import METRICS
+from models.experiment.reports import comparison_table, format_table
 from pipelines.cli import build_parser
 from pipelines.demo import DemoReport, RunFacts, run_facts, summary_lines, table_1_cells
 from pipelines.prepare import PrepareResource, synced_conservation, synced_episodes
 from pipelines.recordings import raw_recordings, recordings_match_manifest
 from pipelines.resources import DatasetResource, MlflowResource, StorageResource
 from pipelines.validation import recorded_validation
-from sim_eval.comparison import METRICS
-from sim_eval.reports import comparison_table, format_table
 
 
 def test_demo_takes_profile_and_data_from_the_environment(monkeypatch):

@@ -355,8 +355,8 @@ import torch
 import torch.distributed as dist
 
 from benchmarks.policy_training import FULL, setup
-from models.modeling_ravla import RAVLAPolicy
-from models.train_ravla import distributed, train
+from models.ravla.modeling_ravla import RAVLAPolicy
+from models.ravla.training import distributed, train
 
 out = Path(sys.argv[1])
 ws, bank, ret = setup(0)  # synthetic windows with the real shapes, a real memory bank and top-k retrieval

@@ -139,7 +139,7 @@ def _gone(mark: str, timeout_s: float = 10.0) -> list:
 
 
 def test_ui_serves_the_recorded_stores_and_stops_both_on_sigterm(tmp_path):
-    from sim_eval.tracking import TrackingConfig, client, experiment_id
+    from models.experiment.tracking import TrackingConfig, client, experiment_id
 
     rec = _record(tmp_path)
     cfg = TrackingConfig(Path(rec.mlflow))

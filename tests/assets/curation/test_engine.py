@@ -16,7 +16,7 @@ from assets.curation.engine import EngineConfig, list_episodes, run_query
 from assets.curation.openai_backend import OpenAIBackend, OpenAIConfig
 from assets.curation.queries import Predicate, Query, builtin_query
 from assets.episodes.ingest import ingest
-from models.judge_server import JudgeServer
+from models.judge.server import JudgeServer
 
 
 @pytest.fixture(scope="module")

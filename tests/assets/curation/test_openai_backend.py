@@ -15,7 +15,7 @@ from starlette.concurrency import run_in_threadpool
 
 from assets.curation.backend import BackendError, JudgeAnswer, JudgeRequest
 from assets.curation.openai_backend import OpenAIBackend, OpenAIConfig, response_format
-from models.judge_server import JudgeServer, chat_completion
+from models.judge.server import JudgeServer, chat_completion
 
 
 class RuleJudge:

@@ -1,0 +1,114 @@
+"""Frozen-encoder features of the prepared dataset: the frames the policy stages read, once, cached.
+
+Only the ticks the windows use are decoded and encoded (``WindowSampling.feature_stride``), at
+the image encoder's resolution; features are cached by content hash (``models.encoders.cache``),
+so a re-materialization of unchanged data encodes nothing and repeated frames (a camera slower
+than the control rate) are encoded once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from assets.windows.prepare import EpisodeArrays
+from assets.windows.prepared import PreparedData
+from models.ravla.windows import Features, WindowSampling, needed_ticks, texts_needed
+
+
+@dataclass
+class FeatureReport:
+    frames: int  # frames whose features the policy stages read
+    image_misses: int  # frames encoded in this call (not in the cache)
+    texts: int
+    text_misses: int
+    image_encoder: str
+    text_encoder: str
+
+
+def compute_features(
+    prepared: PreparedData,
+    episodes: Sequence[EpisodeArrays],
+    info: dict[str, dict],
+    sampling: WindowSampling,
+    cache_root: Path,
+    image_px: int,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[Features, FeatureReport]:
+    from models.encoders.cache import FeatureCache, encode_cached, encode_episode_ticks
+    from models.encoders.frozen import image_encoder, text_encoder
+
+    dirs = {robot: Path(d["path"]) for robot, d in prepared.report()["datasets"].items()}
+    img = image_encoder(image_px)
+    img_cache = FeatureCache.for_encoder(cache_root, img)
+    ticks = needed_ticks(episodes, sampling)
+    visual: dict[str, dict[int, np.ndarray]] = {}
+    misses = frames = 0
+    by_robot: dict[str, list[EpisodeArrays]] = {}
+    for e in episodes:
+        by_robot.setdefault(e.robot, []).append(e)
+    from assets.episodes.frame_reader import camera_keys
+
+    for robot, eps in sorted(by_robot.items()):
+        d = dirs.get(robot)
+        if d is None or not camera_keys(d):
+            continue  # no camera: the policy sees a zero image feature
+        requests = {e.episode_index: ticks[e.uid] for e in eps}
+        out = encode_episode_ticks(d, requests, img, img_cache, progress=progress)
+        misses += img_cache.last_misses
+        for e in eps:
+            feats = out[e.episode_index]
+            visual[e.uid] = {int(t): feats[j] for j, t in enumerate(ticks[e.uid])}
+            frames += len(ticks[e.uid])
+    txt = text_encoder()
+    txt_cache = FeatureCache.for_encoder(cache_root, txt)
+    texts = texts_needed(episodes, info)
+    tf = encode_cached(texts, txt, txt_cache)
+    report = FeatureReport(frames, misses, len(texts), txt_cache.last_misses, img.name, txt.name)
+    return Features(visual, {t: tf[i] for i, t in enumerate(texts)}), report
+
+
+FEATURES_FILE = "frame_features.npz"
+
+
+def save_features(path: Path, features: Features) -> str:
+    """Write the features atomically (uids, ticks, visual rows, texts, text rows); returns the sha256 prefix."""
+    import io
+
+    from assets.core.files import atomic_write_bytes, sha256_bytes
+
+    uids, ticks, rows = [], [], []
+    for uid in sorted(features.visual):
+        for t in sorted(features.visual[uid]):
+            uids.append(uid)
+            ticks.append(t)
+            rows.append(features.visual[uid][t])
+    texts = sorted(features.text)
+    buf = io.BytesIO()
+    np.savez(
+        buf,
+        uids=np.array(uids, dtype=str),
+        ticks=np.array(ticks, np.int64),
+        visual=np.stack(rows).astype(np.float32) if rows else np.zeros((0, 1280), np.float32),
+        texts=np.array(texts, dtype=str),
+        text=np.stack([features.text[t] for t in texts]).astype(np.float32),
+    )
+    data = buf.getvalue()
+    atomic_write_bytes(path, data)
+    return sha256_bytes(data)[:16]
+
+
+def load_features(path: Path) -> Features:
+    if not path.is_file():
+        from assets.windows.prepared import NotMaterializedError
+
+        raise NotMaterializedError(f"{path}: missing; materialize 'frame_features' first")
+    with np.load(path) as z:
+        visual: dict[str, dict[int, np.ndarray]] = {}
+        for uid, t, row in zip(z["uids"].tolist(), z["ticks"].tolist(), z["visual"]):
+            visual.setdefault(uid, {})[int(t)] = row
+        text = {t: row for t, row in zip(z["texts"].tolist(), z["text"])}
+    return Features(visual, text)

@@ -1,0 +1,71 @@
+"""Drake validation of whole recordings and of policy runs, with the results logged to MLflow.
+
+The Drake side (tool-pose replay, chunk validation) is ``sim_eval.replay``; this module reads the
+prepared episodes' feature columns, and logs what the validation found to a tracking client.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from assets.core.feature_keys import ACTION, OBS_STATE
+from models.experiment import tracking as T
+from models.experiment.reports import validation_metrics, validation_plot
+from sim_eval.replay import episode_summary, replay_ee_states, state_is_ee_pose, unregistered_reason, validate_episode
+from sim_eval.robots.registry import robot_names
+from sim_eval.validation import ValidationResult, validate_chunk
+
+
+def validate_recordings(
+    episodes: Iterable, chunk_size: int
+) -> tuple[dict[str, list[ValidationResult]], dict, dict[str, str]]:
+    """Every episode's recorded actions replayed on its robot.
+
+    Returns the results per robot, a summary per episode (with the replay of recorded tool poses
+    for end-effector states, ``replay_ee_states``) and the episodes skipped, uid -> reason.
+    """
+    results: dict[str, list[ValidationResult]] = {}
+    per_episode: dict[str, dict] = {}
+    skipped: dict[str, str] = {}
+    known = set(robot_names())
+    for e in episodes:
+        if e.robot not in known:
+            skipped[e.uid] = unregistered_reason(e.robot)
+            continue
+        states, replay = e.features[OBS_STATE], None
+        if state_is_ee_pose(getattr(e, "state_names", ())):
+            replay, states = replay_ee_states(e.robot, states)
+        rs = validate_episode(e.robot, e.features[ACTION], states, chunk_size)
+        results.setdefault(e.robot, []).extend(rs)
+        per_episode[e.uid] = episode_summary(rs) | ({"replay": replay} if replay else {})
+    return results, per_episode, skipped
+
+
+def validate_policy_run(cl, run_id: str) -> dict[str, float]:
+    """Validate a policy run's decoded chunks on their target robots, as the policy produced them.
+
+    Logs ``drake/raw_*`` (the chunks as decoded: this is what the champion gate judges), the
+    same for the validator's repair of each chunk (``drake/executable_rate`` …: what would be
+    sent), and ``drake/raw_mean_repair`` (how far the repair moved the actions); returns them all.
+    """
+    decoded = T.load_decoded(cl, run_id)
+    raw = {rb: [validate_chunk(rb, a, q) for a, q in zip(acts, qs)] for rb, (acts, qs) in decoded.items()}
+    repaired = {rb: [validate_chunk(rb, r.repaired, q) for r, q in zip(rs, decoded[rb][1])] for rb, rs in raw.items()}
+    metrics = validation_metrics(raw, stage="raw_") | validation_metrics(repaired)
+    T.log_metrics(cl, run_id, metrics)
+    report = {
+        rb: [
+            {
+                "raw_executable": r.executable,
+                "counts": r.counts,
+                "repair_size": r.repair_size,
+                "repaired_executable": fixed.executable,
+            }
+            for r, fixed in zip(rs, repaired[rb])
+        ]
+        for rb, rs in raw.items()
+    }
+    T.log_json_artifact(cl, run_id, {"metrics": metrics, "chunks": report}, "kinematic_validation.json")
+    title = f"Decoded actions before repair, run {run_id[:8]}"
+    T.log_figure(cl, run_id, validation_plot(raw, title), "kinematic_validation.png")
+    return metrics

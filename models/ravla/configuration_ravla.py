@@ -1,0 +1,95 @@
+"""Configuration of the embodiment-aware retrieval-augmented VLA (seed 000, with seed 003's additions).
+
+Grouped as LeRobot's policy configurations are: the input/output structure, the retrieval, the
+architecture, the loss and the training preset. Every variant of the experiment (baselines and
+ablations) is this configuration with a few fields changed (``models/experiment/policy_experiment.py``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Literal
+
+from sim_eval.robots.descriptor import MAX_DOF, VECTOR_DIM
+
+IMAGE_DIM = 1280  # EfficientNet-Lite0 global-average-pooled features
+TEXT_DIM = 384  # all-MiniLM-L6-v2 sentence embeddings
+EE_DIM = 7  # tool position over the robot's reach (3) + orientation quaternion wxyz (4)
+EE_DELTA_DIM = 7  # canonical end-effector delta: dp (3), rotation vector (3), gripper (1)
+
+
+@dataclass(frozen=True)
+class RAVLAConfig:
+    # Input / output structure.
+    chunk_size: int = 16  # Ta: actions predicted per window
+    action_width: int = MAX_DOF + 1  # the unified action tensor: every robot's action padded to this width
+    state_width: int = MAX_DOF + 1  # joint state (+ gripper) padded likewise
+    descriptor_dim: int = VECTOR_DIM
+
+    # Retrieval: S_i = alpha cos(v, v_i) + beta cos(q, q_i) + gamma cos(b, b_i) over the memory bank.
+    use_retrieval: bool = True
+    alpha: float = 1.0  # visual
+    beta: float = 1.0  # language
+    gamma: float = 1.0  # embodiment (0: not embodiment-aware)
+    top_k: int = 5
+    use_gate: bool = True  # g_i = sigmoid(W_g [s_t; s_i; b; b_i] + c_g); False: g_i = 1
+
+    # Architecture.
+    d_model: int = 128  # width of each projected input block and of the hidden layers
+    d_item: int = 128  # h_i, the encoded retrieved item
+    embodiment_decoder: bool = True  # D_phi(z_t, e): FiLM-conditioned on the embodiment; False: shared head
+    decoder: Literal["mlp", "flow"] = "mlp"  # "flow": a conditional flow-matching chunk decoder (seed 003)
+    flow_steps: int = 10  # Euler steps of the flow decoder at inference
+    dropout: float = 0.1
+
+    # Loss: 1.0 MSE + 0.3 L_ret + 0.2 L_emb (seed 000 eq. 8).
+    w_mse: float = 1.0
+    w_ret: float = 0.3  # gate vs Drake-validated compatibility of the retrieved item (BCE)
+    w_emb: float = 0.2  # embodiment range regularizer: outputs stay in the robot's normalized range
+
+    # Training preset.
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    batch_size: int = 32
+    epochs: int = 30
+    train_fraction: float = 0.9  # each seed trains on its own random 90 % of the training windows
+    grad_clip: float = 1.0
+    fine_tune_epochs: int = 0  # > 0: after training, fine-tune on the target robots' few-shot share
+
+    def __post_init__(self) -> None:
+        if self.chunk_size < 1 or self.action_width < 1 or self.state_width < 1:
+            raise ValueError(
+                f"chunk_size, action_width and state_width must be >= 1; got {self.chunk_size}, "
+                f"{self.action_width} and {self.state_width}"
+            )
+        if self.use_retrieval:
+            if min(self.alpha, self.beta, self.gamma) < 0 or self.alpha + self.beta + self.gamma <= 0:
+                raise ValueError(
+                    f"retrieval weights must be >= 0 and not all 0; got alpha={self.alpha}, beta={self.beta}, "
+                    f"gamma={self.gamma}"
+                )
+            if self.top_k < 1:
+                raise ValueError(f"top_k must be >= 1 when use_retrieval is set; got {self.top_k}")
+        if self.decoder not in ("mlp", "flow"):
+            raise ValueError(f"decoder must be 'mlp' or 'flow'; got {self.decoder!r}")
+        if not 0.0 < self.train_fraction <= 1.0:
+            raise ValueError(f"train_fraction must lie in (0, 1]; got {self.train_fraction}")
+        if self.batch_size < 1 or self.epochs < 0 or self.lr <= 0:
+            raise ValueError(
+                f"batch_size >= 1, epochs >= 0 and lr > 0 required; got {self.batch_size}, {self.epochs}, {self.lr}"
+            )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> RAVLAConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"RAVLAConfig: unknown field(s) {unknown}")
+        return cls(**d)
+
+    def flat_params(self, prefix: str = "policy") -> dict[str, str]:
+        """Flattened config for MLflow params (``policy.chunk_size`` ...)."""
+        return {f"{prefix}.{k}": str(v) for k, v in asdict(self).items()}

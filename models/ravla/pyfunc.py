@@ -1,0 +1,194 @@
+"""A trained retrieval-augmented VLA as an MLflow model that ``mlflow.pyfunc.load_model`` reloads.
+
+The model folder carries everything a prediction needs: the weights, the configuration, the
+normalization statistics, the memory bank (items and index) and the embodiment-prompt
+features of every registered robot. Its input is one row per window: the robot's name, the
+frozen-encoder features of the frame (``models.encoders.frozen``, 1280) and of the instruction (384),
+the raw joint state and the tool pose; its output is the action chunk in the robot's own units,
+as decoded (``actions``), and clipped to the robot's joint limits (``actions_clipped``).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from models.ravla.configuration_ravla import EE_DELTA_DIM, RAVLAConfig
+
+WEIGHTS = "weights.pt"
+CONFIG = "config.json"
+STATS = "normalization_stats.json"
+PROMPTS = "embodiment_prompts.npz"
+BANK = "memory_bank"
+INPUT_COLUMNS = ("robot", "image_features", "instruction_features", "state", "ee_pose")
+
+
+def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndarray]):
+    """The model's input arrays for rows of ``df`` (see ``INPUT_COLUMNS``)."""
+    from assets.core.feature_keys import ACTION, OBS_STATE
+    from assets.windows.prepare import normalizer
+    from models.ravla.windows import PolicyInputError, kinematic_map
+    from sim_eval.robots.descriptor import descriptor_for
+
+    missing = [c for c in INPUT_COLUMNS if c not in df.columns]
+    if missing:
+        raise PolicyInputError(f"policy input: missing column(s) {missing}; expected {list(INPUT_COLUMNS)}")
+    n = len(df)
+    C, W, Ws = cfg.chunk_size, cfg.action_width, cfg.state_width
+    a = {
+        "v": np.stack([np.asarray(x, np.float32) for x in df["image_features"]]),
+        "l": np.stack([np.asarray(x, np.float32) for x in df["instruction_features"]]),
+        "e_vec": np.zeros((n, cfg.descriptor_dim), np.float32),
+        "e_prompt": np.zeros((n, prompts[next(iter(prompts))].shape[0]), np.float32),
+        "state": np.zeros((n, Ws), np.float32),
+        "state_mask": np.zeros((n, Ws), bool),
+        "ee": np.zeros((n, 7), np.float32),
+        "actions": np.zeros((n, C, W), np.float32),
+        "action_mask": np.zeros((n, C, W), bool),
+        "motion": np.zeros((n, C, EE_DELTA_DIM), np.float32),
+        "residual": np.zeros((n, W), np.float32),
+        "disp": np.zeros((n, C, 3), np.float32),
+        "jmap": np.zeros((n, W, 3), np.float32),
+    }
+    widths = []
+    for row, (robot, state, pose) in enumerate(zip(df["robot"], df["state"], df["ee_pose"])):
+        d = descriptor_for(robot)
+        if robot not in prompts:
+            raise PolicyInputError(f"policy input: robot '{robot}' has no embodiment prompt in this model")
+        conv = d.action_convention
+        group = stats["groups"].get(f"{robot}|{conv}")
+        if group is None:
+            raise PolicyInputError(f"policy input: no normalization stats for robot '{robot}' (convention '{conv}')")
+        s = normalizer(stats, robot, conv, OBS_STATE).normalize(np.asarray(state, float)[None], clip=False)[0]
+        if s.shape[0] > Ws:
+            raise PolicyInputError(f"policy input: robot '{robot}' state has {s.shape[0]} dims > state_width {Ws}")
+        a["state"][row, : s.shape[0]] = s
+        a["state_mask"][row, : s.shape[0]] = True
+        pose = np.asarray(pose, float)
+        a["ee"][row] = np.concatenate([pose[:3] / d.workspace["p95_reach"], pose[3:7]])
+        a["e_vec"][row] = d.to_vector()
+        a["e_prompt"][row] = prompts[robot]
+        width = len(normalizer(stats, robot, conv, ACTION).span)
+        if width > W:
+            raise PolicyInputError(f"policy input: robot '{robot}' acts in {width} dims > action_width {W}")
+        if conv == "joint_position":
+            n_j = min(s.shape[0], width - 1)
+            a["residual"][row, :n_j] = s[:n_j]
+            span = normalizer(stats, robot, conv, ACTION).span[: s.shape[0]]
+            scale = np.where(span > 1e-12, 2.0 / np.where(span > 1e-12, span, 1.0), 0.0)
+            a["jmap"][row] = kinematic_map(robot, np.asarray(state, float), d.workspace["p95_reach"], scale, W)
+        widths.append((robot, conv, width))
+    return a, widths
+
+
+class RAVLAPythonModel:
+    """``mlflow.pyfunc.PythonModel`` behaviour (the base class is attached in :func:`python_model`)."""
+
+    def load_context(self, context) -> None:
+        import torch
+
+        from models.ravla.modeling_ravla import RAVLAPolicy
+        from models.retrieval.memory_bank import MemoryBank
+
+        root = Path(context.artifacts["policy"])
+        self.cfg = RAVLAConfig.from_dict(json.loads((root / CONFIG).read_text()))
+        self.stats = json.loads((root / STATS).read_text())
+        with np.load(root / PROMPTS) as z:
+            self.prompts = {k: z[k] for k in z.files}
+        self.model = RAVLAPolicy(self.cfg)
+        self.model.load_state_dict(torch.load(root / WEIGHTS, weights_only=True))
+        self.model.eval()
+        self.bank = MemoryBank.load(root / BANK, None) if self.cfg.use_retrieval else None
+
+    def predict(self, context, model_input, params=None):
+        import pandas as pd
+
+        return pd.DataFrame(predict_frame(self.model, self.cfg, self.stats, self.prompts, self.bank, model_input))
+
+
+def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df) -> dict[str, list]:
+    """Predicted chunks for the rows of ``df`` in each robot's units (as decoded, and clipped)."""
+    from assets.core.feature_keys import ACTION
+    from assets.windows.prepare import normalizer
+    from models.ravla.training import Retrieved, predict
+    from models.ravla.windows import WindowSet, action_columns
+    from models.retrieval.index import RetrievalWeights
+    from models.retrieval.memory_bank import EpisodeStub
+    from sim_eval.robots.descriptor import descriptor_for
+
+    arrays, widths = _policy_inputs(df, cfg, stats, prompts)
+    stubs = [EpisodeStub(f"query/{i}", r) for i, (r, _, _) in enumerate(widths)]
+    ws = WindowSet(np.arange(len(df)), np.zeros(len(df), np.int64), arrays, stubs)
+    ret = None
+    if bank is not None:
+        idx, score = bank.retrieve(ws, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma), cfg.top_k)
+        ret = Retrieved(idx, score.astype(np.float32), np.full(idx.shape, np.nan, np.float32))
+    pred, _ = predict(model, ws, ret, bank)
+    raw, clipped = [], []
+    for chunk, (robot, conv, width) in zip(pred, widths):
+        cols = action_columns(width, cfg.action_width)
+        out = normalizer(stats, robot, conv, ACTION).unnormalize(chunk[:, cols].astype(float), clip=False)
+        raw.append(out.tolist())
+        d = descriptor_for(robot)
+        lo = np.concatenate([np.asarray(d.joint_lower), [-np.inf] * (width - d.dof)])
+        hi = np.concatenate([np.asarray(d.joint_upper), [np.inf] * (width - d.dof)])
+        clipped.append((np.clip(out, lo, hi) if conv == "joint_position" else out).tolist())
+    return {"actions": raw, "actions_clipped": clipped}
+
+
+def python_model():
+    import mlflow.pyfunc
+
+    class _Model(RAVLAPythonModel, mlflow.pyfunc.PythonModel):
+        pass
+
+    return _Model()
+
+
+def save_policy_folder(
+    folder: Path, model, cfg: RAVLAConfig, stats: dict, bank, prompts: dict[str, np.ndarray]
+) -> None:
+    import torch
+
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save(model.state_dict(), folder / WEIGHTS)
+    (folder / CONFIG).write_text(json.dumps(cfg.to_dict(), sort_keys=True))
+    (folder / STATS).write_text(json.dumps({"groups": stats["groups"], "version": stats.get("version")}))
+    np.savez(folder / PROMPTS, **prompts)
+    if bank is not None:
+        from models.retrieval.index import RetrievalWeights
+
+        splits = {u: {"split": "train", "platform": "source"} for u in bank.uids}
+        bank.save(folder / BANK, splits, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma))
+
+
+def log_policy_model(cl, run_id: str, model, cfg: RAVLAConfig, stats: dict, bank, prompts, input_example) -> str:
+    """Log the policy as an MLflow pyfunc model of ``run_id``; returns its model URI."""
+    import logging
+
+    import mlflow
+
+    # MLflow warns on every call that a Python object is pickled (this model's code is the installed
+    # package) and that pip's version is unknown (uv manages the environment): quiet, not lost.
+    for name in ("mlflow.pyfunc", "mlflow.utils.environment"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    with tempfile.TemporaryDirectory() as d:
+        folder = Path(d) / "policy"
+        save_policy_folder(folder, model, cfg, stats, bank, prompts)
+        mlflow.set_tracking_uri(cl.tracking_uri)
+        with mlflow.start_run(run_id=run_id):
+            info = mlflow.pyfunc.log_model(
+                name="policy_model",
+                python_model=python_model(),
+                artifacts={"policy": str(folder)},
+                input_example=input_example,
+                pip_requirements=["torch", "numpy", "pandas", "faiss-cpu", "pyarrow"],
+                code_paths=None,
+            )
+    from models.experiment.tracking import MODEL_URI_TAG
+
+    cl.set_tag(run_id, MODEL_URI_TAG, info.model_uri)
+    return info.model_uri

@@ -1,0 +1,171 @@
+"""The memory bank: experience of the source robots' training split, with a nearest-neighbour index.
+
+Items are windows ``(s_i, l_i, e_i, a*_i, tau_i)``: the frozen-encoder features, the embodiment,
+the normalized action chunk and the episode it came from. The retrieval keys are the visual,
+language and embodiment blocks, centred on the bank's mean (cosine on raw ReLU features or on
+descriptors that share most entries would call everything similar) and unit-normalized, so
+``S_i = alpha cos(v, v_i) + beta cos(q, q_i) + gamma cos(b, b_i)`` is one inner product
+(``models/retrieval/index.py``).
+
+On disk (``<prepared>/memory_bank/``): ``items.parquet`` (one row per item: episode, robot,
+start, split, platform, and every array as a fixed-size list column), ``index/`` (the faiss
+index for the default weights) and ``manifest.json``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from assets.core.files import atomic_write_bytes
+from models.ravla.windows import EpisodeTensors, WindowSet
+from models.retrieval.index import RetrievalWeights, WeightedCosineIndex
+
+ITEMS_FILE = "items.parquet"
+MANIFEST_FILE = "manifest.json"
+INDEX_DIR = "index"
+BLOCKS = {"visual": "v", "language": "l", "embodiment": "e_vec"}
+
+
+@dataclass
+class EpisodeStub:
+    uid: str
+    robot: str
+    task: str | None = None
+
+
+class EmptyMemoryBankError(ValueError):
+    """No source-platform training window to retrieve from."""
+
+
+@dataclass
+class MemoryBank:
+    items: WindowSet
+    uids: list[str]  # per item
+    robots: list[str]  # per item
+    center: dict[str, np.ndarray]  # block -> mean over the bank
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    @classmethod
+    def build(cls, items: WindowSet) -> MemoryBank:
+        if len(items) == 0:
+            raise EmptyMemoryBankError(
+                "the memory bank is empty: no source-platform train windows (check the splits' target robots)"
+            )
+        center = {b: items.arrays[k].mean(0) for b, k in BLOCKS.items()}
+        return cls(items, [items.episodes[i].uid for i in items.episode], items.robots, center)
+
+    def blocks(self, ws: WindowSet) -> dict[str, np.ndarray]:
+        """Centred retrieval blocks of any window set (the index normalizes them)."""
+        return {b: (ws.arrays[k] - self.center[b]).astype(np.float32) for b, k in BLOCKS.items()}
+
+    def index(self, weights: RetrievalWeights) -> WeightedCosineIndex:
+        uid_ids = {u: i for i, u in enumerate(sorted(set(self.uids)))}
+        robot_ids = {r: i for i, r in enumerate(sorted(set(self.robots)))}
+        return WeightedCosineIndex(
+            self.blocks(self.items),
+            weights,
+            groups=np.array([uid_ids[u] for u in self.uids], np.int64),
+            robots=np.array([robot_ids[r] for r in self.robots], np.int64),
+        )
+
+    def search(self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True):
+        """Each window's top-k items as a ``SearchResult`` (indices, S_i, and its per-block cosines), never
+        from the window's own episode and (by default) never from its own robot: at test time every item
+        comes from another body, so training retrieves the same way."""
+        index = self.index(weights)
+        uid_ids = {u: i for i, u in enumerate(sorted(set(self.uids)))}
+        robot_ids = {r: i for i, r in enumerate(sorted(set(self.robots)))}
+        groups = np.array([uid_ids.get(ws.episodes[i].uid, -1) for i in ws.episode], np.int64)
+        robots = np.array([robot_ids.get(r, -1) for r in ws.robots], np.int64) if exclude_own_robot else None
+        return index.search(self.blocks(ws), k, exclude_groups=groups, exclude_robots=robots)
+
+    def retrieve(
+        self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(indices (N, k), scores S_i (N, k)) of :meth:`search`."""
+        res = self.search(ws, weights, k, exclude_own_robot)
+        return res.indices, res.scores
+
+    # -- storage --------------------------------------------------------------------------
+    def save(self, folder: Path, splits: Mapping[str, dict], weights: RetrievalWeights) -> dict:
+        """Write items.parquet, the index for ``weights`` and the manifest; returns the manifest."""
+        folder.mkdir(parents=True, exist_ok=True)
+        cols: dict[str, pa.Array] = {
+            "uid": pa.array(self.uids),
+            "robot": pa.array(self.robots),
+            "start": pa.array(self.items.start),
+            "split": pa.array([splits[u]["split"] for u in self.uids]),
+            "platform": pa.array([splits[u]["platform"] for u in self.uids]),
+        }
+        for name, arr in self.items.arrays.items():
+            flat = arr.reshape(len(arr), -1)
+            cols[name] = pa.FixedSizeListArray.from_arrays(pa.array(flat.ravel()), flat.shape[1])
+        table = pa.table(cols)
+        tmp = folder / f".{ITEMS_FILE}.tmp"
+        pq.write_table(table, tmp)
+        tmp.replace(folder / ITEMS_FILE)
+        self.index(weights).save(folder / INDEX_DIR)
+        manifest = {
+            "items": len(self),
+            "episodes": len(set(self.uids)),
+            "robots": sorted(set(self.robots)),
+            "shapes": {k: list(v.shape[1:]) for k, v in self.items.arrays.items()},
+            "weights": {"alpha": weights.alpha, "beta": weights.beta, "gamma": weights.gamma},
+            "center": {b: c.tolist() for b, c in self.center.items()},
+        }
+        atomic_write_bytes(folder / MANIFEST_FILE, json.dumps(manifest, sort_keys=True).encode())
+        return manifest
+
+    @classmethod
+    def load(cls, folder: Path, episodes: Mapping[str, EpisodeTensors] | None) -> MemoryBank:
+        """Read a saved bank; ``episodes`` (uid -> tensors) re-attaches each item's episode (None: only
+        the uid and robot are kept, which is all retrieval needs)."""
+        path = folder / ITEMS_FILE
+        if not path.is_file() or not (folder / MANIFEST_FILE).is_file():
+            raise FileNotFoundError(f"{folder}: no memory bank here; materialize 'memory_bank' first")
+        manifest = json.loads((folder / MANIFEST_FILE).read_text())
+        table = pq.read_table(path)
+        uids = table.column("uid").to_pylist()
+        robots = table.column("robot").to_pylist()
+        if episodes is None:
+            episodes = {u: EpisodeStub(u, r) for u, r in zip(uids, robots)}
+        missing = sorted(set(uids) - set(episodes))
+        if missing:
+            raise ValueError(f"{path}: items of {len(missing)} episode(s) not in the prepared data, e.g. {missing[0]}")
+        order = sorted(set(uids))
+        eps = [episodes[u] for u in order]
+        pos = {u: i for i, u in enumerate(order)}
+        arrays = {}
+        for name, shape in manifest["shapes"].items():
+            flat = table.column(name).combine_chunks().flatten().to_numpy(zero_copy_only=False)
+            arrays[name] = flat.reshape(len(uids), *shape)
+        items = WindowSet(
+            np.array([pos[u] for u in uids], np.int64), table.column("start").to_numpy().astype(np.int64), arrays, eps
+        )
+        center = {b: np.asarray(c, np.float32) for b, c in manifest["center"].items()}
+        return cls(items, uids, robots, center)
+
+
+def leakage(folder_or_table: Path | pa.Table, splits: Mapping[str, dict]) -> list[str]:
+    """Problems that make the bank unusable for an honest evaluation: any item of a target robot, or
+    of an episode outside the training split (per the current ``splits.json``)."""
+    table = pq.read_table(folder_or_table / ITEMS_FILE) if isinstance(folder_or_table, Path) else folder_or_table
+    problems = []
+    for uid in sorted(set(table.column("uid").to_pylist())):
+        s = splits.get(uid)
+        if s is None:
+            problems.append(f"{uid}: not in splits.json")
+        elif s["platform"] != "source":
+            problems.append(f"{uid}: a {s['platform']}-platform episode")
+        elif s["split"] != "train":
+            problems.append(f"{uid}: in the {s['split']} split")
+    return problems

@@ -1,0 +1,563 @@
+"""The embedded judge's evidence (instruction grounding, colour blobs, table geometry) and its heads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from assets.curation.backend import BackendError, JudgeRequest
+from assets.curation.queries import LIBRARY
+from assets.curation.sampling import layout_images, tile
+from models.judge.evidence import (
+    COLOR_HUES,
+    EVIDENCE_NAMES,
+    MISSING,
+    OBJECT_HEIGHT_M,
+    PLATE_HEIGHT_M,
+    blob_center,
+    color_mask,
+    evidence,
+    ground_instruction,
+    split_tiles,
+    table_point,
+)
+from models.judge.model import (
+    BASE_FEATURES,
+    JUDGE_VERSION,
+    LOG_FLOOR,
+    SUCCESS_FEATURES,
+    EmbeddedJudge,
+    LogisticHead,
+    success_features,
+)
+
+TABLE = (158, 128, 97)  # the brown table
+RED = (217, 31, 26)  # the scene's red, (0.85, 0.12, 0.1) * 255
+YELLOW = (242, 217, 26)
+H = W = 64
+FX = FY = 100.0
+CX = CY = 32.0
+CAM_XY = (0.5, 0.0)
+CAM_Z = 1.0
+
+
+def _down_calibration(x: float = CAM_XY[0], y: float = CAM_XY[1], z: float = CAM_Z) -> dict:
+    """A camera at height z looking straight down: a rotation of pi about x turns its +z (forward) to -z.
+
+    In the base frame its image +u is +x and its image +v is -y."""
+    qw, qx = np.cos(np.pi / 2), np.sin(np.pi / 2)
+    return {
+        "K": [[FX, 0.0, CX], [0.0, FY, CY], [0.0, 0.0, 1.0]],
+        "X_BC": [x, y, z, qw, qx, 0.0, 0.0],
+        "width": W,
+        "height": H,
+    }
+
+
+def _expected_xy(u: float, v: float, height: float) -> np.ndarray:
+    """Where the downward camera's pixel (u, v) meets the plane z = height, by hand."""
+    s = CAM_Z - height
+    return np.array([CAM_XY[0] + (u - CX) / FX * s, CAM_XY[1] - (v - CY) / FY * s])
+
+
+def _scene(cube_uv: tuple[int, int] | None, plate_uv: tuple[int, int] | None = None) -> np.ndarray:
+    """A table frame with a red 3x3 cube whose top-left pixel is cube_uv (u = column, v = row) and
+    optionally a yellow 5x5 plate."""
+    f = np.empty((H, W, 3), np.uint8)
+    f[:] = TABLE
+    if plate_uv is not None:
+        u, v = plate_uv
+        f[v : v + 5, u : u + 5] = YELLOW
+    if cube_uv is not None:
+        u, v = cube_uv
+        f[v : v + 3, u : u + 3] = RED
+    return f
+
+
+def _request(frames, instruction: str, layout: str = "tile", calibration: dict | None = None, **ctx) -> JudgeRequest:
+    images, lay = layout_images(frames, layout)
+    context = {"calibration": _down_calibration() if calibration is None else calibration, **ctx, **lay}
+    return JudgeRequest(LIBRARY["task_success"].question, "yesno", instruction, layout, images, context)
+
+
+def _ev(req: JudgeRequest) -> dict[str, float]:
+    v = evidence(req)
+    assert v.shape == (len(EVIDENCE_NAMES),)
+    return dict(zip(EVIDENCE_NAMES, v.tolist()))
+
+
+# -- ground_instruction ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "text, obj, plate, direction, toward",
+    [
+        ("put the red cube on the yellow plate", "red", "yellow", None, False),
+        ("pick up the blue block and place it on the green plate", "blue", "green", None, False),
+        ("push the blue block to the left", "blue", None, (0.0, 1.0), False),
+        ("slide the red cube to the right along the table", "red", None, (0.0, -1.0), False),
+        ("nudge the yellow cube backward", "yellow", None, (-1.0, 0.0), False),
+        ("shove the green block forward", "green", None, (1.0, 0.0), False),
+        ("move the red cube to the front", "red", None, (1.0, 0.0), False),
+        ("relocate the red cube a little to the back", "red", None, (-1.0, 0.0), False),
+        ("pull the green cube toward the robot", "green", None, None, True),
+        ("pull the red block back toward the base", "red", None, None, True),  # "back" ignored
+        ("drag the blue cube closer", "blue", None, None, True),
+        ("Push The RED Cube Forward", "red", None, (1.0, 0.0), False),
+        ("wave at the camera", None, None, None, False),
+        ("push the orange cube to the left", None, None, (0.0, 1.0), False),  # colour outside the vocabulary
+    ],
+)
+def test_ground_instruction(text, obj, plate, direction, toward):
+    g = ground_instruction(text)
+    assert g.object_color == obj
+    assert g.plate_color == plate
+    assert g.toward_base is toward
+    if direction is None:
+        assert g.direction is None
+    else:
+        np.testing.assert_array_equal(g.direction, direction)
+
+
+def test_ground_every_generator_template():
+    from assets.generator.tasks import DIRECTION_ADV, DIRECTIONS, INSTRUCTIONS, OBJECT_WORDS
+
+    colors = list(COLOR_HUES)
+    n = 0
+    for family, templates in INSTRUCTIONS.items():
+        for template in templates:
+            for c_obj in colors:
+                c_tgt = next(c for c in colors if c != c_obj)
+                for word in OBJECT_WORDS:
+                    for direction, vec in DIRECTIONS.items():
+                        text = template.format(
+                            obj=f"{c_obj} {word}",
+                            target=f"{c_tgt} plate",
+                            direction=direction,
+                            direction_adv=DIRECTION_ADV[direction],
+                        )
+                        g = ground_instruction(text)
+                        assert g.object_color == c_obj, text
+                        assert g.plate_color == (c_tgt if "{target}" in template else None), text
+                        assert g.toward_base is (family == "pull"), text
+                        if "{direction" in template:
+                            np.testing.assert_array_equal(g.direction, vec, err_msg=text)
+                        else:
+                            assert g.direction is None, text
+                        n += 1
+    assert n > 100
+
+
+# -- color_mask / blob_center ---------------------------------------------------------------------
+
+
+def _px(rgb) -> np.ndarray:
+    return np.array(rgb, np.uint8).reshape(1, 1, 3)
+
+
+SCENE_COLORS = {
+    "red": (217, 31, 26),
+    "green": (26, 179, 51),
+    "blue": (26, 64, 217),
+    "yellow": (242, 217, 26),
+}
+
+
+@pytest.mark.parametrize("name", list(SCENE_COLORS))
+def test_color_mask_scene_colours_only_their_own(name):
+    for color in COLOR_HUES:
+        assert bool(color_mask(_px(SCENE_COLORS[name]), color)[0, 0]) is (color == name), (name, color)
+
+
+@pytest.mark.parametrize("rgb", [TABLE, (255, 255, 255), (0, 0, 0), (128, 128, 128), (120, 60, 60)])
+def test_color_mask_unsaturated_never(rgb):
+    for color in COLOR_HUES:
+        assert not color_mask(_px(rgb), color).any(), (rgb, color)
+
+
+def test_color_mask_boundaries():
+    # value: max channel 60/255 < 0.25 is too dark, 64/255 >= 0.25 is not
+    assert not color_mask(_px((60, 5, 5)), "red")[0, 0]
+    assert color_mask(_px((64, 5, 5)), "red")[0, 0]
+    # saturation: 111/200 = 0.555 passes, 109/200 = 0.545 does not
+    assert color_mask(_px((200, 89, 89)), "red")[0, 0]
+    assert not color_mask(_px((200, 91, 91)), "red")[0, 0]
+    # hue: 59/255*60 = 13.9 deg is red, 68/255*60 = 16 deg is in no range
+    assert color_mask(_px((255, 59, 0)), "red")[0, 0]
+    assert not any(color_mask(_px((255, 68, 0)), c)[0, 0] for c in COLOR_HUES)
+    # the red range wraps: 357 deg (b slightly above g) is red
+    assert color_mask(_px((255, 0, 12)), "red")[0, 0]
+
+
+def test_color_mask_shape_and_blob_center():
+    f = _scene((10, 20))
+    m = color_mask(f, "red")
+    assert m.shape == (H, W) and m.dtype == bool
+    assert int(m.sum()) == 9
+    c, n = blob_center(f, "red")
+    assert n == 9
+    np.testing.assert_allclose(c, [10 + 1.5, 20 + 1.5])  # pixel centres: the 3x3 block's middle
+    assert blob_center(f, "blue") == (None, 0)
+    assert blob_center(f, None) == (None, 0)
+
+
+# -- table_point ----------------------------------------------------------------------------------
+
+
+def test_principal_point_maps_under_the_camera():
+    cal = _down_calibration()
+    for h in (0.0, OBJECT_HEIGHT_M, 0.5):
+        np.testing.assert_allclose(table_point(np.array([CX, CY]), cal, h), CAM_XY, atol=1e-12)
+
+
+def test_off_centre_pixels_scale_with_depth():
+    cal = _down_calibration()
+    # 10 px right: +x by 10/100 * depth; 10 px down: -y by the same
+    np.testing.assert_allclose(table_point(np.array([CX + 10, CY]), cal, 0.0), [0.6, 0.0], atol=1e-12)
+    np.testing.assert_allclose(table_point(np.array([CX, CY + 10]), cal, 0.0), [0.5, -0.1], atol=1e-12)
+    np.testing.assert_allclose(table_point(np.array([CX - 20, CY - 5]), cal, 0.5), [0.4, 0.025], atol=1e-12)
+    np.testing.assert_allclose(table_point(np.array([7.0, 51.0]), cal, 0.02), _expected_xy(7.0, 51.0, 0.02))
+
+
+def test_table_point_normalises_the_quaternion():
+    cal = _down_calibration()
+    scaled = {**cal, "X_BC": cal["X_BC"][:3] + [2.0 * q for q in cal["X_BC"][3:]]}
+    uv = np.array([40.0, 12.0])
+    np.testing.assert_allclose(table_point(uv, scaled, 0.0), table_point(uv, cal, 0.0), atol=1e-12)
+
+
+def test_table_point_never_meets_the_plane():
+    up = {**_down_calibration(), "X_BC": [0.5, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0]}  # identity: looks up
+    assert table_point(np.array([CX, CY]), up, 0.0) is None
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    level = {**_down_calibration(), "X_BC": [0.5, 0.0, 1.0, c, s, 0.0, 0.0]}  # looks horizontally
+    assert table_point(np.array([CX, CY]), level, 0.0) is None
+    below = _down_calibration(z=0.0)  # the plane above a downward camera
+    assert table_point(np.array([CX, CY]), below, 0.5) is None
+
+
+# -- split_tiles ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 6, 10])
+def test_split_tiles_inverts_tile(n):
+    rng = np.random.default_rng(n)
+    frames = [rng.integers(1, 255, (6, 8, 3), dtype=np.uint8) for _ in range(n)]
+    req = _request(frames, "push the red cube forward", "tile")
+    grid, shape = tile(frames)
+    np.testing.assert_array_equal(req.images[0], grid)
+    assert req.context["grid"] == list(shape)
+    out = split_tiles(req)
+    assert len(out) == n
+    for a, b in zip(out, frames):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_split_tiles_stream_returns_the_images():
+    frames = [np.full((6, 8, 3), i, np.uint8) for i in range(3)]
+    out = split_tiles(_request(frames, "x", "stream"))
+    assert len(out) == 3
+    for a, b in zip(out, frames):
+        np.testing.assert_array_equal(a, b)
+
+
+# -- evidence -------------------------------------------------------------------------------------
+
+DU = 10  # pixels the cube moves
+MOVED_M = DU / FX * (CAM_Z - OBJECT_HEIGHT_M)  # 0.098 m
+
+
+@pytest.mark.parametrize("layout", ["tile", "stream"])
+def test_evidence_push_forward(layout):
+    frames = [_scene((20, 30)), _scene((20 + DU, 30))]  # +u: +x in the base frame (forward)
+    e = _ev(_request(frames, "push the red cube forward", layout))
+    assert e["object_seen_first"] == 1.0 and e["object_seen_last"] == 1.0
+    assert e["object_moved_m"] == pytest.approx(MOVED_M)
+    assert e["moved_along_m"] == pytest.approx(MOVED_M)
+    assert e["moved_sideways_m"] == pytest.approx(0.0, abs=1e-12)
+    assert e["plate_distance_m"] == MISSING
+    assert e["has_plate"] == 0.0
+    assert e["object_area_ratio"] == 1.0
+    # two frames: the tail compares first and last; the 3x3 cube left 9 pixels and covered 9 others
+    assert e["tail_change"] == pytest.approx(18 / (H * W))
+    assert e["half_to_end_change"] == pytest.approx(18 / (H * W))  # two frames: the first is the only earlier one
+
+
+def test_evidence_push_left_moves_up_the_image():
+    frames = [_scene((20, 30)), _scene((20, 30 - DU))]  # -v: +y in the base frame (left)
+    e = _ev(_request(frames, "push the red block to the left"))
+    assert e["object_moved_m"] == pytest.approx(MOVED_M)
+    assert e["moved_along_m"] == pytest.approx(MOVED_M)
+    assert e["moved_along_m"] > 0
+    e_wrong = _ev(_request(frames, "push the red block to the right"))
+    assert e_wrong["moved_along_m"] == pytest.approx(-MOVED_M)
+    e_side = _ev(_request(frames, "push the red block forward"))
+    assert e_side["moved_along_m"] == pytest.approx(0.0, abs=1e-12)
+    assert e_side["moved_sideways_m"] == pytest.approx(MOVED_M)
+
+
+def test_evidence_diagonal_move_splits_along_and_sideways():
+    frames = [_scene((20, 30)), _scene((26, 22))]  # du = 6 (forward), dv = -8 (left)
+    e = _ev(_request(frames, "nudge the red cube forward"))
+    s = CAM_Z - OBJECT_HEIGHT_M
+    assert e["object_moved_m"] == pytest.approx(10 / FX * s)
+    assert e["moved_along_m"] == pytest.approx(6 / FX * s)
+    assert e["moved_sideways_m"] == pytest.approx(8 / FX * s)
+
+
+def test_evidence_pull_toward_the_base():
+    frames = [_scene((40, 30)), _scene((40 - DU, 30))]  # the base is at x = 0 behind the camera's x = 0.5
+    e = _ev(_request(frames, "pull the red cube toward the robot"))
+    p0 = _expected_xy(41.5, 31.5, OBJECT_HEIGHT_M)
+    want = -p0 / np.linalg.norm(p0)
+    d = np.array([-MOVED_M, 0.0])
+    assert e["moved_along_m"] == pytest.approx(float(d @ want))
+    assert e["moved_along_m"] > 0
+    assert e["moved_sideways_m"] == pytest.approx(abs(d[0] * want[1] - d[1] * want[0]))
+
+
+def test_evidence_place_on_plate():
+    frames = [_scene((10, 30), plate_uv=(40, 29)), _scene((30, 30), plate_uv=(40, 29))]
+    e = _ev(_request(frames, "put the red cube on the yellow plate"))
+    cube0, cube1 = _expected_xy(11.5, 31.5, OBJECT_HEIGHT_M), _expected_xy(31.5, 31.5, OBJECT_HEIGHT_M)
+    plate = _expected_xy(42.5, 31.5, PLATE_HEIGHT_M)
+    assert e["has_plate"] == 1.0
+    assert e["object_moved_m"] == pytest.approx(float(np.linalg.norm(cube1 - cube0)))
+    assert e["moved_along_m"] > 0
+    assert e["moved_along_m"] == pytest.approx(e["object_moved_m"])  # straight at the plate
+    assert e["plate_distance_m"] == pytest.approx(float(np.linalg.norm(cube1 - plate)))
+
+
+def test_evidence_tail_change_zero_for_identical_last_frames():
+    frames = [_scene((20, 30)), _scene((30, 30)), _scene((30, 30))]
+    e = _ev(_request(frames, "push the red cube forward"))
+    assert e["tail_change"] == 0.0
+    assert e["half_to_end_change"] == 0.0  # frames[3 // 2] is the (identical) middle frame
+    assert e["moved_along_m"] == pytest.approx(MOVED_M)
+
+
+def test_evidence_object_not_found_or_no_calibration():
+    frames = [_scene((20, 30)), _scene((30, 30))]
+    e = _ev(_request(frames, "push the blue cube forward"))
+    assert (e["object_seen_first"], e["object_seen_last"]) == (0.0, 0.0)
+    assert e["object_moved_m"] == e["moved_along_m"] == e["moved_sideways_m"] == MISSING
+    assert e["object_area_ratio"] == 0.0
+
+    e = _ev(_request([_scene((20, 30)), _scene(None)], "push the red cube forward"))
+    assert (e["object_seen_first"], e["object_seen_last"]) == (1.0, 0.0)
+    assert e["object_moved_m"] == MISSING and e["object_area_ratio"] == 0.0
+
+    req = _request(frames, "push the red cube forward")
+    req.context["calibration"] = None
+    e = _ev(req)
+    assert e["object_seen_first"] == 1.0 and e["object_moved_m"] == MISSING
+
+
+def test_evidence_no_direction_measures_motion_only():
+    frames = [_scene((20, 30)), _scene((30, 30))]
+    e = _ev(_request(frames, "do something with the red cube"))
+    assert e["object_moved_m"] == pytest.approx(MOVED_M)
+    assert e["moved_along_m"] == MISSING and e["moved_sideways_m"] == MISSING
+
+
+# -- judge: success features and the logistic head ------------------------------------------------
+
+
+def test_success_features_divide_by_reach_in_log_scale():
+    frames = [_scene((20, 30)), _scene((30, 30))]
+    ev = evidence(_request(frames, "push the red cube forward"))
+    x1 = dict(zip(BASE_FEATURES, success_features(ev, None)))
+    x2 = dict(zip(BASE_FEATURES, success_features(ev, 0.5)))
+    assert len(x1) == len(BASE_FEATURES) == 7
+    assert x1["object_seen"] == 1.0
+    assert x1["log_moved_per_reach"] == pytest.approx(np.log(MOVED_M + LOG_FLOOR))  # no reach: divided by 1
+    assert x2["log_moved_per_reach"] == pytest.approx(np.log(MOVED_M / 0.5 + LOG_FLOOR))
+    assert x1["direction_error_rad"] == pytest.approx(0.0, abs=0.05)  # moved forward, as instructed
+    assert x2["log_plate_per_reach"] == pytest.approx(np.log(LOG_FLOOR))  # no plate: the floor, not MISSING
+    backward = evidence(_request(frames[::-1], "push the red cube forward"))
+    assert dict(zip(BASE_FEATURES, success_features(backward, None)))["direction_error_rad"] == pytest.approx(
+        np.pi, abs=0.05
+    )
+
+
+def test_logistic_head_separable_1d():
+    X = np.array([[-3.0], [-2.0], [-1.0], [1.0], [2.0], [3.0]])
+    y = np.array([0, 0, 0, 1, 1, 1])
+    head = LogisticHead.fit(X, y)
+    p = head.prob(np.array([[-2.5], [-0.5], [0.5], [2.5]]))
+    assert p.shape == (4,)
+    assert p[2] > 0.5 and p[3] > 0.5
+    assert p[0] < 0.5 and p[1] < 0.5
+    assert np.all(np.diff(p) > 0)  # monotone in x
+    assert float(head.prob(np.array([2.5]))[0]) == pytest.approx(p[3])  # a single row is accepted
+
+
+def test_logistic_head_single_class_raises():
+    with pytest.raises(ValueError, match="both classes"):
+        LogisticHead.fit(np.array([[0.0], [1.0], [2.0]]), np.array([1, 1, 1]))
+
+
+def _training_requests():
+    """Two successes (the cube moves forward) and two failures (it stays) of 'push ... forward'."""
+    moves = [(20, 30, 12), (15, 40, 8), (20, 30, 0), (25, 20, 0)]
+    reqs = []
+    for u, v, du in moves:
+        frames = [_scene((u, v)), _scene((u + du // 2, v)), _scene((u + du, v))]
+        reqs.append(_request(frames, "push the red cube forward", reach_m=0.8))
+    return reqs, [True, True, False, False]
+
+
+def test_embedded_judge_fit_save_load_round_trip(tmp_path):
+    reqs, success = _training_requests()
+    judge = EmbeddedJudge().fit(reqs, success, ["panda/b", "panda/a", "ur5/c", "ur5/d"])
+    assert judge.trained_on == ["panda/a", "panda/b", "ur5/c", "ur5/d"]
+    probs = [judge.success_prob(r) for r in reqs]
+    assert probs[0] > 0.5 and probs[1] > 0.5
+    assert probs[2] < 0.5 and probs[3] < 0.5
+
+    path = judge.save(tmp_path / "judge")
+    assert path.name == "judge.json" and path.is_file()
+    loaded = EmbeddedJudge.load(tmp_path / "judge")
+    assert loaded.trained_on == judge.trained_on
+    assert (loaded.name, loaded.model) == (judge.name, judge.model)
+    assert [loaded.success_prob(r) for r in reqs] == probs
+    X = np.random.default_rng(0).normal(size=(20, len(SUCCESS_FEATURES)))
+    np.testing.assert_array_equal(loaded.success.prob(X), judge.success.prob(X))
+
+
+def test_embedded_judge_storage_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        EmbeddedJudge.load(tmp_path / "nothing")
+    k = len(SUCCESS_FEATURES)
+    head = LogisticHead(np.ones(k), 0.0, np.zeros(k), np.ones(k))
+    path = EmbeddedJudge(head).save(tmp_path)
+    path.write_text(path.read_text().replace(f'"version": "{JUDGE_VERSION}"', '"version": "0"'))
+    with pytest.raises(ValueError, match="version"):
+        EmbeddedJudge.load(tmp_path)
+
+
+# -- judge: routing and refusals ------------------------------------------------------------------
+
+
+@pytest.fixture
+def no_text_encoder(monkeypatch):
+    import models.encoders.frozen
+
+    def refuse():
+        raise AssertionError("the text encoder must not be loaded for an exact library question")
+
+    monkeypatch.setattr(models.encoders.frozen, "text_encoder", refuse)
+
+
+@pytest.mark.parametrize("name", list(LIBRARY))
+def test_route_exact_library_questions(name, no_text_encoder):
+    judge = EmbeddedJudge()
+    c = LIBRARY[name]
+    assert judge.route(c.question) == name
+    assert judge.route(f"  {c.question.lower()} ") == name
+    assert judge.route(name) == name
+
+
+class _FakeEncoder:
+    """One axis per library question; any other text lies on a chosen axis or on none."""
+
+    def __init__(self, extra: dict[str, np.ndarray]):
+        self.extra = extra
+        self.dim = len(LIBRARY) + 1
+
+    def encode(self, texts):
+        out = []
+        for t in texts:
+            v = np.zeros(self.dim)
+            names = [n for n in LIBRARY if LIBRARY[n].question == t]
+            if names:
+                v[list(LIBRARY).index(names[0])] = 1.0
+            else:
+                v = self.extra[t]
+            out.append(v)
+        return np.array(out)
+
+
+def test_route_nearest_and_refusal_threshold(monkeypatch):
+    import models.encoders.frozen
+
+    dim = len(LIBRARY) + 1
+    i = list(LIBRARY).index("task_success")
+    near, far = np.zeros(dim), np.zeros(dim)
+    near[i], near[-1] = 0.61, np.sqrt(1 - 0.61**2)  # cosine 0.61 >= 0.6
+    far[i], far[-1] = 0.59, np.sqrt(1 - 0.59**2)  # cosine 0.59 < 0.6
+    enc = _FakeEncoder({"was it done?": near, "what colour is the sky?": far})
+    monkeypatch.setattr(models.encoders.frozen, "text_encoder", lambda: enc)
+    judge = EmbeddedJudge()
+    assert judge.route("was it done?") == "task_success"
+    with pytest.raises(BackendError) as e:
+        judge.route("what colour is the sky?")
+    assert e.value.kind == "unsupported"
+    assert "task_success" in str(e.value)
+
+
+def test_judge_refuses_calibration_question(no_text_encoder):
+    frames = [_scene((20, 30)), _scene((30, 30))]
+    req = _request(frames, "push the red cube forward")
+    req.question = LIBRARY["calibration_correct"].question
+    with pytest.raises(BackendError) as e:
+        EmbeddedJudge(LogisticHead(np.ones(8), 0.0, np.zeros(8), np.ones(8))).answer(req)
+    assert e.value.kind == "unsupported"
+
+
+def test_untrained_judge_refuses_success(no_text_encoder):
+    req = _request([_scene((20, 30)), _scene((30, 30))], "push the red cube forward")
+    with pytest.raises(BackendError) as e:
+        EmbeddedJudge().answer(req)
+    assert e.value.kind == "untrained"
+
+
+def test_trained_judge_answers_success_yes_no(no_text_encoder):
+    reqs, success = _training_requests()
+    judge = EmbeddedJudge().fit(reqs, success, ["a", "b", "c", "d"])
+    yes = judge.answer(reqs[0])
+    no = judge.answer(reqs[2])
+    assert yes.value > 0.5 and yes.text.startswith("Yes")
+    assert no.value < 0.5 and no.text.startswith("No")
+
+
+def test_task_kind_from_the_instruction_verbs():
+    from models.judge.evidence import task_kind
+
+    assert task_kind("with the stick, push the red cube to the left") == "tool"
+    assert task_kind("put the red cube on the yellow plate") == "place"
+    assert task_kind("drag the green cube closer") == "pull"
+    assert task_kind("nudge the blue block backward") == "push"
+    assert task_kind("shift the yellow cube toward the front") == "move"
+
+
+def test_typicality_per_task_kind_and_its_fallback_below_min_group():
+    from models.judge.model import MIN_GROUP, Typicality
+
+    # base features: [seen, log moved, direction error, ...]; 3 successful pushes, 2 successful pulls.
+    base = np.array(
+        [[1, -2.0, 0.1], [1, -2.2, 0.1], [1, -1.8, 0.1], [1, -1.0, 0.3], [1, -1.2, 0.3], [1, -4.5, 2.0]], float
+    )
+    kinds = ["push", "push", "push", "pull", "pull", "push"]
+    success = np.array([1, 1, 1, 1, 1, 0], bool)  # the failure never shapes what is typical
+    t = Typicality.fit(base, kinds, success)
+    assert MIN_GROUP == 3
+    assert t.mean["push"] == pytest.approx([-2.0, 0.1])  # its own 3 successes
+    assert t.mean["pull"] == pytest.approx([base[:5, 1].mean(), base[:5, 2].mean()])  # 2 < 3: all successes
+    z = t(base[5], "push")
+    assert z[0] == pytest.approx(2.5 / (np.std([-2.0, -2.2, -1.8]) + 0.1))
+    assert z[0] > 5 and z[1] > 5  # the failed push is far from a typical one on both counts
+
+
+def test_motion_cues_compare_the_same_stretch_of_time_at_any_frame_count():
+    from models.judge.evidence import _before_end
+
+    def req(ticks):
+        return JudgeRequest("q", "yesno", "push the red cube forward", "stream", [], {"ticks": ticks})
+
+    six = [0, 11, 23, 35, 47, 59]  # sample_ticks(60, 6)
+    ten = [0, 6, 13, 19, 26, 32, 39, 45, 52, 59]  # sample_ticks(60, 10)
+    assert six[_before_end(req(six), 6, 0.8)] == 47 and ten[_before_end(req(ten), 10, 0.8)] == 45  # ~80 %
+    assert six[_before_end(req(six), 6, 0.5)] == 35 and ten[_before_end(req(ten), 10, 0.5)] == 32  # ~50 %
+    assert _before_end(req([0, 59]), 2, 0.8) == 0  # two frames: the first is the only earlier one
+    assert _before_end(req([59]), 1, 0.8) == 0

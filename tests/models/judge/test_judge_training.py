@@ -1,0 +1,218 @@
+"""The labelled share, the residual threshold, and the metrics and baselines the judge is measured by."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from assets.curation.engine import EpisodeRef
+from models.judge.training import (
+    DEFAULT_SHARE,
+    binary_metrics,
+    judge_share,
+    random_baseline,
+    residual_threshold,
+    topk_baseline,
+)
+
+# -- residual_threshold ---------------------------------------------------------------------------
+
+
+def test_threshold_separable_lies_between_classes():
+    good = [0.5, 1.0, 1.5]
+    bad = [4.0, 6.0]
+    r = np.array([6.0, 0.5, 4.0, 1.5, 1.0])  # unsorted on purpose
+    y = np.array([True, False, True, False, False])
+    t = residual_threshold(r, y)
+    assert max(good) < t < min(bad)
+    assert t == pytest.approx(2.75)  # midpoint of 1.5 and 4.0
+    assert ((r > t) == y).all()
+
+
+def test_threshold_tie_in_errors_picks_widest_gap():
+    # Sorted residuals 1, 2, 3, 10, 11 with classes F T F T T: the cuts at 1.5 (gap 1) and 6.5 (gap 7)
+    # both make one error (2.5 and 10.5 make two); 6.5 sits in the wider gap.
+    r = np.array([1.0, 2.0, 3.0, 10.0, 11.0])
+    y = np.array([False, True, False, True, True])
+    t = residual_threshold(r, y)
+    assert t == pytest.approx(6.5)
+    assert int(((r > t) != y).sum()) == int(((r > 1.5) != y).sum()) == 1
+
+
+def test_threshold_overlap_fewest_errors_beats_widest_gap():
+    # Sorted 1, 2, 10, 11, 12, 13 with classes F T F F T T: the widest gap (2 -> 10, cut 6) makes three
+    # errors; the cut at 11.5 makes one.
+    r = np.array([1.0, 2.0, 10.0, 11.0, 12.0, 13.0])
+    y = np.array([False, True, False, False, True, True])
+    t = residual_threshold(r, y)
+    assert t == pytest.approx(11.5)
+    assert int(((r > t) != y).sum()) == 1
+
+
+def test_threshold_equal_gaps_equal_errors_keeps_lowest():
+    r = np.array([0.0, 1.0, 2.0, 3.0])
+    y = np.array([False, True, False, True])  # cuts 0.5 and 2.5 both make one error, gaps both 1
+    assert residual_threshold(r, y) == pytest.approx(0.5)
+
+
+def test_threshold_accepts_lists_and_ints():
+    assert residual_threshold([1, 3], [0, 1]) == pytest.approx(2.0)
+
+
+# -- judge_share ----------------------------------------------------------------------------------
+
+
+def _refs_and_splits(n: int = 50) -> tuple[list[EpisodeRef], dict[str, dict]]:
+    refs, splits = [], {}
+    for i in range(n):
+        uid = f"panda/ep{i:03d}"
+        refs.append(EpisodeRef(uid, "panda", Path("data"), i, "push the red cube", 40, f"sha{i}"))
+        splits[uid] = {"split": ("train", "val", "test", "test")[i % 4], "robot": "panda"}
+    return refs, splits
+
+
+def test_share_never_picks_a_test_uid_and_has_round_size():
+    refs, splits = _refs_and_splits(50)
+    share = judge_share(refs, splits, share=0.2, seed=0)
+    assert len(share) == 10  # round(0.2 * 50)
+    assert len(set(share)) == 10
+    assert share == sorted(share)
+    assert all(splits[u]["split"] != "test" for u in share)
+    assert DEFAULT_SHARE == 0.2
+    assert judge_share(refs, splits) == share  # defaults: share 0.2, seed 0
+
+
+@pytest.mark.parametrize("share, size", [(0.2, 10), (0.1, 5), (0.05, 2), (0.01, 0), (0.03, 2)])
+def test_share_size_is_rounded_share_of_all_refs(share, size):
+    refs, splits = _refs_and_splits(50)  # 0.05 * 50 = 2.5 -> 2 (round half even); 0.03 * 50 = 1.5 -> 2
+    assert len(judge_share(refs, splits, share=share)) == size
+
+
+def test_share_capped_by_eligible():
+    refs, splits = _refs_and_splits(50)
+    for i, r in enumerate(refs):
+        splits[r.uid]["split"] = "train" if i < 3 else "test"
+    share = judge_share(refs, splits, share=0.2)
+    assert share == ["panda/ep000", "panda/ep001", "panda/ep002"]
+
+
+def test_share_skips_refs_without_a_split():
+    refs, splits = _refs_and_splits(50)
+    eligible = [u for u, s in splits.items() if s["split"] != "test"]
+    for u in eligible[:20]:
+        del splits[u]  # no longer kept by ingestion: not eligible
+    share = judge_share(refs, splits, share=0.2)
+    assert len(eligible) == 26
+    assert len(share) == 6  # the 6 remaining eligible, below round(0.2 * 50) = 10
+    assert set(share) == set(eligible[20:])
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.1, 0.21, 0.2 + 1e-6, 1.0])
+def test_share_out_of_range_raises(bad):
+    refs, splits = _refs_and_splits(10)
+    with pytest.raises(ValueError, match=r"\(0, 0.2\]"):
+        judge_share(refs, splits, share=bad)
+
+
+def test_share_deterministic_per_seed():
+    refs, splits = _refs_and_splits(50)
+    a = judge_share(refs, splits, seed=1)
+    assert judge_share(refs, splits, seed=1) == a
+    assert judge_share(list(reversed(refs)), splits, seed=1) == a  # order of refs does not matter
+    b = judge_share(refs, splits, seed=2)
+    assert b != a
+    assert len(b) == len(a)
+
+
+# -- binary_metrics -------------------------------------------------------------------------------
+
+
+def test_binary_metrics_hand_computed():
+    t = np.array([1, 1, 1, 0, 0, 0, 0, 1], bool)
+    p = np.array([1, 1, 0, 1, 0, 0, 0, 0], bool)
+    # tp = 2, fp = 1, fn = 2, tn = 3
+    m = binary_metrics(t, p)
+    assert m["accuracy"] == pytest.approx(5 / 8)
+    assert m["precision"] == pytest.approx(2 / 3)
+    assert m["recall"] == pytest.approx(2 / 4)
+    assert m["f1"] == pytest.approx(2 * (2 / 3) * 0.5 / (2 / 3 + 0.5))  # 4/7
+    assert m["f1"] == pytest.approx(4 / 7)
+
+
+def test_binary_metrics_no_positive_predicted():
+    m = binary_metrics(np.array([1, 0, 1, 0]), np.zeros(4, bool))
+    assert m == {"accuracy": 0.5, "precision": 0.0, "recall": 0.0, "f1": 0.0}
+
+
+def test_binary_metrics_no_true_positive_class():
+    m = binary_metrics(np.zeros(3, bool), np.array([1, 0, 0], bool))
+    assert m["recall"] == 0.0 and m["precision"] == 0.0 and m["f1"] == 0.0
+    assert m["accuracy"] == pytest.approx(2 / 3)
+
+
+def test_binary_metrics_perfect_and_empty():
+    y = np.array([1, 0, 1], bool)
+    assert binary_metrics(y, y) == {"accuracy": 1.0, "precision": 1.0, "recall": 1.0, "f1": 1.0}
+    assert binary_metrics(np.array([], bool), np.array([], bool))["accuracy"] == 0.0
+
+
+# -- baselines ------------------------------------------------------------------------------------
+
+
+def test_random_baseline_rate_zero():
+    y = np.array([1, 0, 0, 1, 0], bool)
+    m = random_baseline(y, 0.0, trials=20)
+    assert m["recall"] == 0.0 and m["precision"] == 0.0 and m["f1"] == 0.0
+    assert m["accuracy"] == pytest.approx(3 / 5)
+
+
+def test_random_baseline_rate_one():
+    y = np.array([1, 0, 0, 1, 0], bool)
+    m = random_baseline(y, 1.0, trials=20)
+    assert m["recall"] == 1.0
+    assert m["precision"] == pytest.approx(2 / 5)  # the class ratio
+    assert m["accuracy"] == pytest.approx(2 / 5)
+
+
+def test_random_baseline_seeded_and_near_rate():
+    y = np.r_[np.ones(30, bool), np.zeros(70, bool)]
+    a = random_baseline(y, 0.3, trials=200, seed=3)
+    assert random_baseline(y, 0.3, trials=200, seed=3) == a
+    assert a["recall"] == pytest.approx(0.3, abs=0.03)
+    assert a["precision"] == pytest.approx(0.3, abs=0.03)
+
+
+def test_topk_baseline_positives_nearest_the_query():
+    emb_pos = np.array([[1.0, 0.0, 0.0], [0.9, 0.1, 0.0]])
+    emb_eval = np.array(
+        [
+            [0.0, 1.0, 0.0],  # far
+            [2.0, 0.1, 0.0],  # near (scale does not matter: cosine)
+            [0.0, 0.0, 1.0],  # far
+            [1.0, 0.05, 0.0],  # near
+            [0.1, 1.0, 1.0],  # far
+        ]
+    )
+    y = np.array([0, 1, 0, 1, 0], bool)
+    m = topk_baseline(emb_eval, emb_pos, y)
+    assert m == {"accuracy": 1.0, "precision": 1.0, "recall": 1.0, "f1": 1.0}
+
+
+def test_topk_baseline_k_is_number_of_true_positives():
+    emb_pos = np.array([[1.0, 0.0]])
+    emb_eval = np.array([[1.0, 0.0], [0.9, 0.1], [0.5, 0.5], [0.0, 1.0]])  # similarity falls with index
+    y = np.array([0, 0, 1, 1], bool)  # k = 2: predicts rows 0 and 1, both wrong
+    m = topk_baseline(emb_eval, emb_pos, y)
+    assert m["precision"] == 0.0 and m["recall"] == 0.0
+    assert m["accuracy"] == 0.0
+    y3 = np.array([1, 0, 1, 1], bool)  # k = 3: predicts rows 0, 1, 2 -> tp 2, fp 1, fn 1
+    m3 = topk_baseline(emb_eval, emb_pos, y3)
+    assert m3["precision"] == pytest.approx(2 / 3)
+    assert m3["recall"] == pytest.approx(2 / 3)
+
+
+def test_topk_baseline_no_positive_predicts_none():
+    m = topk_baseline(np.eye(3), np.array([[1.0, 0.0, 0.0]]), np.zeros(3, bool))
+    assert m == {"accuracy": 1.0, "precision": 0.0, "recall": 0.0, "f1": 0.0}

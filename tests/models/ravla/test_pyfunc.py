@@ -1,0 +1,92 @@
+"""A trained policy logged as an MLflow model reloads with mlflow.pyfunc and predicts the same actions."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from models.experiment import tracking as T
+from models.experiment.policy_experiment import policy_input_example
+from models.ravla.configuration_ravla import RAVLAConfig
+from models.ravla.pyfunc import log_policy_model, predict_frame
+from models.ravla.training import predict, retrieve, train
+from models.ravla.windows import denormalize_actions, episode_tensors, window_set
+from models.retrieval.memory_bank import MemoryBank
+
+CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0)
+
+
+@pytest.fixture(scope="module")
+def trained(synthetic):
+    tensors = {e.uid: episode_tensors(e, synthetic["info"], synthetic["stats"], CFG) for e in synthetic["episodes"]}
+
+    def role(platform, split):
+        chosen = []
+        for uid, t in tensors.items():
+            s = synthetic["splits"][uid]
+            if s["platform"] == platform and s["split"] == split:
+                chosen.append(t)
+        return chosen
+
+    feats = synthetic["features"]
+    bank = MemoryBank.build(window_set(role("source", "train"), 4, feats, CFG))
+    train_ws = window_set(role("source", "train"), 2, feats, CFG)
+    model, hist = train(CFG, train_ws, retrieve(train_ws, bank, CFG), bank, seed=0)
+    targets = window_set(role("target", "test"), 8, feats, CFG)
+    prompts = {r: feats.t(t) for r, t in _prompts().items()}
+    return model, bank, targets, prompts, hist
+
+
+def _prompts():
+    from sim_eval.robots.descriptor import descriptor_for
+
+    return {r: descriptor_for(r).to_prompt() for r in ("panda", "ur5", "so101")}
+
+
+def test_training_logs_losses_and_is_seeded(synthetic, trained):
+    model, bank, targets, _, hist = trained
+    assert len(hist.train_loss) == 1 and hist.steps > 0 and np.isfinite(hist.train_loss[0])
+    a, w = predict(model, targets, retrieve(targets, bank, CFG), bank)
+    assert a.shape == (len(targets), 4, CFG.action_width) and w.shape == (len(targets), 3)
+
+
+def test_mlflow_model_reloads_and_predicts_the_same_actions(tmp_path, synthetic, trained):
+    import mlflow
+
+    model, bank, targets, prompts, _ = trained
+    cfg = T.TrackingConfig(tmp_path / "mlflow")
+    cl = T.client(cfg)
+    exp = T.experiment_id(cl, "policies", cfg)
+    example = policy_input_example(targets, n=3)
+    with T.tracked_run(cl, exp, "policy", {T.POLICY_TAG: "policy"}) as rid:
+        uri = log_policy_model(cl, rid, model, CFG, synthetic["stats"], bank, prompts, example)
+    assert cl.get_run(rid).data.tags[T.MODEL_URI_TAG] == uri
+    assert cl.get_run(rid).info.status == "FINISHED"
+    loaded = mlflow.pyfunc.load_model(uri)
+    out = loaded.predict(example)
+    here = predict_frame(model, CFG, synthetic["stats"], prompts, bank, example)
+    for a, b in zip(out["actions"], here["actions"]):
+        assert np.allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6)
+    # and both equal the chunk the experiment decodes for the same window
+    pred, _ = predict(model, targets, retrieve(targets, bank, CFG), bank)
+    e = targets.episodes[targets.episode[0]]
+    assert np.allclose(
+        np.asarray(out["actions"][0], float), denormalize_actions(e, pred[0], synthetic["stats"]), atol=1e-5
+    )
+    version = T.register_version(cl, "xembody-policy", rid)
+    assert cl.get_model_version("xembody-policy", version).source == uri
+
+
+def test_model_input_errors_are_named(synthetic, trained):
+    model, bank, targets, prompts, _ = trained
+    example = policy_input_example(targets, n=1)
+    from models.ravla.windows import PolicyInputError
+
+    with pytest.raises(PolicyInputError, match=r"missing column\(s\) \['ee_pose'\]"):
+        predict_frame(model, CFG, synthetic["stats"], prompts, bank, example.drop(columns=["ee_pose"]))
+    no_stats = {"groups": {k: v for k, v in synthetic["stats"]["groups"].items() if not k.startswith("so101")}}
+    with pytest.raises(PolicyInputError, match="no normalization stats for robot 'so101'"):
+        predict_frame(model, CFG, no_stats, prompts, bank, example)
+    narrow = replace(CFG, action_width=5)
+    with pytest.raises(PolicyInputError, match="acts in 6 dims > action_width 5"):
+        predict_frame(model, narrow, synthetic["stats"], prompts, bank, example)
