@@ -34,10 +34,10 @@ from pathlib import Path
 import numpy as np
 
 from assets.curation.cache import AnswerCache
-from assets.curation.engine import EngineConfig, _decode, _infer, _load, list_episodes, run_query
+from assets.curation.engine import EngineConfig, decode_stage, infer_stage, list_episodes, load_stage, run_query
 from assets.curation.queries import builtin_query
 from assets.curation.sampling import sample_ticks
-from pipelines.cli_curation import dataset_dirs
+from pipelines.app.cli_curation import dataset_dirs
 
 
 class CountingBackend:
@@ -72,14 +72,14 @@ def pipelining(refs, backend, cfg) -> dict:
     query = builtin_query("clean")
     run_query(refs, query, backend, cfg, AnswerCache(None))  # warm-up: files hashed, plants and renderers built
     t = time.perf_counter()
-    loaded = [_load(r, cfg) for r in refs]
+    loaded = [load_stage(r, cfg) for r in refs]
     t_load = time.perf_counter() - t
     t = time.perf_counter()
-    decoded = [_decode(item, query, cfg) for item in loaded]
+    decoded = [decode_stage(item, query, cfg) for item in loaded]
     t_decode = time.perf_counter() - t
     t = time.perf_counter()
     for d in decoded:
-        _infer(d, backend, AnswerCache(None), RunStats())
+        infer_stage(d, backend, AnswerCache(None), RunStats())
     t_infer = time.perf_counter() - t
     t = time.perf_counter()
     _, stats = run_query(refs, query, backend, cfg, AnswerCache(None))
@@ -99,13 +99,13 @@ def long_episodes(refs, judge, cfg, repeats: int = 8) -> dict:
     from assets.curation.backend import JudgeRequest
     from assets.curation.queries import LIBRARY
     from assets.curation.sampling import layout_images
-    from assets.episodes.frame_reader import _info, _video_file, episode_row
+    from assets.episodes.frame_reader import dataset_info, episode_video_file, episode_row
     from assets.episodes.frames import decode_video_frames
 
     ref = refs[0]
-    info = _info(ref.dataset_dir)
+    info = dataset_info(ref.dataset_dir)
     key = next(k for k, v in info["features"].items() if v["dtype"] == "video")
-    path, _ = _video_file(ref.dataset_dir, info, episode_row(ref.dataset_dir, 0), key, str(ref.dataset_dir))
+    path, _ = episode_video_file(ref.dataset_dir, info, episode_row(ref.dataset_dir, 0), key, str(ref.dataset_dir))
     total = int(sum(r.n_ticks for r in refs if r.dataset_dir == ref.dataset_dir))
     T = int(statistics.median(r.n_ticks for r in refs if r.dataset_dir == ref.dataset_dir))
     cond = LIBRARY["task_success"]

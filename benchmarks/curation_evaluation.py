@@ -22,7 +22,7 @@ from assets.curation.engine import EngineConfig, list_episodes
 from assets.windows.splits import SplitConfig, assign_splits
 from models.judge.evaluation import evaluate, f1_plot
 from models.judge.training import episode_labels, judge_share, train_judge
-from pipelines.cli_curation import dataset_dirs
+from pipelines.app.cli_curation import dataset_dirs
 
 
 def main() -> None:

@@ -19,8 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipelines.cli import _setup_env
-from pipelines.demo import execute_demo
+from pipelines.app.cli import _setup_env
+from pipelines.app.demo import execute_demo
 
 BUDGET_S = 600.0  # the demo's budget: the whole graph within 10 minutes on 2 cores
 

@@ -36,16 +36,19 @@ def main() -> None:
     from dagster import DagsterInstance, materialize
 
     from models.experiment.tracking import TrackingConfig, client, policy_metric_values
-    from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
-    from pipelines.policies import (
+    from pipelines.defs.policy import (
+        PolicyInputsResource,
         PolicyResource,
-        experiment_report,
+        frame_features,
         kinematic_validation,
+        memory_bank,
+        memory_bank_no_leakage,
         policies,
         policy_metrics_finite,
     )
-    from pipelines.prepare import PrepareResource
-    from pipelines.resources import DatasetResource, MlflowResource, StorageResource
+    from pipelines.defs.prepare import PrepareResource
+    from pipelines.defs.report import experiment_report
+    from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource
 
     if args.threads:
         torch.set_num_threads(args.threads)

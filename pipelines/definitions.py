@@ -24,8 +24,8 @@ from dagster import (
     define_asset_job,
 )
 
-from pipelines.curation import CURATION_ASSETS, CURATION_CHECKS, CurationResource
-from pipelines.inbox import (
+from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS, CurationResource
+from pipelines.defs.inbox import (
     INBOX_JOB,
     STAGE_TAG,
     InboxResource,
@@ -34,28 +34,35 @@ from pipelines.inbox import (
     inbox_sensor,
     rebuild_schedule,
 )
-from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
-from pipelines.policies import (
+from pipelines.defs.ingest import (
+    raw_recordings,
+    recordings_match_manifest,
+    robot_partitions,
+    synced_conservation,
+    synced_episodes,
+)
+from pipelines.defs.policy import (
+    PolicyInputsResource,
     PolicyResource,
-    experiment_report,
+    frame_features,
     kinematic_validation,
+    memory_bank,
+    memory_bank_no_leakage,
     policies,
     policy_metrics_finite,
 )
-from pipelines.prepare import (
+from pipelines.defs.prepare import (
     PrepareResource,
     dataset_splits,
     episode_windows,
     normalization_stats,
     splits_disjoint,
     stats_from_train_only,
-    synced_conservation,
-    synced_episodes,
     windows_normalize_finite,
 )
-from pipelines.recordings import raw_recordings, recordings_match_manifest, robot_partitions
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource, executor_def
-from pipelines.validation import recorded_validation
+from pipelines.defs.report import experiment_report
+from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource, executor_def
+from pipelines.defs.validate import recorded_validation
 
 RECORDINGS_JOB = "xembody_recordings"
 MAIN_JOB = "xembody_main"

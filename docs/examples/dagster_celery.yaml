@@ -1,6 +1,6 @@
 # Run config of `xembody_recordings` (one robot partition per run) and `xembody_main` on Celery workers
 # with the dagster-celery executor; the instance beside it is dagster_celery_instance.yaml.
-# docs/scale-out.md explains both; tests/pipelines/test_scale_out.py validates both with Dagster against
+# docs/scale-out.md explains both; tests/pipelines/defs/test_scale_out.py validates both with Dagster against
 # the real job, and this file the way a worker reads it. Hosts are examples to replace.
 #
 # Each worker machine (the repository after `uv sync --locked`, DAGSTER_HOME with the instance file,

@@ -1,6 +1,6 @@
 # $DAGSTER_HOME/dagster.yaml of the webserver, the daemon and the Celery workers, for dagster_celery.yaml.
 # Runs start as processes on the daemon's machine (the default run launcher); their steps go to the
-# workers. Validated by tests/pipelines/test_scale_out.py; hosts are examples to replace.
+# workers. Validated by tests/pipelines/defs/test_scale_out.py; hosts are examples to replace.
 # Runs wait in a queue; at most 7 run at once (one per robot partition of a backfill).
 run_queue:
   max_concurrent_runs: 7

@@ -1,6 +1,6 @@
 # Run config of `xembody_recordings` (one robot partition per run) and `xembody_main` on Kubernetes with
 # the dagster-k8s executor; the instance beside it is dagster_k8s_instance.yaml. docs/scale-out.md
-# explains both; tests/pipelines/test_scale_out.py validates both with Dagster against the real job.
+# explains both; tests/pipelines/defs/test_scale_out.py validates both with Dagster against the real job.
 # Hosts, namespace and secrets are examples to replace.
 #
 #   dagster job launch -m pipelines.definitions -j xembody_recordings -c docs/examples/dagster_k8s.yaml \

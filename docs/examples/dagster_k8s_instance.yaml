@@ -1,6 +1,6 @@
 # $DAGSTER_HOME/dagster.yaml of the webserver, the daemon and every run pod, for dagster_k8s.yaml (the
 # Dagster Helm chart writes the same keys from its values: runLauncher, runCoordinator, postgresql).
-# Validated by tests/pipelines/test_scale_out.py; names are examples to replace.
+# Validated by tests/pipelines/defs/test_scale_out.py; names are examples to replace.
 # One Kubernetes Job per run: a backfill of 7 robot partitions is 7 runs, so 7 pods at once.
 run_launcher:
   module: dagster_k8s

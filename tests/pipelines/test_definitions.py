@@ -10,8 +10,8 @@ from dagster import DagsterInstance, Definitions, materialize
 
 from assets.generator.build import verify_manifest
 from pipelines.definitions import MAIN_JOB, defs
-from pipelines.recordings import raw_recordings, recordings_match_manifest, robot_partitions
-from pipelines.resources import DatasetResource, StorageResource
+from pipelines.defs.ingest import raw_recordings, recordings_match_manifest, robot_partitions
+from pipelines.defs.resources import DatasetResource, StorageResource
 from sim_eval.robots.registry import robot_names
 
 REPO = Path(__file__).resolve().parents[2]
@@ -55,7 +55,7 @@ def test_raw_recordings_partition_materializes_with_counts(tmp_path):
 
 def _xembody() -> list[str]:
     exe = shutil.which("xembody", path=str(Path(sys.executable).parent))
-    return [exe] if exe else [sys.executable, "-m", "pipelines.cli"]
+    return [exe] if exe else [sys.executable, "-m", "pipelines.app.cli"]
 
 
 def test_cli_generate_tiny(tmp_path):
@@ -88,28 +88,30 @@ def test_cli_errors_are_clear(tmp_path):
 
 
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
-    from pipelines.curation import CURATION_ASSETS, CURATION_CHECKS, CurationResource
-    from pipelines.memory import PolicyInputsResource, frame_features, memory_bank, memory_bank_no_leakage
-    from pipelines.policies import (
+    from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS, CurationResource
+    from pipelines.defs.ingest import synced_conservation, synced_episodes
+    from pipelines.defs.policy import (
+        PolicyInputsResource,
         PolicyResource,
-        experiment_report,
+        frame_features,
         kinematic_validation,
+        memory_bank,
+        memory_bank_no_leakage,
         policies,
         policy_metrics_finite,
     )
-    from pipelines.prepare import (
+    from pipelines.defs.prepare import (
         PrepareResource,
         dataset_splits,
         episode_windows,
         normalization_stats,
         splits_disjoint,
         stats_from_train_only,
-        synced_conservation,
-        synced_episodes,
         windows_normalize_finite,
     )
-    from pipelines.resources import MlflowResource
-    from pipelines.validation import recorded_validation
+    from pipelines.defs.report import experiment_report
+    from pipelines.defs.resources import MlflowResource
+    from pipelines.defs.validate import recorded_validation
 
     resources = {
         "storage": StorageResource(root=str(tmp_path)),
@@ -166,7 +168,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         assert first.success
         checks = first.get_asset_check_evaluations()
         assert len(checks) == 9 and all(c.passed for c in checks)
-        from pipelines.demo import _summarize
+        from pipelines.app.demo import _summarize
 
         capsys.readouterr()
         assert _summarize(first, 1.0, "main")  # what `xembody demo` prints for a run: a few lines

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from models.experiment import tracking as T
-from pipelines.resources import MlflowResource
-from pipelines.ui import free_port, group_alive, stop_groups
+from pipelines.app.ui import free_port, group_alive, stop_groups
+from pipelines.defs.resources import MlflowResource
 
 pytestmark = pytest.mark.slow
 

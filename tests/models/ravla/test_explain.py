@@ -122,7 +122,7 @@ def test_model_downloaded_from_mlflow_explains_the_same(tmp_path, synthetic, tra
     from models.experiment import tracking as T
     from models.experiment.policy_experiment import policy_input_example
     from models.ravla.pyfunc import log_policy_model
-    from pipelines.cli import main
+    from pipelines.app.cli import main
 
     model, bank, targets, policy = trained
     cfg = T.TrackingConfig(tmp_path / "mlflow")

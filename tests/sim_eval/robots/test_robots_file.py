@@ -187,7 +187,7 @@ def test_a_dh_robot_from_a_file(tmp_path):
 
 def _xembody(*args: str, env=None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=300, env=env
+        [sys.executable, "-m", "pipelines.app.cli", *args], capture_output=True, text=True, timeout=300, env=env
     )
 
 

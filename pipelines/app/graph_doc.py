@@ -1,6 +1,6 @@
 """``docs/asset_graph.md`` generated from the Dagster Definitions, so the picture cannot drift from the code.
 
-``uv run python -m pipelines.graph_doc`` rewrites the file; ``tests/pipelines/test_graph_doc.py``
+``uv run python -m pipelines.app.graph_doc`` rewrites the file; ``tests/pipelines/app/test_graph_doc.py``
 fails when it is out of date. The graph is drawn as Mermaid (GitHub renders it), one subgraph
 per asset group in the order data flows, checks listed under their asset, plus the jobs,
 schedules and sensors that start runs.
@@ -11,9 +11,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-DOC = Path(__file__).resolve().parents[1] / "docs" / "asset_graph.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "asset_graph.md"
 README = DOC.parents[1] / "README.md"
-BEGIN, END = "<!-- asset-graph:begin (generated: uv run python -m pipelines.graph_doc) -->", "<!-- asset-graph:end -->"
+BEGIN, END = (
+    "<!-- asset-graph:begin (generated: uv run python -m pipelines.app.graph_doc) -->",
+    "<!-- asset-graph:end -->",
+)
 
 
 def _node_id(key: str) -> str:
@@ -49,8 +52,8 @@ def render(defs) -> str:
     lines = [
         "# The asset graph",
         "",
-        "Generated from `pipelines.definitions.defs` by `uv run python -m pipelines.graph_doc`; do not edit",
-        "by hand (`tests/pipelines/test_graph_doc.py` fails when it is out of date).",
+        "Generated from `pipelines.definitions.defs` by `uv run python -m pipelines.app.graph_doc`; do not edit",
+        "by hand (`tests/pipelines/app/test_graph_doc.py` fails when it is out of date).",
         "",
         "```mermaid",
         "flowchart LR",
@@ -114,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "--check":
         stale = [p.name for p, t in ((DOC, text), (README, readme)) if not p.is_file() or p.read_text() != t]
         if stale:
-            print(f"{', '.join(stale)} out of date: run `uv run python -m pipelines.graph_doc`", file=sys.stderr)
+            print(f"{', '.join(stale)} out of date: run `uv run python -m pipelines.app.graph_doc`", file=sys.stderr)
             return 1
         return 0
     DOC.write_text(text)

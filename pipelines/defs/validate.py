@@ -5,8 +5,9 @@ from dagster import AssetExecutionContext, AutomationCondition, MaterializeResul
 from models.experiment import tracking as T
 from models.experiment.reports import validation_metrics, validation_plot
 from models.experiment.validation_runs import validate_recordings
-from pipelines.prepare import PrepareResource, synced_episodes
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
+from pipelines.defs.ingest import synced_episodes
+from pipelines.defs.prepare import PrepareResource
+from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
 from sim_eval.replay import replay_metrics
 
 

@@ -1,11 +1,11 @@
 """docs/asset_graph.md (and the README's picture) are generated from the Definitions and current."""
 
+from pipelines.app.graph_doc import DOC, README, readme_with_graph, render
 from pipelines.definitions import defs
-from pipelines.graph_doc import DOC, README, readme_with_graph, render
 
 
 def test_asset_graph_doc_is_current():
-    assert DOC.read_text() == render(defs), "run `uv run python -m pipelines.graph_doc`"
+    assert DOC.read_text() == render(defs), "run `uv run python -m pipelines.app.graph_doc`"
 
 
 def test_readme_picture_is_current():

@@ -6,12 +6,12 @@ from dagster import DagsterInstance, materialize
 
 from models.experiment.comparison import METRICS
 from models.experiment.reports import comparison_table, format_table
-from pipelines.cli import build_parser
-from pipelines.demo import DemoReport, RunFacts, run_facts, summary_lines, table_1_cells
-from pipelines.prepare import PrepareResource, synced_conservation, synced_episodes
-from pipelines.recordings import raw_recordings, recordings_match_manifest
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource
-from pipelines.validation import recorded_validation
+from pipelines.app.cli import build_parser
+from pipelines.app.demo import DemoReport, RunFacts, run_facts, summary_lines, table_1_cells
+from pipelines.defs.ingest import raw_recordings, recordings_match_manifest, synced_conservation, synced_episodes
+from pipelines.defs.prepare import PrepareResource
+from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource
+from pipelines.defs.validate import recorded_validation
 
 
 def test_demo_takes_profile_and_data_from_the_environment(monkeypatch):

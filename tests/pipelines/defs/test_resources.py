@@ -4,7 +4,7 @@ import importlib
 
 from dagster import EnvVar
 
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared
+from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource, prepared
 
 
 def test_default_resources_bind_environment_variables(monkeypatch, tmp_path):

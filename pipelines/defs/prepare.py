@@ -1,15 +1,12 @@
-"""Stage 1: raw recordings -> synced LeRobot episodes -> splits -> normalization stats -> windows."""
+"""Preparation: trajectory splits, normalization statistics and the window index."""
 
 import hashlib
 import json
 
 from dagster import (
-    AllPartitionMapping,
     AssetCheckResult,
     AssetCheckSeverity,
-    AssetDep,
     AssetExecutionContext,
-    AssetSelection,
     AutomationCondition,
     Config,
     ConfigurableResource,
@@ -21,15 +18,12 @@ from dagster import (
 )
 from pydantic import Field
 
-from assets.episodes.inbox import accepted_recordings, with_inbox_settings
-from assets.episodes.ingest import REPORT_FILE, IngestConfig, ingest
 from assets.windows.prepare import build_splits, build_stats, build_window_index, normalized_range
 from assets.windows.prepared import SPLITS_FILE, STATS_FILE, WINDOWS_FILE
 from assets.windows.splits import SplitConfig
 from assets.windows.windowing import WindowConfig
-from pipelines.inbox import inbox_out_root, inbox_recordings
-from pipelines.recordings import raw_recordings
-from pipelines.resources import DatasetResource, StorageResource, prepared, publish
+from pipelines.defs.ingest import synced_episodes
+from pipelines.defs.resources import DatasetResource, StorageResource, prepared, publish
 
 
 class PrepareResource(ConfigurableResource):
@@ -41,28 +35,6 @@ class PrepareResource(ConfigurableResource):
 
     def window_config(self) -> WindowConfig:
         return WindowConfig(n_obs_steps=self.n_obs_steps, chunk_size=self.chunk_size)
-
-
-class SyncConfig(Config):
-    """Run config of ``synced_episodes``."""
-
-    tolerance_s: float = Field(-1.0, description="sync tolerance [s]; < 0: half a period of each stream")
-    use_videos: bool = Field(True, description="store cameras as AV1 video (False: PNG images)")
-    writer: str = Field("stream", description='"stream" (fast) or "lerobot" (LeRobotDataset.save_episode)')
-    extra_sources: list[str] = Field(
-        [], description="real logs (MCAP, rosbag2, LeRobot, RLDS files or folders) ingested with the recordings"
-    )
-    mapping: str = Field("", description="ROS 2 topic mapping (YAML) for the ROS 2 bags among extra_sources")
-    control_rate_hz: float = Field(-1.0, description="control rate of RLDS files that record none; < 0: none given")
-
-    def ingest_config(self) -> IngestConfig:
-        return IngestConfig(
-            tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s,
-            use_videos=self.use_videos,
-            writer=self.writer,
-            mapping=self.mapping or None,
-            control_rate_hz=None if self.control_rate_hz < 0 else self.control_rate_hz,
-        )
 
 
 class SplitsConfig(Config):
@@ -78,71 +50,6 @@ class SplitsConfig(Config):
         return SplitConfig(
             seed=self.seed, target_robots=tuple(self.target_robots), target_few_shot=self.target_few_shot
         )
-
-
-@asset(
-    deps=[
-        AssetDep(raw_recordings, partition_mapping=AllPartitionMapping()),
-        AssetDep(inbox_recordings, partition_mapping=AllPartitionMapping()),
-    ],
-    group_name="ingest",
-    kinds={"lerobot"},
-    # New inbox recordings retrain through the inbox sensor's threshold, not one by one.
-    automation_condition=AutomationCondition.eager().ignore(AssetSelection.assets(inbox_recordings)),
-    description="Every recording (the built-in ones and the accepted inbox recordings) time-synced to its "
-    "control ticks and quality-gated; kept episodes written as LeRobot v3.0 datasets (one per robot), "
-    "quarantined ones listed with the reason.",
-)
-def synced_episodes(
-    context: AssetExecutionContext, config: SyncConfig, storage: StorageResource, dataset: DatasetResource
-) -> MaterializeResult:
-    src = storage.pull("recordings", dataset.get().name)  # an object-store root: into the local cache
-    out = prepared(storage, dataset).synced_dir
-    accepted = accepted_recordings(inbox_out_root(storage, dataset))
-    cfg = with_inbox_settings(config.ingest_config(), accepted)
-    sources = [src, *config.extra_sources, *(a.source for a in accepted)]
-    rep = ingest(sources, out, cfg, progress=context.log.debug)
-    publish(storage, dataset, "synced")
-    d = rep.to_dict()
-    inbox = {"inbox_recordings": len(accepted)} if accepted else {}  # unchanged metadata without an inbox
-    return MaterializeResult(
-        metadata={
-            **inbox,
-            "inputs": rep.episodes_in,
-            "kept": len(rep.kept),
-            "quarantined": len(rep.quarantined),
-            "frames": rep.frames,
-            "quarantine_reasons": MetadataValue.json(d["quarantine_reasons"]),
-            "kept_by_robot": MetadataValue.json({r: i["episodes"] for r, i in rep.datasets.items()}),
-            "fingerprint": rep.fingerprint,
-            "up_to_date": rep.skipped,
-            "seconds": round(rep.seconds, 2),
-            "report": MetadataValue.path(str(out / REPORT_FILE)),
-        },
-        data_version=DataVersion(rep.fingerprint),
-    )
-
-
-@asset_check(
-    asset=synced_episodes,
-    blocking=True,
-    description="Conservation: kept + quarantined = input episodes, and every input file is accounted for.",
-)
-def synced_conservation(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    rep = prepared(storage, dataset).report()
-    kept, quar, n_in = len(rep["kept"]), len(rep["quarantined"]), rep["episodes_in"]
-    sources = {k["source"] for k in rep["kept"]} | {q["source"] for q in rep["quarantined"]}
-    missing = sorted(set(rep["inputs"]) - sources)
-    return AssetCheckResult(
-        passed=(kept + quar == n_in) and not missing,
-        severity=AssetCheckSeverity.ERROR,
-        metadata={
-            "inputs": n_in,
-            "kept": kept,
-            "quarantined": quar,
-            "unaccounted_files": MetadataValue.json(missing[:20]),
-        },
-    )
 
 
 @asset(

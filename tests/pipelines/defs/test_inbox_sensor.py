@@ -24,9 +24,9 @@ from dagster import (
 
 from assets.episodes.inbox import QUARANTINE_DIR, InboxCursor, accepted_recordings
 from pipelines.definitions import INBOX_JOB, MAIN_JOB, defs
-from pipelines.inbox import ACCEPTED_CHECK, InboxResource, inbox_recordings
-from pipelines.prepare import synced_episodes
-from pipelines.resources import DatasetResource, StorageResource
+from pipelines.defs.inbox import ACCEPTED_CHECK, InboxResource, inbox_recordings
+from pipelines.defs.ingest import synced_episodes
+from pipelines.defs.resources import DatasetResource, StorageResource
 
 pytestmark = pytest.mark.slow
 

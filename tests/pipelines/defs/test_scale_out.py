@@ -17,10 +17,10 @@ import pytest
 import yaml
 
 from assets.core.store import Store, StoreError
-from pipelines.resources import MlflowResource, StorageResource
-from pipelines.ui import free_port, group_alive, stop_groups
+from pipelines.app.ui import free_port, group_alive, stop_groups
+from pipelines.defs.resources import MlflowResource, StorageResource
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 EXAMPLES = REPO / "docs" / "examples"
 BUCKET = "xembody-test"
 
@@ -213,10 +213,10 @@ def test_the_graph_runs_on_an_object_store_root_one_machine_per_stage(s3_options
     import s3fs
     from dagster import DagsterInstance, materialize
 
-    from pipelines.prepare import PrepareResource, dataset_splits, splits_disjoint, synced_conservation, synced_episodes
-    from pipelines.recordings import raw_recordings
-    from pipelines.resources import DatasetResource
-    from pipelines.validation import recorded_validation
+    from pipelines.defs.ingest import raw_recordings, synced_conservation, synced_episodes
+    from pipelines.defs.prepare import PrepareResource, dataset_splits, splits_disjoint
+    from pipelines.defs.resources import DatasetResource
+    from pipelines.defs.validate import recorded_validation
 
     root = f"s3://{BUCKET}/graph"
 
@@ -284,7 +284,7 @@ def test_example_run_config_validates_for_the_real_jobs(kind, monkeypatch):
     import dagster as dg
     from dagster._core.errors import DagsterInvalidConfigError
 
-    from pipelines.resources import executor_def
+    from pipelines.defs.resources import executor_def
 
     monkeypatch.setenv("XEMBODY_CELERY_BROKER", "pyamqp://guest@127.0.0.1:5672//")
     monkeypatch.setenv("XEMBODY_CELERY_BACKEND", "rpc://")
@@ -336,7 +336,7 @@ def test_example_instance_config_validates(kind, tmp_path, monkeypatch):
 def test_executor_def_names_each_kind():
     import dagster as dg
 
-    from pipelines.resources import executor_def
+    from pipelines.defs.resources import executor_def
 
     assert executor_def("") is None  # Dagster's default (multiprocess; in-process for execute_in_process)
     assert executor_def("multiprocess") is dg.multiprocess_executor

@@ -3,8 +3,8 @@
 import json
 import math
 
-from pipelines.policies import policy_metrics_finite
-from pipelines.resources import DatasetResource, StorageResource
+from pipelines.defs.policy import policy_metrics_finite
+from pipelines.defs.resources import DatasetResource, StorageResource
 
 
 def _write(tmp_path, runs):

@@ -33,7 +33,7 @@ DAGSTER_PORT = 3000
 MLFLOW_PORT = 5000
 LAST_DEMO = "last_demo.json"
 DEFAULT_PROFILE = "small"
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def state_dir(data: str | Path) -> Path:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipelines.ui import DAGSTER_PORT, MLFLOW_PORT, resolve_settings, serve, state_dir
+from pipelines.app.ui import DAGSTER_PORT, MLFLOW_PORT, resolve_settings, serve, state_dir
 
 
 def cmd_ui(args: argparse.Namespace) -> int:

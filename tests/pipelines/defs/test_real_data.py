@@ -11,12 +11,13 @@ from pathlib import Path
 import pytest
 from dagster import DagsterInstance, materialize
 
-from pipelines.prepare import PrepareResource, synced_conservation, synced_episodes
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource
-from pipelines.validation import recorded_validation
+from pipelines.defs.ingest import synced_conservation, synced_episodes
+from pipelines.defs.prepare import PrepareResource
+from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource
+from pipelines.defs.validate import recorded_validation
 from sim_eval.robots.registry import extra_robots, robot_names
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 ROBOTS_FILE = REPO / "docs" / "examples" / "robots_widowx.yaml"
 BRIDGE = ("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
 
@@ -71,7 +72,7 @@ def test_bridge_sample_is_replayed_in_drake_on_a_robot_registered_from_yaml(tmp_
 def test_an_unregistered_robot_is_ingested_flagged_and_skipped_by_drake(tmp_path, shared_data):
     bridge = shared_data(*BRIDGE)
     assert "widowx_250" not in robot_names()
-    from pipelines.prepare import dataset_splits
+    from pipelines.defs.prepare import dataset_splits
 
     result, meta, report = _run(tmp_path, bridge, [], extra=[dataset_splits])
     assert meta["synced_episodes"]["kept"] == 25

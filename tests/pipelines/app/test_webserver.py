@@ -18,9 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.ui import kill_now, processes_with_env
+from pipelines.app.ui import kill_now, processes_with_env
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 QUERY = "{ assetNodes { assetKey { path } partitionKeys } }"
 MARK = "XEMBODY_TEST_MARK"  # inherited by every process dagster dev starts, runs included
 

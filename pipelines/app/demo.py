@@ -86,7 +86,7 @@ def progress_logger(_init_context) -> logging.Logger:
 
 def default_dagster_home(data: Path) -> Path:
     """``.xembody/dagster`` beside the data folder (the demo's record, ``last_demo.json``, sits next to it)."""
-    from pipelines.ui import state_dir
+    from pipelines.app.ui import state_dir
 
     return state_dir(data) / "dagster"
 
@@ -305,7 +305,7 @@ def _table_1_line(report: DemoReport, here: Path) -> str:
 
 def summary_lines(report: DemoReport, cwd: Path | None = None) -> list[str]:
     """What ``xembody demo`` prints last: the counts per stage, the filter's F1, Table 1, Drake, wall times, UIs."""
-    from pipelines.ui import UiSettings, shell_commands
+    from pipelines.app.ui import UiSettings, shell_commands
 
     runs_ok = sum(r.success for r in report.runs)
     out = [
@@ -406,7 +406,7 @@ def execute_demo(
         verbose: print Dagster's logs instead of progress bars.
     """
     global CURRENT
-    from pipelines.ui import DemoRecord, write_record
+    from pipelines.app.ui import DemoRecord, write_record
     from sim_eval.robots.registry import ROBOTS_ENV
 
     profile = profile or os.environ.get("XEMBODY_PROFILE") or "small"

@@ -14,7 +14,10 @@ BRIDGE = ("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
 
 def _ingest(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", "ingest", *args, "--quiet"], capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "pipelines.app.cli", "ingest", *args, "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
 
 

@@ -23,8 +23,9 @@ from dagster import (
 from pydantic import Field
 
 from assets.core.files import atomic_write_bytes
-from pipelines.prepare import dataset_splits, synced_episodes
-from pipelines.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
+from pipelines.defs.ingest import synced_episodes
+from pipelines.defs.prepare import dataset_splits
+from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
 
 CURATION_DIR = "curation"
 

@@ -53,7 +53,7 @@ from assets.episodes.inbox import (
     scan_inbox,
 )
 from assets.episodes.ingest import REPORT_FILE, IngestConfig
-from pipelines.resources import DatasetResource, StorageResource
+from pipelines.defs.resources import DatasetResource, StorageResource
 
 if TYPE_CHECKING:  # what define_asset_job returns
     from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition

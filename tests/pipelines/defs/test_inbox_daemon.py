@@ -16,11 +16,11 @@ import pytest
 from dagster import DagsterInstance, DagsterRunStatus, RunsFilter
 
 from pipelines.definitions import INBOX_JOB, MAIN_JOB
-from pipelines.inbox import INBOX_SENSOR, inbox_recordings
+from pipelines.defs.inbox import INBOX_SENSOR, inbox_recordings
 
 pytestmark = pytest.mark.slow
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 FIRST, SECOND = "ur5/ur5-relocate-0000.mcap", "xarm7/xarm7-pull-0000.mcap"  # one clean episode each
 # Inbox runs one at a time; main runs never leave the queue (limit 0): the test sees the
 # retraining requested without spending minutes on it.

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from pipelines.ui import (
+from pipelines.app.ui import (
     DemoRecord,
     dagster_answers,
     descendants,
@@ -39,7 +39,7 @@ def _free_port() -> int:
 
 def _xembody() -> list[str]:
     exe = shutil.which("xembody", path=str(Path(sys.executable).parent))
-    return [exe] if exe else [sys.executable, "-m", "pipelines.cli"]
+    return [exe] if exe else [sys.executable, "-m", "pipelines.app.cli"]
 
 
 def _port_open(port: int) -> bool:

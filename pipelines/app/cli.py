@@ -78,7 +78,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from pipelines.demo import run_demo
+    from pipelines.app.demo import run_demo
 
     return run_demo(
         profile=args.profile,
@@ -271,13 +271,13 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--tracking", default=None, help="MLflow folder (default <data>/mlflow)")
     x.add_argument("--out", default=None, help="image file (default reports/explain_<run>_<episode>_t<step>.png)")
     x.set_defaults(func=cmd_explain)
-    from pipelines.cli_curation import add_commands
+    from pipelines.app.cli_curation import add_commands
 
     add_commands(sub, _data_and_profile)
-    from pipelines.cli_robots import add_commands as add_robot_commands
+    from pipelines.app.cli_robots import add_commands as add_robot_commands
 
     add_robot_commands(sub)
-    from pipelines.cli_ui import add_commands as add_ui_commands
+    from pipelines.app.cli_ui import add_commands as add_ui_commands
 
     add_ui_commands(sub)
     for cmd in sub.choices.values():
