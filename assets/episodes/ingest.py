@@ -1,8 +1,16 @@
 """Raw logs -> synced, quality-gated LeRobot v3.0 datasets (one per robot), with a JSON report.
 
 Every input episode ends in exactly one place: kept (written to a dataset) or quarantined
-(with a reason and a message naming the file). A file that cannot be read at all counts as
-one quarantined input. Re-running on unchanged inputs with the same settings is a no-op.
+(with a reason and a message naming the file). Conservation counts episodes: a multi-episode
+file (an RLDS shard) whose episodes a reader problem keeps out counts each of them as an input
+and as quarantined, one entry per episode with the file and the reason (``problem_entries``);
+a file that cannot be read at all, or whose episodes cannot be counted, counts as one
+quarantined input (the entry says so). Re-running on unchanged inputs with the same settings
+is a no-op.
+
+A forward gap in an episode's state timestamps of at most ``IngestConfig.max_clock_gap_ticks``
+control ticks is a ``clock_gap`` flag on the kept episode; a longer one, or a step backwards,
+quarantines it (``clock_jump``; ``sync.quality_issues``).
 
 Robots are treated alike whatever the reader: an episode of a robot outside the embodiment
 registry is kept and flagged ``unregistered_robot`` (the report counts flags by kind); the ROS 2
@@ -23,16 +31,27 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from assets.core.files import atomic_write_bytes, sha256_file
-from assets.core.types import RawEpisode, ReadResult
+from assets.core.types import RawEpisode, ReadResult, SourceProblem
 from assets.episodes.frames import FrameDecodeError
 from assets.episodes.lerobot_writer import WRITERS, EpisodeWriter, make_writer
 from assets.episodes.publish import remove_stale_builds
 from assets.episodes.sidecars import EPISODES_FILE
-from assets.episodes.sync import Quarantine, SyncedEpisode, post_sync_issues, quality_issues, sync_episode
+from assets.episodes.sync import (
+    MAX_CLOCK_GAP_TICKS,
+    Quarantine,
+    SyncedEpisode,
+    clock_gap_flags,
+    post_sync_issues,
+    quality_issues,
+    sync_episode,
+)
 from assets.readers.lerobot_local import FOLDER_NOTE_KINDS
+from assets.readers.rlds import ShardProblem
 from sim_eval.robots.registry import robot_names
 
-INGEST_VERSION = "4"  # part of the fingerprint: bump when the written datasets change (4: unregistered robots kept)
+# Part of the fingerprint: bump when the written datasets change (4: unregistered robots kept;
+# 5: short clock gaps kept and flagged, a quarantined shard counted by episode).
+INGEST_VERSION = "5"
 REPORT_FILE = "ingest_report.json"
 LOCK_FILE = ".ingest.lock"
 
@@ -44,13 +63,18 @@ class IngestConfig:
     mapping: str | None = None  # ROS 2 topic mapping (YAML); its content is part of the fingerprint
     writer: str = "stream"  # "stream" (fast, videos) or "lerobot" (LeRobotDataset.save_episode, the reference)
     control_rate_hz: float | None = None  # control rate of RLDS shards that record none (None: they must record one)
+    # The longest forward step of the state timestamps, in control ticks, kept as a ``clock_gap``
+    # flag; longer (or any step <= 0) is a ``clock_jump`` quarantine.
+    max_clock_gap_ticks: float = MAX_CLOCK_GAP_TICKS
 
     def __post_init__(self) -> None:
         if self.writer not in WRITERS:
             raise ValueError(f"unknown dataset writer '{self.writer}' (choose from {', '.join(WRITERS)})")
         rate = self.control_rate_hz
-        if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0):
+        if rate is not None and not _positive_number(rate):
             raise ValueError(f"control_rate_hz must be a positive number, got {rate!r}")
+        if not _positive_number(self.max_clock_gap_ticks):
+            raise ValueError(f"max_clock_gap_ticks must be a positive number, got {self.max_clock_gap_ticks!r}")
 
     def key(self) -> dict:
         key = asdict(self)
@@ -59,12 +83,17 @@ class IngestConfig:
         return key
 
 
+def _positive_number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and v > 0 and v != float("inf")
+
+
 @dataclass
 class IngestReport:
     inputs: list[str]
     episodes_in: int = 0
     kept: list[dict] = field(default_factory=list)  # source, episode, robot, frames
-    quarantined: list[dict] = field(default_factory=list)  # source, episode, reason, detail
+    # source, episode, reason, detail (+ problem_episodes: a shard problem's episode count, None: uncounted)
+    quarantined: list[dict] = field(default_factory=list)
     notes: list[dict] = field(default_factory=list)  # source, note: the readers' dataset-level lines
     frames: int = 0
     datasets: dict[str, dict] = field(default_factory=dict)
@@ -154,7 +183,7 @@ def gate_and_sync(raws: list[RawEpisode], cfg: IngestConfig) -> tuple[list[Synce
     known = set(robot_names())
     kept, quarantined = [], []
     for raw in raws:
-        issues = quality_issues(raw)
+        issues = quality_issues(raw, max_gap_ticks=cfg.max_clock_gap_ticks)
         if issues:
             reason, detail = issues[0]
             quarantined.append(
@@ -172,6 +201,7 @@ def gate_and_sync(raws: list[RawEpisode], cfg: IngestConfig) -> tuple[list[Synce
             quarantined.append(Quarantine(str(raw.source), raw.episode_key, post[0][0], post[0][1]))
             continue
         ep.flags.extend(registry_flags(raw, known))
+        ep.flags.extend(clock_gap_flags(raw, cfg.max_clock_gap_ticks))
         ep.flags.extend(p for p in raw.problems if flag_kind(p) in READER_FLAG_KINDS)
         ep.flags.extend(joint_limit_flags(ep))
         kept.append(ep)
@@ -288,12 +318,11 @@ def _ingest_source(
     )
     add_read_notes(report, path, result)
     kept, quarantined = gate_and_sync(result.episodes, cfg)
-    # A file with no readable episode is one quarantined input.
+    # One entry per episode a problem keeps out (a shard's: each of them; else one input).
     for prob in result.problems:
-        report.episodes_in += 1
-        report.quarantined.append(
-            {"source": str(prob.source), "episode": prob.episode_key, "reason": prob.reason, "detail": prob.detail}
-        )
+        entries = problem_entries(prob)
+        report.episodes_in += len(entries)
+        report.quarantined.extend(entries)
     report.episodes_in += len(result.episodes)
     for q in quarantined:
         report.quarantined.append(
@@ -323,6 +352,26 @@ def _ingest_source(
             }
         )
         report.frames += ep.n_ticks
+
+
+UNCOUNTED_NOTE = "the number of episodes in the file could not be counted: counted as one input"
+
+
+def problem_entries(prob: SourceProblem) -> list[dict]:
+    """The report's quarantine entries of a reader problem, one per input episode it keeps out.
+
+    A ``ShardProblem`` (a multi-episode file's problem) gives one entry per episode it names,
+    each with the file, the episode key, the reason and the detail, and ``problem_episodes``
+    (how many episodes the one problem quarantines); one whose episodes could not be counted
+    gives one entry (``problem_episodes`` None) whose detail says so. Any other problem is one
+    entry: one input (a file that cannot be read, or one episode of it)."""
+    entry = {"source": str(prob.source), "episode": prob.episode_key, "reason": prob.reason, "detail": prob.detail}
+    if not isinstance(prob, ShardProblem):
+        return [entry]
+    keys = prob.episode_keys
+    if not keys:
+        return [{**entry, "detail": f"{prob.detail} ({UNCOUNTED_NOTE})", "problem_episodes": None}]
+    return [{**entry, "episode": key, "problem_episodes": len(keys)} for key in keys]
 
 
 def add_read_notes(report: IngestReport, path: Path, result: ReadResult) -> None:

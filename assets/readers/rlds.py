@@ -15,12 +15,17 @@ comes from the dataset or from the caller, never from an assumption:
    shard, ``<key>`` one of ``rlds_meta.RATE_KEYS`` (BridgeData V2 records none: its
    ``dataset_info.json``, ``features.json`` and ``episode_metadata`` were searched);
 2. the caller's ``control_rate_hz`` (the user's ``--control-rate``);
-3. else the file's episodes are not read: one ``SourceProblem`` (``no_control_rate``) names
-   the file and says to pass ``--control-rate HZ``, with the published rate of a dataset in
+3. else the file's episodes are not read: one ``ShardProblem`` (``no_control_rate``) names
+   the file (and the episodes' keys) and says to pass ``--control-rate HZ``, with the published rate of a dataset in
    ``rlds_meta.KNOWN_DATASETS`` as a hint (``KNOWN_DATASETS`` still gives the robot and the
    action convention).
 
 Every episode says where its rate came from in ``RawEpisode.problems``.
+
+A problem that keeps several episodes of the shard out (``no_control_rate``, ``bad_metadata``)
+is one ``ShardProblem`` naming their keys (``episode_keys``; the shard's records are counted
+from the framing alone, ``tfrecord.count_records``), so the ingest report counts each of them
+as an input and as quarantined; ``episode_keys`` is None where they cannot be counted.
 
 A record whose payload CRC fails is one ``bad_crc`` problem and reading goes on at the next
 record; damage to the framing itself (a bad length CRC, a cut) ends the file there, keeping
@@ -29,7 +34,7 @@ the episodes read before it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +51,7 @@ from assets.readers.rlds_meta import (
     _shard,
 )
 from assets.readers.tf_example import ExampleError, FeatureValue, parse_example
-from assets.readers.tfrecord import TFRecordError, iter_records
+from assets.readers.tfrecord import TFRecordError, count_records, iter_records
 
 STEPS = "steps/"
 STATE_KEY = "steps/observation/state"
@@ -59,6 +64,35 @@ EE_STATE_NAMES = ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]
 BLANK_PTP = 2  # a camera whose decoded frames vary by at most this many grey levels is "blank"
 
 ExampleDict = dict[str, FeatureValue]  # parse_example's result
+
+
+@dataclass
+class ShardProblem(SourceProblem):
+    """A problem of a multi-episode file that keeps several of its episodes out, all of them
+    (``bad_metadata``, a reader failure) or those it names (``no_control_rate``).
+
+    ``episode_keys``: the keys of the episodes it keeps out (``episode_<record index>``); the
+    ingest report counts each as an input and as quarantined. None: their number could not be
+    told (the framing is damaged too, or the file cannot be read); the report counts the file as
+    one input and says so.
+    """
+
+    episode_keys: tuple[str, ...] | None = None
+
+
+def record_key(index: int) -> str:
+    """The episode key of the shard's record ``index`` (0-based): ``episode_000003``."""
+    return f"episode_{index:06d}"
+
+
+def shard_episode_keys(path: str | Path) -> tuple[str, ...] | None:
+    """The episode keys of every record of the shard, counted from the framing alone (no record is
+    parsed; ``tfrecord.count_records``); None where the framing is damaged or the file unreadable."""
+    try:
+        n = count_records(path)
+    except (TFRecordError, OSError):
+        return None
+    return tuple(record_key(i) for i in range(n))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -80,7 +114,7 @@ def read_rlds(
         control_rate_hz: the user's ``--control-rate``: used to synthesize timestamps when the
             dataset records no rate of its own (a recorded rate wins, and a different one given
             here is noted). With neither, the file's episodes are not read: one
-            ``no_control_rate`` problem says so.
+            ``no_control_rate`` problem (a ``ShardProblem`` naming them) says so.
         robot: robot name to record; defaults to the dataset's known robot.
         check_crc: verify both CRC32Cs of every record.
         check_images: decode every frame (undecodable frames are dropped and reported; blank
@@ -107,7 +141,8 @@ def read_rlds(
         features, info, extra = _metadata(path)
         shard = _shard(path, features, info, extra, control_rate_hz, robot, check_images)
     except _MetadataError as exc:
-        return _with_problem(result, path, "bad_metadata", str(exc))
+        result.problems.append(ShardProblem(path, None, "bad_metadata", str(exc), shard_episode_keys(path)))
+        return result
     declared = _declared_shard_length(info, path)
     progress = _Progress()
     try:
@@ -126,14 +161,15 @@ def read_rlds(
                 f"in this shard, the file holds {progress.records} records",
             )
     if progress.no_rate:
-        _with_problem(result, path, "no_control_rate", _no_rate_detail(shard, progress.no_rate))
+        detail = _no_rate_detail(shard, len(progress.no_rate))
+        result.problems.append(ShardProblem(path, None, "no_control_rate", detail, tuple(progress.no_rate)))
     return result
 
 
 @dataclass
 class _Progress:
     records: int = 0  # records framed (read or quarantined)
-    no_rate: int = 0  # episodes not read for want of a control rate
+    no_rate: list[str] = field(default_factory=list)  # keys of the episodes not read for want of a control rate
 
 
 def _framing_detail(exc: TFRecordError, progress: _Progress, declared: int | None) -> str:
@@ -155,7 +191,7 @@ def _read_records(shard: _Shard, check_crc: bool, result: ReadResult, progress: 
     for rec in iter_records(path, check_crc=check_crc):
         progress.records += 1
         index, offset = rec.index, rec.offset
-        key = f"episode_{index:06d}"
+        key = record_key(index)
         if rec.error is not None:
             _with_problem(
                 result,
@@ -173,7 +209,7 @@ def _read_records(shard: _Shard, check_crc: bool, result: ReadResult, progress: 
             continue
         ep = _episode(shard, key, ex)
         if ep is None:
-            progress.no_rate += 1
+            progress.no_rate.append(key)
         elif isinstance(ep, SourceProblem):
             result.problems.append(ep)
         else:

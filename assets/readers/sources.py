@@ -13,7 +13,9 @@ Detection, in order:
   each file, and each rosbag2 bag folder as one source, in name order (``folder_sources``).
 
 Every failure is a ``SourceProblem`` (file, reason kind, a message naming the file); no
-exception escapes from inside a library.
+exception escapes from inside a library. A failure that keeps a multi-episode RLDS shard's
+episodes out is an ``rlds.ShardProblem`` naming their keys (counted from the TFRecord framing,
+``rlds.shard_episode_keys``), so the ingest report counts every episode of the file.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from assets.core.types import (
 )
 from assets.readers.lerobot_local import is_lerobot_folder, read_lerobot
 from assets.readers.own_mcap import Recording, RecordingError, read_recording
-from assets.readers.rlds import read_rlds
+from assets.readers.rlds import ShardProblem, read_rlds, shard_episode_keys
 from assets.readers.ros2_mapping import MappingError, Ros2Mapping, as_mapping
 from assets.readers.ros2_mcap import MCAP_MAGIC, mcap_profile, read_ros2_mcap
 from assets.readers.rosbag2 import is_rosbag2_folder, read_rosbag2
@@ -91,9 +93,17 @@ def read_source(
     try:
         return _read(path, mapping, control_rate_hz)
     except Exception as exc:  # the last line of defence: report, never raise from deep inside a library
-        return ReadResult(
-            problems=[SourceProblem(path, None, "reader_error", f"{path}: reader failed ({type(exc).__name__}: {exc})")]
-        )
+        return ReadResult(problems=[reader_failure(path, exc)])
+
+
+def reader_failure(path: Path, exc: Exception) -> SourceProblem:
+    """The ``reader_error`` problem of a reader that raised: for an RLDS shard, a ``ShardProblem``
+    naming every record's episode (the file's episodes are all lost; None where the framing
+    cannot be counted either)."""
+    detail = f"{path}: reader failed ({type(exc).__name__}: {exc})"
+    if path.is_file() and ".tfrecord" in path.name:  # detect_format's RLDS rule, without opening the file
+        return ShardProblem(path, None, "reader_error", detail, shard_episode_keys(path))
+    return SourceProblem(path, None, "reader_error", detail)
 
 
 def _problem(path: Path, reason: str, detail: str) -> ReadResult:

@@ -15,6 +15,9 @@ Damage is told apart by what it leaves readable (``iter_records``):
 - an unreadable length (bad length CRC, a header cut short, a length running past the end of
   the file) leaves no next offset: ``TFRecordError`` is raised there, after the records before
   it were yielded.
+
+``count_records`` counts a file's records from the framing alone (headers read, payloads
+skipped): how many episodes an RLDS shard holds, known without parsing one.
 """
 
 from __future__ import annotations
@@ -102,6 +105,25 @@ def iter_records(path: Path | str, check_crc: bool = True) -> Iterator[TFRecord]
             pos, index = rec.end, index + 1
 
 
+def count_records(path: Path | str, check_crc: bool = True) -> int:
+    """The number of records in the file, from the framing alone: each record's 12-byte header is
+    read (its length CRC checked) and its payload skipped, never read or parsed.
+
+    Raises ``TFRecordError`` (naming the file, the byte offset and the record index) where
+    ``iter_records`` would: a header cut short, a bad length CRC, a length running past the end
+    of the file. A bad payload CRC is not seen (the payload is not read).
+    """
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        pos, index = 0, 0
+        while pos < size:
+            f.seek(pos)
+            length = _read_length(f, path, pos, size, check_crc, index)
+            pos, index = pos + HEADER_BYTES + length + FOOTER_BYTES, index + 1
+    return index
+
+
 def iter_tfrecord(path: Path | str, check_crc: bool = True) -> Iterator[tuple[int, bytes]]:
     """Yield ``(byte offset, payload)`` per record; raises ``TFRecordError`` naming the file at the
     first damaged record (a bad payload CRC included: ``iter_records`` reads past those)."""
@@ -111,8 +133,9 @@ def iter_tfrecord(path: Path | str, check_crc: bool = True) -> Iterator[tuple[in
         yield rec.offset, rec.payload
 
 
-def _read_record(f: BinaryIO, path: Path, pos: int, size: int, check_crc: bool, index: int) -> TFRecord:
-    """Read the record starting at ``pos`` (the file is positioned there) and check its CRCs."""
+def _read_length(f: BinaryIO, path: Path, pos: int, size: int, check_crc: bool, index: int) -> int:
+    """The payload length of the record at ``pos`` (the file is positioned there), its CRC checked
+    and the whole record within the file; raises ``TFRecordError`` where the framing is damaged."""
     head = f.read(HEADER_BYTES)
     if len(head) < HEADER_BYTES:
         raise TFRecordError(
@@ -134,6 +157,12 @@ def _read_record(f: BinaryIO, path: Path, pos: int, size: int, check_crc: bool, 
             pos,
             index,
         )
+    return length
+
+
+def _read_record(f: BinaryIO, path: Path, pos: int, size: int, check_crc: bool, index: int) -> TFRecord:
+    """Read the record starting at ``pos`` (the file is positioned there) and check its CRCs."""
+    length = _read_length(f, path, pos, size, check_crc, index)
     payload = f.read(length)
     tail = f.read(FOOTER_BYTES)
     if len(payload) != length or len(tail) != FOOTER_BYTES:

@@ -1,7 +1,7 @@
 """Sync and quality-gate decisions on cases built to sit on their thresholds.
 
 Each test pins the exact value a decision must produce just inside and just outside a bound
-(tolerance, clock-jump factor, minimum length, constant epsilon, missing share), on a tie, and
+(tolerance, clock-gap limit in control ticks, minimum length, constant epsilon, missing share), on a tie, and
 for both directions of a clock step.
 """
 
@@ -13,8 +13,8 @@ import numpy as np
 
 from assets.core.types import RawEpisode, TimedArray, TimedImages
 from assets.episodes.sync import (
-    CLOCK_JUMP_FACTOR,
     CONSTANT_EPS,
+    MAX_CLOCK_GAP_TICKS,
     MIN_TICKS,
     find_clock_jumps,
     median_period_ns,
@@ -62,15 +62,17 @@ def test_median_period_ignores_non_positive_steps():
     assert np.isnan(median_period_ns(np.array([5])))
 
 
-def test_clock_jump_factor_boundary_forward():
-    assert CLOCK_JUMP_FACTOR == 5.0
+def test_clock_jump_limit_boundary_forward():
+    # Without a control tick given, the stream's median period is the tick (as for a stream at its control rate).
+    assert MAX_CLOCK_GAP_TICKS == 5.0
     base = np.cumsum([0] + [100] * 8).astype(np.int64)
     at_bound = np.concatenate([base, base[-1] + np.array([500, 600])])  # a step of exactly 5 periods
     assert find_clock_jumps(at_bound) == []
     past = np.concatenate([base, base[-1] + np.array([501, 601])])  # one ns more
     assert find_clock_jumps(past) == [8]
-    assert find_clock_jumps(past, factor=5.01) == []  # the factor is honoured
-    assert find_clock_jumps(past, factor=5.0) == [8]
+    assert find_clock_jumps(past, max_gap_ticks=5.01) == []  # the limit is honoured
+    assert find_clock_jumps(past, max_gap_ticks=5.0) == [8]
+    assert find_clock_jumps(past, tick_ns=200) == []  # ... in the control ticks given: 2.5 ticks of 200 ns
 
 
 def test_clock_jump_backward_and_zero_steps():
@@ -91,11 +93,17 @@ def test_clock_jump_detail_reports_the_signed_step_in_seconds():
     fwd = episode(12)
     fwd.state.t_ns[6:] += 2_000_000_000
     assert reasons(fwd) == ["clock_jump"]
-    assert details(fwd) == ["rec.mcap [ep7]: state timestamps step by 2.100s after tick 5"]
+    assert details(fwd) == [
+        "rec.mcap [ep7]: state timestamps step by 2.100s after tick 5 (t=0.500s; 21.00 control ticks of 100 ms): "
+        "more than 5 control ticks"
+    ]
     back = episode(12)
     back.state.t_ns[6:] -= 2 * PERIOD  # tick 6 lands 0.1 s before tick 5
     assert reasons(back) == ["clock_jump"]
-    assert details(back) == ["rec.mcap [ep7]: state timestamps step by -0.100s after tick 5"]
+    assert details(back) == [
+        "rec.mcap [ep7]: state timestamps step by -0.100s after tick 5 (t=0.500s; -1.00 control ticks of 100 ms): "
+        "backwards"
+    ]
 
 
 # --- nearest sample within tolerance ---------------------------------------------------------

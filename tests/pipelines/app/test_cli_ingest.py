@@ -28,9 +28,9 @@ def test_exit_status_after_the_report(tmp_path, shared_data):
     # No control rate: every episode is unreadable, so nothing is kept; the report still says why.
     res = _ingest(str(bridge), "--out", str(out))
     assert res.returncode == 1, res.stderr
-    assert "no episode was kept (1 quarantined" in res.stderr and "Traceback" not in res.stderr
+    assert "no episode was kept (25 quarantined" in res.stderr and "Traceback" not in res.stderr
     rep = json.loads((out / "ingest_report.json").read_text())
-    assert rep["episodes_kept"] == 0 and rep["quarantine_reasons"] == {"no_control_rate": 1}
+    assert rep["episodes_kept"] == 0 and rep["quarantine_reasons"] == {"no_control_rate": 25}
     # A path that does not exist fails the run even when another input is kept.
     missing = tmp_path / "nowhere.mcap"
     res = _ingest(str(bridge), str(missing), "--out", str(out), "--control-rate", "5")
