@@ -5,7 +5,7 @@ on data prepared by the main job (``xembody demo`` or the Dagster UI), then prin
 and the full method's relative gains against BC-VLA next to the paper's (APE -27 %, CEG -43 %,
 RCS +40 %). Usage::
 
-    uv run python benchmarks/policy_experiment.py --data data --profile small --epochs 30
+    uv run python benchmarks/policy_experiment.py --data data --profile small --preset full
 
 Needs the recordings and the preparation stage materialized for that profile under ``--data``.
 """
@@ -24,10 +24,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="data")
     ap.add_argument("--profile", default="small")
-    ap.add_argument("--epochs", type=int, default=30)
-    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--preset", default="full", help="training preset (models/experiment/presets.py)")
+    ap.add_argument("--epochs", type=int, default=-1, help="override the preset's epochs (< 0: the preset's)")
+    ap.add_argument("--seeds", type=int, default=0, help="seeds 0..N-1 (0: the preset's)")
     ap.add_argument("--methods", nargs="*", default=[])
-    ap.add_argument("--gate-label-pairs", type=int, default=400)
+    ap.add_argument("--gate-label-pairs", type=int, default=-1, help="< 0: the preset's")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     args = ap.parse_args()
 
@@ -36,9 +37,9 @@ def main() -> None:
     from dagster import DagsterInstance, materialize
 
     from models.experiment.tracking import TrackingConfig, client, policy_metric_values
+    from pipelines.definitions import resources_for
     from pipelines.defs.policy import (
-        PolicyInputsResource,
-        PolicyResource,
+        TrainingResource,
         frame_features,
         kinematic_validation,
         memory_bank,
@@ -46,21 +47,12 @@ def main() -> None:
         policies,
         policy_metrics_finite,
     )
-    from pipelines.defs.prepare import PrepareResource
     from pipelines.defs.report import experiment_report
-    from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource
 
     if args.threads:
         torch.set_num_threads(args.threads)
     data = Path(args.data).resolve()
-    resources = {
-        "storage": StorageResource(root=str(data)),
-        "dataset": DatasetResource(profile=args.profile),
-        "prepare": PrepareResource(),
-        "inputs": PolicyInputsResource(cache=str(data / "features")),
-        "mlflow": MlflowResource(root=str(data / "mlflow")),
-        "policy": PolicyResource(),
-    }
+    resources = resources_for(data, args.profile, training=TrainingResource(preset=args.preset))
     cfg = {"seeds": list(range(args.seeds)), "epochs": args.epochs, "gate_label_pairs": args.gate_label_pairs}
     if args.methods:
         cfg["methods"] = args.methods

@@ -14,6 +14,7 @@ running) set the ``weekly_rebuild`` schedule.
 """
 
 import os
+from pathlib import Path
 
 from dagster import (
     AssetSelection,
@@ -42,8 +43,8 @@ from pipelines.defs.ingest import (
     synced_episodes,
 )
 from pipelines.defs.policy import (
-    PolicyInputsResource,
-    PolicyResource,
+    ChampionGateResource,
+    TrainingResource,
     frame_features,
     kinematic_validation,
     memory_bank,
@@ -117,11 +118,13 @@ weekly_rebuild = rebuild_schedule(
     cron_schedule=os.environ.get("XEMBODY_REBUILD_CRON", "").strip() or "0 3 * * 1",
     execution_timezone=os.environ.get("XEMBODY_REBUILD_TZ", "").strip() or "UTC",
     default_status=DefaultScheduleStatus(_status("XEMBODY_REBUILD_SCHEDULE", "running").upper()),
+    preset=os.environ.get("XEMBODY_REBUILD_PRESET", "").strip() or "full",
 )
 watch_inbox = inbox_sensor(
     main_job,
     minimum_interval_seconds=_interval("XEMBODY_INBOX_INTERVAL_S", 30),
     default_status=DefaultSensorStatus(_status("XEMBODY_INBOX_SENSOR", "running").upper()),
+    preset=os.environ.get("XEMBODY_RETRAIN_PRESET", "").strip() or "demo",
 )
 
 
@@ -134,9 +137,9 @@ def default_resources() -> dict:
         "storage": StorageResource(**_from_env("root", "XEMBODY_DATA"), **_from_env("cache", "XEMBODY_CACHE")),
         "dataset": DatasetResource(**_from_env("profile", "XEMBODY_PROFILE")),
         "prepare": PrepareResource(),
-        "inputs": PolicyInputsResource(),
+        "training": TrainingResource(**_from_env("preset", "XEMBODY_PRESET")),
         "mlflow": MlflowResource(**mlflow),
-        "policy": PolicyResource(),
+        "champion": ChampionGateResource(),
         "curation": CurationResource(),
         "inbox": InboxResource(
             **_from_env("folder", "XEMBODY_INBOX"),
@@ -145,6 +148,22 @@ def default_resources() -> dict:
             **_from_env("mapping", "XEMBODY_INBOX_MAPPING"),
         ),
     }
+
+
+def resources_for(data: str | Path, profile: str, **overrides) -> dict:
+    """Every resource pointed at the data folder ``data`` and the dataset ``profile`` (the tracking store
+    and the feature cache inside it), no environment involved; ``overrides`` replace resources by key."""
+    data = str(data)
+    resources = {
+        "storage": StorageResource(root=data),
+        "dataset": DatasetResource(profile=profile),
+        "prepare": PrepareResource(),
+        "training": TrainingResource(),
+        "mlflow": MlflowResource(root=os.path.join(data, "mlflow")),
+        "champion": ChampionGateResource(),
+        "curation": CurationResource(),
+    }
+    return resources | overrides
 
 
 defs = Definitions(
@@ -180,4 +199,4 @@ defs = Definitions(
     executor=executor_def(os.environ.get("XEMBODY_EXECUTOR", "")),
 )
 
-__all__ = ["INBOX_JOB", "MAIN_JOB", "RECORDINGS_JOB", "defs", "robot_partitions"]
+__all__ = ["INBOX_JOB", "MAIN_JOB", "RECORDINGS_JOB", "defs", "resources_for", "robot_partitions"]

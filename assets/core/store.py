@@ -72,6 +72,9 @@ def _tag(info: Mapping[str, Any]) -> str:
     return f"{info.get('size')}:{ver}"
 
 
+DEFAULT_DATA_ROOT = "data"  # the project's data folder, relative to the working directory
+
+
 @dataclass(frozen=True)
 class PullResult:
     path: Path  # the local copy
@@ -92,7 +95,7 @@ class PushResult:
 class Store:
     """``root``: a local folder or an fsspec URI; ``cache``: the local working copy of a URI root."""
 
-    root: str = "data"
+    root: str = DEFAULT_DATA_ROOT
     cache: str = ""
     storage_options: Mapping[str, Any] = field(default_factory=dict)
 

@@ -62,6 +62,8 @@ class Profile:
         return replace(self, **kw)
 
 
+DEFAULT_PROFILE = "small"  # what every command, resource and the demo build unless told otherwise
+
 PROFILES: dict[str, Profile] = {
     # Every defect kind appears in tiny, and its held-out target (pepper_arm) keeps all five episodes:
     # one few-shot, four test (the policy stage needs both).

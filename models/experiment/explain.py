@@ -41,7 +41,7 @@ class RetrievedItem:
     robot: str
     tick: int  # the item window's first tick
     score: float  # S_i = alpha cos_v + beta cos_l + gamma cos_e
-    visual: float  # cos_v (centred, unit-normalized blocks; models.retrieval.memory_bank)
+    visual: float  # cos_v (centred, unit-normalized blocks; models.ravla.memory_bank)
     language: float  # cos_l
     embodiment: float  # cos_e
     gate: float  # g_i (1 when the model has no gate)
@@ -142,7 +142,7 @@ def query_window(prepared, policy, uid: str, tick: int) -> tuple[WindowSet, dict
     with the model's statistics, and the prepared data's episode info (instructions) of every robot."""
     from assets.episodes.frame_reader import camera_keys
     from assets.windows.prepare import load_episodes
-    from models.encoders.dataset_features import FEATURES_FILE, load_features
+    from models.ravla.features import FEATURES_FILE, load_features
     from models.ravla.windows import episode_tensors, window_set
 
     datasets = prepared.report()["datasets"]

@@ -28,6 +28,7 @@ from assets.windows.windowing import WindowConfig
 from models.experiment import tracking as T
 from models.ravla.compatibility import CompatibilityOracle
 from models.ravla.configuration_ravla import RAVLAConfig
+from models.ravla.memory_bank import MemoryBank
 from models.ravla.windows import (
     EpisodeTensors,
     Features,
@@ -37,7 +38,6 @@ from models.ravla.windows import (
     episode_tensors,
     window_set,
 )
-from models.retrieval.memory_bank import MemoryBank
 
 RETARGETING = "Retrieval + Retargeting (no training)"
 
@@ -359,7 +359,7 @@ def experiment_inputs(
 ):
     """(policy data, the learned methods' prepared inputs or None if no method learns, a model logger
     ``log_model(cl, run_id, model, cfg, method) -> bool`` or None) from what the earlier assets wrote."""
-    from models.encoders.dataset_features import load_features
+    from models.ravla.features import load_features
 
     data = policy_data(pdata)
     if not any(spec.learned for spec in methods.values()):

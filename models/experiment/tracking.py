@@ -19,6 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from assets.core.store import DEFAULT_DATA_ROOT
+from models.ravla.pyfunc import MODEL_URI_TAG  # the tag the policy model's logger sets
+
 DEFAULT_EXPERIMENT = "xembody"
 CHAMPION = "champion"
 
@@ -53,8 +56,12 @@ class TrackingConfig:
         return (self.root / "artifacts").resolve().as_uri()
 
 
+MLFLOW_DIR = "mlflow"  # the tracking store's folder inside the data folder
+
+
 def default_tracking_root() -> Path:
-    return Path(os.environ.get("XEMBODY_MLFLOW", Path(os.environ.get("XEMBODY_DATA", "data")) / "mlflow"))
+    data = os.environ.get("XEMBODY_DATA", DEFAULT_DATA_ROOT)
+    return Path(os.environ.get("XEMBODY_MLFLOW", Path(data) / MLFLOW_DIR))
 
 
 def client(cfg: TrackingConfig):
@@ -229,7 +236,6 @@ def promote_if_better(
 
 
 POLICY_TAG = "xembody.kind"
-MODEL_URI_TAG = "xembody.model_uri"
 METHOD_TAG = "xembody.method"
 TABLE_TAG = "xembody.table"  # "baselines" | "ablations" | "both"
 SEED_TAG = "xembody.seed"

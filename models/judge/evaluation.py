@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from assets.curation.engine import EngineConfig, EpisodeRef, _decode, _load
+from assets.curation.engine import EngineConfig, EpisodeRef, decode_stage, load_stage
 from models.judge.training import (
     EVAL_FRAMES,
     SUCCESS_QUERY,
@@ -58,10 +58,10 @@ def evaluate(
         probs = {lay: [] for lay in layouts}
         residuals, emb = [], []
         for r in evals:
-            item = _load(r, EngineConfig(frames=n))
+            item = load_stage(r, EngineConfig(frames=n))
             raw = read_tick_frames(r.dataset_dir, r.episode_index, item.ticks)
             for lay in layouts if trained.judge.success is not None else ():
-                req = _decode(item, SUCCESS_QUERY, EngineConfig(frames=n, layout=lay), raw).requests[0][1]
+                req = decode_stage(item, SUCCESS_QUERY, EngineConfig(frames=n, layout=lay), raw).requests[0][1]
                 probs[lay].append(trained.judge.success_prob(req))
             cal = r.calibration
             residuals.append(residual(r.robot, raw, item.q, item.gripper, cal).score if cal else np.nan)
@@ -89,7 +89,7 @@ def evaluate(
         if encoder is not None and share_failed.any():
             share_emb = []
             for r in share_refs:
-                item = _load(r, EngineConfig(frames=n))
+                item = load_stage(r, EngineConfig(frames=n))
                 share_emb.append(encoder.encode(read_tick_frames(r.dataset_dir, r.episode_index, item.ticks)).mean(0))
             share_emb = np.stack(share_emb)
             out["failure"][f"vectordb/n{n}"] = topk_baseline(np.stack(emb), share_emb[share_failed], failed)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from assets.curation.engine import EngineConfig, EpisodeRef, _decode, _load
+from assets.curation.engine import EngineConfig, EpisodeRef, decode_stage, load_stage
 from assets.curation.queries import LIBRARY, Query
 from assets.episodes.sidecars import read_episode_labels
 from models.judge.model import EmbeddedJudge
@@ -87,9 +87,9 @@ def train_judge(refs: list[EpisodeRef], labels: dict[str, dict], share: list[str
     reqs, success, residuals, miscal = [], [], [], []
     for uid in share:
         ref = by_uid[uid]
-        item = _load(ref, cfg)
+        item = load_stage(ref, cfg)
         frames = read_tick_frames(ref.dataset_dir, ref.episode_index, item.ticks)
-        reqs.append(_decode(item, SUCCESS_QUERY, cfg, frames).requests[0][1])
+        reqs.append(decode_stage(item, SUCCESS_QUERY, cfg, frames).requests[0][1])
         success.append(bool(labels[uid]["success"]))
         if ref.calibration is not None:
             residuals.append(residual(ref.robot, frames, item.q, item.gripper, ref.calibration).score)

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Literal
 
+from assets.windows.windowing import WindowConfig
 from sim_eval.robots.descriptor import MAX_DOF, VECTOR_DIM
 
 IMAGE_DIM = 1280  # EfficientNet-Lite0 global-average-pooled features
@@ -21,7 +22,7 @@ EE_DELTA_DIM = 7  # canonical end-effector delta: dp (3), rotation vector (3), g
 @dataclass(frozen=True)
 class RAVLAConfig:
     # Input / output structure.
-    chunk_size: int = 16  # Ta: actions predicted per window
+    chunk_size: int = WindowConfig.chunk_size  # Ta: actions predicted per window
     action_width: int = MAX_DOF + 1  # the unified action tensor: every robot's action padded to this width
     state_width: int = MAX_DOF + 1  # joint state (+ gripper) padded likewise
     descriptor_dim: int = VECTOR_DIM

@@ -24,6 +24,7 @@ STATS = "normalization_stats.json"
 PROMPTS = "embodiment_prompts.npz"
 BANK = "memory_bank"
 INPUT_COLUMNS = ("robot", "image_features", "instruction_features", "state", "ee_pose")
+MODEL_URI_TAG = "xembody.model_uri"  # run tag: the URI of the policy model logged with it
 
 
 def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndarray]):
@@ -90,8 +91,8 @@ class RAVLAPythonModel:
     def load_context(self, context) -> None:
         import torch
 
+        from models.ravla.memory_bank import MemoryBank
         from models.ravla.modeling_ravla import RAVLAPolicy
-        from models.retrieval.memory_bank import MemoryBank
 
         root = Path(context.artifacts["policy"])
         self.cfg = RAVLAConfig.from_dict(json.loads((root / CONFIG).read_text()))
@@ -113,10 +114,10 @@ def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df)
     """Predicted chunks for the rows of ``df`` in each robot's units (as decoded, and clipped)."""
     from assets.core.feature_keys import ACTION
     from assets.windows.prepare import normalizer
+    from models.ravla.memory_bank import EpisodeStub
     from models.ravla.training import Retrieved, predict
     from models.ravla.windows import WindowSet, action_columns
     from models.retrieval.index import RetrievalWeights
-    from models.retrieval.memory_bank import EpisodeStub
     from sim_eval.robots.descriptor import descriptor_for
 
     arrays, widths = _policy_inputs(df, cfg, stats, prompts)
@@ -166,7 +167,7 @@ def save_policy_folder(
 
 
 def log_policy_model(cl, run_id: str, model, cfg: RAVLAConfig, stats: dict, bank, prompts, input_example) -> str:
-    """Log the policy as an MLflow pyfunc model of ``run_id``; returns its model URI."""
+    """Log the policy as an MLflow pyfunc model of ``run_id``; returns its model URI and tags the run with it."""
     import logging
 
     import mlflow
@@ -188,7 +189,5 @@ def log_policy_model(cl, run_id: str, model, cfg: RAVLAConfig, stats: dict, bank
                 pip_requirements=["torch", "numpy", "pandas", "faiss-cpu", "pyarrow"],
                 code_paths=None,
             )
-    from models.experiment.tracking import MODEL_URI_TAG
-
     cl.set_tag(run_id, MODEL_URI_TAG, info.model_uri)
     return info.model_uri

@@ -23,9 +23,9 @@ import numpy as np
 
 from models.ravla.compatibility import CompatibilityOracle
 from models.ravla.configuration_ravla import RAVLAConfig
+from models.ravla.memory_bank import MemoryBank
 from models.ravla.windows import WindowSet, as_torch
 from models.retrieval.index import RetrievalWeights
-from models.retrieval.memory_bank import MemoryBank
 
 LogFn = Callable[[dict[str, float], int], None]
 

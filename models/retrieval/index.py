@@ -56,17 +56,17 @@ import faiss
 import numpy as np
 
 from models.retrieval.scoring import (
-    _QUERY_CHUNK,
     BLOCKS,
+    QUERY_CHUNK,
     IndexType,
+    ItemBank,
+    QueryExclusions,
     RetrievalWeights,
     SearchResult,
-    _Bank,
-    _check_k,
-    _Exclusions,
-    _next_pow2,
-    _result,
     brute_force_search,
+    check_k,
+    next_pow2,
+    search_result,
 )
 
 _FORMAT_VERSION = 1
@@ -106,7 +106,7 @@ class WeightedCosineIndex:
     ):
         if index_type not in ("flat", "hnsw"):
             raise ValueError(f"index_type must be 'flat' or 'hnsw', got {index_type!r}")
-        bank = _Bank.build(blocks, weights or RetrievalWeights(), groups, robots)
+        bank = ItemBank.build(blocks, weights or RetrievalWeights(), groups, robots)
         self.index_type = index_type
         self.hnsw_params = (int(hnsw_m), int(hnsw_ef_construction), int(hnsw_ef_search))
         dim = bank.X.shape[1]
@@ -171,7 +171,7 @@ class WeightedCosineIndex:
             ValueError: a query has fewer than k eligible items (the message names how many), bad k or shapes.
         """
         bank = self._bank
-        k = _check_k(k)
+        k = check_k(k)
         qw, qunit = bank.queries(queries)
         ex = bank.exclusions(len(qw), exclude_groups, exclude_robots)
         bank.check_eligible(ex, k)
@@ -179,10 +179,10 @@ class WeightedCosineIndex:
         idx = np.empty((n_q, k), dtype=np.int64)
         sco = np.empty((n_q, k), dtype=np.float64)
         comp = np.empty((n_q, k, 3), dtype=np.float64)
-        for a in range(0, n_q, _QUERY_CHUNK):
-            q = np.arange(a, min(n_q, a + _QUERY_CHUNK))
+        for a in range(0, n_q, QUERY_CHUNK):
+            q = np.arange(a, min(n_q, a + QUERY_CHUNK))
             idx[q], sco[q], comp[q] = self._search_chunk(qw, qunit, ex, k, q)
-        return _result(idx, sco, comp)
+        return search_result(idx, sco, comp)
 
     def brute_force_search(
         self,
@@ -193,13 +193,13 @@ class WeightedCosineIndex:
     ) -> SearchResult:
         """``search`` by numpy brute force over this bank's stored vectors (the reference; no faiss)."""
         bank = self._bank
-        k = _check_k(k)
+        k = check_k(k)
         qw, qunit = bank.queries(queries)
         ex = bank.exclusions(len(qw), exclude_groups, exclude_robots)
         bank.check_eligible(ex, k)
-        return _result(*bank.brute_force(qw, qunit, ex, k, np.arange(len(qw))))
+        return search_result(*bank.brute_force(qw, qunit, ex, k, np.arange(len(qw))))
 
-    def _segments(self, ex: _Exclusions, q: np.ndarray) -> list[tuple[int, int, int, np.ndarray]]:
+    def _segments(self, ex: QueryExclusions, q: np.ndarray) -> list[tuple[int, int, int, np.ndarray]]:
         """(shard or -1 for the whole flat index, first row, end row, queries) searched in one call each."""
         bank = self._bank
         if self.index_type == "flat" and ex.allowed[q].all():
@@ -222,7 +222,7 @@ class WeightedCosineIndex:
         return D, np.where(labels >= 0, labels + lo, -1)
 
     def _search_chunk(
-        self, qw: np.ndarray, qunit: list[np.ndarray], ex: _Exclusions, k: int, q: np.ndarray
+        self, qw: np.ndarray, qunit: list[np.ndarray], ex: QueryExclusions, k: int, q: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         bank = self._bank
         idx = np.empty((len(q), k), dtype=np.int64)
@@ -230,7 +230,7 @@ class WeightedCosineIndex:
         comp = np.empty((len(q), k, 3), dtype=np.float64)
         pos = np.full(len(qw), -1, dtype=np.int64)
         pos[q] = np.arange(len(q))
-        depth = _next_pow2(k + ex.own[q] + max(k, 8))  # (A,) items fetched per searched range
+        depth = next_pow2(k + ex.own[q] + max(k, 8))  # (A,) items fetched per searched range
         todo = q
         largest = int(np.diff(bank.offsets).max()) if self.index_type == "hnsw" else bank.n
         while todo.size:
@@ -373,7 +373,7 @@ class WeightedCosineIndex:
         self.index_type = index_type
         self.hnsw_params = hnsw_params
         self._faiss = indexes
-        bank = _Bank(X, dims, weights, ids.astype(np.int64), groups.astype(np.int64), robots.astype(np.int64))
+        bank = ItemBank(X, dims, weights, ids.astype(np.int64), groups.astype(np.int64), robots.astype(np.int64))
         self._bank = bank
         return self
 

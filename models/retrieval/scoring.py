@@ -19,7 +19,7 @@ IndexType = Literal["flat", "hnsw"]
 
 _ROUNDING = 2.0**-24  # unit roundoff of float32
 _RESCORE_CHUNK = 1 << 22  # float64 elements gathered per rescoring step (32 MiB)
-_QUERY_CHUNK = 4096  # queries per search step, bounds the candidate and score buffers
+QUERY_CHUNK = 4096  # queries per search step, bounds the candidate and score buffers
 _BRUTE_CELLS = 1 << 26  # (queries x items) float32 scores per brute-force matmul (256 MiB)
 
 
@@ -95,14 +95,14 @@ def _read_ids(a: np.ndarray, name: str, n: int) -> np.ndarray:
     return a.astype(np.int64, copy=False)
 
 
-def _next_pow2(x: np.ndarray) -> np.ndarray:
+def next_pow2(x: np.ndarray) -> np.ndarray:
     """Smallest power of two >= x, elementwise, at least 16."""
     x = np.maximum(np.asarray(x, dtype=np.int64), 16)
     return (1 << np.ceil(np.log2(x)).astype(np.int64)).astype(np.int64)
 
 
 @dataclass
-class _Exclusions:
+class QueryExclusions:
     """Per query of a batch: robot shards it may search, its own group, eligible-item count."""
 
     allowed: np.ndarray  # (Q, R) bool: may retrieve from shard r
@@ -111,7 +111,7 @@ class _Exclusions:
     eligible: np.ndarray  # (Q,) int64
 
 
-class _Bank:
+class ItemBank:
     """The normalized item vectors in robot-sorted storage order, with exact scoring and brute force."""
 
     def __init__(
@@ -143,7 +143,7 @@ class _Bank:
     @classmethod
     def build(
         cls, blocks: Mapping[str, np.ndarray], weights: RetrievalWeights, groups: np.ndarray, robots: np.ndarray
-    ) -> _Bank:
+    ) -> ItemBank:
         """Normalize and concatenate the blocks, store them sorted by (robot, group, index)."""
         if not isinstance(weights, RetrievalWeights):
             raise TypeError(f"weights must be a RetrievalWeights, got {type(weights).__name__}")
@@ -168,7 +168,7 @@ class _Bank:
 
     def exclusions(
         self, n_queries: int, exclude_groups: np.ndarray | None, exclude_robots: np.ndarray | Set[int] | None
-    ) -> _Exclusions:
+    ) -> QueryExclusions:
         """Which shards each query may search and how many items it may retrieve."""
         n_shards = len(self.shard_robots)
         if exclude_robots is None:
@@ -194,9 +194,9 @@ class _Bank:
                 own_by_shard[:, r] = np.searchsorted(g, groups, "right") - np.searchsorted(g, groups, "left")
         own = (own_by_shard * allowed).sum(1)
         eligible = ((sizes[None, :] - own_by_shard) * allowed).sum(1)
-        return _Exclusions(np.ascontiguousarray(allowed), groups, own, eligible)
+        return QueryExclusions(np.ascontiguousarray(allowed), groups, own, eligible)
 
-    def check_eligible(self, ex: _Exclusions, k: int) -> None:
+    def check_eligible(self, ex: QueryExclusions, k: int) -> None:
         """Raise if some query has fewer than k items it may retrieve."""
         short = np.flatnonzero(ex.eligible < k)
         if short.size:
@@ -208,7 +208,7 @@ class _Bank:
                 f"{short.size} of {len(ex.eligible)} queries have fewer than k eligible items"
             )
 
-    def ineligible(self, rows: np.ndarray, ex: _Exclusions, q: np.ndarray) -> np.ndarray:
+    def ineligible(self, rows: np.ndarray, ex: QueryExclusions, q: np.ndarray) -> np.ndarray:
         """Mask of candidate ``rows`` (A, C) that query ``q`` (A,) may not retrieve."""
         bad = ~ex.allowed[q[:, None], self.shard_of_row[rows]]
         if ex.groups is not None:
@@ -281,7 +281,7 @@ class _Bank:
         self,
         qw: np.ndarray,
         qunit: list[np.ndarray],
-        ex: _Exclusions,
+        ex: QueryExclusions,
         k: int,
         q: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -299,7 +299,7 @@ class _Bank:
             if ex.groups is not None:
                 cost[self.groups[None, :] == ex.groups[qs][:, None]] = np.inf
             todo = np.arange(len(qs))
-            depth = int(_next_pow2(2 * k)[()])
+            depth = int(next_pow2(2 * k)[()])
             while todo.size:
                 c = cost if todo.size == len(qs) else cost[todo]
                 kk = min(depth, self.n)
@@ -321,11 +321,13 @@ class _Bank:
         return idx, sco, comp
 
 
-def _result(idx: np.ndarray, sco: np.ndarray, comp: np.ndarray) -> SearchResult:
+def search_result(idx: np.ndarray, sco: np.ndarray, comp: np.ndarray) -> SearchResult:
+    """A ``SearchResult`` in its public dtypes (int64 indices, float32 scores and components)."""
     return SearchResult(idx.astype(np.int64), sco.astype(np.float32), comp.astype(np.float32))
 
 
-def _check_k(k: int) -> int:
+def check_k(k: int) -> int:
+    """``k`` as an int; ``ValueError`` unless it is an integer >= 1."""
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         raise ValueError(f"k must be an integer >= 1, got {k!r}")
     return int(k)
@@ -347,9 +349,9 @@ def brute_force_search(
     Normalizes ``blocks`` on each call; to search a built bank repeatedly without faiss use
     ``WeightedCosineIndex.brute_force_search``.
     """
-    bank = _Bank.build(blocks, weights or RetrievalWeights(), groups, robots)
-    k = _check_k(k)
+    bank = ItemBank.build(blocks, weights or RetrievalWeights(), groups, robots)
+    k = check_k(k)
     qw, qunit = bank.queries(queries)
     ex = bank.exclusions(len(qw), exclude_groups, exclude_robots)
     bank.check_eligible(ex, k)
-    return _result(*bank.brute_force(qw, qunit, ex, k, np.arange(len(qw))))
+    return search_result(*bank.brute_force(qw, qunit, ex, k, np.arange(len(qw))))

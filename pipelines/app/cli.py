@@ -9,8 +9,9 @@ import sys
 import time
 from pathlib import Path
 
+from assets.core.store import DEFAULT_DATA_ROOT
 from assets.generator.expert import UnreachableTargetError
-from assets.generator.profiles import PROFILES, UnknownProfileError, get_profile
+from assets.generator.profiles import DEFAULT_PROFILE, PROFILES, UnknownProfileError, get_profile
 from sim_eval.robots.plant import RobotModelError
 from sim_eval.robots.registry import ROBOTS_ENV, UnknownRobotError, get_spec, register_robots_file
 from sim_eval.validation import InvalidActionError
@@ -190,8 +191,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_explain(args: argparse.Namespace) -> int:
+    from models.experiment.explain import explain, format_explanation
     from models.experiment.tracking import TrackingConfig, client
-    from models.ravla.explain import explain, format_explanation
 
     data = Path(args.data)
     tracking = Path(args.tracking) if args.tracking else data / "mlflow"
@@ -296,12 +297,12 @@ def _data_and_profile(p: argparse.ArgumentParser) -> None:
     """The ``--profile`` and ``--data`` options every command on the project's stores shares."""
     p.add_argument(
         "--profile",
-        default=os.environ.get("XEMBODY_PROFILE") or "small",
+        default=os.environ.get("XEMBODY_PROFILE") or DEFAULT_PROFILE,
         help="dataset profile (default $XEMBODY_PROFILE, else small)",
     )
     p.add_argument(
         "--data",
-        default=os.environ.get("XEMBODY_DATA") or "data",
+        default=os.environ.get("XEMBODY_DATA") or DEFAULT_DATA_ROOT,
         help="data folder (default $XEMBODY_DATA, else ./data)",
     )
 

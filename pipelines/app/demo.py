@@ -25,7 +25,8 @@ from typing import Any
 from dagster import DagsterInstance, logger
 from tqdm import tqdm
 
-from assets.generator.profiles import get_profile
+from assets.core.store import DEFAULT_DATA_ROOT
+from assets.generator.profiles import DEFAULT_PROFILE, get_profile
 from models.experiment.tracking import PROPOSED
 from sim_eval.robots.registry import get_spec
 
@@ -91,20 +92,13 @@ def default_dagster_home(data: Path) -> Path:
     return state_dir(data) / "dagster"
 
 
-# The demo's training budget: every method and 5 seeds, but 3 epochs each, and the frames of every 8th
-# tick encoded (every window starts there: training, memory bank and evaluation), so the
-# whole graph stays within 10 minutes on 2 cores. benchmarks/policy_experiment.py runs the full budget.
-DEMO_POLICIES = {
-    "epochs": 3,
-    "fine_tune_epochs": 2,
-    "gate_label_pairs": 60,
-    "rcs_windows_per_robot": 3,
-    "decoded_per_robot": 4,
-}
+# The demo's training budget is the `demo` preset (models/experiment/presets.py): every method and 5
+# seeds, 3 epochs each, every 8th tick's frames encoded, so the whole graph stays within 10 minutes on
+# 2 cores. Materializing from the UI uses the same preset by default; `full` is the papers' budget.
+DEMO_PRESET = "demo"
 # The demo evaluates the judge at one frame count (both layouts) against the random baselines; the
 # sweep n = 2..10 with the embedding top-k baseline is the asset's default (docs/curation.md).
 DEMO_EVALUATION = {"frames": [6], "layouts": ["tile", "stream"], "baselines": False}
-DEMO_INPUTS = {"feature_stride": 8, "train_stride": 8, "memory_stride": 8, "eval_stride": 8}
 # tiny's labelled share (2 episodes) holds one class only, too few to train the judge's success head: the tiny
 # demo curates by the deterministic calibration verdict (as tests/pipelines/test_definitions.py does).
 PROFILE_OPS = {"tiny": {"semantic_scores": {"config": {"query": "calibration_correct"}}}}
@@ -116,7 +110,7 @@ def resource_config(data: Path, profile: str) -> dict:
         "storage": {"config": {"root": str(data)}},
         "dataset": {"config": {"profile": profile}},
         "mlflow": {"config": {"root": str(data / "mlflow")}},
-        "inputs": {"config": DEMO_INPUTS},
+        "training": {"config": {"preset": DEMO_PRESET}},
     }
 
 
@@ -409,9 +403,9 @@ def execute_demo(
     from pipelines.app.ui import DemoRecord, write_record
     from sim_eval.robots.registry import ROBOTS_ENV
 
-    profile = profile or os.environ.get("XEMBODY_PROFILE") or "small"
+    profile = profile or os.environ.get("XEMBODY_PROFILE") or DEFAULT_PROFILE
     prof = get_profile(profile)  # fail early with a clear message
-    data = Path(data_dir or os.environ.get("XEMBODY_DATA") or "data").resolve()
+    data = Path(data_dir or os.environ.get("XEMBODY_DATA") or DEFAULT_DATA_ROOT).resolve()
     home = Path(dagster_home).resolve() if dagster_home else default_dagster_home(data)
     home.mkdir(parents=True, exist_ok=True)
     from pipelines.definitions import MAIN_JOB, RECORDINGS_JOB, defs, robot_partitions
@@ -439,7 +433,6 @@ def execute_demo(
     main_config = {
         **run_config,
         "ops": {
-            "policies": {"config": DEMO_POLICIES},
             "curation_evaluation": {"config": DEMO_EVALUATION},
             **PROFILE_OPS.get(profile, {}),
         },

@@ -26,13 +26,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from assets.core.files import atomic_write_bytes
+from assets.core.store import DEFAULT_DATA_ROOT
+from assets.generator.profiles import DEFAULT_PROFILE
 from sim_eval.robots.registry import ROBOTS_ENV
 
 HOST = "127.0.0.1"
 DAGSTER_PORT = 3000
 MLFLOW_PORT = 5000
 LAST_DEMO = "last_demo.json"
-DEFAULT_PROFILE = "small"
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -127,7 +128,7 @@ def resolve_settings(
     elif env.get("XEMBODY_DATA"):
         data, sources["data"] = env["XEMBODY_DATA"], "$XEMBODY_DATA"
     else:
-        data, sources["data"] = "data", "default"
+        data, sources["data"] = DEFAULT_DATA_ROOT, "default"
     root = Path(data).resolve()
     rec = read_record(root)
 

@@ -53,6 +53,7 @@ from assets.episodes.inbox import (
     scan_inbox,
 )
 from assets.episodes.ingest import REPORT_FILE, IngestConfig
+from models.experiment.presets import get_preset
 from pipelines.defs.resources import DatasetResource, StorageResource
 
 if TYPE_CHECKING:  # what define_asset_job returns
@@ -97,6 +98,14 @@ class InboxResource(ConfigurableResource):
             control_rate_hz=None if self.control_rate_hz < 0 else self.control_rate_hz,
             writer=self.writer,
         )
+
+
+PRESET_TAG = "xembody/preset"
+
+
+def preset_run_config(preset: str) -> dict:
+    """Run config that trains the main job with the named preset (``models.experiment.presets``)."""
+    return {"resources": {"training": {"config": {"preset": get_preset(preset).name}}}}
 
 
 def inbox_out_root(storage: StorageResource, dataset: DatasetResource) -> Path:
@@ -185,9 +194,12 @@ def inbox_sensor(
     main_job: "UnresolvedAssetJobDefinition",
     minimum_interval_seconds: int = 30,
     default_status: DefaultSensorStatus = DefaultSensorStatus.RUNNING,
+    preset: str = "demo",
 ) -> SensorDefinition:
     """The sensor that watches the inbox: registers and ingests new settled recordings, and
-    requests ``main_job`` once ``inbox.retrain_threshold`` kept episodes have arrived."""
+    requests ``main_job`` with the training ``preset`` once ``inbox.retrain_threshold`` kept episodes
+    have arrived."""
+    cost = get_preset(preset).summary()
 
     @sensor(
         name=INBOX_SENSOR,
@@ -196,7 +208,7 @@ def inbox_sensor(
         default_status=default_status,
         description="Watches the inbox folder (XEMBODY_INBOX, default <data>/inbox): each new recording, once "
         "unchanged for inbox.settle_s, becomes a partition of inbox_recordings and is ingested; after "
-        "inbox.retrain_threshold kept episodes, the main job retrains.",
+        f"inbox.retrain_threshold kept episodes, the main job retrains with preset {cost} (XEMBODY_RETRAIN_PRESET).",
     )
     def _inbox_sensor(context: SensorEvaluationContext, storage: StorageResource, inbox: InboxResource) -> SensorResult:
         spec = inbox.spec(storage)
@@ -220,7 +232,8 @@ def inbox_sensor(
                 RunRequest(
                     run_key=batch.run_key,
                     job_name=main_job.name,
-                    tags={TRIGGER_TAG: "inbox", "xembody/inbox_episodes": str(batch.episodes)},
+                    run_config=preset_run_config(preset),
+                    tags={TRIGGER_TAG: "inbox", PRESET_TAG: preset, "xembody/inbox_episodes": str(batch.episodes)},
                 )
             )
         skip = None
@@ -290,10 +303,12 @@ def rebuild_schedule(
     execution_timezone: str = "UTC",
     default_status: DefaultScheduleStatus = DefaultScheduleStatus.RUNNING,
     name: str = "weekly_rebuild",
+    preset: str = "full",
 ) -> ScheduleDefinition:
     """Reruns ``main_job`` on ``cron_schedule``; a tick with no recording materialized since the
     last main run (succeeded, queued or running) is skipped, so a running schedule costs nothing
-    while no data arrives."""
+    while no data arrives. The run trains with the training ``preset``."""
+    cost = get_preset(preset).summary()
 
     @schedule(
         name=name,
@@ -302,12 +317,15 @@ def rebuild_schedule(
         job=main_job,
         default_status=default_status,
         description=f"Rebuilds and retrains everything downstream of the recordings ({cron_schedule}, "
-        f"{execution_timezone}; XEMBODY_REBUILD_CRON) when a recording arrived since the last main run.",
+        f"{execution_timezone}; XEMBODY_REBUILD_CRON) when a recording arrived since the last main run, with "
+        f"preset {cost} (XEMBODY_REBUILD_PRESET).",
     )
     def _rebuild(context: ScheduleEvaluationContext):
         reason = rebuild_skip_reason(
             _last_rebuild_at(context.instance, main_job.name), _newest_recording_at(context.instance)
         )
-        return SkipReason(reason) if reason else RunRequest(tags={TRIGGER_TAG: "schedule"})
+        if reason:
+            return SkipReason(reason)
+        return RunRequest(run_config=preset_run_config(preset), tags={TRIGGER_TAG: "schedule", PRESET_TAG: preset})
 
     return _rebuild

@@ -87,8 +87,8 @@ class SyncConfig(Config):
     """Run config of ``synced_episodes``."""
 
     tolerance_s: float = Field(-1.0, description="sync tolerance [s]; < 0: half a period of each stream")
-    use_videos: bool = Field(True, description="store cameras as AV1 video (False: PNG images)")
-    writer: str = Field("stream", description='"stream" (fast) or "lerobot" (LeRobotDataset.save_episode)')
+    use_videos: bool = Field(IngestConfig.use_videos, description="store cameras as AV1 video (False: PNG images)")
+    writer: str = Field(IngestConfig.writer, description='"stream" (fast) or "lerobot" (LeRobotDataset.save_episode)')
     extra_sources: list[str] = Field(
         [], description="real logs (MCAP, rosbag2, LeRobot, RLDS files or folders) ingested with the recordings"
     )

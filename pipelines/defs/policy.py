@@ -2,6 +2,7 @@
 and the `champion` alias."""
 
 import math
+from dataclasses import replace
 
 from dagster import (
     AssetCheckResult,
@@ -17,6 +18,10 @@ from dagster import (
 )
 from pydantic import Field
 
+from models.encoders.frozen import DEFAULT_IMAGE_PX
+from models.experiment.presets import PresetName, TrainingPreset, get_preset, presets_text
+from models.ravla.configuration_ravla import RAVLAConfig
+from models.ravla.windows import WindowSampling
 from pipelines.defs.ingest import synced_episodes
 from pipelines.defs.prepare import PrepareResource, dataset_splits, normalization_stats
 from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
@@ -24,28 +29,26 @@ from pipelines.defs.resources import DatasetResource, MlflowResource, StorageRes
 MEMORY_DIR = "memory_bank"
 
 
-class PolicyInputsResource(ConfigurableResource):
-    """What the learned policy reads: the image encoder's resolution, which window starts each role
-    uses, the retrieval weights the stored index is built for, and the feature cache folder."""
+class TrainingResource(ConfigurableResource):
+    """How the policy group trains: the named budget (``preset``: which windows each role uses, epochs,
+    seeds, Drake work; ``models.experiment.presets``), the image encoder's resolution, the retrieval
+    weights the stored index is built for, and the feature cache folder. ``frame_features``,
+    ``memory_bank`` and ``policies`` read the same preset, so their windows always agree."""
 
-    image_px: int = 96  # EfficientNet-Lite0 input; measured in benchmarks/image_encoder.py
-    feature_stride: int = 2
-    train_stride: int = 2
-    memory_stride: int = 4
-    eval_stride: int = 8
-    alpha: float = 1.0
-    beta: float = 1.0
-    gamma: float = 1.0
-    cache: str = "features"  # under the storage root; content-hash keyed, shared by profiles
+    preset: PresetName = Field(PresetName.demo, description=f"training budget by name ({presets_text()})")
+    image_px: int = Field(DEFAULT_IMAGE_PX, description="EfficientNet-Lite0 input size (benchmarks/image_encoder.py)")
+    alpha: float = Field(RAVLAConfig.alpha, description="retrieval weight of the visual block")
+    beta: float = Field(RAVLAConfig.beta, description="retrieval weight of the language block")
+    gamma: float = Field(RAVLAConfig.gamma, description="retrieval weight of the embodiment block")
+    cache: str = Field("features", description="feature cache under the storage root (content-hash keyed)")
 
-    def sampling(self):
-        from models.ravla.windows import WindowSampling
+    def training_preset(self) -> TrainingPreset:
+        return get_preset(self.preset)
 
-        return WindowSampling(self.feature_stride, self.train_stride, self.memory_stride, self.eval_stride)
+    def sampling(self) -> WindowSampling:
+        return self.training_preset().sampling
 
-    def base_config(self, prepare: PrepareResource, **overrides):
-        from models.ravla.configuration_ravla import RAVLAConfig
-
+    def base_config(self, prepare: PrepareResource, **overrides) -> RAVLAConfig:
         return RAVLAConfig(
             chunk_size=prepare.chunk_size, alpha=self.alpha, beta=self.beta, gamma=self.gamma, **overrides
         )
@@ -53,7 +56,7 @@ class PolicyInputsResource(ConfigurableResource):
 
 def features_path(storage: StorageResource, dataset: DatasetResource):
     """Where ``frame_features`` writes the features of the configured profile."""
-    from models.encoders.dataset_features import FEATURES_FILE
+    from models.ravla.features import FEATURES_FILE
 
     return prepared(storage, dataset).path(FEATURES_FILE)
 
@@ -66,23 +69,23 @@ def features_path(storage: StorageResource, dataset: DatasetResource):
     "instruction and embodiment prompt, cached by content hash (a re-run of unchanged data encodes nothing).",
 )
 def frame_features(
-    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, inputs: PolicyInputsResource
+    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, training: TrainingResource
 ) -> MaterializeResult:
     from tqdm import tqdm
 
-    from models.encoders.dataset_features import compute_features, save_features
+    from models.ravla.features import compute_features, save_features
 
     data = prepared(storage, dataset)
     episodes = data.registered_episodes()
-    total = sum(len(range(0, e.n_ticks, inputs.feature_stride)) for e in episodes)
+    total = sum(len(range(0, e.n_ticks, training.sampling().feature_stride)) for e in episodes)
     with tqdm(total=total, desc="frame features", unit="frame", disable=None) as bar:
         feats, rep = compute_features(
             data,
             episodes,
             data.episode_info(),
-            inputs.sampling(),
-            storage.path(inputs.cache),
-            inputs.image_px,
+            training.sampling(),
+            storage.path(training.cache),
+            training.image_px,
             progress=bar.update,
         )
     sha = save_features(features_path(storage, dataset), feats)
@@ -90,6 +93,7 @@ def frame_features(
     context.log.info(f"{rep.frames} frames ({rep.image_misses} newly encoded), {rep.texts} texts")
     return MaterializeResult(
         metadata={
+            "preset": str(training.preset),
             "frames": rep.frames,
             "newly_encoded": rep.image_misses,
             "texts": rep.texts,
@@ -112,21 +116,23 @@ def memory_bank(
     storage: StorageResource,
     dataset: DatasetResource,
     prepare: PrepareResource,
-    inputs: PolicyInputsResource,
+    training: TrainingResource,
 ) -> MaterializeResult:
-    from models.encoders.dataset_features import load_features
     from models.experiment.policy_experiment import policy_data
+    from models.ravla.features import load_features
+    from models.ravla.memory_bank import MemoryBank
     from models.ravla.windows import episode_tensors, window_set
     from models.retrieval.index import RetrievalWeights
-    from models.retrieval.memory_bank import MemoryBank
 
     data = prepared(storage, dataset)
     pdata = policy_data(data)
-    cfg = inputs.base_config(prepare)
+    cfg = training.base_config(prepare)
     feats = load_features(features_path(storage, dataset))
     tensors = [episode_tensors(e, pdata.info, pdata.stats, cfg) for e in pdata.memory]
-    bank = MemoryBank.build(window_set(tensors, inputs.memory_stride, feats, cfg, kinematic_map=False))
-    manifest = bank.save(data.path(MEMORY_DIR), pdata.splits, RetrievalWeights(inputs.alpha, inputs.beta, inputs.gamma))
+    bank = MemoryBank.build(window_set(tensors, training.sampling().memory_stride, feats, cfg, kinematic_map=False))
+    manifest = bank.save(
+        data.path(MEMORY_DIR), pdata.splits, RetrievalWeights(training.alpha, training.beta, training.gamma)
+    )
     publish(storage, dataset, MEMORY_DIR)
     context.log.info(f"memory bank: {manifest['items']} items from {manifest['episodes']} episodes")
     return MaterializeResult(
@@ -145,7 +151,7 @@ def memory_bank(
     description="No item of a target robot, or of a val/test episode, is in the memory bank.",
 )
 def memory_bank_no_leakage(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    from models.retrieval.memory_bank import leakage
+    from models.ravla.memory_bank import leakage
 
     data = prepared(storage, dataset)
     problems = leakage(data.path(MEMORY_DIR), data.splits())
@@ -160,7 +166,7 @@ POLICIES_FILE = "policies.json"
 RAW_RATE = "drake/raw_executable_rate"
 
 
-class PolicyResource(ConfigurableResource):
+class ChampionGateResource(ConfigurableResource):
     """The gate a policy run must pass before it may become `champion`, and the registered model's name."""
 
     model_name: str = "xembody-policy"
@@ -168,22 +174,38 @@ class PolicyResource(ConfigurableResource):
 
 
 class PoliciesConfig(Config):
-    """Run config of ``policies``."""
+    """Run config of ``policies``: the budget is the ``training`` resource's preset; these narrow or override it."""
 
-    seeds: list[int] = Field([0, 1, 2, 3, 4], description="one run per method and seed")
+    seeds: list[int] = Field([], description="one run per method and seed (empty: the preset's seeds)")
     methods: list[str] = Field(
         [], description="methods to run (empty: all of models.experiment.policy_experiment.METHODS)"
     )
-    epochs: int = Field(30, description="training epochs of every learned method (AdamW, lr 1e-4, batch 32)")
-    fine_tune_epochs: int = Field(10, description="epochs on the target few-shot share (fine-tuning baseline)")
-    gate_label_pairs: int = Field(400, description="(query, item) pairs labelled in Drake to supervise the gate")
-    rcs_windows_per_robot: int = Field(
-        8, description="target windows per robot whose retrieved items are checked (RCS)"
+    epochs: int = Field(-1, description="training epochs of every learned method (< 0: the preset's)")
+    fine_tune_epochs: int = Field(-1, description="epochs on the target few-shot share (< 0: the preset's)")
+    gate_label_pairs: int = Field(
+        -1, description="(query, item) pairs labelled in Drake for the gate (< 0: the preset's)"
     )
-    decoded_per_robot: int = Field(24, description="decoded target chunks per robot kept for Drake validation")
+    rcs_windows_per_robot: int = Field(-1, description="target windows per robot checked for RCS (< 0: the preset's)")
+    decoded_per_robot: int = Field(
+        -1, description="decoded target chunks per robot validated in Drake (< 0: the preset's)"
+    )
     log_models: str = Field(
         "proposed", description='which learned runs log an MLflow model: "proposed" (the full method), "all", "none"'
     )
+
+    def preset(self, base: TrainingPreset) -> TrainingPreset:
+        """``base`` with this run's overrides."""
+        over = {"seeds": tuple(self.seeds)} if self.seeds else {}
+        over |= {"epochs": self.epochs} if self.epochs >= 0 else {}
+        over |= {"fine_tune_epochs": self.fine_tune_epochs} if self.fine_tune_epochs >= 0 else {}
+        budgets = {
+            k: getattr(self, k)
+            for k in ("gate_label_pairs", "rcs_windows_per_robot", "decoded_per_robot")
+            if getattr(self, k) >= 0
+        }
+        if budgets:
+            over["budgets"] = replace(base.budgets, **budgets)
+        return replace(base, **over)
 
 
 @asset(
@@ -192,7 +214,8 @@ class PoliciesConfig(Config):
     automation_condition=AutomationCondition.eager(),
     description="The retrieval-augmented VLA, its baselines and ablations, trained on the source robots and scored "
     "on held-out target robots: one MLflow run per method and seed (nested under a parent run) with per-epoch "
-    "losses, APE, CEG, RCS, the decoded target chunks and, for the full method, the policy as an MLflow model.",
+    "losses, APE, CEG, RCS, the decoded target chunks and, for the full method, the policy as an MLflow model. "
+    f"Budget: the `training` resource's preset ({presets_text()}).",
 )
 def policies(
     context: AssetExecutionContext,
@@ -200,10 +223,10 @@ def policies(
     storage: StorageResource,
     dataset: DatasetResource,
     prepare: PrepareResource,
-    inputs: PolicyInputsResource,
+    training: TrainingResource,
     mlflow: MlflowResource,
 ) -> MaterializeResult:
-    from models.experiment.policy_experiment import METHODS, Budgets, experiment_inputs, run_policy_experiment
+    from models.experiment.policy_experiment import METHODS, experiment_inputs, run_policy_experiment
 
     unknown = sorted(set(config.methods) - set(METHODS))
     if unknown:
@@ -211,11 +234,13 @@ def policies(
     if config.log_models not in ("proposed", "all", "none"):
         raise ValueError(f'policies: log_models must be "proposed", "all" or "none"; got {config.log_models!r}')
     methods = {m: spec for m, spec in METHODS.items() if not config.methods or m in config.methods}
+    preset = config.preset(training.training_preset())
+    context.log.info(f"policies: preset {preset.summary()}")
     data, p, log_model = experiment_inputs(
         prepared(storage, dataset),
         methods,
-        inputs.base_config(prepare, epochs=config.epochs, fine_tune_epochs=config.fine_tune_epochs),
-        inputs.sampling(),
+        training.base_config(prepare, epochs=preset.epochs, fine_tune_epochs=preset.fine_tune_epochs),
+        preset.sampling,
         features_path(storage, dataset),
         MEMORY_DIR,
         config.log_models,
@@ -224,18 +249,17 @@ def policies(
         context.log.warning(f"policies: {uid} left out ({why})")
     cl = mlflow.client()
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": data.version}
-    budgets = Budgets(config.gate_label_pairs, config.rcs_windows_per_robot, config.decoded_per_robot)
     parent, runs = run_policy_experiment(
         cl,
         mlflow.experiment_id(cl),
         data,
         p,
         prepare.window_config(),
-        config.seeds,
+        list(preset.seeds),
         f"policies/{dataset.get().name}",
         tags,
         methods,
-        budgets,
+        preset.budgets,
         log=context.log.info,
         log_model=(lambda rid, model, cfg, method: log_model(cl, rid, model, cfg, method)) if log_model else None,
     )
@@ -248,6 +272,9 @@ def policies(
     return MaterializeResult(
         metadata={
             "runs": len(runs),
+            "preset": str(training.preset),
+            "epochs": preset.epochs,
+            "seeds": MetadataValue.json(list(preset.seeds)),
             "parent_run": parent,
             "target_ape": MetadataValue.json(mean_ape),
             "left_out": MetadataValue.json(data.left_out),
@@ -291,7 +318,7 @@ def policy_metrics_finite(storage: StorageResource, dataset: DatasetResource) ->
     "the current champion.",
 )
 def kinematic_validation(
-    storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource, policy: PolicyResource
+    storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource, champion: ChampionGateResource
 ) -> AssetCheckResult:
     from models.experiment import tracking as T
     from models.experiment.validation_runs import validate_policy_run
@@ -306,10 +333,10 @@ def kinematic_validation(
     best = min(candidates, key=lambda r: r["ape"] if math.isfinite(r["ape"]) else math.inf)
     rate = rates[best["run_id"]]
     decision = T.promote_if_better(
-        cl, policy.model_name, best["run_id"], rate, policy.min_executable_rate, rate_name=RAW_RATE
+        cl, champion.model_name, best["run_id"], rate, champion.min_executable_rate, rate_name=RAW_RATE
     )
     return AssetCheckResult(
-        passed=bool(math.isfinite(rate) and rate >= policy.min_executable_rate),
+        passed=bool(math.isfinite(rate) and rate >= champion.min_executable_rate),
         severity=AssetCheckSeverity.ERROR,
         metadata={
             "candidate_run": best["run_id"],
@@ -317,7 +344,7 @@ def kinematic_validation(
             "raw_executable_rate": float(rate),
             "repaired_executable_rate": float(metrics[best["run_id"]].get("drake/executable_rate", math.nan)),
             "mean_repair": float(metrics[best["run_id"]].get("drake/raw_mean_repair", math.nan)),
-            "threshold": policy.min_executable_rate,
+            "threshold": champion.min_executable_rate,
             "champion_moved": decision.promoted,
             "decision": decision.reason,
             "raw_executable_rate_by_run": MetadataValue.json(rates),

@@ -29,8 +29,8 @@ from pipelines.defs.resources import DatasetResource, StorageResource, prepared,
 class PrepareResource(ConfigurableResource):
     """Window shape shared by every stage that cuts or checks action chunks."""
 
-    n_obs_steps: int = 2
-    chunk_size: int = 16
+    n_obs_steps: int = WindowConfig.n_obs_steps
+    chunk_size: int = WindowConfig.chunk_size
     max_share_outside: float = 0.05  # of normalized train action values outside [-1, 1], unclipped
 
     def window_config(self) -> WindowConfig:
@@ -40,10 +40,11 @@ class PrepareResource(ConfigurableResource):
 class SplitsConfig(Config):
     """Run config of ``dataset_splits``."""
 
-    seed: int = Field(0, description="seed of the trajectory-level 70/15/15 assignment")
-    target_robots: list[str] = Field(["pepper_arm", "so101"], description="held-out target platforms")
+    seed: int = Field(SplitConfig.seed, description="seed of the trajectory-level 70/15/15 assignment")
+    target_robots: list[str] = Field(list(SplitConfig.target_robots), description="held-out target platforms")
     target_few_shot: float = Field(
-        0.10, description="share of each target robot's episodes given to training as few-shot data; the rest is test"
+        SplitConfig.target_few_shot,
+        description="share of each target robot's episodes given to training as few-shot data; the rest is test",
     )
 
     def split_config(self) -> SplitConfig:

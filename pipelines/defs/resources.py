@@ -15,9 +15,10 @@ from typing import Any
 from dagster import ConfigurableResource
 from pydantic import Field
 
-from assets.core.store import PushResult, Store
-from assets.generator.profiles import Profile, get_profile
+from assets.core.store import DEFAULT_DATA_ROOT, PushResult, Store
+from assets.generator.profiles import DEFAULT_PROFILE, Profile, get_profile
 from assets.windows.prepared import PreparedData
+from models.experiment.tracking import MLFLOW_DIR
 
 
 class StorageResource(ConfigurableResource):
@@ -25,7 +26,7 @@ class StorageResource(ConfigurableResource):
     fsspec URI (``s3://bucket/prefix``, ``file:///mnt/share``, ...) that stages reach through a local cache
     with ``pull`` / ``push`` / ``synced`` (``assets.core.store``, docs/scale-out.md)."""
 
-    root: str = Field("data", description="a local folder, or an fsspec URI such as s3://bucket/prefix")
+    root: str = Field(DEFAULT_DATA_ROOT, description="a local folder, or an fsspec URI such as s3://bucket/prefix")
     cache: str = Field(
         "", description="URI roots: the local working copy (empty: .xembody/cache/<protocol>/<bucket>/<prefix>)"
     )
@@ -34,7 +35,7 @@ class StorageResource(ConfigurableResource):
     )
 
     def store(self) -> Store:
-        return Store(self.root or "data", self.cache, self.storage_options)
+        return Store(self.root or DEFAULT_DATA_ROOT, self.cache, self.storage_options)
 
     def path(self, *parts: str) -> Path:
         """The local path of ``parts``: under the root folder, or for a URI root under the cache."""
@@ -62,13 +63,13 @@ class StorageResource(ConfigurableResource):
 class DatasetResource(ConfigurableResource):
     """The built-in dataset profile (tiny / small / paper), its seed, and the robots files to register."""
 
-    profile: str = "small"
+    profile: str = DEFAULT_PROFILE
     seed: int = 0
     robots: list[str] = []  # robots YAML files added to the registry before a stage runs (docs/robots.md)
 
     def get(self) -> Profile:
         self.register_robots()
-        return get_profile(self.profile or "small").with_overrides(seed=self.seed)
+        return get_profile(self.profile or DEFAULT_PROFILE).with_overrides(seed=self.seed)
 
     def register_robots(self) -> None:
         from sim_eval.robots.registry import register_robots_file
@@ -95,7 +96,7 @@ class MlflowResource(ConfigurableResource):
     """The MLflow tracking store: a tracking server (``tracking_uri``), or by default a sqlite database and
     local artifacts under ``root`` (``<data>/mlflow``)."""
 
-    root: str = "data/mlflow"
+    root: str = f"{DEFAULT_DATA_ROOT}/{MLFLOW_DIR}"
     experiment: str = "xembody"
     tracking_uri: str = Field(
         "", description="an MLflow tracking server, e.g. http://mlflow:5000 (empty: the sqlite store under root)"
@@ -111,7 +112,7 @@ class MlflowResource(ConfigurableResource):
                 f"mlflow.root '{self.root}' is a URI, but the default store is a sqlite file in a local folder: "
                 "set mlflow.tracking_uri to a tracking server instead (docs/scale-out.md)"
             )
-        return TrackingConfig(Path(self.root or "data/mlflow").resolve())
+        return TrackingConfig(Path(self.root or f"{DEFAULT_DATA_ROOT}/{MLFLOW_DIR}").resolve())
 
     def client(self):
         from models.experiment.tracking import client

@@ -88,11 +88,11 @@ def test_cli_errors_are_clear(tmp_path):
 
 
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
-    from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS, CurationResource
+    from pipelines.definitions import resources_for
+    from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS
     from pipelines.defs.ingest import synced_conservation, synced_episodes
     from pipelines.defs.policy import (
-        PolicyInputsResource,
-        PolicyResource,
+        ChampionGateResource,
         frame_features,
         kinematic_validation,
         memory_bank,
@@ -101,7 +101,6 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         policy_metrics_finite,
     )
     from pipelines.defs.prepare import (
-        PrepareResource,
         dataset_splits,
         episode_windows,
         normalization_stats,
@@ -110,18 +109,9 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         windows_normalize_finite,
     )
     from pipelines.defs.report import experiment_report
-    from pipelines.defs.resources import MlflowResource
     from pipelines.defs.validate import recorded_validation
 
-    resources = {
-        "storage": StorageResource(root=str(tmp_path)),
-        "dataset": DatasetResource(profile="tiny"),
-        "prepare": PrepareResource(),
-        "inputs": PolicyInputsResource(cache=str(tmp_path / "features")),
-        "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
-        "policy": PolicyResource(min_executable_rate=0.0),
-        "curation": CurationResource(),
-    }
+    resources = resources_for(tmp_path, "tiny", champion=ChampionGateResource(min_executable_rate=0.0))
     methods = ["BC-VLA", "Proposed Method", "Retrieval + Retargeting (no training)"]
     policy_config = {
         "seeds": [0, 1],
@@ -185,7 +175,9 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         assert md["episode_windows"]["windows"].value > 0
         rv = first.asset_materializations_for_node("recorded_validation")[0].metadata
         assert 0.0 <= rv["executable_rate"].value <= 1.0 and rv["chunks"].value > 0
-        assert first.asset_materializations_for_node("policies")[0].metadata["runs"].value == 6  # 3 methods x 2 seeds
+        pm = first.asset_materializations_for_node("policies")[0].metadata
+        assert pm["runs"].value == 6  # 3 methods x 2 seeds
+        assert pm["preset"].value == "demo" and pm["epochs"].value == 2  # the preset, with the run's override
         mb = first.asset_materializations_for_node("memory_bank")[0].metadata
         assert mb["items"].value > 0 and set(mb["robots"].value) == {"xarm7", "ur5"}  # sources only
         ff = first.asset_materializations_for_node("frame_features")[0].metadata

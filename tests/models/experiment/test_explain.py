@@ -5,8 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from models.ravla.configuration_ravla import RAVLAConfig
-from models.ravla.explain import (
+from models.experiment.explain import (
     DPI,
     PANEL_IN,
     _tick_list,
@@ -16,11 +15,12 @@ from models.ravla.explain import (
     load_policy,
     render_explanation,
 )
+from models.ravla.configuration_ravla import RAVLAConfig
+from models.ravla.memory_bank import MemoryBank
 from models.ravla.pyfunc import save_policy_folder
 from models.ravla.training import batch_arrays, predict, retrieve, train
 from models.ravla.windows import as_torch, episode_tensors, window_set
 from models.retrieval.index import RetrievalWeights
-from models.retrieval.memory_bank import MemoryBank
 
 CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0, alpha=1.0, beta=0.5, gamma=2.0)
 

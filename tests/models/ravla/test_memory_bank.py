@@ -6,9 +6,9 @@ import pyarrow as pa
 import pytest
 
 from models.ravla.configuration_ravla import RAVLAConfig
+from models.ravla.memory_bank import EmptyMemoryBankError, MemoryBank, leakage
 from models.ravla.windows import episode_tensors, window_set
 from models.retrieval.index import RetrievalWeights
-from models.retrieval.memory_bank import EmptyMemoryBankError, MemoryBank, leakage
 
 CFG = RAVLAConfig(chunk_size=4, top_k=3)
 

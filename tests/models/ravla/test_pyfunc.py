@@ -8,10 +8,10 @@ import pytest
 from models.experiment import tracking as T
 from models.experiment.policy_experiment import policy_input_example
 from models.ravla.configuration_ravla import RAVLAConfig
+from models.ravla.memory_bank import MemoryBank
 from models.ravla.pyfunc import log_policy_model, predict_frame
 from models.ravla.training import predict, retrieve, train
 from models.ravla.windows import denormalize_actions, episode_tensors, window_set
-from models.retrieval.memory_bank import MemoryBank
 
 CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0)
 
