@@ -89,6 +89,18 @@ class ActionWidthError(InvalidActionError):
     """The chunk's width does not match the robot's action_dim; names both."""
 
 
+class StartOutsideLimitsError(ValueError):
+    """A chunk's start state lies outside the URDF's joint limits (real robots sit slightly past them):
+    that chunk gets the verdict ``start_outside_limits``; it is not an error of the whole file."""
+
+    def __init__(self, message: str, joint: int):
+        super().__init__(message)
+        self.joint = joint
+
+
+START_OUTSIDE_LIMITS = "start_outside_limits"
+
+
 # --- results ---------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Violation:
@@ -177,9 +189,10 @@ def check_q_start(kin: RobotKinematics, q_start) -> np.ndarray:
     out = (q < kin.lower - Q_START_TOLERANCE) | (q > kin.upper + Q_START_TOLERANCE)
     if out.any():
         j = int(np.argmax(out))
-        raise ValueError(
+        raise StartOutsideLimitsError(
             f"robot '{kin.spec.name}': q_start joint {j} ({names[j]}) = {q[j]:.4f} is outside its limits "
-            f"[{kin.lower[j]:.4f}, {kin.upper[j]:.4f}]"
+            f"[{kin.lower[j]:.4f}, {kin.upper[j]:.4f}]",
+            j,
         )
     return np.clip(q, kin.lower, kin.upper)
 
@@ -420,6 +433,45 @@ def validate_chunk(
     )
 
 
+def validate_chunks(robot: str, chunks: np.ndarray, q_start: np.ndarray | None = None) -> list[dict]:
+    """Every chunk of ``chunks`` ((N, T, action_dim) or one (T, action_dim)) validated, with its start state
+    from ``q_start`` ((N, dof), one (dof,) for all, or None: home). A chunk whose start state lies outside
+    the joint limits gets ``verdict`` ``start_outside_limits`` (not executable, the joint and the reason)
+    and the others are validated; other bad input still raises."""
+    chunks = np.asarray(chunks, float)
+    chunks = chunks if chunks.ndim == 3 else chunks[None]
+    qs_all = None if q_start is None else np.asarray(q_start, float)
+    out = []
+    for i, chunk in enumerate(chunks):
+        qs = qs_all[i] if qs_all is not None and qs_all.ndim == 2 else qs_all
+        try:
+            r = validate_chunk(robot, chunk, qs)
+        except StartOutsideLimitsError as e:
+            out.append(
+                {
+                    "chunk": i,
+                    "verdict": START_OUTSIDE_LIMITS,
+                    "executable": False,
+                    "joint": e.joint,
+                    "detail": str(e),
+                }
+            )
+            continue
+        out.append(
+            {
+                "chunk": i,
+                "verdict": "executable" if r.executable else "violations",
+                "executable": r.executable,
+                "counts": r.counts,
+                "repair_size": r.repair_size,
+                "violations": [
+                    {"kind": v.kind, "step": v.step, "joint": v.joint, "detail": v.detail} for v in r.violations[:50]
+                ],
+            }
+        )
+    return out
+
+
 __all__ = [
     "DEFAULT_CLEARANCE_M",
     "DEFAULT_POSITION_TOLERANCE_M",
@@ -430,6 +482,9 @@ __all__ = [
     "ActionWidthError",
     "IKResult",
     "InvalidActionError",
+    "START_OUTSIDE_LIMITS",
+    "StartOutsideLimitsError",
+    "validate_chunks",
     "RobotKinematics",
     "ValidationResult",
     "Violation",

@@ -142,7 +142,7 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 def cmd_validate(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from sim_eval.validation import validate_chunk
+    from sim_eval.validation import validate_chunks
 
     path = Path(args.actions)
     if not path.is_file():
@@ -156,27 +156,17 @@ def cmd_validate(args: argparse.Namespace) -> int:
     else:
         doc = json.loads(path.read_text())
         actions, q_start = np.asarray(doc["actions"], float), doc.get("q_start")
-    chunks = actions if actions.ndim == 3 else actions[None]
-    results = []
-    for i, chunk in enumerate(chunks):
-        qs = None if q_start is None else np.asarray(q_start, float)
-        qs = qs[i] if qs is not None and qs.ndim == 2 else qs
-        r = validate_chunk(args.robot, chunk, qs)
-        results.append(
-            {
-                "chunk": i,
-                "executable": r.executable,
-                "counts": r.counts,
-                "repair_size": r.repair_size,
-                "violations": [
-                    {"kind": v.kind, "step": v.step, "joint": v.joint, "detail": v.detail} for v in r.violations[:50]
-                ],
-            }
-        )
+    results = validate_chunks(args.robot, actions, q_start)
     rate = sum(r["executable"] for r in results) / len(results)
     print(
         json.dumps(
-            {"robot": args.robot, "chunks": len(results), "executable_rate": rate, "results": results},
+            {
+                "robot": args.robot,
+                "chunks": len(results),
+                "executable_rate": rate,
+                "start_outside_limits": sum(r["verdict"] == "start_outside_limits" for r in results),
+                "results": results,
+            },
             indent=1,
             default=float,
         )
