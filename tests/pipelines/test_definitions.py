@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
+import pytest
 from dagster import DagsterInstance, Definitions, materialize
 
 from assets.generator.build import verify_manifest
@@ -58,6 +59,7 @@ def _xembody() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "pipelines.app.cli"]
 
 
+@pytest.mark.slow
 def test_cli_generate_tiny(tmp_path):
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     out = subprocess.run(
@@ -74,6 +76,7 @@ def test_cli_generate_tiny(tmp_path):
     assert len(list((tmp_path / "tiny/pepper_arm").glob("*.mcap"))) == 5
 
 
+@pytest.mark.slow
 def test_cli_errors_are_clear(tmp_path):
     for args, needle in [
         (["generate", "--profile", "huge"], "unknown profile 'huge'"),
@@ -87,6 +90,7 @@ def test_cli_errors_are_clear(tmp_path):
         assert needle in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
     from pipelines.definitions import resources_for
     from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS
@@ -215,6 +219,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         assert all(splits[u]["split"] == "train" for u in g["episodes"])
 
 
+@pytest.mark.slow
 def test_cli_validate_reports_violations_and_bad_input(tmp_path):
     import numpy as np
 

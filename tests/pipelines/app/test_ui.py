@@ -28,6 +28,8 @@ from pipelines.app.ui import (
     write_record,
 )
 
+pytestmark = pytest.mark.slow  # servers and subprocesses: the whole suite, not the fast lane
+
 MARK = "XEMBODY_TEST_MARK"  # inherited by every process `xembody ui` starts: how the test finds them all
 
 

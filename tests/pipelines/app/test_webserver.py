@@ -20,6 +20,8 @@ import pytest
 
 from pipelines.app.ui import kill_now, processes_with_env
 
+pytestmark = pytest.mark.slow  # servers and subprocesses: the whole suite, not the fast lane
+
 REPO = Path(__file__).resolve().parents[3]
 QUERY = "{ assetNodes { assetKey { path } partitionKeys } }"
 MARK = "XEMBODY_TEST_MARK"  # inherited by every process dagster dev starts, runs included

@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[3]
 ROBOTS_FILE = REPO / "docs" / "examples" / "robots_widowx.yaml"
 BRIDGE = ("bridge_widowx_rlds", "bridge_dataset-train.tfrecord-00000-of-00001")
 
-pytestmark = pytest.mark.shared
+pytestmark = [pytest.mark.shared, pytest.mark.slow]
 
 
 def _run(tmp_path: Path, bridge: Path, robots: list[str], extra=()):
