@@ -20,12 +20,11 @@ home position and turned 0.6 rad about z), where a cold start has further to go.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 from pydrake.math import RotationMatrix
 
+from benchmarks.timing import time_call
 from sim_eval.robots.plant import load_robot
 from sim_eval.robots.registry import get_spec
 from sim_eval.validation import integrate_ee_deltas, kinematics_for, rotvec_to_matrix, solve_ik_chain, validate_chunk
@@ -36,13 +35,7 @@ TARGET_RATIO = 5.0
 
 
 def median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+    return time_call(fn, repeats, warmup=1).median_s * 1e3
 
 
 def chunk(steps: int = STEPS) -> np.ndarray:

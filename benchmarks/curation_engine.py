@@ -37,6 +37,7 @@ from assets.curation.cache import AnswerCache
 from assets.curation.engine import EngineConfig, decode_stage, infer_stage, list_episodes, load_stage, run_query
 from assets.curation.queries import builtin_query
 from assets.curation.sampling import sample_ticks
+from benchmarks.timing import time_call
 from pipelines.app.cli_curation import dataset_dirs
 
 
@@ -99,7 +100,7 @@ def long_episodes(refs, judge, cfg, repeats: int = 8) -> dict:
     from assets.curation.backend import JudgeRequest
     from assets.curation.queries import LIBRARY
     from assets.curation.sampling import layout_images
-    from assets.episodes.frame_reader import dataset_info, episode_video_file, episode_row
+    from assets.episodes.frame_reader import dataset_info, episode_row, episode_video_file
     from assets.episodes.frames import decode_video_frames
 
     ref = refs[0]
@@ -114,15 +115,14 @@ def long_episodes(refs, judge, cfg, repeats: int = 8) -> dict:
         per = {}
         for length in (T, repeats * T):
             starts = np.linspace(0, total - length - 1, 12).astype(int)
-            times = []
-            for s0 in starts:
-                t = time.perf_counter()
+
+            def trajectory(s0) -> None:
                 frames = decode_video_frames(path, s0 + sample_ticks(length, cfg.frames), sparse=sparse)
                 images, lay = layout_images(frames, cfg.layout)
                 req = JudgeRequest(cond.question, "yesno", ref.instruction, cfg.layout, images, {**lay, "robot": None})
                 judge.success_prob(req)
-                times.append(time.perf_counter() - t)
-            per[length] = statistics.median(times)
+
+            per[length] = time_call(trajectory, inputs=[(s0,) for s0 in starts], warmup=0).median_s
         out[mode] = {
             "per_trajectory_ms": {f"T={k}": round(v * 1000, 1) for k, v in per.items()},
             "ratio": round(per[repeats * T] / per[T], 3),

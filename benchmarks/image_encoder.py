@@ -35,6 +35,7 @@ import numpy as np
 from assets.core.feature_keys import EE_POSE
 from assets.episodes.frame_reader import read_tick_frames
 from assets.windows.prepare import load_episode_info, load_episodes
+from benchmarks.timing import time_rounds
 from models.encoders.frozen import ImageEncoder
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -134,13 +135,8 @@ def probe(
 def time_encoders(encoders: list[ImageEncoder], frames: list[np.ndarray], rounds: int) -> list[float]:
     """Median ms/frame of each encoder over ``rounds`` rounds, the encoders interleaved in each
     round so that load from other work on the machine falls on all of them alike."""
-    times: list[list[float]] = [[] for _ in encoders]
-    for _ in range(rounds):
-        for enc, t in zip(encoders, times):
-            t0 = time.perf_counter()
-            enc.encode(frames)
-            t.append((time.perf_counter() - t0) * 1e3 / len(frames))
-    return [float(np.median(t)) for t in times]
+    timings = time_rounds({i: (lambda enc=enc: enc.encode(frames)) for i, enc in enumerate(encoders)}, rounds)
+    return [float(np.median([s * 1e3 / len(frames) for s in timings[i].times_s])) for i in range(len(encoders))]
 
 
 def _pm(v: tuple[float, float]) -> str:

@@ -31,11 +31,12 @@ import time
 import numpy as np
 import torch
 
+from benchmarks.timing import time_rounds
 from models.ravla.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
+from models.ravla.memory_bank import EpisodeStub, MemoryBank
 from models.ravla.modeling_ravla import RAVLAPolicy
 from models.ravla.training import Retrieved, batch_arrays, make_optimizer, retrieve, training_step
 from models.ravla.windows import WindowSet, as_torch
-from models.retrieval.memory_bank import EpisodeStub, MemoryBank
 
 N_ROBOTS, N_TARGET, N_TASKS, EPISODES_PER_TASK, TICKS = 7, 2, 5, 6, 44
 TRAIN_STRIDE, MEMORY_STRIDE = 2, 4
@@ -211,17 +212,19 @@ def time_steps(data, device: str, rounds: int, steps: int, warmup: int = 3) -> d
     for s in runs.values():
         for _ in range(warmup):
             s.step()
-    out: dict = {key: [] for key in runs}
-    keys = list(runs)
-    for r in range(rounds):
-        for key in keys[r % len(keys) :] + keys[: r % len(keys)]:
-            _sync(device)
-            t0 = time.perf_counter()
+
+    def steps_of(s: Stepper):
+        def run() -> None:
             for _ in range(steps):
-                runs[key].step()
+                s.step()
             _sync(device)
-            out[key].append((time.perf_counter() - t0) / steps)
-    return out
+
+        return run
+
+    timings = time_rounds(
+        {key: steps_of(s) for key, s in runs.items()}, rounds, rotate=True, before=lambda: _sync(device)
+    )
+    return {key: [t / steps for t in timing.times_s] for key, timing in timings.items()}
 
 
 def summarize(label: str, t: dict[str, list[float]], batch: int) -> list[str]:

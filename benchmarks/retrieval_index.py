@@ -29,12 +29,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits  # installed with the project's dependencies (via scikit-learn)
 
+from benchmarks.timing import time_call
 from models.retrieval.index import BLOCKS, RetrievalWeights, WeightedCosineIndex
 
 DIMS = {"visual": 1280, "language": 384, "embodiment": 64}
@@ -84,25 +84,13 @@ class NumpyMatmul:
 
 
 def best_s(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    return time_call(fn, repeats, warmup=1).best_s
 
 
 def single_ms(fn, queries: dict[str, np.ndarray], groups: np.ndarray, n: int) -> float:
     """Median latency of one-query searches over the first n queries, in ms."""
-    fn({b: queries[b][:1] for b in BLOCKS}, groups[:1])
-    times = []
-    for i in range(n):
-        q = {b: queries[b][i : i + 1] for b in BLOCKS}
-        t0 = time.perf_counter()
-        fn(q, groups[i : i + 1])
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+    singles = [({b: queries[b][i : i + 1] for b in BLOCKS}, groups[i : i + 1]) for i in range(n)]
+    return time_call(fn, inputs=singles, warmup=1).median_s * 1e3
 
 
 def recall(found: np.ndarray, exact: np.ndarray) -> float:

@@ -6,7 +6,8 @@ mask of the pixels the robot covers, seen by a pinhole camera with intrinsics ``
 ``RgbdSensor`` serves every pose and intrinsics: both are parameters stored in the sensor's
 context (``RgbdSensor.SetX_PB``, ``SetColorRenderCamera``), set per call, so one renderer per
 robot (``robot_renderer``, cached) draws any camera. The mask is the label image's non-empty
-pixels (every robot body has its own render label; nothing else is in the scene).
+pixels (every robot body has its own render label; nothing else is in the scene). The diagram
+is ``sim_eval.scene.build_robot_scene``'s, the one the dataset generator's table-top scene uses.
 """
 
 from __future__ import annotations
@@ -14,31 +15,18 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import functools
-import os
 import threading
 
 import numpy as np
-from pydrake.geometry import (
-    ClippingRange,
-    ColorRenderCamera,
-    DepthRange,
-    DepthRenderCamera,
-    MakeRenderEngineVtk,
-    RenderCameraCore,
-    RenderEngineVtkParams,
-    RenderLabel,
-)
+from pydrake.geometry import ColorRenderCamera, DepthRenderCamera, RenderLabel
 from pydrake.math import RigidTransform
-from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
-from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.sensors import CameraInfo, RgbdSensor
+from pydrake.systems.sensors import CameraInfo
 
 from sim_eval.robots.descriptor import intrinsic_matrix, look_at, pose_from_list
-from sim_eval.robots.plant import add_robot, load_robot
 from sim_eval.robots.registry import RobotSpec, get_spec
+from sim_eval.scene import build_robot_scene, render_cameras
 
 RENDERER = "xembody_robot_vtk"
-NEAR_M, FAR_M = 0.01, 10.0
 
 
 class RenderError(ValueError):
@@ -67,40 +55,22 @@ def as_transform(X) -> RigidTransform:
     raise RenderError(f"a pose must be a RigidTransform, a 4x4 matrix or [x y z qw qx qy qz], got shape {a.shape}")
 
 
-def vtk_engine():
-    """Drake's VTK render engine on the backend ``XEMBODY_VTK_BACKEND`` names (default EGL: headless)."""
-    return MakeRenderEngineVtk(RenderEngineVtkParams(backend=os.environ.get("XEMBODY_VTK_BACKEND", "EGL")))
-
-
 class RobotRenderer:
     """One registry robot in an otherwise empty scene, with one camera whose pose and intrinsics are set per call."""
 
     def __init__(self, robot_name: str):
-        spec = get_spec(robot_name)
-        self.spec = spec
-        self.robot = load_robot(robot_name)
-        builder = DiagramBuilder()
-        plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.0)
-        self.model = add_robot(plant, spec)
-        plant.Finalize()
-        scene_graph.AddRenderer(RENDERER, vtk_engine())
-        cam = spec.camera
-        color, depth = self._cameras(camera_info(cam.width, cam.height, intrinsic_matrix(cam)))
-        self.sensor = builder.AddSystem(
-            RgbdSensor(scene_graph.world_frame_id(), look_at(np.array(cam.eye), np.array(cam.target)), color, depth)
-        )
-        builder.Connect(scene_graph.get_query_output_port(), self.sensor.query_object_input_port())
-        self.plant = plant
-        self.diagram = builder.Build()
-        self.context = self.diagram.CreateDefaultContext()
-        self.plant_context = plant.GetMyMutableContextFromRoot(self.context)
-        self.sensor_context = self.sensor.GetMyMutableContextFromRoot(self.context)
+        cam = get_spec(robot_name).camera
+        info = camera_info(cam.width, cam.height, intrinsic_matrix(cam))
+        scene = build_robot_scene(robot_name, RENDERER, info, look_at(np.array(cam.eye), np.array(cam.target)))
+        self.scene = scene
+        self.spec, self.robot, self.model, self.plant = scene.spec, scene.robot, scene.model, scene.plant
+        self.sensor, self.diagram, self.context = scene.sensor, scene.diagram, scene.context
+        self.plant_context, self.sensor_context = scene.plant_context, scene.sensor_context
         self._intrinsics: tuple | None = None
 
     @staticmethod
     def _cameras(info: CameraInfo) -> tuple[ColorRenderCamera, DepthRenderCamera]:
-        core = RenderCameraCore(RENDERER, info, ClippingRange(NEAR_M, FAR_M), RigidTransform())
-        return ColorRenderCamera(core, False), DepthRenderCamera(core, DepthRange(NEAR_M * 2, FAR_M * 0.9))
+        return render_cameras(RENDERER, info)
 
     def _set_camera(self, X_BC, width: int, height: int, K) -> None:
         key = (int(width), int(height), *np.round(np.asarray(K, dtype=float).ravel(), 9))
@@ -118,10 +88,7 @@ class RobotRenderer:
                 f"robot '{self.spec.name}': q must be {self.spec.dof} finite joint positions, got {q_arm.tolist()}"
             )
         g = float(gripper) if np.isfinite(gripper) else 1.0
-        q_full = self.robot.full_q(q_arm, float(np.clip(g, 0.0, 1.0)))
-        self.plant.SetPositions(
-            self.plant_context, self.model, self.robot.plant.GetPositionsFromArray(self.robot.model, q_full)
-        )
+        self.scene.set_robot_positions(self.robot.full_q(q_arm, float(np.clip(g, 0.0, 1.0))))
 
     def label_image(self, q_arm, gripper: float, X_BC, width: int, height: int, K) -> np.ndarray:
         """(H, W) int render labels: one per robot body, ``RenderLabel.kEmpty`` where nothing is."""

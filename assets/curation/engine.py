@@ -152,7 +152,7 @@ class RunStats:
 
 
 @dataclass
-class _Loaded:
+class LoadedEpisode:
     ref: EpisodeRef
     ticks: np.ndarray
     q: np.ndarray
@@ -162,12 +162,12 @@ class _Loaded:
 
 
 @dataclass
-class _Decoded:
-    loaded: _Loaded
+class DecodedEpisode:
+    loaded: LoadedEpisode
     requests: list[tuple[Condition, JudgeRequest]]
 
 
-def _load(ref: EpisodeRef, cfg: EngineConfig) -> _Loaded:
+def load_stage(ref: EpisodeRef, cfg: EngineConfig) -> LoadedEpisode:
     ticks = sample_ticks(ref.n_ticks, cfg.frames)
     # A dataset without a separate gripper column (e.g. a humanoid's hands in its state) reads NaN: open.
     names = [OBS_STATE] + ([GRIPPER] if GRIPPER in feature_names(ref.dataset_dir) else [])
@@ -176,7 +176,7 @@ def _load(ref: EpisodeRef, cfg: EngineConfig) -> _Loaded:
     h = hashlib.sha256("|".join([ref.source_sha256, *ids]).encode()).hexdigest()
     ans = EpisodeAnswers(ref.uid, ticks.tolist(), h)
     gripper = cols[GRIPPER][ticks, 0] if GRIPPER in cols else np.full(len(ticks), np.nan)
-    return _Loaded(ref, ticks, cols[OBS_STATE][ticks], gripper, h, ans)
+    return LoadedEpisode(ref, ticks, cols[OBS_STATE][ticks], gripper, h, ans)
 
 
 def _tool_pixels(ref: EpisodeRef, q: np.ndarray) -> list[list[float]] | None:
@@ -188,7 +188,9 @@ def _tool_pixels(ref: EpisodeRef, q: np.ndarray) -> list[list[float]] | None:
     return [[round(float(u), 2), round(float(v), 2)] if ok else None for (u, v), ok in zip(uv, front)]
 
 
-def _decode(item: _Loaded, query: Query, cfg: EngineConfig, frames: list[np.ndarray] | None = None) -> _Decoded:
+def decode_stage(
+    item: LoadedEpisode, query: Query, cfg: EngineConfig, frames: list[np.ndarray] | None = None
+) -> DecodedEpisode:
     """The requests of one loaded episode; ``frames`` (its sampled frames, already decoded) spare a
     second decode where a caller builds requests for several layouts."""
     ref = item.ref
@@ -228,10 +230,10 @@ def _decode(item: _Loaded, query: Query, cfg: EngineConfig, frames: list[np.ndar
         requests.append(
             (cond, JudgeRequest(cond.question, cond.kind, ref.instruction, cfg.layout, images, {**ctx, **lay}))
         )
-    return _Decoded(item, requests)
+    return DecodedEpisode(item, requests)
 
 
-def _infer(item: _Decoded, backend: Backend, cache: AnswerCache, stats: RunStats) -> None:
+def infer_stage(item: DecodedEpisode, backend: Backend, cache: AnswerCache, stats: RunStats) -> None:
     ans = item.loaded.answers
     for cond, req in item.requests:
         annotation = cond.name in ans.values  # a deterministic verdict already decided
@@ -299,7 +301,7 @@ def run_query(
         for ref in todo:
             t0 = time.perf_counter()
             try:
-                item = _load(ref, cfg)
+                item = load_stage(ref, cfg)
             except Exception as exc:  # any unreadable episode is recorded, the run goes on
                 fail(ref.uid, "load", exc)
                 continue
@@ -311,7 +313,7 @@ def run_query(
         while (item := q_loaded.get()) is not _DONE:
             t0 = time.perf_counter()
             try:
-                dec = _decode(item, query, cfg)
+                dec = decode_stage(item, query, cfg)
             except Exception as exc:
                 fail(item.ref.uid, "decode", exc)
                 continue
@@ -323,7 +325,7 @@ def run_query(
     def inferer() -> None:
         while (item := q_decoded.get()) is not _DONE:
             try:
-                _infer(item, backend, cache, stats)
+                infer_stage(item, backend, cache, stats)
             except Exception as exc:  # a backend bug must not stop the run
                 item.loaded.answers.errors.setdefault("_engine", f"infer_error: {exc}")
             finish(item.loaded.answers)

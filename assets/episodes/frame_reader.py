@@ -29,7 +29,8 @@ class FrameReadError(ValueError):
     """The requested frames cannot be read; names the dataset, episode and camera key."""
 
 
-def _info(dataset_dir: Path) -> dict:
+def dataset_info(dataset_dir: Path) -> dict:
+    """The dataset's ``meta/info.json``; ``FileNotFoundError`` without one, ``FrameReadError`` when not JSON."""
     path = Path(dataset_dir) / "meta" / "info.json"
     if not path.is_file():
         raise FileNotFoundError(f"{dataset_dir}: no meta/info.json (not a LeRobot dataset)")
@@ -41,12 +42,12 @@ def _info(dataset_dir: Path) -> dict:
 
 def feature_names(dataset_dir: Path) -> set[str]:
     """The dataset's feature keys (meta/info.json)."""
-    return set(_info(dataset_dir)["features"])
+    return set(dataset_info(dataset_dir)["features"])
 
 
 def camera_keys(dataset_dir: Path) -> list[str]:
     """The dataset's camera feature keys (dtype video or image in meta/info.json), sorted."""
-    features = _info(dataset_dir).get("features", {})
+    features = dataset_info(dataset_dir).get("features", {})
     return sorted(k for k, ft in features.items() if ft.get("dtype") in CAMERA_DTYPES)
 
 
@@ -97,7 +98,7 @@ def _check_ticks(where: str, ticks, length: int) -> np.ndarray:
 
 def _resolve(dataset_dir: Path, episode_index: int, ticks, camera_key: str | None):
     """info, camera key, episode row, checked ticks, and where errors say they are."""
-    info = _info(dataset_dir)
+    info = dataset_info(dataset_dir)
     keys = camera_keys(dataset_dir)
     if not keys:
         raise FrameReadError(f"{dataset_dir}: meta/info.json has no camera (video or image) feature")
@@ -120,7 +121,7 @@ def read_tick_frames(
     if t.size == 0:
         return []
     if info["features"][key]["dtype"] == "video":
-        path, offset = _video_file(dataset_dir, info, row, key, where)
+        path, offset = episode_video_file(dataset_dir, info, row, key, where)
         return decode_video_frames(path, offset + t)
     return _image_frames(dataset_dir, info, row, key, t, where)
 
@@ -133,7 +134,7 @@ def frame_ids(dataset_dir: Path, episode_index: int, ticks: np.ndarray, camera_k
     dataset_dir = Path(dataset_dir)
     info, key, row, t, where = _resolve(dataset_dir, episode_index, ticks, camera_key)
     if info["features"][key]["dtype"] == "video":
-        path, offset = _video_file(dataset_dir, info, row, key, where)
+        path, offset = episode_video_file(dataset_dir, info, row, key, where)
         digest = sha256_file(path)
         return [f"{digest}:{key}:{int(k)}" for k in offset + t]
     path = _data_file(dataset_dir, info, row, where)
@@ -141,7 +142,7 @@ def frame_ids(dataset_dir: Path, episode_index: int, ticks: np.ndarray, camera_k
     return [f"{digest}:{key}:{int(row['episode_index'])}:{int(k)}" for k in t]
 
 
-def _video_file(dataset_dir: Path, info: dict, row: dict, key: str, where: str) -> tuple[Path, int]:
+def episode_video_file(dataset_dir: Path, info: dict, row: dict, key: str, where: str) -> tuple[Path, int]:
     """The mp4 holding an episode's frames and the episode's first frame in it."""
     cols = [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
     missing = [c for c in cols if row.get(c) is None]
@@ -191,7 +192,7 @@ def read_episode_columns(dataset_dir: Path, episode_index: int, columns: list[st
     import pyarrow.parquet as pq
 
     dataset_dir = Path(dataset_dir)
-    info = _info(dataset_dir)
+    info = dataset_info(dataset_dir)
     row = episode_row(dataset_dir, episode_index)
     where = f"{dataset_dir}: episode {episode_index}"
     missing = [c for c in columns if c not in info["features"]]

@@ -11,25 +11,15 @@ import functools
 import logging
 
 import numpy as np
-from pydrake.geometry import (
-    Box,
-    ClippingRange,
-    ColorRenderCamera,
-    Cylinder,
-    DepthRange,
-    DepthRenderCamera,
-    RenderCameraCore,
-)
+from pydrake.geometry import Box, Cylinder
 from pydrake.math import RigidTransform
-from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
-from pydrake.multibody.tree import SpatialInertia, UnitInertia
-from pydrake.systems.framework import DiagramBuilder
-from pydrake.systems.sensors import CameraInfo, RgbdSensor
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.multibody.tree import RigidBody, SpatialInertia, UnitInertia
+from pydrake.systems.sensors import CameraInfo
 
-from sim_eval.render import vtk_engine
 from sim_eval.robots.descriptor import look_at
-from sim_eval.robots.plant import add_robot, load_robot
 from sim_eval.robots.registry import get_spec
+from sim_eval.scene import build_robot_scene
 
 COLORS: dict[str, tuple[float, float, float, float]] = {
     "red": (0.85, 0.12, 0.1, 1.0),
@@ -46,77 +36,57 @@ RENDERER = "xembody_vtk"
 OBJECTS = [f"cube_{c}" for c in COLORS] + [f"target_{c}" for c in COLORS] + ["tool"]
 
 
+def add_table_and_objects(plant: MultibodyPlant) -> dict[str, RigidBody]:
+    """The table, the floor and every task object (free bodies, in ``OBJECTS`` order) added to ``plant``."""
+    # Table: top surface at z = 0, in front of the robot.
+    plant.RegisterVisualGeometry(
+        plant.world_body(),
+        RigidTransform([0.3, 0.0, -0.03]),
+        Box(1.8, 1.6, 0.06),
+        "table",
+        np.array([0.62, 0.5, 0.38, 1.0]),
+    )
+    plant.RegisterVisualGeometry(
+        plant.world_body(),
+        RigidTransform([0.3, 0.0, -1.0]),
+        Box(6.0, 6.0, 0.05),
+        "floor",
+        np.array([0.35, 0.35, 0.38, 1.0]),
+    )
+    inertia = SpatialInertia(0.1, np.zeros(3), UnitInertia.SolidBox(0.04, 0.04, 0.04))
+    bodies = {}
+    objects = plant.AddModelInstance("objects")
+    for name in OBJECTS:
+        body = plant.AddRigidBody(name, objects, inertia)
+        if name.startswith("cube_"):
+            shape, color = Box(CUBE_SIZE, CUBE_SIZE, CUBE_SIZE), COLORS[name[5:]]
+        elif name.startswith("target_"):
+            shape, color = Cylinder(TARGET_RADIUS, 0.004), COLORS[name[7:]]
+        else:
+            shape, color = Box(TOOL_LENGTH, 0.02, 0.02), (0.55, 0.3, 0.1, 1.0)
+        plant.RegisterVisualGeometry(body, RigidTransform(), shape, name, np.array(color))
+        bodies[name] = body
+    return bodies
+
+
 class SceneRenderer:
     """One robot on the table with every task object; renders RGB frames from the robot's camera."""
 
     def __init__(self, robot_name: str, X_WC: RigidTransform | None = None):
-        spec = get_spec(robot_name)
-        self.spec = spec
-        self.robot = load_robot(robot_name)
-        builder = DiagramBuilder()
-        plant, scene_graph = AddMultibodyPlantSceneGraph(builder, time_step=0.0)
-        self.model = add_robot(plant, spec)
-        # Table: top surface at z = 0, in front of the robot.
-        plant.RegisterVisualGeometry(
-            plant.world_body(),
-            RigidTransform([0.3, 0.0, -0.03]),
-            Box(1.8, 1.6, 0.06),
-            "table",
-            np.array([0.62, 0.5, 0.38, 1.0]),
-        )
-        plant.RegisterVisualGeometry(
-            plant.world_body(),
-            RigidTransform([0.3, 0.0, -1.0]),
-            Box(6.0, 6.0, 0.05),
-            "floor",
-            np.array([0.35, 0.35, 0.38, 1.0]),
-        )
-        inertia = SpatialInertia(0.1, np.zeros(3), UnitInertia.SolidBox(0.04, 0.04, 0.04))
-        self.bodies = {}
-        objects = plant.AddModelInstance("objects")
-        for name in OBJECTS:
-            body = plant.AddRigidBody(name, objects, inertia)
-            if name.startswith("cube_"):
-                shape, color = Box(CUBE_SIZE, CUBE_SIZE, CUBE_SIZE), COLORS[name[5:]]
-            elif name.startswith("target_"):
-                shape, color = Cylinder(TARGET_RADIUS, 0.004), COLORS[name[7:]]
-            else:
-                shape, color = Box(TOOL_LENGTH, 0.02, 0.02), (0.55, 0.3, 0.1, 1.0)
-            plant.RegisterVisualGeometry(body, RigidTransform(), shape, name, np.array(color))
-            self.bodies[name] = body
-        plant.Finalize()
-        scene_graph.AddRenderer(RENDERER, vtk_engine())
-        cam = spec.camera
-        core = RenderCameraCore(
-            RENDERER,
-            CameraInfo(cam.width, cam.height, np.radians(cam.fov_y_deg)),
-            ClippingRange(0.01, 10.0),
-            RigidTransform(),
-        )
+        cam = get_spec(robot_name).camera
         self.X_WC = X_WC if X_WC is not None else look_at(np.array(cam.eye), np.array(cam.target))
-        sensor = builder.AddSystem(
-            RgbdSensor(
-                scene_graph.world_frame_id(),
-                self.X_WC,
-                ColorRenderCamera(core, False),
-                DepthRenderCamera(core, DepthRange(0.02, 9.0)),
-            )
-        )
-        builder.Connect(scene_graph.get_query_output_port(), sensor.query_object_input_port())
-        self.plant = plant
-        self.sensor = sensor
-        self.diagram = builder.Build()
-        self.context = self.diagram.CreateDefaultContext()
-        self.plant_context = plant.GetMyMutableContextFromRoot(self.context)
-        self.sensor_context = sensor.GetMyContextFromRoot(self.context)
-        self._robot_q0 = plant.GetPositions(self.plant_context, self.model).copy()
+        info = CameraInfo(cam.width, cam.height, np.radians(cam.fov_y_deg))
+        scene = build_robot_scene(robot_name, RENDERER, info, self.X_WC, add_table_and_objects)
+        self.scene = scene
+        self.spec, self.robot, self.model, self.plant = scene.spec, scene.robot, scene.model, scene.plant
+        self.sensor, self.diagram, self.context = scene.sensor, scene.diagram, scene.context
+        self.plant_context, self.sensor_context = scene.plant_context, scene.sensor_context
+        self.bodies: dict[str, RigidBody] = scene.extra
+        self._robot_q0 = self.plant.GetPositions(self.plant_context, self.model).copy()
 
     def render(self, q_arm: np.ndarray, gripper: float, poses: dict[str, RigidTransform]) -> np.ndarray:
         """RGB uint8 image (H, W, 3) of the robot at ``q_arm`` with the given object poses."""
-        q_full = self.robot.full_q(np.asarray(q_arm, float), gripper)
-        self.plant.SetPositions(
-            self.plant_context, self.model, self.robot.plant.GetPositionsFromArray(self.robot.model, q_full)
-        )
+        self.scene.set_robot_positions(self.robot.full_q(np.asarray(q_arm, float), gripper))
         for name, body in self.bodies.items():
             self.plant.SetFreeBodyPose(self.plant_context, body, poses.get(name, HIDDEN))
         image = self.sensor.color_image_output_port().Eval(self.sensor_context)

@@ -47,9 +47,9 @@ from assets.core.files import sha256_file
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 from assets.readers.lerobot_video import (
     DECLARED_VIDEO_MISSING,
-    _embedded_images,
-    _format_path,
-    _video,
+    embedded_images,
+    format_path_template,
+    video_images,
     video_key_missing_note,
 )
 
@@ -200,7 +200,7 @@ def _names(feature: dict | None) -> list[str] | None:
 
 
 @dataclass
-class _Dataset:
+class LeRobotFolder:
     """One dataset folder's metadata and the caches its episodes share."""
 
     root: Path
@@ -280,7 +280,7 @@ def dataset_notes(root: Path | str, folder_notes: list[str]) -> list[str]:
     return out
 
 
-def _open_dataset(root: Path, probe_videos: bool) -> tuple[_Dataset, list[dict], list[str]]:
+def _open_dataset(root: Path, probe_videos: bool) -> tuple[LeRobotFolder, list[dict], list[str]]:
     """The folder's metadata, its episode records and the dataset-level notes; raises on bad metadata."""
     info = _info(root)
     version = info["codebase_version"]
@@ -293,7 +293,7 @@ def _open_dataset(root: Path, probe_videos: bool) -> tuple[_Dataset, list[dict],
     folder_notes = _folder_notes(root, info, version, episodes, video_keys, tasks)
     if not fps > 0:
         raise LeRobotFolderError(root, f"meta/info.json: fps must be positive, got {info['fps']!r}")
-    return _Dataset(root, info, version, fps, tasks, video_keys, image_keys, probe_videos), episodes, folder_notes
+    return LeRobotFolder(root, info, version, fps, tasks, video_keys, image_keys, probe_videos), episodes, folder_notes
 
 
 class _EpisodeError(ValueError):
@@ -358,7 +358,7 @@ def _count(value) -> int | None:
 def _data_file_v2(root: Path, info: dict, idx: int, notes: list[str]) -> Path:
     chunks_size = int(info.get("chunks_size") or 1000)
     template = info.get("data_path", "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet")
-    p = root / _format_path(template, episode_chunk=idx // chunks_size, episode_index=idx)
+    p = root / format_path_template(template, episode_chunk=idx // chunks_size, episode_index=idx)
     if p.is_file():
         return p
     # Some published datasets put {episode_index} where {episode_chunk} belongs (the GR1 sample:
@@ -366,7 +366,7 @@ def _data_file_v2(root: Path, info: dict, idx: int, notes: list[str]) -> Path:
     fixed = re.sub(
         r"chunk-\{episode_index(:[^}]*)?\}", lambda m: "chunk-{episode_chunk" + (m.group(1) or "") + "}", template
     )
-    alt = root / _format_path(fixed, episode_chunk=idx // chunks_size, episode_index=idx)
+    alt = root / format_path_template(fixed, episode_chunk=idx // chunks_size, episode_index=idx)
     if alt.is_file():
         notes.append(
             f"info.json data_path '{template}' does not resolve for episode {idx}; read {alt.relative_to(root)}"
@@ -381,7 +381,7 @@ def _data_file_v2(root: Path, info: dict, idx: int, notes: list[str]) -> Path:
     raise _EpisodeError("missing_file", f"data file {p.relative_to(root)} not found")
 
 
-def _read_episode(ds: _Dataset, ep: dict, notes: list[str]) -> RawEpisode:
+def _read_episode(ds: LeRobotFolder, ep: dict, notes: list[str]) -> RawEpisode:
     """One episode: its rows, time base, signals, instruction and cameras (``notes`` gets its quirks)."""
     idx = int(ep["episode_index"])
     data_path = _data_file(ds, ep, idx, notes)
@@ -394,11 +394,11 @@ def _read_episode(ds: _Dataset, ep: dict, notes: list[str]) -> RawEpisode:
     files = [data_path]
     images: dict[str, TimedImages] = {}
     for vk in ds.video_keys:
-        found = _video(ds, ep, idx, vk, ts, t_ns, notes)
+        found = video_images(ds, ep, idx, vk, ts, t_ns, notes)
         if found is not None:
             images[vk], vpath = found
             files.append(vpath)
-    images.update(_embedded_images(ds, table, t_ns, notes))
+    images.update(embedded_images(ds, table, t_ns, notes))
     declared = {"n_ticks": int(ep["length"])} if "length" in ep else {}
     if images and "length" in ep:
         declared["n_frames"] = int(ep["length"])
@@ -421,11 +421,11 @@ def _read_episode(ds: _Dataset, ep: dict, notes: list[str]) -> RawEpisode:
     )
 
 
-def _data_file(ds: _Dataset, ep: dict, idx: int, notes: list[str]) -> Path:
+def _data_file(ds: LeRobotFolder, ep: dict, idx: int, notes: list[str]) -> Path:
     if ds.version != "v3.0":
         return _data_file_v2(ds.root, ds.info, idx, notes)
     template = ds.info.get("data_path", "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet")
-    data_path = ds.root / _format_path(
+    data_path = ds.root / format_path_template(
         template, chunk_index=int(ep["data/chunk_index"]), file_index=int(ep["data/file_index"])
     )
     if not data_path.is_file():
@@ -433,7 +433,7 @@ def _data_file(ds: _Dataset, ep: dict, idx: int, notes: list[str]) -> Path:
     return data_path
 
 
-def _episode_rows(ds: _Dataset, data_path: Path, ep: dict, idx: int, notes: list[str]) -> pa.Table:
+def _episode_rows(ds: LeRobotFolder, data_path: Path, ep: dict, idx: int, notes: list[str]) -> pa.Table:
     """The episode's rows of its data file (the last file read is cached)."""
     if data_path not in ds.data_cache:
         ds.data_cache.clear()  # one data file at a time: v3 episodes are sorted, so they come in file order
@@ -492,7 +492,7 @@ def _signal(table: pa.Table, col: str, t_ns: np.ndarray, features: dict, notes: 
     return TimedArray(t_ns.copy(), _column_array(table, col), _names(features.get(col)))
 
 
-def _extras(ds: _Dataset, table: pa.Table, t_ns: np.ndarray, notes: list[str]) -> dict[str, TimedArray]:
+def _extras(ds: LeRobotFolder, table: pa.Table, t_ns: np.ndarray, notes: list[str]) -> dict[str, TimedArray]:
     """Every other numeric column (bookkeeping and camera columns aside)."""
     extras: dict[str, TimedArray] = {}
     skip = {OBS_STATE, ACTION} | INDEX_COLUMNS | set(ds.image_keys) | set(ds.video_keys)

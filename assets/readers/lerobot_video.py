@@ -16,7 +16,7 @@ import pyarrow as pa
 from assets.core.types import TimedImages
 
 if TYPE_CHECKING:  # the reader's per-dataset state, used here as a type only
-    from assets.readers.lerobot_local import _Dataset
+    from assets.readers.lerobot_local import LeRobotFolder
 
 # The kind that starts every note about a declared video an episode does not have (stable, so
 # the flags can be counted): the whole key without files, or this episode's file missing.
@@ -55,7 +55,9 @@ def probe_video(path: Path) -> dict:
         }
 
 
-def _format_path(template: str, **kw) -> str:
+def format_path_template(template: str, **kw) -> str:
+    """An ``info.json`` path template filled in; a field it names but ``kw`` lacks stays ``{field}``."""
+
     class _Keep(dict):
         def __missing__(self, key):  # leave unknown fields visible in the error
             return "{" + key + "}"
@@ -66,13 +68,13 @@ def _format_path(template: str, **kw) -> str:
 def _video_file_v2(root: Path, info: dict, idx: int, vk: str, notes: list[str]) -> Path | None:
     chunks_size = int(info.get("chunks_size") or 1000)
     template = info.get("video_path") or "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
-    p = root / _format_path(template, episode_chunk=idx // chunks_size, episode_index=idx, video_key=vk)
+    p = root / format_path_template(template, episode_chunk=idx // chunks_size, episode_index=idx, video_key=vk)
     if p.is_file():
         return p
     fixed = re.sub(
         r"chunk-\{episode_index(:[^}]*)?\}", lambda m: "chunk-{episode_chunk" + (m.group(1) or "") + "}", template
     )
-    alt = root / _format_path(fixed, episode_chunk=idx // chunks_size, episode_index=idx, video_key=vk)
+    alt = root / format_path_template(fixed, episode_chunk=idx // chunks_size, episode_index=idx, video_key=vk)
     if alt.is_file():
         notes.append(
             f"info.json video_path '{template}' does not resolve for episode {idx}; read {alt.relative_to(root)}"
@@ -88,7 +90,7 @@ def _video_file_v2(root: Path, info: dict, idx: int, vk: str, notes: list[str]) 
 
 
 def _video_location(
-    ds: _Dataset, ep: dict, idx: int, vk: str, notes: list[str]
+    ds: LeRobotFolder, ep: dict, idx: int, vk: str, notes: list[str]
 ) -> tuple[Path, float, float | None] | None:
     """(mp4, the episode's first and end times in it) for one video key, or None (noted) when absent."""
     root = ds.root
@@ -103,7 +105,7 @@ def _video_location(
         _episode_video_missing(vk, f"declared video key {vk} has no entry in the episode index", notes)
         return None
     template = ds.info.get("video_path") or "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-    vpath = root / _format_path(
+    vpath = root / format_path_template(
         template, video_key=vk, chunk_index=int(ep[ck]), file_index=int(ep[f"videos/{vk}/file_index"])
     )
     if not vpath.is_file():
@@ -112,7 +114,7 @@ def _video_location(
     return vpath, float(ep.get(f"videos/{vk}/from_timestamp") or 0.0), ep.get(f"videos/{vk}/to_timestamp")
 
 
-def _probe(ds: _Dataset, vpath: Path) -> dict | Exception:
+def _probe(ds: LeRobotFolder, vpath: Path) -> dict | Exception:
     if vpath not in ds.probe_cache:
         try:
             ds.probe_cache[vpath] = probe_video(vpath)
@@ -121,8 +123,8 @@ def _probe(ds: _Dataset, vpath: Path) -> dict | Exception:
     return ds.probe_cache[vpath]
 
 
-def _video(
-    ds: _Dataset, ep: dict, idx: int, vk: str, ts: np.ndarray, t_ns: np.ndarray, notes: list[str]
+def video_images(
+    ds: LeRobotFolder, ep: dict, idx: int, vk: str, ts: np.ndarray, t_ns: np.ndarray, notes: list[str]
 ) -> tuple[TimedImages, Path] | None:
     """One video key of the episode: frame times and numbers in its mp4 (probed, not decoded)."""
     ft = ds.features[vk]
@@ -157,7 +159,7 @@ def _video(
     return images, vpath
 
 
-def _embedded_images(ds: _Dataset, table: pa.Table, t_ns: np.ndarray, notes: list[str]) -> dict[str, TimedImages]:
+def embedded_images(ds: LeRobotFolder, table: pa.Table, t_ns: np.ndarray, notes: list[str]) -> dict[str, TimedImages]:
     """Image keys stored in the parquet rows (PNG / JPEG bytes)."""
     images: dict[str, TimedImages] = {}
     for ik in ds.image_keys:

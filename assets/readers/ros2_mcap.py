@@ -45,9 +45,9 @@ from assets.readers.ros2_mapping import (
     as_mapping,
 )
 from assets.readers.ros2_messages import (
-    _apply,
-    _MapError,
-    _Topic,
+    FieldMappingError,
+    RawTopic,
+    apply_topic,
     camera_calibration,
 )
 
@@ -93,39 +93,41 @@ def read_ros2_mcap(
     try:
         mp = as_mapping(mapping)
     except MappingError as exc:
-        return _with_problem(ReadResult(), path, exc.reason, f"{path}: {exc}")
+        return with_problem(ReadResult(), path, exc.reason, f"{path}: {exc}")
     wanted = mp.wanted_topics()
-    scans, bad = _scan_files([path], wanted)
+    scans, bad = scan_files([path], wanted)
     if bad:
-        return _with_problem(ReadResult(), path, bad[0].reason, str(bad[0]))
+        return with_problem(ReadResult(), path, bad[0].reason, str(bad[0]))
     result = ReadResult()
     scan = scans[0][1]
-    notes = _scan_notes(scan)
-    decoded = _decode_topics(path, scan, wanted, result, notes, path.stem)
+    notes = scan_notes(scan)
+    decoded = decode_topics(path, scan, wanted, result, notes, path.stem)
     sha = sha256_file(path)
-    return _episode(result, path, path.stem, sha, mp, scan.counts, scan.declared_counts, decoded, verify_images, notes)
+    return build_episode(
+        result, path, path.stem, sha, mp, scan.counts, scan.declared_counts, decoded, verify_images, notes
+    )
 
 
-def _scan_files(files: list[Path], wanted: set[str]) -> tuple[list[tuple[Path, _Scan]], list[_FileError]]:
+def scan_files(files: list[Path], wanted: set[str]) -> tuple[list[tuple[Path, McapScan]], list[McapFileError]]:
     """The scans of one recording's files (one file, or a bag's split files in order), and the
     errors that keep them out: the cheap checks first, naming every missing or cut file at once."""
-    scans: list[tuple[Path, _Scan]] = []
+    scans: list[tuple[Path, McapScan]] = []
     bad = []
     for f in files:
         try:
             _check_file(f)
-        except _FileError as exc:
+        except McapFileError as exc:
             bad.append(exc)
     for f in files if not bad else []:
         try:
             scans.append((f, _scan(f, wanted)))
-        except _FileError as exc:
+        except McapFileError as exc:
             bad.append(exc)
             break
     return scans, bad
 
 
-def _episode(
+def build_episode(
     result: ReadResult,
     source: Path,
     key: str,
@@ -133,7 +135,7 @@ def _episode(
     mp: Ros2Mapping,
     counts: dict[str, int],
     declared: dict[str, int] | None,
-    decoded: dict[str, tuple[_Topic, list]],
+    decoded: dict[str, tuple[RawTopic, list]],
     verify_images: bool,
     notes: list[str],
 ) -> ReadResult:
@@ -159,12 +161,13 @@ def _episode(
     return result
 
 
-def _with_problem(result: ReadResult, path: Path, reason: str, detail: str, key: str | None = None) -> ReadResult:
+def with_problem(result: ReadResult, path: Path, reason: str, detail: str, key: str | None = None) -> ReadResult:
+    """``result`` with one more ``SourceProblem`` (for the file, or for its episode ``key``)."""
     result.problems.append(SourceProblem(path, key, reason, detail))
     return result
 
 
-class _FileError(ValueError):
+class McapFileError(ValueError):
     """The file cannot be read as an MCAP at all; ``reason`` is the ``SourceProblem`` reason."""
 
     def __init__(self, reason: str, message: str):
@@ -173,31 +176,31 @@ class _FileError(ValueError):
 
 
 def _check_file(path: Path) -> None:
-    """Missing, empty, not an MCAP, or cut (no closing magic): raise ``_FileError``."""
+    """Missing, empty, not an MCAP, or cut (no closing magic): raise ``McapFileError``."""
     if not path.is_file():
-        raise _FileError("missing_file", f"{path}: file not found")
+        raise McapFileError("missing_file", f"{path}: file not found")
     size = path.stat().st_size
     if size == 0:
-        raise _FileError("empty_file", f"{path}: empty file")
+        raise McapFileError("empty_file", f"{path}: empty file")
     with open(path, "rb") as f:
         head = f.read(len(MCAP_MAGIC))
         f.seek(max(0, size - len(MCAP_MAGIC)))
         tail = f.read(len(MCAP_MAGIC))
     if head != MCAP_MAGIC:
-        raise _FileError("not_mcap", f"{path}: not an MCAP file (no MCAP magic at the start)")
+        raise McapFileError("not_mcap", f"{path}: not an MCAP file (no MCAP magic at the start)")
     if tail != MCAP_MAGIC:
-        raise _FileError(
+        raise McapFileError(
             "truncated_mcap", f"{path}: truncated MCAP (no closing magic: the file was cut at {size} bytes)"
         )
 
 
 @dataclass
-class _Scan:
+class McapScan:
     """The records of one file: schemas, channels, raw messages per channel, statistics."""
 
     schemas: dict = field(default_factory=dict)  # id -> mcap.records.Schema
     channels: dict = field(default_factory=dict)  # id -> mcap.records.Channel
-    topics: dict[int, _Topic] = field(default_factory=dict)  # channel id -> raw messages
+    topics: dict[int, RawTopic] = field(default_factory=dict)  # channel id -> raw messages
     stats: object | None = None  # mcap.records.Statistics
     profile: str | None = None
 
@@ -219,13 +222,13 @@ class _Scan:
         }
 
 
-def _scan(path: Path, wanted: set[str]) -> _Scan:
+def _scan(path: Path, wanted: set[str]) -> McapScan:
     """Read every record (CRCs checked); keep every message of a mapped topic, the first of the others."""
     from mcap.exceptions import McapError
     from mcap.records import Channel, Header, Message, Schema, Statistics
     from mcap.stream_reader import CRCValidationError, StreamReader
 
-    scan = _Scan()
+    scan = McapScan()
     try:
         with open(path, "rb") as f:
             for rec in StreamReader(f, validate_crcs=True).records:
@@ -239,27 +242,27 @@ def _scan(path: Path, wanted: set[str]) -> _Scan:
                     scan.stats = rec
                 elif isinstance(rec, Header):
                     scan.profile = rec.profile
-    except _FileError:
+    except McapFileError:
         raise
     except CRCValidationError as exc:
-        raise _FileError("bad_crc", f"{path}: CRC check failed ({exc})") from exc
+        raise McapFileError("bad_crc", f"{path}: CRC check failed ({exc})") from exc
     except (McapError, EOFError, OSError, ValueError, KeyError, IndexError) as exc:
-        raise _FileError("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})") from exc
+        raise McapFileError("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})") from exc
     except Exception as exc:  # zstd / lz4 decompression errors come from their own libraries
-        raise _FileError("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})") from exc
+        raise McapFileError("corrupt_mcap", f"{path}: corrupt MCAP ({type(exc).__name__}: {exc})") from exc
     return scan
 
 
-def _keep_message(path: Path, scan: _Scan, rec, wanted: set[str]) -> None:
+def _keep_message(path: Path, scan: McapScan, rec, wanted: set[str]) -> None:
     ch = scan.channels.get(rec.channel_id)
     if ch is None:
-        raise _FileError(
+        raise McapFileError(
             "corrupt_mcap", f"{path}: message on channel id {rec.channel_id} before (or without) its channel record"
         )
     tp = scan.topics.get(ch.id)
     if tp is None:
         sc = scan.schemas.get(ch.schema_id)
-        tp = scan.topics[ch.id] = _Topic(
+        tp = scan.topics[ch.id] = RawTopic(
             ch.topic, sc.name if sc else "", sc.encoding if sc else "", ch.message_encoding
         )
     tp.n += 1
@@ -269,13 +272,15 @@ def _keep_message(path: Path, scan: _Scan, rec, wanted: set[str]) -> None:
         tp.data.append(bytes(rec.data))
 
 
-def _scan_notes(scan: _Scan) -> list[str]:
+def scan_notes(scan: McapScan) -> list[str]:
     """The episode's first notes: profile, topics with their schemas and counts, statistics mismatches."""
     notes: list[str] = []
     if scan.profile not in ("ros2", None):
         notes.append(f"MCAP profile is '{scan.profile}', not 'ros2'")
     counts, declared = scan.counts, scan.declared_counts
-    summary = ", ".join(f"{ch.topic} ({_schema_name(scan, ch)}): {counts[ch.topic]}" for ch in scan.channels.values())
+    summary = ", ".join(
+        f"{ch.topic} ({channel_schema_name(scan, ch)}): {counts[ch.topic]}" for ch in scan.channels.values()
+    )
     notes.append(f"topics: {summary or 'none'}")
     for t, n in (declared or {}).items():
         if counts.get(t, 0) != n:
@@ -283,18 +288,19 @@ def _scan_notes(scan: _Scan) -> list[str]:
     return notes
 
 
-def _schema_name(scan: _Scan, ch) -> str:
+def channel_schema_name(scan: McapScan, ch) -> str:
+    """The name of a channel's schema, or "no schema"."""
     return scan.schemas[ch.schema_id].name if ch.schema_id in scan.schemas else "no schema"
 
 
-def _decode_topics(
-    path: Path, scan: _Scan, wanted: set[str], result: ReadResult, notes: list[str], key: str | None = None
-) -> dict[str, tuple[_Topic, list]]:
+def decode_topics(
+    path: Path, scan: McapScan, wanted: set[str], result: ReadResult, notes: list[str], key: str | None = None
+) -> dict[str, tuple[RawTopic, list]]:
     """Decode every kept message: {mapped topic: (topic, messages with None for undecodable ones)}."""
     from mcap_ros2.decoder import DecoderFactory
 
     factory = DecoderFactory()
-    decoded: dict[str, tuple[_Topic, list]] = {}
+    decoded: dict[str, tuple[RawTopic, list]] = {}
     for cid, tp in scan.topics.items():
         ch = scan.channels[cid]
         where = f"{path}: topic {tp.topic} (schema {tp.schema_name or 'none'}, {tp.schema_encoding or 'no'} encoding)"
@@ -329,7 +335,7 @@ def _decoder(
     path: Path,
     ch,
     sc,
-    tp: _Topic,
+    tp: RawTopic,
     where: str,
     wanted: set[str],
     result: ReadResult,
@@ -374,7 +380,7 @@ def _apply_mapping(
     ep: RawEpisode,
     mp: Ros2Mapping,
     counts: dict[str, int],
-    decoded: dict[str, tuple[_Topic, list]],
+    decoded: dict[str, tuple[RawTopic, list]],
     verify_images: bool,
     result: ReadResult,
     notes: list[str],
@@ -390,8 +396,8 @@ def _apply_mapping(
         tp, msgs = decoded[tm.topic]
         where = f"{path}: topic {tm.topic} (schema {tp.schema_name})"
         try:
-            _apply(ep, tm, tp, msgs, verify_images, notes)
-        except _MapError as exc:
+            apply_topic(ep, tm, tp, msgs, verify_images, notes)
+        except FieldMappingError as exc:
             result.problems.append(SourceProblem(path, key, exc.reason, f"{where}: {exc}"))
         except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:  # a message unlike its type
             result.problems.append(
@@ -412,7 +418,7 @@ def _apply_calibration(
     ep: RawEpisode,
     mp: Ros2Mapping,
     counts: dict[str, int],
-    decoded: dict[str, tuple[_Topic, list]],
+    decoded: dict[str, tuple[RawTopic, list]],
     notes: list[str],
 ) -> None:
     """Each camera mapped with ``camera_info``: intrinsics (and extrinsics) into ``ep.calibration``.
@@ -432,7 +438,7 @@ def _apply_calibration(
         info, msgs = decoded[tm.camera_info]
         try:
             cal = camera_calibration(tm, info, msgs, tf_msgs, notes)
-        except _MapError as exc:
+        except FieldMappingError as exc:
             notes.append(f"{tm.camera_info}: {exc}; no calibration for {tm.topic}")
             continue
         except (AttributeError, KeyError, TypeError, ValueError, IndexError) as exc:  # a message unlike its type

@@ -87,7 +87,7 @@ def _stamp_ns(msg) -> int | None:
 
 
 @dataclass
-class _Topic:
+class RawTopic:
     """Messages of one channel, raw until decoded."""
 
     topic: str
@@ -99,7 +99,7 @@ class _Topic:
     n: int = 0
 
 
-class _MapError(ValueError):
+class FieldMappingError(ValueError):
     """A mapped field does not fit the topic's messages."""
 
     reason = "bad_field"
@@ -120,10 +120,14 @@ def _default_fields(short: str, feature: str) -> tuple[str, ...]:
         return ("data",)
     if short.startswith("std_msgs/") and short.split("/")[-1] in ("Float64", "Float32", "Int32", "Int64", "Bool"):
         return ("data",)
-    raise _MapError(f"no default fields for {short}; give 'fields' in the mapping")
+    raise FieldMappingError(f"no default fields for {short}; give 'fields' in the mapping")
 
 
-def _apply(ep: RawEpisode, tm: TopicMapping, tp: _Topic, msgs: list, verify_images: bool, notes: list[str]) -> None:
+def apply_topic(
+    ep: RawEpisode, tm: TopicMapping, tp: RawTopic, msgs: list, verify_images: bool, notes: list[str]
+) -> None:
+    """Put one mapped topic's decoded messages into the episode (a camera, the instruction, state,
+    action or an extra); raises ``FieldMappingError`` when the mapped fields do not fit them."""
     short = _short_type(tp.schema_name)
     pairs = [(t, m) for t, m in zip(tp.log_ns, msgs) if m is not None]
     if tm.feature.startswith(OBS_IMAGES_PREFIX):
@@ -139,7 +143,7 @@ def _apply(ep: RawEpisode, tm: TopicMapping, tp: _Topic, msgs: list, verify_imag
             try:
                 texts.append(str(resolve_path(m, fp)))
             except (KeyError, IndexError, TypeError, AttributeError) as exc:
-                raise _MapError(f"field '{fp}' not found ({type(exc).__name__}: {exc})") from exc
+                raise FieldMappingError(f"field '{fp}' not found ({type(exc).__name__}: {exc})") from exc
         if texts:
             if ep.instruction and ep.instruction != texts[0]:
                 notes.append(f"instruction from {tm.topic} ('{texts[0]}') replaces the mapping's ('{ep.instruction}')")
@@ -165,7 +169,7 @@ def _apply(ep: RawEpisode, tm: TopicMapping, tp: _Topic, msgs: list, verify_imag
 def _tf_pairs(tm: TopicMapping, pairs: list, notes: list[str]) -> list:
     """Turn TFMessages into (time, TransformStamped) of the mapped child frame."""
     if not tm.child_frame:
-        raise _MapError("a tf2_msgs/msg/TFMessage topic needs 'child_frame' in the mapping")
+        raise FieldMappingError("a tf2_msgs/msg/TFMessage topic needs 'child_frame' in the mapping")
     out, seen = [], set()
     for t, m in pairs:
         for tr in m.transforms:
@@ -197,9 +201,9 @@ def _numeric_stream(tm: TopicMapping, short: str, pairs: list, notes: list[str])
                 val = resolve_path(m, fp)
                 vec = _numeric(val)
             except (KeyError, IndexError, AttributeError) as exc:
-                raise _MapError(f"field '{fp}' not found in the message ({type(exc).__name__}: {exc})") from exc
+                raise FieldMappingError(f"field '{fp}' not found in the message ({type(exc).__name__}: {exc})") from exc
             except (TypeError, ValueError) as exc:
-                raise _MapError(f"field '{fp}' is not numeric ({exc})") from exc
+                raise FieldMappingError(f"field '{fp}' is not numeric ({exc})") from exc
             if is_joint and fp in ("position", "velocity", "effort"):
                 names = list(m.name)
                 if ref_names is None:
@@ -276,7 +280,7 @@ def _images(tm: TopicMapping, short: str, pairs: list, verify: bool, notes: list
     from PIL import Image
 
     if short not in ("sensor_msgs/CompressedImage", "sensor_msgs/Image"):
-        raise _MapError(f"camera features need sensor_msgs/msg/Image or CompressedImage, got {short}")
+        raise FieldMappingError(f"camera features need sensor_msgs/msg/Image or CompressedImage, got {short}")
     times, frames, index, header_stamps, dropped = [], [], [], [], []
     enc0, hw = None, (None, None)
     for i, (t, m) in enumerate(pairs):
@@ -346,13 +350,13 @@ def _raw_image(m) -> np.ndarray:
 # camera calibration: CameraInfo intrinsics, extrinsics from the mapping or a TF topic
 
 
-def camera_calibration(tm: TopicMapping, info: _Topic, info_msgs: list, tf_msgs: list | None, notes: list[str]):
+def camera_calibration(tm: TopicMapping, info: RawTopic, info_msgs: list, tf_msgs: list | None, notes: list[str]):
     """The ``RawEpisode.calibration`` entry of a camera from its CameraInfo messages (the first
     decodable one; a later different K is noted) and its extrinsics; None (noted) when the
     camera is uncalibrated (K all zero)."""
     short = _short_type(info.schema_name)
     if short != "sensor_msgs/CameraInfo":
-        raise _MapError(f"'camera_info' of {tm.topic} must be a sensor_msgs/msg/CameraInfo topic, got {short}")
+        raise FieldMappingError(f"'camera_info' of {tm.topic} must be a sensor_msgs/msg/CameraInfo topic, got {short}")
     msgs = [m for m in info_msgs if m is not None]
     if not msgs:
         notes.append(f"{info.topic} (camera info of {tm.topic}): no decodable messages; no calibration")
@@ -375,7 +379,7 @@ def camera_calibration(tm: TopicMapping, info: _Topic, info_msgs: list, tf_msgs:
     try:
         return calibration_record(m.width, m.height, k.reshape(3, 3), pose, "camera_info", pose_source)
     except ValueError as exc:
-        raise _MapError(f"camera info {info.topic}: {exc}") from exc
+        raise FieldMappingError(f"camera info {info.topic}: {exc}") from exc
 
 
 def _tf_lookup(ext: CameraExtrinsics, camera_frame: str, tf_msgs: list, notes: list[str]) -> list[float] | None:

@@ -31,17 +31,17 @@ from assets.core.files import sha256_file
 from assets.core.types import ReadResult
 from assets.readers.ros2_mapping import MappingError, Ros2Mapping, as_mapping
 from assets.readers.ros2_mcap import (
-    _decode_topics,
-    _episode,
-    _FileError,
-    _Scan,
-    _scan_files,
-    _scan_notes,
-    _schema_name,
-    _with_problem,
+    McapFileError,
+    McapScan,
+    build_episode,
+    channel_schema_name,
+    decode_topics,
     mcap_profile,
+    scan_files,
+    scan_notes,
+    with_problem,
 )
-from assets.readers.ros2_messages import _Topic
+from assets.readers.ros2_messages import RawTopic
 
 METADATA_FILE = "metadata.yaml"
 _BAG_KEY = "rosbag2_bagfile_information"
@@ -87,7 +87,7 @@ class _Bag:
 
 
 def _bag_layout(folder: Path) -> _Bag:
-    """The bag's files and declared counts from ``metadata.yaml``; ``_FileError`` when unusable."""
+    """The bag's files and declared counts from ``metadata.yaml``; ``McapFileError`` when unusable."""
     import yaml
 
     name = folder.name
@@ -95,7 +95,7 @@ def _bag_layout(folder: Path) -> _Bag:
     if not meta_path.is_file():
         files = _indexed_files(folder)
         if files is None:
-            raise _FileError("missing_metadata", f"{folder}: no rosbag2 {METADATA_FILE}")
+            raise McapFileError("missing_metadata", f"{folder}: no rosbag2 {METADATA_FILE}")
         return _Bag(
             name,
             files,
@@ -109,18 +109,18 @@ def _bag_layout(folder: Path) -> _Bag:
     try:
         doc = yaml.safe_load(meta_path.read_text())
     except (yaml.YAMLError, OSError, UnicodeDecodeError) as exc:
-        raise _FileError("bad_metadata", f"{where}: not a readable rosbag2 metadata file ({exc})") from exc
+        raise McapFileError("bad_metadata", f"{where}: not a readable rosbag2 metadata file ({exc})") from exc
     info = doc.get(_BAG_KEY) if isinstance(doc, dict) else None
     if not isinstance(info, dict):
-        raise _FileError("bad_metadata", f"{where}: no '{_BAG_KEY}' mapping")
+        raise McapFileError("bad_metadata", f"{where}: no '{_BAG_KEY}' mapping")
     storage = info.get("storage_identifier")
     if storage not in (None, "mcap"):
-        raise _FileError(
+        raise McapFileError(
             "unknown_format",
             f"{where}: storage '{storage}' is not supported (MCAP only; `ros2 bag convert` writes MCAP)",
         )
     if info.get("compression_format") and str(info.get("compression_mode") or "").upper() not in ("", "NONE"):
-        raise _FileError(
+        raise McapFileError(
             "unknown_format",
             f"{where}: rosbag2 compression ({info.get('compression_format')}, mode "
             f"{info.get('compression_mode')}) is not supported; decompress the bag first (`ros2 bag convert`)",
@@ -129,7 +129,7 @@ def _bag_layout(folder: Path) -> _Bag:
     if rel is None and isinstance(info.get("files"), list):
         rel = [f.get("path") for f in info["files"] if isinstance(f, dict)]
     if not isinstance(rel, list) or not rel or not all(isinstance(r, str) and r for r in rel):
-        raise _FileError("bad_metadata", f"{where}: 'relative_file_paths' must list the bag's files, got {rel!r}")
+        raise McapFileError("bad_metadata", f"{where}: 'relative_file_paths' must list the bag's files, got {rel!r}")
     version = info.get("version")
     files = []
     for r in rel:
@@ -167,25 +167,25 @@ def read_rosbag2(
         mp = as_mapping(mapping)
         bag = _bag_layout(folder)
     except MappingError as exc:
-        return _with_problem(ReadResult(), folder, exc.reason, f"{folder}: {exc}")
-    except _FileError as exc:
-        return _with_problem(ReadResult(), folder, exc.reason, str(exc), folder.name)
+        return with_problem(ReadResult(), folder, exc.reason, f"{folder}: {exc}")
+    except McapFileError as exc:
+        return with_problem(ReadResult(), folder, exc.reason, str(exc), folder.name)
     result = ReadResult()
     wanted = mp.wanted_topics()
-    scans, bad = _scan_files(bag.files, wanted)
+    scans, bad = scan_files(bag.files, wanted)
     if bad:
-        return _with_problem(result, folder, bad[0].reason, _incomplete(folder, bag.name, bad), bag.name)
+        return with_problem(result, folder, bad[0].reason, _incomplete(folder, bag.name, bad), bag.name)
     notes = list(bag.notes)
     parts = []
     for f, scan in scans:  # one summary of the merged topics below; the rest prefixed with the file
-        notes.extend(f"{f.name}: {n}" for n in _scan_notes(scan) if not n.startswith("topics: "))
-        parts.append((scan, _decode_topics(f, scan, wanted, result, notes, bag.name)))
+        notes.extend(f"{f.name}: {n}" for n in scan_notes(scan) if not n.startswith("topics: "))
+        parts.append((scan, decode_topics(f, scan, wanted, result, notes, bag.name)))
     notes = list(dict.fromkeys(notes))  # a bag's files repeat the same decoder notes
     counts, declared, decoded = _merge(parts, notes)
     notes.insert(len(bag.notes), f"topics: {_topic_summary(parts, counts)}")
     declared = _bag_declared(bag.declared, declared, counts, notes)
     sha = _bag_digest(folder, bag.files)
-    return _episode(result, folder, bag.name, sha, mp, counts, declared, decoded, verify_images, notes)
+    return build_episode(result, folder, bag.name, sha, mp, counts, declared, decoded, verify_images, notes)
 
 
 def _incomplete(folder: Path, key: str, errors: list[Exception]) -> str:
@@ -194,8 +194,8 @@ def _incomplete(folder: Path, key: str, errors: list[Exception]) -> str:
 
 
 def _merge(
-    parts: list[tuple[_Scan, dict[str, tuple[_Topic, list]]]], notes: list[str]
-) -> tuple[dict[str, int], dict[str, int] | None, dict[str, tuple[_Topic, list]]]:
+    parts: list[tuple[McapScan, dict[str, tuple[RawTopic, list]]]], notes: list[str]
+) -> tuple[dict[str, int], dict[str, int] | None, dict[str, tuple[RawTopic, list]]]:
     """The files' messages per topic (by name: channel ids differ between files) in log-time order,
     their counts, and the sum of their statistics records (None when a file has none)."""
     counts: dict[str, int] = {}
@@ -210,7 +210,7 @@ def _merge(
             break
         for t, n in d.items():
             declared[t] = declared.get(t, 0) + n
-    decoded: dict[str, tuple[_Topic, list]] = {}
+    decoded: dict[str, tuple[RawTopic, list]] = {}
     for topic in dict.fromkeys(t for _, dec in parts for t in dec):
         pieces = [dec[topic] for _, dec in parts if topic in dec]
         first = pieces[0][0]
@@ -223,7 +223,7 @@ def _merge(
         order = np.argsort(log_ns, kind="stable")
         if not np.array_equal(order, np.arange(order.size)):
             notes.append(f"topic {topic}: the files' messages overlap in time; merged by log time")
-        merged = _Topic(
+        merged = RawTopic(
             topic,
             first.schema_name,
             first.schema_encoding,
@@ -236,11 +236,11 @@ def _merge(
     return counts, declared, decoded
 
 
-def _topic_summary(parts: list[tuple[_Scan, dict]], counts: dict[str, int]) -> str:
+def _topic_summary(parts: list[tuple[McapScan, dict]], counts: dict[str, int]) -> str:
     schemas: dict[str, str] = {}
     for scan, _ in parts:
         for ch in scan.channels.values():
-            schemas.setdefault(ch.topic, _schema_name(scan, ch))
+            schemas.setdefault(ch.topic, channel_schema_name(scan, ch))
     return ", ".join(f"{t} ({schemas[t]}): {n}" for t, n in counts.items()) or "none"
 
 

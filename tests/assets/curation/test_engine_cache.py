@@ -4,7 +4,7 @@ import numpy as np
 
 from assets.curation.backend import JudgeAnswer, JudgeRequest
 from assets.curation.cache import AnswerCache
-from assets.curation.engine import EngineConfig, EpisodeAnswers, RunStats, _Decoded, _infer, _Loaded
+from assets.curation.engine import DecodedEpisode, EngineConfig, EpisodeAnswers, LoadedEpisode, RunStats, infer_stage
 from assets.curation.queries import LIBRARY
 
 
@@ -23,8 +23,10 @@ class CountingBackend:
 def _item():
     cond = LIBRARY["task_success"]
     req = JudgeRequest(cond.question, "yesno", "push the red cube", "stream", [np.zeros((4, 4, 3), np.uint8)], {})
-    loaded = _Loaded(None, np.array([0, 3]), np.zeros((2, 1)), np.zeros(2), "h", EpisodeAnswers("r/e", [0, 3], "h"))
-    return _Decoded(loaded, [(cond, req)])
+    loaded = LoadedEpisode(
+        None, np.array([0, 3]), np.zeros((2, 1)), np.zeros(2), "h", EpisodeAnswers("r/e", [0, 3], "h")
+    )
+    return DecodedEpisode(loaded, [(cond, req)])
 
 
 def test_second_run_makes_no_backend_call_with_a_fresh_empty_file_cache(tmp_path):
@@ -32,8 +34,8 @@ def test_second_run_makes_no_backend_call_with_a_fresh_empty_file_cache(tmp_path
     cache = AnswerCache(tmp_path / "answers.sqlite")
     assert len(cache) == 0  # empty: falsy, yet it must be the cache the engine uses
     first, again = RunStats(), RunStats()
-    _infer(_item(), backend, cache, first)
-    _infer(_item(), backend, AnswerCache(tmp_path / "answers.sqlite"), again)
+    infer_stage(_item(), backend, cache, first)
+    infer_stage(_item(), backend, AnswerCache(tmp_path / "answers.sqlite"), again)
     assert (first.backend_calls, first.cache_hits) == (1, 0)
     assert (again.backend_calls, again.cache_hits) == (0, 1)
     assert backend.calls == 1
