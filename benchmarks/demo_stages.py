@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipelines.app.cli import _setup_env
+from pipelines.app.cli import setup_env
 from pipelines.app.demo import execute_demo
 
 BUDGET_S = 600.0  # the demo's budget: the whole graph within 10 minutes on 2 cores
@@ -31,7 +31,7 @@ def main() -> int:
     ap.add_argument("--keep", action="store_true", help="keep the temporary data folder (its path is printed)")
     ap.add_argument("--json", default=None, help="also write the JSON here")
     args = ap.parse_args()
-    _setup_env()
+    setup_env()
     tmp = Path(tempfile.mkdtemp(prefix="xembody_demo_bench_"))
     load_before = os.getloadavg()  # 2 cores: another job's load doubles every figure
     t0 = time.perf_counter()

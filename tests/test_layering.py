@@ -174,19 +174,7 @@ def test_layer_checker_finds_an_upward_import():
 # Private imports still pending in files that other people are editing right now: (importing module,
 # private name). Each is to be renamed in its home module and dropped from here; a test below fails
 # once an entry is no longer needed, so that the list only shrinks.
-KNOWN_PENDING = {
-    # assets/readers/rlds.py imports these from assets/readers/rlds_meta.py
-    ("assets.readers.rlds", "_declared_shard_length"),
-    ("assets.readers.rlds", "_episode_rate"),
-    ("assets.readers.rlds", "_metadata"),
-    ("assets.readers.rlds", "_MetadataError"),
-    ("assets.readers.rlds", "_no_rate_detail"),
-    ("assets.readers.rlds", "_positive"),
-    ("assets.readers.rlds", "_Shard"),
-    ("assets.readers.rlds", "_shard"),
-    # benchmarks/demo_stages.py imports pipelines' CLI environment set-up (pipelines/app/cli.py)
-    ("benchmarks.demo_stages", "_setup_env"),
-}
+KNOWN_PENDING: set[tuple[str, str]] = set()  # none left: a private name used across modules gets a public name
 
 
 def _is_private(name: str) -> bool:

@@ -41,14 +41,14 @@ import numpy as np
 
 from assets.core.types import RawEpisode, ReadResult, SourceProblem, TimedArray, TimedImages
 from assets.readers.rlds_meta import (
-    _declared_shard_length,
-    _episode_rate,
-    _metadata,
-    _MetadataError,
-    _no_rate_detail,
-    _positive,
-    _Shard,
-    _shard,
+    MetadataError,
+    ShardMeta,
+    declared_shard_length,
+    episode_rate,
+    no_rate_detail,
+    positive_rate,
+    read_metadata,
+    shard_meta,
 )
 from assets.readers.tf_example import ExampleError, FeatureValue, parse_example
 from assets.readers.tfrecord import TFRecordError, count_records, iter_records
@@ -129,7 +129,7 @@ def read_rlds(
     Raises:
         ValueError: ``control_rate_hz`` is not a positive number.
     """
-    if control_rate_hz is not None and not _positive(control_rate_hz):
+    if control_rate_hz is not None and not positive_rate(control_rate_hz):
         raise ValueError(f"control_rate_hz must be a positive number, got {control_rate_hz!r}")
     path = Path(path)
     result = ReadResult()
@@ -138,12 +138,12 @@ def read_rlds(
     if path.stat().st_size == 0:
         return _with_problem(result, path, "empty_file", f"{path}: empty file")
     try:
-        features, info, extra = _metadata(path)
-        shard = _shard(path, features, info, extra, control_rate_hz, robot, check_images)
-    except _MetadataError as exc:
+        features, info, extra = read_metadata(path)
+        shard = shard_meta(path, features, info, extra, control_rate_hz, robot, check_images)
+    except MetadataError as exc:
         result.problems.append(ShardProblem(path, None, "bad_metadata", str(exc), shard_episode_keys(path)))
         return result
-    declared = _declared_shard_length(info, path)
+    declared = declared_shard_length(info, path)
     progress = _Progress()
     try:
         _read_records(shard, check_crc, result, progress)
@@ -161,7 +161,7 @@ def read_rlds(
                 f"in this shard, the file holds {progress.records} records",
             )
     if progress.no_rate:
-        detail = _no_rate_detail(shard, len(progress.no_rate))
+        detail = no_rate_detail(shard, len(progress.no_rate))
         result.problems.append(ShardProblem(path, None, "no_control_rate", detail, tuple(progress.no_rate)))
     return result
 
@@ -184,7 +184,7 @@ def _with_problem(result: ReadResult, path: Path, reason: str, detail: str, key:
     return result
 
 
-def _read_records(shard: _Shard, check_crc: bool, result: ReadResult, progress: _Progress) -> None:
+def _read_records(shard: ShardMeta, check_crc: bool, result: ReadResult, progress: _Progress) -> None:
     """One episode (or one problem) per record, a record with a bad payload CRC included;
     framing errors raise ``TFRecordError`` (``progress`` says how far it got)."""
     path = shard.path
@@ -224,12 +224,12 @@ class _ShapeError(ValueError):
     pass
 
 
-def _episode(shard: _Shard, key: str, ex: ExampleDict) -> RawEpisode | SourceProblem | None:
+def _episode(shard: ShardMeta, key: str, ex: ExampleDict) -> RawEpisode | SourceProblem | None:
     """The record's episode, or the problem that keeps it out; None: no control rate for it."""
     path, src = shard.path, f"{shard.path} [{key}]"
     notes = list(shard.notes)
     meta = {k[len(METADATA_PREFIX) :]: v for k, v in ex.items() if k.startswith(METADATA_PREFIX)}
-    rate = _episode_rate(shard, meta, notes)
+    rate = episode_rate(shard, meta, notes)
     if rate is None:
         return None
     if STATE_KEY not in ex and ACTION_KEY not in ex:
@@ -367,7 +367,7 @@ def _is_camera(k: str, shapes: dict) -> bool:
 
 
 def _cameras(
-    ex: ExampleDict, t_ns: np.ndarray, shard: _Shard, meta: dict, notes: list[str], src: str
+    ex: ExampleDict, t_ns: np.ndarray, shard: ShardMeta, meta: dict, notes: list[str], src: str
 ) -> dict[str, TimedImages]:
     images: dict[str, TimedImages] = {}
     for k in sorted(ex):

@@ -3,10 +3,10 @@
 Beside a shard, ``features.json`` gives the per-step shape and kind of each flattened feature
 key (``step_shapes``), ``dataset_info.json`` names the dataset (``KNOWN_DATASETS``: robot,
 action convention, published rate) and its shard lengths, and ``dataset_info.json`` or TFDS's
-``metadata.json`` may record the control rate under one of ``RATE_KEYS``. ``_shard`` gathers
-what every episode of one file shares (``_Shard``); ``_episode_rate`` resolves an episode's
+``metadata.json`` may record the control rate under one of ``RATE_KEYS``. ``shard_meta`` gathers
+what every episode of one file shares (``ShardMeta``); ``episode_rate`` resolves an episode's
 rate: its own ``episode_metadata/<key>``, else the dataset's recorded rate, else the caller's
-``--control-rate``, else none (``_no_rate_detail``: the ``no_control_rate`` message). A rate is
+``--control-rate``, else none (``no_rate_detail``: the ``no_control_rate`` message). A rate is
 never taken from ``KNOWN_DATASETS``: its published rate is only a hint.
 """
 
@@ -104,7 +104,7 @@ def _leaf_shape(node: dict) -> dict:
 
 
 @dataclass(frozen=True)
-class _Shard:
+class ShardMeta:
     """What every episode of one file shares."""
 
     path: Path
@@ -119,7 +119,7 @@ class _Shard:
     check_images: bool
 
 
-class _MetadataError(ValueError):
+class MetadataError(ValueError):
     pass
 
 
@@ -129,7 +129,7 @@ def _load_json(path: Path) -> dict | None:
     return json.loads(path.read_text())
 
 
-def _metadata(path: Path) -> tuple[dict | None, dict, dict]:
+def read_metadata(path: Path) -> tuple[dict | None, dict, dict]:
     """``features.json`` (or None), ``dataset_info.json`` and TFDS's ``metadata.json`` (or {}) beside the shard."""
     try:
         return (
@@ -138,7 +138,7 @@ def _metadata(path: Path) -> tuple[dict | None, dict, dict]:
             _load_json(path.parent / "metadata.json") or {},
         )
     except (json.JSONDecodeError, OSError, UnicodeDecodeError) as exc:
-        raise _MetadataError(
+        raise MetadataError(
             f"{path}: unreadable features.json / dataset_info.json / metadata.json beside it "
             f"({type(exc).__name__}: {exc})"
         ) from exc
@@ -153,16 +153,16 @@ def _recorded_rate(path: Path, files: dict[str, dict]) -> tuple[float, str] | No
         for scope, node in scopes:
             for key in RATE_KEYS:
                 if key in node:
-                    rate = _positive(node[key])
+                    rate = positive_rate(node[key])
                     if rate is None:
-                        raise _MetadataError(
+                        raise MetadataError(
                             f"{path}: {name} beside it records {scope}{key}={node[key]!r}, not a positive rate"
                         )
                     return rate, f"{name} ({scope}{key})"
     return None
 
 
-def _shard(
+def shard_meta(
     path: Path,
     features: dict | None,
     info: dict,
@@ -170,11 +170,11 @@ def _shard(
     control_rate_hz: float | None,
     robot: str | None,
     check_images: bool,
-) -> _Shard:
+) -> ShardMeta:
     try:
         shapes = step_shapes(features) if features else {}
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
-        raise _MetadataError(
+        raise MetadataError(
             f"{path}: unreadable features.json / dataset_info.json beside it ({type(exc).__name__}: {exc})"
         ) from exc
     known = KNOWN_DATASETS.get(str(info.get("name", "")))
@@ -184,7 +184,7 @@ def _shard(
     recorded = _recorded_rate(path, {"dataset_info.json": info, "metadata.json": extra})
     caller = float(control_rate_hz) if control_rate_hz is not None else None
     rate, origin = recorded if recorded else (caller, "--control-rate" if caller else None)
-    return _Shard(
+    return ShardMeta(
         path=path,
         sha256=sha256_file(path),
         shapes=shapes,
@@ -198,7 +198,7 @@ def _shard(
     )
 
 
-def _positive(value) -> float | None:
+def positive_rate(value) -> float | None:
     """``value`` as a positive finite float, else None."""
     try:
         v = float(np.asarray(value, dtype=np.float64).ravel()[0]) if not isinstance(value, str) else float(value)
@@ -207,7 +207,7 @@ def _positive(value) -> float | None:
     return v if np.isfinite(v) and v > 0 else None
 
 
-def _declared_shard_length(info: dict, path: Path) -> int | None:
+def declared_shard_length(info: dict, path: Path) -> int | None:
     """The shard length dataset_info.json declares for this file (split + shard index from its name)."""
     for split in info.get("splits", []):
         tag = f"-{split.get('name')}.tfrecord-"
@@ -224,12 +224,12 @@ def _declared_shard_length(info: dict, path: Path) -> int | None:
 # an episode's control rate
 
 
-def _episode_rate(shard: _Shard, meta: dict[str, FeatureValue], notes: list[str]) -> float | None:
+def episode_rate(shard: ShardMeta, meta: dict[str, FeatureValue], notes: list[str]) -> float | None:
     """The episode's control rate (its own episode_metadata, the dataset's, the caller's), noted; None: none."""
     rate, origin = shard.rate, shard.rate_origin
     for k in RATE_KEYS:
         if k in meta and not isinstance(meta[k], list):
-            own = _positive(meta[k])
+            own = positive_rate(meta[k])
             if own is None:
                 notes.append(f"episode_metadata/{k} is not a positive rate ({np.asarray(meta[k]).tolist()!r}); ignored")
                 continue
@@ -249,7 +249,7 @@ def _episode_rate(shard: _Shard, meta: dict[str, FeatureValue], notes: list[str]
     return rate
 
 
-def _no_rate_detail(shard: _Shard, n: int) -> str:
+def no_rate_detail(shard: ShardMeta, n: int) -> str:
     hint = f"; {shard.known.rate_hint}" if shard.known else ""
     return (
         f"{shard.path}: no control rate for {n} episode(s), so no timestamps: the dataset records none "

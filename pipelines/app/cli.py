@@ -28,7 +28,7 @@ EXPECTED_ERRORS = (
 )
 
 
-def _setup_env() -> None:
+def setup_env() -> None:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per stage is ours to draw
@@ -298,7 +298,7 @@ def _data_and_profile(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _setup_env()
+    setup_env()
     args = build_parser().parse_args(argv)
     try:
         for f in args.robots_files:
