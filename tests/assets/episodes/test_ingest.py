@@ -184,6 +184,7 @@ def test_undecodable_frames_are_quarantined_not_crashed_on(tmp_path, monkeypatch
 
 
 @pytest.mark.shared
+@pytest.mark.slow
 def test_real_bridge_rlds_ingests_to_lerobot_and_lerobot_edits_it(tmp_path, shared_data):
     import subprocess
     import sys
@@ -225,6 +226,7 @@ def test_real_bridge_rlds_ingests_to_lerobot_and_lerobot_edits_it(tmp_path, shar
     assert edited["total_episodes"] == 23 and edited["total_frames"] == 230
 
 
+@pytest.mark.slow
 def test_a_real_kill_mid_write_leaves_nothing_visible_and_the_next_run_completes(tiny_dataset, tmp_path):
     import os
     import signal

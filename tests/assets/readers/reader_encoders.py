@@ -3,7 +3,9 @@
 - ``write_tfrecord``: TFRecord framing with both masked CRC32Cs;
 - ``encode_example``: a ``tf.train.Example`` through the package's protobuf classes;
 - ``STANDARD_MSGDEFS``: ROS 2 message definitions (``ros2msg`` text) of the standard messages,
-  for ``mcap_ros2.writer.Writer.register_msgdef``.
+  for ``mcap_ros2.writer.Writer.register_msgdef``;
+- ``MAPPING_YAML``: a topic mapping for the bag ``test_ros2_mcap.py`` writes;
+- ``jpeg``, ``noise``: small JPEG frames and random images; ``reasons``: the problem reasons of a read.
 
 Imported by the test modules beside it as ``reader_encoders`` (pytest puts a test file's folder
 on ``sys.path``; the name is unique across tests/).
@@ -11,13 +13,35 @@ on ``sys.path``; the name is unique across tests/).
 
 from __future__ import annotations
 
+import io
 import struct
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
+from assets.core.types import ReadResult
 from assets.readers.tf_example import BytesList, Example, Feature, FloatList, Int64List
 from assets.readers.tfrecord import masked_crc32c
+
+# ---------------------------------------------------------------------------------------------
+# Images and read results
+
+
+def jpeg(value: int | np.ndarray, size: int = 16) -> bytes:
+    img = value if isinstance(value, np.ndarray) else np.full((size, size, 3), value, np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG", quality=90)
+    return buf.getvalue()
+
+
+def noise(seed: int, size: int = 16) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 255, (size, size, 3), dtype=np.uint8)
+
+
+def reasons(res: ReadResult) -> list[str]:
+    return [p.reason for p in res.problems]
+
 
 # ---------------------------------------------------------------------------------------------
 # TFRecord / tf.train.Example
@@ -111,3 +135,21 @@ STANDARD_MSGDEFS: dict[str, str] = {
         ("std_msgs/MultiArrayDimension", "string label\nuint32 size\nuint32 stride"),
     ),
 }
+
+
+# ---------------------------------------------------------------------------------------------
+# A topic mapping for the bag test_ros2_mcap.py writes
+
+MAPPING_YAML = """
+robot: xarm7
+control_rate_hz: 10
+action_convention: joint_position
+topics:
+  /joint_states: {feature: observation.state, fields: [position]}
+  /joint_command: {feature: action, joints: [j1, j2, j3]}
+  /wrist/image/compressed: {feature: observation.images.wrist}
+  /top/image_raw: {feature: observation.images.top}
+  /tf: {feature: ee_pose, child_frame: tool0}
+  /ee_pose: {feature: extras.pose_topic}
+  /instruction: {feature: instruction}
+"""

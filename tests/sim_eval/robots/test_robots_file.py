@@ -191,6 +191,7 @@ def _xembody(*args: str, env=None) -> subprocess.CompletedProcess:
     )
 
 
+@pytest.mark.slow
 def test_cli_lists_checks_and_validates_a_robot_that_exists_only_in_a_file(tmp_path):
     f = write(tmp_path, UR3)
     listed = _xembody("robots", "--robots", str(f))
