@@ -120,7 +120,8 @@ def test_sensor_ingests_new_recordings_once_quarantines_the_bad_one_and_retrains
         by_job.setdefault(r.job_name, []).append(r)
     assert [r.tags["xembody/inbox_name"] for r in by_job[INBOX_JOB]] == ["pepper_arm-pull-0000.mcap"]
     (retrain,) = by_job[MAIN_JOB]
-    assert retrain.tags == {"xembody/trigger": "inbox", "xembody/inbox_episodes": "2"}
+    assert retrain.tags == {"xembody/trigger": "inbox", "xembody/preset": "demo", "xembody/inbox_episodes": "2"}
+    assert retrain.run_config == {"resources": {"training": {"config": {"preset": "demo"}}}}  # the preset by name
     assert retrain.run_key.startswith("inbox-retrain-1-")
     cur = InboxCursor.from_json(third.cursor)
     assert cur.pending_episodes == 0 and cur.retrains == 1 and len(cur.requested) == 4
@@ -190,7 +191,7 @@ def test_rebuild_schedule_skips_until_a_recording_arrives_after_the_last_main_ru
     instance.add_dynamic_partitions("inbox", [req.partition_key])
     assert materialize([inbox_recordings], partition_key=req.partition_key, resources=res, instance=instance).success
     (run,) = tick().run_requests
-    assert run.tags["xembody/trigger"] == "schedule"
+    assert run.tags["xembody/trigger"] == "schedule" and run.tags["xembody/preset"] == "full"
     instance.add_run(DagsterRun(job_name=MAIN_JOB, run_id=str(uuid.uuid4()), status=DagsterRunStatus.SUCCESS))
     assert tick().skip_message == "no recording arrived since the last rebuild"
 
