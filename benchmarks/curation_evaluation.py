@@ -19,9 +19,10 @@ import time
 from pathlib import Path
 
 from assets.curation.engine import EngineConfig, list_episodes
+from assets.curation.sampling import LAYOUTS
 from assets.windows.splits import SplitConfig, assign_splits
 from models.judge.evaluation import evaluate, f1_plot
-from models.judge.training import episode_labels, judge_share, train_judge
+from models.judge.training import EVAL_FRAMES, episode_labels, judge_share, train_judge
 from pipelines.app.cli_curation import dataset_dirs
 
 
@@ -29,8 +30,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, help="a folder of ingested LeRobot datasets")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--frames", type=int, nargs="+", default=[2, 4, 6, 8, 10])
-    ap.add_argument("--layouts", nargs="+", default=["tile", "stream"])
+    ap.add_argument("--frames", type=int, nargs="+", default=list(EVAL_FRAMES))
+    ap.add_argument("--layouts", nargs="+", default=list(LAYOUTS))
     ap.add_argument("--no-baselines", action="store_true")
     args = ap.parse_args()
     out = Path(args.out)

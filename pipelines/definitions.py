@@ -62,7 +62,7 @@ from pipelines.defs.prepare import (
     windows_normalize_finite,
 )
 from pipelines.defs.report import experiment_report
-from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource, executor_def
+from pipelines.defs.resources import MlflowResource, ProjectResource, executor_def, project_resources
 from pipelines.defs.validate import recorded_validation
 
 RECORDINGS_JOB = "xembody_recordings"
@@ -134,8 +134,10 @@ def default_resources() -> dict:
     if "root" not in mlflow and data and "://" not in data:  # the tracking store lives with local data
         mlflow["root"] = os.path.join(data, "mlflow")
     return {
-        "storage": StorageResource(**_from_env("root", "XEMBODY_DATA"), **_from_env("cache", "XEMBODY_CACHE")),
-        "dataset": DatasetResource(**_from_env("profile", "XEMBODY_PROFILE")),
+        **project_resources(
+            _from_env("root", "XEMBODY_DATA") | _from_env("cache", "XEMBODY_CACHE"),
+            _from_env("profile", "XEMBODY_PROFILE"),
+        ),
         "prepare": PrepareResource(),
         "training": TrainingResource(**_from_env("preset", "XEMBODY_PRESET")),
         "mlflow": MlflowResource(**mlflow),
@@ -152,11 +154,14 @@ def default_resources() -> dict:
 
 def resources_for(data: str | Path, profile: str, **overrides) -> dict:
     """Every resource pointed at the data folder ``data`` and the dataset ``profile`` (the tracking store
-    and the feature cache inside it), no environment involved; ``overrides`` replace resources by key."""
+    and the feature cache inside it), no environment involved; ``overrides`` replace resources by key (an
+    overridden ``storage`` or ``dataset`` is the one ``project`` nests)."""
     data = str(data)
+    nested = project_resources({"root": data}, {"profile": profile})
+    nested |= {k: overrides.pop(k) for k in ("storage", "dataset") if k in overrides}
     resources = {
-        "storage": StorageResource(root=data),
-        "dataset": DatasetResource(profile=profile),
+        **nested,
+        "project": ProjectResource(storage=nested["storage"], dataset=nested["dataset"]),
         "prepare": PrepareResource(),
         "training": TrainingResource(),
         "mlflow": MlflowResource(root=os.path.join(data, "mlflow")),

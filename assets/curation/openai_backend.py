@@ -23,10 +23,12 @@ import httpx
 
 from assets.curation.backend import BackendError, JudgeAnswer, JudgeRequest, parse_answer
 
+LOCAL_BASE_URL = "http://127.0.0.1:8000/v1"  # `xembody serve-judge` and most local OpenAI-compatible servers
+
 
 @dataclass(frozen=True)
 class OpenAIConfig:
-    base_url: str  # e.g. "http://127.0.0.1:8000/v1"
+    base_url: str  # e.g. LOCAL_BASE_URL
     model: str
     api_key_env: str = "OPENAI_API_KEY"  # unset or empty: no Authorization header (local servers)
     timeout_s: float = 30.0

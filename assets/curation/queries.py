@@ -134,6 +134,16 @@ def question_query(question: str, kind: str = "yesno", predicate: Predicate | No
     return Query(f"question_{slug}", (Condition(f"question_{slug}", question, kind),), predicate or Predicate())
 
 
+@dataclass(frozen=True)
+class OperatorConfig:
+    """An operator and its parameters; its defaults are those of ``xembody query`` and of the Dagster
+    config of ``curated_episodes`` (docs/curation.md)."""
+
+    mode: str = "filter"  # one of MODES
+    tau: float = 0.5  # filter: an episode with score >= tau is kept
+    k: int = 10  # topk: the k best are kept
+
+
 @dataclass
 class Scored:
     """One episode after a query: its score (None where an answer is missing) and why."""
@@ -144,7 +154,9 @@ class Scored:
     reason: str | None = None  # predicate rejection or error
 
 
-def apply_operator(mode: str, scored: list[Scored], tau: float = 0.5, k: int = 10) -> tuple[list[str], dict[str, str]]:
+def apply_operator(
+    mode: str, scored: list[Scored], tau: float = OperatorConfig.tau, k: int = OperatorConfig.k
+) -> tuple[list[str], dict[str, str]]:
     """(kept uids in order, {filtered uid: reason}) of an operator over scored episodes.
 
     An episode without a score is never kept by filter/topk (its reason says why); map (``score``)

@@ -10,6 +10,7 @@ target robot is ever trained on, retrieved from or used for model selection.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,3 +68,33 @@ def assign_splits(episodes: list[tuple[str, str]], cfg: SplitConfig) -> dict[str
             split = "train" if rank < n_train else "val" if rank < n_train + n_val else "test"
             out[uids[i]] = {"split": split, "platform": platform, "robot": robot}
     return out
+
+
+@dataclass(frozen=True)
+class SplitAudit:
+    """What ``audit_splits`` found; ``ok`` when nothing."""
+
+    overlap: int  # episodes listed under two or more splits
+    unassigned: int  # kept episodes with no split
+    not_kept: int  # split entries of episodes that were not kept (quarantined, or gone)
+    unknown_split: int  # entries whose split is not one of SPLITS
+
+    @property
+    def ok(self) -> bool:
+        return self.overlap == self.unassigned == self.not_kept == self.unknown_split == 0
+
+
+def audit_splits(assignments: Iterable[tuple[str, str]], kept: Iterable[str]) -> SplitAudit:
+    """Check (episode uid, split) pairs against the kept episodes: no episode in two splits, every
+    kept episode in one, no entry for an episode that was not kept, and only the splits in SPLITS.
+    (A split file read into one dict cannot list an episode twice; a merged list of pairs can.)"""
+    splits_of: dict[str, set[str]] = {}
+    for uid, split in assignments:
+        splits_of.setdefault(uid, set()).add(split)
+    kept_set, assigned = set(kept), set(splits_of)
+    return SplitAudit(
+        overlap=sum(len(s) > 1 for s in splits_of.values()),
+        unassigned=len(kept_set - assigned),
+        not_kept=len(assigned - kept_set),
+        unknown_split=sum(1 for s in splits_of.values() for x in s if x not in SPLITS),
+    )

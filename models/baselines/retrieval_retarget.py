@@ -1,8 +1,8 @@
 """A training-free cross-embodiment baseline: retrieve a source experience, retarget it in Drake.
 
 For a query window on a target robot we score every source-platform train window by
-``S_i = alpha cos(q, q_i) - beta |x - x_i| + gamma cos(b, b_i)`` — instruction (bag of words),
-tool position relative to the robot's reach, and embodiment descriptor — and map the action
+``S_i = w_language cos(q, q_i) - w_position |x - x_i| + w_embodiment cos(b, b_i)`` — instruction
+(bag of words), tool position relative to the robot's reach, and embodiment descriptor — and map the action
 chunk of the best item onto the target through end-effector space (``sim_eval.retarget``),
 repaired to the target's limits. With the compatibility gate on, the best of the top-k whose
 retargeted motion validates in Drake is used instead (a hard, kinematic version of the
@@ -34,9 +34,10 @@ _WORD = re.compile(r"[a-z]+")
 
 @dataclass(frozen=True)
 class RetrievalConfig:
-    alpha: float = 1.0  # instruction similarity
-    beta: float = 0.5  # tool-position similarity
-    gamma: float = 0.5  # embodiment similarity (0: not embodiment-aware)
+    # Weights of the score (not RAVLAConfig's α β γ, which weigh vision, language and embodiment features).
+    w_language: float = 1.0  # instruction similarity (bag of words)
+    w_position: float = 0.5  # tool-position similarity (minus the distance)
+    w_embodiment: float = 0.5  # embodiment-descriptor similarity (0: not embodiment-aware)
     top_k: int = 5
     memory_stride: int = 4
     memory_fraction: float = 0.8  # each seed retrieves from a random 80 % of the memory bank
@@ -125,7 +126,7 @@ def scores(q: Item, memory: list[Item], cfg: RetrievalConfig) -> np.ndarray:
     P = np.stack([m.pos for m in memory])
     E = np.stack([m.emb for m in memory])
     pos_sim = -np.linalg.norm(P - q.pos, axis=1)  # closer tool positions score higher
-    return cfg.alpha * (T @ q.text) + cfg.beta * pos_sim + cfg.gamma * (E @ q.emb)
+    return cfg.w_language * (T @ q.text) + cfg.w_position * pos_sim + cfg.w_embodiment * (E @ q.emb)
 
 
 def _chunk(e: EpisodeArrays, start: int, wcfg: WindowConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -202,43 +202,39 @@ def promote_if_better(
     rate_name: str = "drake/executable_rate",
 ) -> PromotionDecision:
     """Give ``run_id`` the `champion` alias only if its actions are executable enough on the target
-    robot *and* its target metric beats the current champion's. The alias never moves otherwise."""
+    robot *and* its target metric beats the current champion's (``champion.alias_verdict`` decides);
+    the alias never moves otherwise."""
     from mlflow.exceptions import MlflowException
 
-    if not np.isfinite(executable_rate) or executable_rate < min_executable_rate:
-        return PromotionDecision(False, f"{rate_name} {executable_rate:.3f} < required {min_executable_rate:.3f}")
+    from models.experiment.champion import alias_verdict, gate_passes
+
+    if not gate_passes(executable_rate, min_executable_rate):  # decided without asking the store
+        verdict = alias_verdict(run_id, executable_rate, min_executable_rate, None, rate_name=rate_name)
+        return PromotionDecision(False, verdict.reason)
     mine = cl.get_run(run_id).data.metrics.get(metric)
-    if mine is None or not np.isfinite(mine):
-        return PromotionDecision(False, f"run {run_id} has no finite '{metric}' metric")
-    current = None
     try:
         current = cl.get_model_version_by_alias(model_name, CHAMPION)
     except MlflowException:
         current = None
-    if current is not None:
-        theirs = cl.get_run(current.run_id).data.metrics.get(metric)
-        if theirs is not None:
-            better = mine < theirs if lower_is_better else mine > theirs
-            if not better:
-                return PromotionDecision(
-                    False,
-                    f"{metric} {mine:.4f} does not beat champion v{current.version} ({theirs:.4f})",
-                    previous=current.version,
-                )
+    theirs = cl.get_run(current.run_id).data.metrics.get(metric) if current is not None else None
+    previous = current.version if current is not None else None
+    verdict = alias_verdict(
+        run_id, executable_rate, min_executable_rate, mine, previous, theirs, metric, lower_is_better, rate_name
+    )
+    if not verdict.move:
+        # A candidate without a finite metric is turned away before the champion is named.
+        named = previous if mine is not None and np.isfinite(mine) else None
+        return PromotionDecision(False, verdict.reason, previous=named)
     version = register_version(cl, model_name, run_id, artifact_path)
     cl.set_registered_model_alias(model_name, CHAMPION, version)
-    return PromotionDecision(
-        True,
-        f"{metric} {mine:.4f}, executable rate {executable_rate:.3f}",
-        version,
-        current.version if current is not None else None,
-    )
+    return PromotionDecision(True, verdict.reason, version, previous)
 
 
 POLICY_TAG = "xembody.kind"
 METHOD_TAG = "xembody.method"
 TABLE_TAG = "xembody.table"  # "baselines" | "ablations" | "both"
 SEED_TAG = "xembody.seed"
+REFERENCE_TAG = "xembody.reference"  # "reference" (nothing learned) or "bound" (sees the truth): never best or champion
 PROPOSED = "Proposed Method"
 
 

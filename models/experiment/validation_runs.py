@@ -6,12 +6,20 @@ prepared episodes' feature columns, and logs what the validation found to a trac
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 
 from assets.core.feature_keys import ACTION, OBS_STATE
 from models.experiment import tracking as T
 from models.experiment.reports import validation_metrics, validation_plot
-from sim_eval.replay import episode_summary, replay_ee_states, state_is_ee_pose, unregistered_reason, validate_episode
+from sim_eval.replay import (
+    episode_summary,
+    replay_ee_states,
+    replay_metrics,
+    state_is_ee_pose,
+    unregistered_reason,
+    validate_episode,
+)
 from sim_eval.robots.registry import robot_names
 from sim_eval.validation import ValidationResult, validate_chunk
 
@@ -39,6 +47,53 @@ def validate_recordings(
         results.setdefault(e.robot, []).extend(rs)
         per_episode[e.uid] = episode_summary(rs) | ({"replay": replay} if replay else {})
     return results, per_episode, skipped
+
+
+RECORDED_VALIDATION_FILE = "recorded_validation.json"
+
+
+@dataclass(frozen=True)
+class RecordedValidation:
+    """What ``log_recorded_validation`` found and logged."""
+
+    run_id: str  # the MLflow run
+    metrics: dict[str, float]
+    report: dict  # the run's JSON artifact: dataset version, chunk size, metrics, episodes, skipped
+    robots: tuple[str, ...]  # the robots validated
+
+    @property
+    def skipped(self) -> dict[str, str]:
+        return self.report["skipped"]
+
+
+def log_recorded_validation(
+    cl,
+    experiment_id: str,
+    run_name: str,
+    episodes: Iterable,
+    chunk_size: int,
+    dataset_version: str,
+    tags: Mapping[str, str] | None = None,
+) -> RecordedValidation:
+    """Replay every episode's recorded actions on its robot in Drake (``validate_recordings``, chunks of
+    ``chunk_size``) and log one MLflow run (kind ``recorded_validation``): the metrics, the report as
+    ``recorded_validation.json`` and the plot as ``recorded_validation.png``."""
+    results, per_episode, skipped = validate_recordings(episodes, chunk_size)
+    metrics = validation_metrics(results) | replay_metrics(per_episode)
+    report = {
+        "dataset_version": dataset_version,
+        "chunk_size": chunk_size,
+        "metrics": metrics,
+        "episodes": per_episode,
+        "skipped": skipped,
+    }
+    run_tags = {T.POLICY_TAG: "recorded_validation", "xembody.dataset_version": dataset_version, **(tags or {})}
+    with T.tracked_run(cl, experiment_id, run_name, run_tags) as rid:
+        T.log_metrics(cl, rid, metrics)
+        T.log_json_artifact(cl, rid, report, RECORDED_VALIDATION_FILE)
+        plot = validation_plot(results, "Recorded actions replayed in Drake")
+        T.log_figure(cl, rid, plot, "recorded_validation.png")
+    return RecordedValidation(rid, metrics, report, tuple(results))
 
 
 def validate_policy_run(cl, run_id: str) -> dict[str, float]:

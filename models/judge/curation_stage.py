@@ -13,6 +13,7 @@ from assets.curation.backend import Backend
 from assets.curation.cache import AnswerCache
 from assets.curation.engine import EngineConfig, EpisodeAnswers, EpisodeRef, run_query
 from assets.curation.mask import build_mask, prompt_hash
+from assets.curation.openai_backend import OpenAIConfig
 from assets.curation.queries import Condition, Predicate, Query, builtin_query, question_query
 
 CURATION_EXPERIMENT = "curation"
@@ -24,10 +25,10 @@ def make_backend(
     judge_dir: Path | None,
     base_url: str = "",
     model: str = "",
-    api_key_env: str = "OPENAI_API_KEY",
-    timeout_s: float = 30.0,
-    max_retries: int = 3,
-    concurrency: int = 4,
+    api_key_env: str = OpenAIConfig.api_key_env,
+    timeout_s: float = OpenAIConfig.timeout_s,
+    max_retries: int = OpenAIConfig.max_retries,
+    concurrency: int = OpenAIConfig.max_concurrency,
 ) -> Backend:
     """``embedded`` (the trained judge in ``judge_dir``) or ``openai`` (an OpenAI-compatible server)."""
     if kind == "embedded":
@@ -37,7 +38,7 @@ def make_backend(
             raise ValueError("the embedded backend needs a trained judge folder")
         return EmbeddedJudge.load(judge_dir)
     if kind == "openai":
-        from assets.curation.openai_backend import OpenAIBackend, OpenAIConfig
+        from assets.curation.openai_backend import OpenAIBackend
 
         if not model:
             raise ValueError("the openai backend needs a model name (--model / curation.model)")

@@ -86,13 +86,14 @@ def evaluate(
         out["calibration"][f"residual/n{n}"] = binary_metrics(
             miscal, np.nan_to_num(res, nan=0.0) > trained.residual_threshold
         )
-        if encoder is not None and share_failed.any():
+        if encoder is not None and (share_failed.any() or share_miscal.any()):  # positives to rank by
             share_emb = []
             for r in share_refs:
                 item = load_stage(r, EngineConfig(frames=n))
                 share_emb.append(encoder.encode(read_tick_frames(r.dataset_dir, r.episode_index, item.ticks)).mean(0))
             share_emb = np.stack(share_emb)
-            out["failure"][f"vectordb/n{n}"] = topk_baseline(np.stack(emb), share_emb[share_failed], failed)
+            if share_failed.any():
+                out["failure"][f"vectordb/n{n}"] = topk_baseline(np.stack(emb), share_emb[share_failed], failed)
             if share_miscal.any():
                 out["calibration"][f"vectordb/n{n}"] = topk_baseline(np.stack(emb), share_emb[share_miscal], miscal)
         if progress is not None:

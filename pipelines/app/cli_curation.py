@@ -51,7 +51,13 @@ def cmd_query(args: argparse.Namespace) -> int:
     query = resolve_query(args.question, pred)
     judge = _judge_dir(args)
     backend = make_backend(
-        args.backend, judge, args.base_url, args.model or "", concurrency=args.concurrency, timeout_s=args.timeout
+        args.backend,
+        judge,
+        args.base_url,
+        args.model or "",
+        timeout_s=args.timeout,
+        max_retries=args.retries,
+        concurrency=args.concurrency,
     )
     cfg = EngineConfig(
         frames=args.frames, layout=args.layout, concurrency=args.concurrency, residual_threshold=_threshold(judge)
@@ -93,19 +99,31 @@ def cmd_serve_judge(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub, data_and_profile) -> None:
+    from assets.curation.engine import EngineConfig
+    from assets.curation.openai_backend import LOCAL_BASE_URL, OpenAIConfig
+    from assets.curation.queries import MODES, OperatorConfig
+    from assets.curation.sampling import LAYOUTS
+
+    op, engine = OperatorConfig(), EngineConfig()
     q = sub.add_parser("query", help="ask a question of every episode of a dataset (filter, score, sort, top-k)")
     q.add_argument("dataset", help="a LeRobot dataset folder, or a folder of them (e.g. data/prepared/small/synced)")
     q.add_argument("question", help="a built-in query (clean, quality, task_success, calibration_correct, ...) or text")
-    q.add_argument("--mode", choices=["filter", "score", "sort", "topk"], default="filter")
-    q.add_argument("--tau", type=float, default=0.5, help="filter threshold on the score (default 0.5)")
-    q.add_argument("--k", type=int, default=10, help="top-k (default 10)")
-    q.add_argument("--frames", type=int, default=6, help="frames sampled per episode (default 6)")
-    q.add_argument("--layout", choices=["tile", "stream"], default="tile")
+    q.add_argument("--mode", choices=list(MODES), default=op.mode)
+    q.add_argument("--tau", type=float, default=op.tau, help=f"filter threshold on the score (default {op.tau})")
+    q.add_argument("--k", type=int, default=op.k, help=f"topk: the k best are kept (default {op.k})")
+    q.add_argument(
+        "--frames", type=int, default=engine.frames, help=f"frames sampled per episode (default {engine.frames})"
+    )
+    q.add_argument("--layout", choices=list(LAYOUTS), default=engine.layout)
     q.add_argument("--backend", choices=["embedded", "openai"], default="embedded")
-    q.add_argument("--base-url", default=os.environ.get("OPENAI_BASE_URL", "http://127.0.0.1:8000/v1"))
+    q.add_argument("--base-url", default=os.environ.get("OPENAI_BASE_URL", LOCAL_BASE_URL))
     q.add_argument("--model", default=None, help="model name on the OpenAI-compatible server")
-    q.add_argument("--timeout", type=float, default=30.0, help="seconds per backend call")
-    q.add_argument("--concurrency", type=int, default=2, help="backend calls in flight")
+    for flag, kind, default, what in (
+        ("--timeout", float, OpenAIConfig.timeout_s, "seconds per backend call"),
+        ("--retries", int, OpenAIConfig.max_retries, "retries of a failed backend call"),
+        ("--concurrency", int, engine.concurrency, "backend calls in flight"),
+    ):
+        q.add_argument(flag, type=kind, default=default, help=f"{what} (default {default:g})")
     q.add_argument(
         "--only",
         nargs="*",

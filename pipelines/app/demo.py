@@ -26,6 +26,8 @@ from dagster import DagsterInstance, logger
 from tqdm import tqdm
 
 from assets.core.store import DEFAULT_DATA_ROOT
+from assets.curation.engine import EngineConfig
+from assets.curation.sampling import LAYOUTS
 from assets.generator.profiles import DEFAULT_PROFILE, get_profile
 from models.experiment.tracking import PROPOSED
 from sim_eval.robots.registry import get_spec
@@ -98,7 +100,7 @@ def default_dagster_home(data: Path) -> Path:
 DEMO_PRESET = "demo"
 # The demo evaluates the judge at one frame count (both layouts) against the random baselines; the
 # sweep n = 2..10 with the embedding top-k baseline is the asset's default (docs/curation.md).
-DEMO_EVALUATION = {"frames": [6], "layouts": ["tile", "stream"], "baselines": False}
+DEMO_EVALUATION = {"frames": [EngineConfig.frames], "layouts": list(LAYOUTS), "baselines": False}
 # tiny's labelled share (2 episodes) holds one class only, too few to train the judge's success head: the tiny
 # demo curates by the deterministic calibration verdict (as tests/pipelines/test_definitions.py does).
 PROFILE_OPS = {"tiny": {"semantic_scores": {"config": {"query": "calibration_correct"}}}}

@@ -54,7 +54,7 @@ from assets.episodes.inbox import (
 )
 from assets.episodes.ingest import REPORT_FILE, IngestConfig
 from models.experiment.presets import get_preset
-from pipelines.defs.resources import DatasetResource, StorageResource
+from pipelines.defs.resources import ProjectResource, StorageResource
 
 if TYPE_CHECKING:  # what define_asset_job returns
     from dagster._core.definitions.unresolved_asset_job_definition import UnresolvedAssetJobDefinition
@@ -108,9 +108,9 @@ def preset_run_config(preset: str) -> dict:
     return {"resources": {"training": {"config": {"preset": get_preset(preset).name}}}}
 
 
-def inbox_out_root(storage: StorageResource, dataset: DatasetResource) -> Path:
+def inbox_out_root(project: ProjectResource) -> Path:
     """Where inbox partitions are ingested: ``<data>/prepared/<profile>/inbox/<key>/``."""
-    return storage.path("prepared", dataset.get().name, "inbox")
+    return project.storage.path("prepared", project.profile().name, "inbox")
 
 
 @asset(
@@ -129,11 +129,11 @@ def inbox_out_root(storage: StorageResource, dataset: DatasetResource) -> Path:
     "a recording with nothing kept is moved to <inbox>/quarantine/<key>/ with its report.",
 )
 def inbox_recordings(
-    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, inbox: InboxResource
+    context: AssetExecutionContext, project: ProjectResource, inbox: InboxResource
 ) -> MaterializeResult:
     key = context.partition_key
     res = ingest_recording(
-        inbox.path(storage), key, inbox_out_root(storage, dataset), inbox.ingest_config(), context.log.debug
+        inbox.path(project.storage), key, inbox_out_root(project), inbox.ingest_config(), context.log.debug
     )
     if not res.accepted:
         context.log.warning(f"inbox recording {key} quarantined ({res.reasons}): moved to {res.source}")

@@ -3,7 +3,6 @@
 from dagster import (
     AllPartitionMapping,
     AssetCheckResult,
-    AssetCheckSeverity,
     AssetDep,
     AssetExecutionContext,
     AssetSelection,
@@ -14,15 +13,15 @@ from dagster import (
     MetadataValue,
     StaticPartitionsDefinition,
     asset,
-    asset_check,
 )
 from pydantic import Field
 
 from assets.episodes.inbox import accepted_recordings, with_inbox_settings
 from assets.episodes.ingest import REPORT_FILE, IngestConfig, ingest
 from assets.generator.build import generate_robot, robot_dir, verify_manifest
+from pipelines.defs.common import blocking_check, check_result
 from pipelines.defs.inbox import inbox_out_root, inbox_recordings
-from pipelines.defs.resources import DatasetResource, StorageResource, prepared, publish
+from pipelines.defs.resources import ProjectResource
 from sim_eval.robots.registry import builtin_robot_names
 
 robot_partitions = StaticPartitionsDefinition(builtin_robot_names())
@@ -35,10 +34,8 @@ robot_partitions = StaticPartitionsDefinition(builtin_robot_names())
     "experts with labelled defects. Partitioned by robot.",
     kinds={"python", "mcap"},
 )
-def raw_recordings(
-    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource
-) -> MaterializeResult:
-    profile = dataset.get()
+def raw_recordings(context: AssetExecutionContext, project: ProjectResource) -> MaterializeResult:
+    profile, storage = project.profile(), project.storage
     robot = context.partition_key
     if robot not in profile.robots:
         context.log.info(f"profile '{profile.name}' has no episodes for {robot}; nothing to generate")
@@ -62,11 +59,9 @@ def raw_recordings(
     )
 
 
-@asset_check(
-    asset=raw_recordings, blocking=True, description="Every file in the manifest exists and hashes as recorded."
-)
-def recordings_match_manifest(context, storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    profile = dataset.get()
+@blocking_check(raw_recordings, "Every file in the manifest exists and hashes as recorded.")
+def recordings_match_manifest(context, project: ProjectResource) -> AssetCheckResult:
+    profile, storage = project.profile(), project.storage
     robot = context.partition_key if context.has_partition_key else None
     robots = [robot] if robot else list(profile.robots)
     robots = [r for r in robots if r in profile.robots]  # a robot outside the profile has no files
@@ -76,11 +71,7 @@ def recordings_match_manifest(context, storage: StorageResource, dataset: Datase
         checked, problems = verify_manifest(robot_dir(storage.path("recordings"), profile, r))
         n += checked
         bad += problems
-    return AssetCheckResult(
-        passed=not bad,
-        severity=AssetCheckSeverity.ERROR,
-        metadata={"files_checked": n, "mismatched": MetadataValue.json(bad[:50])},
-    )
+    return check_result(not bad, files_checked=n, mismatched=bad[:50])
 
 
 class SyncConfig(Config):
@@ -118,16 +109,14 @@ class SyncConfig(Config):
     "control ticks and quality-gated; kept episodes written as LeRobot v3.0 datasets (one per robot), "
     "quarantined ones listed with the reason.",
 )
-def synced_episodes(
-    context: AssetExecutionContext, config: SyncConfig, storage: StorageResource, dataset: DatasetResource
-) -> MaterializeResult:
-    src = storage.pull("recordings", dataset.get().name)  # an object-store root: into the local cache
-    out = prepared(storage, dataset).synced_dir
-    accepted = accepted_recordings(inbox_out_root(storage, dataset))
+def synced_episodes(context: AssetExecutionContext, config: SyncConfig, project: ProjectResource) -> MaterializeResult:
+    src = project.storage.pull("recordings", project.profile().name)  # an object-store root: into the local cache
+    out = project.prepared().synced_dir
+    accepted = accepted_recordings(inbox_out_root(project))
     cfg = with_inbox_settings(config.ingest_config(), accepted)
     sources = [src, *config.extra_sources, *(a.source for a in accepted)]
     rep = ingest(sources, out, cfg, progress=context.log.debug)
-    publish(storage, dataset, "synced")
+    project.publish("synced")
     d = rep.to_dict()
     inbox = {"inbox_recordings": len(accepted)} if accepted else {}  # unchanged metadata without an inbox
     return MaterializeResult(
@@ -148,23 +137,14 @@ def synced_episodes(
     )
 
 
-@asset_check(
-    asset=synced_episodes,
-    blocking=True,
-    description="Conservation: kept + quarantined = input episodes, and every input file is accounted for.",
+@blocking_check(
+    synced_episodes, "Conservation: kept + quarantined = input episodes, and every input file is accounted for."
 )
-def synced_conservation(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
-    rep = prepared(storage, dataset).report()
+def synced_conservation(project: ProjectResource) -> AssetCheckResult:
+    rep = project.prepared().report()
     kept, quar, n_in = len(rep["kept"]), len(rep["quarantined"]), rep["episodes_in"]
     sources = {k["source"] for k in rep["kept"]} | {q["source"] for q in rep["quarantined"]}
     missing = sorted(set(rep["inputs"]) - sources)
-    return AssetCheckResult(
-        passed=(kept + quar == n_in) and not missing,
-        severity=AssetCheckSeverity.ERROR,
-        metadata={
-            "inputs": n_in,
-            "kept": kept,
-            "quarantined": quar,
-            "unaccounted_files": MetadataValue.json(missing[:20]),
-        },
+    return check_result(
+        (kept + quar == n_in) and not missing, inputs=n_in, kept=kept, quarantined=quar, unaccounted_files=missing[:20]
     )

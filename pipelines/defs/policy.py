@@ -6,15 +6,11 @@ from dataclasses import replace
 
 from dagster import (
     AssetCheckResult,
-    AssetCheckSeverity,
     AssetExecutionContext,
-    AutomationCondition,
     Config,
     ConfigurableResource,
     MaterializeResult,
     MetadataValue,
-    asset,
-    asset_check,
 )
 from pydantic import Field
 
@@ -22,9 +18,10 @@ from models.encoders.frozen import DEFAULT_IMAGE_PX
 from models.experiment.presets import PresetName, TrainingPreset, get_preset, presets_text
 from models.ravla.configuration_ravla import RAVLAConfig
 from models.ravla.windows import WindowSampling
+from pipelines.defs.common import blocking_check, check_result, stage_asset
 from pipelines.defs.ingest import synced_episodes
-from pipelines.defs.prepare import PrepareResource, dataset_splits, normalization_stats
-from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource, prepared, publish
+from pipelines.defs.prepare import READS_CURATED, PrepareResource, dataset_splits, normalization_stats
+from pipelines.defs.resources import MlflowResource, ProjectResource
 
 MEMORY_DIR = "memory_bank"
 
@@ -54,28 +51,27 @@ class TrainingResource(ConfigurableResource):
         )
 
 
-def features_path(storage: StorageResource, dataset: DatasetResource):
+def features_path(project: ProjectResource):
     """Where ``frame_features`` writes the features of the configured profile."""
     from models.ravla.features import FEATURES_FILE
 
-    return prepared(storage, dataset).path(FEATURES_FILE)
+    return project.prepared().path(FEATURES_FILE)
 
 
-@asset(
-    deps=[synced_episodes, dataset_splits, "curated_episodes"],
-    group_name="policy",
-    automation_condition=AutomationCondition.eager(),
-    description="Frozen EfficientNet-Lite0 features of the frames the windows read and MiniLM features of every "
+@stage_asset(
+    "policy",
+    READS_CURATED,
+    "Frozen EfficientNet-Lite0 features of the frames the windows read and MiniLM features of every "
     "instruction and embodiment prompt, cached by content hash (a re-run of unchanged data encodes nothing).",
 )
 def frame_features(
-    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, training: TrainingResource
+    context: AssetExecutionContext, project: ProjectResource, training: TrainingResource
 ) -> MaterializeResult:
     from tqdm import tqdm
 
     from models.ravla.features import compute_features, save_features
 
-    data = prepared(storage, dataset)
+    data = project.prepared()
     episodes = data.registered_episodes()
     total = sum(len(range(0, e.n_ticks, training.sampling().feature_stride)) for e in episodes)
     with tqdm(total=total, desc="frame features", unit="frame", disable=None) as bar:
@@ -84,12 +80,13 @@ def frame_features(
             episodes,
             data.episode_info(),
             training.sampling(),
-            storage.path(training.cache),
+            project.storage.path(training.cache),
             training.image_px,
             progress=bar.update,
         )
-    sha = save_features(features_path(storage, dataset), feats)
-    publish(storage, dataset, features_path(storage, dataset).name)
+    path = features_path(project)
+    sha = save_features(path, feats)
+    project.publish(path.name)
     context.log.info(f"{rep.frames} frames ({rep.image_misses} newly encoded), {rep.texts} texts")
     return MaterializeResult(
         metadata={
@@ -104,19 +101,14 @@ def frame_features(
     )
 
 
-@asset(
-    deps=[frame_features, normalization_stats, dataset_splits],
-    group_name="policy",
-    automation_condition=AutomationCondition.eager(),
-    description="Experience of the source robots' training split only: one item per window (features, embodiment, "
+@stage_asset(
+    "policy",
+    [frame_features, normalization_stats, dataset_splits],
+    "Experience of the source robots' training split only: one item per window (features, embodiment, "
     "normalized action chunk, episode) as Parquet, with a faiss index for the retrieval score.",
 )
 def memory_bank(
-    context: AssetExecutionContext,
-    storage: StorageResource,
-    dataset: DatasetResource,
-    prepare: PrepareResource,
-    training: TrainingResource,
+    context: AssetExecutionContext, project: ProjectResource, prepare: PrepareResource, training: TrainingResource
 ) -> MaterializeResult:
     from models.experiment.policy_experiment import policy_data
     from models.ravla.features import load_features
@@ -124,16 +116,16 @@ def memory_bank(
     from models.ravla.windows import episode_tensors, window_set
     from models.retrieval.index import RetrievalWeights
 
-    data = prepared(storage, dataset)
+    data = project.prepared()
     pdata = policy_data(data)
     cfg = training.base_config(prepare)
-    feats = load_features(features_path(storage, dataset))
+    feats = load_features(features_path(project))
     tensors = [episode_tensors(e, pdata.info, pdata.stats, cfg) for e in pdata.memory]
     bank = MemoryBank.build(window_set(tensors, training.sampling().memory_stride, feats, cfg, kinematic_map=False))
     manifest = bank.save(
         data.path(MEMORY_DIR), pdata.splits, RetrievalWeights(training.alpha, training.beta, training.gamma)
     )
-    publish(storage, dataset, MEMORY_DIR)
+    project.publish(MEMORY_DIR)
     context.log.info(f"memory bank: {manifest['items']} items from {manifest['episodes']} episodes")
     return MaterializeResult(
         metadata={
@@ -145,25 +137,16 @@ def memory_bank(
     )
 
 
-@asset_check(
-    asset=memory_bank,
-    blocking=True,
-    description="No item of a target robot, or of a val/test episode, is in the memory bank.",
-)
-def memory_bank_no_leakage(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
+@blocking_check(memory_bank, "No item of a target robot, or of a val/test episode, is in the memory bank.")
+def memory_bank_no_leakage(project: ProjectResource) -> AssetCheckResult:
     from models.ravla.memory_bank import leakage
 
-    data = prepared(storage, dataset)
+    data = project.prepared()
     problems = leakage(data.path(MEMORY_DIR), data.splits())
-    return AssetCheckResult(
-        passed=not problems,
-        severity=AssetCheckSeverity.ERROR,
-        metadata={"problems": len(problems), "examples": MetadataValue.json(problems[:10])},
-    )
+    return check_result(not problems, problems=len(problems), examples=problems[:10])
 
 
 POLICIES_FILE = "policies.json"
-RAW_RATE = "drake/raw_executable_rate"
 
 
 class ChampionGateResource(ConfigurableResource):
@@ -208,11 +191,10 @@ class PoliciesConfig(Config):
         return replace(base, **over)
 
 
-@asset(
-    deps=[synced_episodes, dataset_splits, normalization_stats, frame_features, memory_bank],
-    group_name="policy",
-    automation_condition=AutomationCondition.eager(),
-    description="The retrieval-augmented VLA, its baselines and ablations, trained on the source robots and scored "
+@stage_asset(
+    "policy",
+    [synced_episodes, dataset_splits, normalization_stats, frame_features, memory_bank],
+    "The retrieval-augmented VLA, its baselines and ablations, trained on the source robots and scored "
     "on held-out target robots: one MLflow run per method and seed (nested under a parent run) with per-epoch "
     "losses, APE, CEG, RCS, the decoded target chunks and, for the full method, the policy as an MLflow model. "
     f"Budget: the `training` resource's preset ({presets_text()}).",
@@ -220,8 +202,7 @@ class PoliciesConfig(Config):
 def policies(
     context: AssetExecutionContext,
     config: PoliciesConfig,
-    storage: StorageResource,
-    dataset: DatasetResource,
+    project: ProjectResource,
     prepare: PrepareResource,
     training: TrainingResource,
     mlflow: MlflowResource,
@@ -237,11 +218,11 @@ def policies(
     preset = config.preset(training.training_preset())
     context.log.info(f"policies: preset {preset.summary()}")
     data, p, log_model = experiment_inputs(
-        prepared(storage, dataset),
+        project.prepared(),
         methods,
         training.base_config(prepare, epochs=preset.epochs, fine_tune_epochs=preset.fine_tune_epochs),
         preset.sampling,
-        features_path(storage, dataset),
+        features_path(project),
         MEMORY_DIR,
         config.log_models,
     )
@@ -256,7 +237,7 @@ def policies(
         p,
         prepare.window_config(),
         list(preset.seeds),
-        f"policies/{dataset.get().name}",
+        f"policies/{project.profile().name}",
         tags,
         methods,
         preset.budgets,
@@ -264,8 +245,8 @@ def policies(
         log_model=(lambda rid, model, cfg, method: log_model(cl, rid, model, cfg, method)) if log_model else None,
     )
     doc = {"parent_run": parent, "runs": [r.__dict__ for r in runs], "dataset_version": data.version}
-    prepared(storage, dataset).write_json(POLICIES_FILE, doc, allow_nan=True)
-    publish(storage, dataset, POLICIES_FILE)
+    project.prepared().write_json(POLICIES_FILE, doc, allow_nan=True)
+    project.publish(POLICIES_FILE)
     mean_ape = {
         m: sum(r.ape for r in runs if r.method == m) / max(1, sum(r.method == m for r in runs)) for m in methods
     }
@@ -282,71 +263,62 @@ def policies(
     )
 
 
-def policies_doc(storage: StorageResource, dataset: DatasetResource) -> dict:
-    return prepared(storage, dataset).read_json(POLICIES_FILE, "policies")
+def policies_doc(project: ProjectResource) -> dict:
+    return project.prepared().read_json(POLICIES_FILE, "policies")
 
 
-@asset_check(
-    asset=policies,
-    blocking=True,
-    description="Every policy run has a finite target APE and CEG (RCS is n/a for methods without retrieval, and "
+@blocking_check(
+    policies,
+    "Every policy run has a finite target APE and CEG (RCS is n/a for methods without retrieval, and "
     "must be finite for the others).",
 )
-def policy_metrics_finite(storage: StorageResource, dataset: DatasetResource) -> AssetCheckResult:
+def policy_metrics_finite(project: ProjectResource) -> AssetCheckResult:
     from models.experiment.policy_experiment import METHODS
 
-    doc = policies_doc(storage, dataset)
+    doc = policies_doc(project)
     bad = []
     for r in doc["runs"]:
         spec = METHODS.get(r["method"])
-        needs_rcs = spec is None or not spec.learned or spec.overrides.get("use_retrieval", True)
+        needs_rcs = spec is None or (
+            spec.reference is None and (not spec.learned or spec.overrides.get("use_retrieval", True))
+        )
         for name in ("ape", "ceg") + (("rcs",) if needs_rcs else ()):
             if not math.isfinite(r[name]):
                 bad.append(f"{r['method']} seed {r['seed']}: {name} = {r[name]}")
-    return AssetCheckResult(
-        passed=not bad,
-        severity=AssetCheckSeverity.ERROR,
-        metadata={"runs": len(doc["runs"]), "non_finite": MetadataValue.json(bad[:20])},
-    )
+    return check_result(not bad, runs=len(doc["runs"]), non_finite=bad[:20])
 
 
-@asset_check(
-    asset=policies,
-    blocking=True,
-    description="Decoded target actions validated in Drake as decoded (before repair); the best run gets the "
+@blocking_check(
+    policies,
+    "Decoded target actions validated in Drake as decoded (before repair); the best run gets the "
     "MLflow alias `champion` only if that raw executable rate passes the threshold and its target APE beats "
     "the current champion.",
 )
 def kinematic_validation(
-    storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource, champion: ChampionGateResource
+    project: ProjectResource, mlflow: MlflowResource, champion: ChampionGateResource
 ) -> AssetCheckResult:
     from models.experiment import tracking as T
+    from models.experiment.champion import RAW_RATE, gate_passes, pick_candidate
     from models.experiment.validation_runs import validate_policy_run
 
-    doc = policies_doc(storage, dataset)
+    doc = policies_doc(project)
     cl = mlflow.client()
     metrics = {r["run_id"]: validate_policy_run(cl, r["run_id"]) for r in doc["runs"]}
-    # The gate judges the chunks as the policy decoded them, before the validator's repair.
     rates = {rid: m.get(RAW_RATE, math.nan) for rid, m in metrics.items()}
-    # Candidate: the run with the lowest target APE among those that logged a deployable model.
-    candidates = [r for r in doc["runs"] if r.get("has_model")] or doc["runs"]
-    best = min(candidates, key=lambda r: r["ape"] if math.isfinite(r["ape"]) else math.inf)
+    best = pick_candidate(doc["runs"])
     rate = rates[best["run_id"]]
     decision = T.promote_if_better(
         cl, champion.model_name, best["run_id"], rate, champion.min_executable_rate, rate_name=RAW_RATE
     )
-    return AssetCheckResult(
-        passed=bool(math.isfinite(rate) and rate >= champion.min_executable_rate),
-        severity=AssetCheckSeverity.ERROR,
-        metadata={
-            "candidate_run": best["run_id"],
-            "candidate_method": best["method"],
-            "raw_executable_rate": float(rate),
-            "repaired_executable_rate": float(metrics[best["run_id"]].get("drake/executable_rate", math.nan)),
-            "mean_repair": float(metrics[best["run_id"]].get("drake/raw_mean_repair", math.nan)),
-            "threshold": champion.min_executable_rate,
-            "champion_moved": decision.promoted,
-            "decision": decision.reason,
-            "raw_executable_rate_by_run": MetadataValue.json(rates),
-        },
+    return check_result(
+        gate_passes(rate, champion.min_executable_rate),
+        candidate_run=best["run_id"],
+        candidate_method=best["method"],
+        raw_executable_rate=float(rate),
+        repaired_executable_rate=float(metrics[best["run_id"]].get("drake/executable_rate", math.nan)),
+        mean_repair=float(metrics[best["run_id"]].get("drake/raw_mean_repair", math.nan)),
+        threshold=champion.min_executable_rate,
+        champion_moved=decision.promoted,
+        decision=decision.reason,
+        raw_executable_rate_by_run=rates,
     )

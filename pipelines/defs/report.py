@@ -1,31 +1,32 @@
 """The report group: comparison tables and plots of the policy runs, from MLflow."""
 
-from dagster import AssetExecutionContext, AutomationCondition, MaterializeResult, MetadataValue, asset
+from dagster import AssetExecutionContext, MaterializeResult, MetadataValue
 
+from pipelines.defs.common import stage_asset
 from pipelines.defs.policy import policies, policies_doc
-from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource
+from pipelines.defs.resources import MlflowResource, ProjectResource
 from pipelines.defs.validate import recorded_validation
 
 
-@asset(
-    deps=[policies, recorded_validation],
-    group_name="report",
-    automation_condition=AutomationCondition.eager(),
-    description="Comparison tables (mean ± SD over seeds, paired t-tests) and plots, from MLflow, as files and "
+@stage_asset(
+    "report",
+    [policies, recorded_validation],
+    "Comparison tables (mean ± SD over seeds, paired t-tests) and plots, from MLflow, as files and "
     "as artifacts of the policies' parent run.",
 )
 def experiment_report(
-    context: AssetExecutionContext, storage: StorageResource, dataset: DatasetResource, mlflow: MlflowResource
+    context: AssetExecutionContext, project: ProjectResource, mlflow: MlflowResource
 ) -> MaterializeResult:
     from models.experiment.comparison import write_report
 
     cl = mlflow.client()
-    doc = policies_doc(storage, dataset)
-    out = storage.path("reports", dataset.get().name)
+    doc = policies_doc(project)
+    name = project.profile().name
+    out = project.storage.path("reports", name)
     files = write_report(
         cl, mlflow.experiment, out, parent_run=doc["parent_run"], run_ids=[r["run_id"] for r in doc["runs"]]
     )
-    storage.push("reports", dataset.get().name)
+    project.storage.push("reports", name)
     for f in files:
         cl.log_artifact(doc["parent_run"], str(f), "report")
     text = (out / "baselines.txt").read_text() if (out / "baselines.txt").is_file() else ""

@@ -2,11 +2,13 @@
 
 Resources hold no environment lookups of their own: ``pipelines.definitions`` binds them to
 ``dg.EnvVar`` (``XEMBODY_DATA``, ``XEMBODY_PROFILE``, ``XEMBODY_MLFLOW``) where those are set,
-and a run may override any field in its run config (``xembody demo`` does).
+and a run may override any field in its run config (``xembody demo`` does). Assets and checks take
+``ProjectResource``, which nests ``storage`` and ``dataset``; ``project_resources`` binds the three
+so that ``project`` sees what a run configures.
 """
 
-from __future__ import annotations
-
+# No ``from __future__ import annotations`` here: Dagster tells a nested resource field (ProjectResource's
+# ``storage`` and ``dataset``) by its evaluated annotation.
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -67,7 +69,8 @@ class DatasetResource(ConfigurableResource):
     seed: int = 0
     robots: list[str] = []  # robots YAML files added to the registry before a stage runs (docs/robots.md)
 
-    def get(self) -> Profile:
+    def register_robots_and_load_profile(self) -> Profile:
+        """Register the robots files (``robots``), then return the profile with this resource's seed."""
         self.register_robots()
         return get_profile(self.profile or DEFAULT_PROFILE).with_overrides(seed=self.seed)
 
@@ -78,18 +81,40 @@ class DatasetResource(ConfigurableResource):
             register_robots_file(f)
 
 
-def prepared(storage: StorageResource, dataset: DatasetResource) -> PreparedData:
-    """The prepared data of the configured profile (``<data>/prepared/<profile>``). Under an object-store
-    root it is pulled into the local cache first (unchanged files are skipped; a no-op for a local root)."""
-    storage.pull("prepared", dataset.get().name)
-    return PreparedData(storage.path("prepared", dataset.get().name))
+class ProjectResource(ConfigurableResource):
+    """The project's data as one resource: where it is kept (the nested ``storage``) and which dataset
+    profile it builds (the nested ``dataset``). Assets and checks take this one resource; a Dagster UI
+    user still configures ``storage`` and ``dataset`` under their own keys (``project_resources``)."""
+
+    storage: StorageResource
+    dataset: DatasetResource
+
+    def profile(self) -> Profile:
+        """The configured profile (seeded), its robots files registered first."""
+        return self.dataset.register_robots_and_load_profile()
+
+    def prepared(self) -> PreparedData:
+        """The prepared data of the configured profile (``<data>/prepared/<profile>``). Under an object-store
+        root it is pulled into the local cache first (unchanged files are skipped; a no-op for a local root)."""
+        name = self.profile().name
+        self.storage.pull("prepared", name)
+        return PreparedData(self.storage.path("prepared", name))
+
+    def publish(self, *outputs: str) -> None:
+        """Push a stage's own outputs (files or folders under ``prepared/<profile>``) to an object-store root;
+        a no-op for a local root. A stage pushes only what it wrote, never a folder another stage writes into."""
+        name = self.profile().name
+        for rel in outputs:
+            self.storage.push("prepared", name, *rel.split("/"))
 
 
-def publish(storage: StorageResource, dataset: DatasetResource, *outputs: str) -> None:
-    """Push a stage's own outputs (files or folders under ``prepared/<profile>``) to an object-store root;
-    a no-op for a local root. A stage pushes only what it wrote, never a folder another stage writes into."""
-    for rel in outputs:
-        storage.push("prepared", dataset.get().name, *rel.split("/"))
+def project_resources(storage: dict[str, Any] | None = None, dataset: dict[str, Any] | None = None) -> dict:
+    """``storage`` and ``dataset`` (fields as given, the rest at their defaults) and the ``project`` resource
+    that nests them. ``storage`` and ``dataset`` stay configurable at launch under their own keys (the
+    Launchpad, a sensor's or the demo's run config), and ``project`` sees what a run configures there."""
+    s = StorageResource.configure_at_launch(**(storage or {}))
+    d = DatasetResource.configure_at_launch(**(dataset or {}))
+    return {"storage": s, "dataset": d, "project": ProjectResource(storage=s, dataset=d)}
 
 
 class MlflowResource(ConfigurableResource):

@@ -101,3 +101,29 @@ def test_dataclass_fields_each_have_their_default_once():
     mirrored = {f.name for f in fields(IngestConfig)} & set(SyncConfig.model_fields)
     for name in mirrored - {"tolerance_s", "mapping", "control_rate_hz"}:  # None-able: sentinels in Dagster
         assert SyncConfig.model_fields[name].default == getattr(IngestConfig, name), name
+
+
+def test_curation_defaults_have_one_source():
+    """frames / layout (EngineConfig), mode / tau / top-k (OperatorConfig: k = 10), the backend's timeout,
+    retries and concurrency (OpenAIConfig, EngineConfig), the judge's share and the evaluation sweep: the
+    CLI (`xembody query`), the Dagster config and resource, and the domain dataclasses agree."""
+    from assets.curation.engine import EngineConfig
+    from assets.curation.openai_backend import LOCAL_BASE_URL, OpenAIConfig
+    from assets.curation.queries import OperatorConfig
+    from assets.curation.sampling import LAYOUTS
+    from models.judge.training import DEFAULT_SHARE, EVAL_FRAMES
+    from pipelines.defs.curate import CuratedConfig, CurationResource, EvaluationConfig, ScoresConfig
+
+    engine, op = EngineConfig(), OperatorConfig()
+    args = build_parser().parse_args(["query", "some/dataset", "clean"])
+    scores, curated, res = ScoresConfig(), CuratedConfig(), CurationResource()
+    assert (args.frames, args.layout) == (scores.frames, scores.layout) == (engine.frames, engine.layout) == (6, "tile")
+    assert (args.mode, args.tau, args.k) == (curated.mode, curated.tau, curated.k) == (op.mode, op.tau, op.k)
+    assert op.k == 10  # one top-k: the CLI's and apply_operator's (docs/curation.md)
+    assert args.timeout == res.timeout_s == OpenAIConfig.timeout_s
+    assert args.retries == res.max_retries == OpenAIConfig.max_retries
+    assert args.concurrency == res.concurrency == engine.concurrency
+    assert res.api_key_env == OpenAIConfig.api_key_env and res.base_url == LOCAL_BASE_URL
+    assert res.judge_share == DEFAULT_SHARE
+    ev = EvaluationConfig()
+    assert tuple(ev.frames) == EVAL_FRAMES and tuple(ev.layouts) == LAYOUTS

@@ -10,9 +10,8 @@ import pytest
 from dagster import DagsterInstance, Definitions, materialize
 
 from assets.generator.build import verify_manifest
-from pipelines.definitions import MAIN_JOB, defs
+from pipelines.definitions import MAIN_JOB, defs, resources_for
 from pipelines.defs.ingest import raw_recordings, recordings_match_manifest, robot_partitions
-from pipelines.defs.resources import DatasetResource, StorageResource
 from sim_eval.robots.registry import robot_names
 
 REPO = Path(__file__).resolve().parents[2]
@@ -28,7 +27,7 @@ def test_definitions_load_and_validate():
 
 
 def test_raw_recordings_partition_materializes_with_counts(tmp_path):
-    resources = {"storage": StorageResource(root=str(tmp_path)), "dataset": DatasetResource(profile="tiny")}
+    resources = resources_for(tmp_path, "tiny")
     with DagsterInstance.ephemeral() as instance:
         result = materialize(
             [raw_recordings, recordings_match_manifest],
@@ -92,7 +91,6 @@ def test_cli_errors_are_clear(tmp_path):
 
 @pytest.mark.slow
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
-    from pipelines.definitions import resources_for
     from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS
     from pipelines.defs.ingest import synced_conservation, synced_episodes
     from pipelines.defs.policy import (

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict
 
 import pytest
 
+from assets.curation.backend import JudgeRequest
 from assets.curation.engine import EngineConfig, EpisodeAnswers
 from assets.curation.mask import MASK_VERSION, build_mask, kept_uids, prompt_hash, provenance_missing, scored
 from assets.curation.queries import Condition, Query, builtin_query
@@ -154,6 +156,13 @@ def test_mask_sha_depends_on_body_not_time():
     assert _mask(mode="sort")["mask_sha"] != a["mask_sha"]
 
 
+def test_mask_sha_is_the_hash_of_the_sorted_body():
+    m = _mask()
+    body = {k: v for k, v in m.items() if k not in ("mask_sha", "created")}
+    assert m["mask_sha"] == hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:16]
+    assert json.dumps(body, sort_keys=True) != json.dumps(body)  # sorting is what pins it
+
+
 def test_values_and_score_rounded_to_six_places():
     a = [EpisodeAnswers("x", [0], "h", {"a": 1 / 3, "b": 2 / 3})]
     m = _mask(answers=a, tau=0.0)
@@ -198,6 +207,19 @@ def test_kept_uids_empty():
 
 
 # -- prompt_hash ----------------------------------------------------------------------------------
+
+
+def test_prompt_hash_is_the_hash_of_each_conditions_prompt_with_the_layout_sentence():
+    for layout, ctx, shown in (
+        ("tile", {"n_frames": 4, "grid": [2, 2]}, "The image is a grid of 4 frames of one robot episode in time order"),
+        ("stream", {}, "The 0 images are frames of one robot episode in time order."),
+    ):
+        prompts = [JudgeRequest(c.question, c.kind, "<instruction>", layout, [], ctx).prompt() for c in Q.conditions]
+        assert all(p.startswith(shown) and 'instructed: "<instruction>"' in p for p in prompts)
+        assert layout == "stream" or all("2 per row, 2 rows" in p for p in prompts)
+        want = hashlib.sha256("\n---\n".join(prompts).encode()).hexdigest()[:16]
+        assert prompt_hash(Q, EngineConfig(frames=4, layout=layout)) == want
+    assert prompt_hash(Q, EngineConfig(frames=4, layout="tile")) != prompt_hash(Q, EngineConfig(frames=4, layout="stream"))  # fmt: skip
 
 
 def test_prompt_hash_stable_and_sensitive():

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+from dataclasses import asdict
 
 import pytest
 
@@ -123,6 +126,8 @@ def test_builtin_carries_predicate():
     p = Predicate(robots=("panda",))
     assert builtin_query("quality", p).predicate is p
     assert builtin_query("task_success", p).predicate is p
+    assert builtin_query("clean", p).predicate is p and builtin_query("clean", p).name == "clean"
+    assert builtin_query("clean").predicate == Predicate()  # no predicate: no constraint
 
 
 def test_builtin_unknown_raises_listing_names():
@@ -155,6 +160,13 @@ def test_question_query_free_text_stable_slug():
     assert c.kind == "yesno"
     assert question_query("How tidy is it?", kind="score").conditions[0].kind == "score"
     assert a.fingerprint() == b.fingerprint()
+
+
+def test_question_query_carries_the_predicate_or_none():
+    p = Predicate(min_ticks=5)
+    for text in ("task_success", "Is the gripper open at the end?"):  # a library question and free text
+        assert question_query(text, predicate=p).predicate is p
+        assert question_query(text).predicate == Predicate()
 
 
 # -- Predicate ------------------------------------------------------------------------------------
@@ -219,6 +231,21 @@ def test_filter_keeps_score_equal_to_tau():
     kept, filtered = apply_operator("filter", [S("a", 0.5), S("b", 0.499), S("c", 0.9)], tau=0.5)
     assert kept == ["a", "c"]  # input order
     assert filtered == {"b": "score 0.499 < tau 0.5"}
+
+
+def test_default_tau_is_one_half_and_default_k_ten():
+    kept, filtered = apply_operator("filter", [S("a", 0.5), S("b", 0.4999)])
+    assert kept == ["a"] and filtered == {"b": "score 0.500 < tau 0.5"}
+    eps = [S(f"e{i:02d}", i / 100) for i in range(11)]
+    kept, filtered = apply_operator("topk", eps)
+    assert kept == [f"e{i:02d}" for i in range(10, 0, -1)] and filtered == {"e00": "rank 11 > k 10"}
+
+
+def test_a_nan_score_is_named_as_such_whatever_its_reason():
+    nan = float("nan")
+    kept, filtered = apply_operator("sort", [S("a", nan), S("b", nan, "engine error"), S("c", None), S("d", 0.1)])
+    assert kept == ["d"]
+    assert filtered == {"a": "score is NaN", "b": "score is NaN", "c": "no score"}
 
 
 def test_filter_tau_bounds():
@@ -292,6 +319,13 @@ def test_empty_input():
 
 
 # -- fingerprint ----------------------------------------------------------------------------------
+
+
+def test_fingerprint_hashes_the_query_as_sorted_json():
+    q = builtin_query("clean", Predicate(robots=("panda",)))
+    blob = json.dumps(asdict(q), sort_keys=True)
+    assert q.fingerprint() == hashlib.sha256(blob.encode()).hexdigest()[:16]
+    assert blob != json.dumps(asdict(q))  # the field order is not the sorted one: sorting is what pins it
 
 
 def test_fingerprint_stable_and_sensitive():

@@ -57,7 +57,10 @@ def test_sample_ticks_matches_integer_formula_first_and_last_included():
 
 @pytest.mark.parametrize("n_ticks, n", [(0, 3), (-1, 3), (5, 0), (5, -2), (0, 0)])
 def test_sample_ticks_invalid_inputs_raise(n_ticks, n):
-    with pytest.raises(ValueError):
+    why = (
+        f"an episode needs at least one tick, got {n_ticks}" if n_ticks < 1 else f"sample at least one frame, got n={n}"
+    )
+    with pytest.raises(ValueError, match=f"^{why}$"):
         sample_ticks(n_ticks, n)
 
 
@@ -116,7 +119,7 @@ def test_tile_mismatched_sizes_raise():
 
 
 def test_tile_no_frames_raises():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="^no frames to tile$"):
         tile([])
 
 

@@ -1,6 +1,6 @@
 """The training-free retrieval + Drake retargeting baseline: the bag-of-words vocabulary, the score
-``alpha cos(q, q_i) - beta |x - x_i| + gamma cos(b, b_i)``, the items, the decode (a real Drake
-retarget), APE, and ``evaluate``'s gate and RCS with a stand-in decode whose answers are chosen here."""
+``w_language cos(q, q_i) - w_position |x - x_i| + w_embodiment cos(b, b_i)``, the items, the decode
+(a real Drake retarget), APE, and ``evaluate``'s gate and RCS with a stand-in decode whose answers are chosen here."""
 
 from __future__ import annotations
 
@@ -74,16 +74,24 @@ def test_vocabulary_counts_lowercased_words_and_pools_unknown_ones_in_one_slot()
     assert v.vector("push the red cube") @ v.vector("pick the cube") == pytest.approx(2 / (2 * np.sqrt(3)))
 
 
-def test_score_is_alpha_cos_text_minus_beta_distance_plus_gamma_cos_embodiment():
+def test_score_is_language_cos_minus_position_distance_plus_embodiment_cos():
     q = item("so101", [1, 0], [0, 0, 0], [1, 0])
     m1 = item("so101", [1, 0], [0.3, 0.4, 0], [0, 1])  # same words, 0.5 reach away, other body
     m2 = item("so101", [0.6, 0.8], [0, 0, 0], [1, 0])  # other words, same place, same body
     np.testing.assert_allclose(scores(q, [m1, m2], RetrievalConfig()), [1 - 0.5 * 0.5 + 0, 0.6 - 0 + 0.5])
     # Each weight alone: the ranking is the one of that term.
-    np.testing.assert_allclose(scores(q, [m1, m2], RetrievalConfig(alpha=1, beta=0, gamma=0)), [1.0, 0.6])
-    np.testing.assert_allclose(scores(q, [m1, m2], RetrievalConfig(alpha=0, beta=2, gamma=0)), [-1.0, 0.0])
-    np.testing.assert_allclose(scores(q, [m1, m2], RetrievalConfig(alpha=0, beta=0, gamma=1)), [0.0, 1.0])
-    np.testing.assert_array_equal(scores(q, [m1, m2], RetrievalConfig(alpha=0, beta=0, gamma=0)), [0.0, 0.0])
+    np.testing.assert_allclose(
+        scores(q, [m1, m2], RetrievalConfig(w_language=1, w_position=0, w_embodiment=0)), [1.0, 0.6]
+    )
+    np.testing.assert_allclose(
+        scores(q, [m1, m2], RetrievalConfig(w_language=0, w_position=2, w_embodiment=0)), [-1.0, 0.0]
+    )
+    np.testing.assert_allclose(
+        scores(q, [m1, m2], RetrievalConfig(w_language=0, w_position=0, w_embodiment=1)), [0.0, 1.0]
+    )
+    np.testing.assert_array_equal(
+        scores(q, [m1, m2], RetrievalConfig(w_language=0, w_position=0, w_embodiment=0)), [0.0, 0.0]
+    )
 
 
 def test_items_are_the_strided_starts_with_tool_position_in_units_of_reach():

@@ -8,19 +8,15 @@ import pytest
 from assets.curation.backend import BackendError, JudgeRequest
 from assets.curation.queries import LIBRARY
 from assets.curation.sampling import layout_images, tile
-from models.judge.evidence import (
+from models.encoders.scene import (
     COLOR_HUES,
-    EVIDENCE_NAMES,
-    MISSING,
     OBJECT_HEIGHT_M,
     PLATE_HEIGHT_M,
-    blob_center,
     color_mask,
-    evidence,
     ground_instruction,
-    split_tiles,
     table_point,
 )
+from models.judge.evidence import EVIDENCE_NAMES, MISSING, blob_center, evidence, split_tiles
 from models.judge.model import (
     BASE_FEATURES,
     JUDGE_VERSION,
@@ -522,7 +518,7 @@ def test_trained_judge_answers_success_yes_no(no_text_encoder):
 
 
 def test_task_kind_from_the_instruction_verbs():
-    from models.judge.evidence import task_kind
+    from models.encoders.scene import task_kind
 
     assert task_kind("with the stick, push the red cube to the left") == "tool"
     assert task_kind("put the red cube on the yellow plate") == "place"
@@ -561,3 +557,172 @@ def test_motion_cues_compare_the_same_stretch_of_time_at_any_frame_count():
     assert six[_before_end(req(six), 6, 0.5)] == 35 and ten[_before_end(req(ten), 10, 0.5)] == 32  # ~50 %
     assert _before_end(req([0, 59]), 2, 0.8) == 0  # two frames: the first is the only earlier one
     assert _before_end(req([59]), 1, 0.8) == 0
+
+
+# -- boundaries the mutation run found unpinned ----------------------------------------------------
+
+
+def test_color_mask_hue_ranges_are_half_open_and_use_the_channel_spread():
+    assert not any(color_mask(_px((64, 16, 0)), c)[0, 0] for c in COLOR_HUES)  # exactly 15 deg: not red
+    assert color_mask(_px((96, 64, 0)), "yellow")[0, 0]  # exactly 40 deg: yellow
+    assert not color_mask(_px((80, 96, 0)), "yellow")[0, 0]  # exactly 70 deg: not yellow
+    assert color_mask(_px((200, 150, 0)), "yellow")[0, 0]  # (g - b) / spread = 0.75: 45 deg
+    assert color_mask(_px((50, 200, 100)), "green")[0, 0]  # (b - r) / spread + 2 = 2.33: 140 deg
+    assert not color_mask(_px((150, 200, 50)), "green")[0, 0]  # 1.33: 80 deg, below green
+    assert not color_mask(_px((0, 150, 200)), "blue")[0, 0]  # (r - g) / spread + 4 = 3.25: 195 deg
+
+
+def test_blob_center_leaves_the_excluded_pixels_out():
+    f = _scene((10, 20))
+    f[40:43, 50:53] = RED  # a second red blob, e.g. a red robot link
+    exclude = np.zeros((H, W), bool)
+    exclude[38:45, 48:55] = True
+    c, n = blob_center(f, "red", exclude)
+    assert n == 9
+    np.testing.assert_allclose(c, [11.5, 21.5])
+    c_all, n_all = blob_center(f, "red")
+    assert n_all == 18 and np.allclose(c_all, [(11.5 + 51.5) / 2, (21.5 + 41.5) / 2])
+
+
+def test_table_point_of_an_oblique_camera():
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_euler("xyz", [160.0, 12.0, 35.0], degrees=True)
+    x, y, z, w = rot.as_quat()
+    cal = {**_down_calibration(), "X_BC": [0.3, -0.2, 0.9, w, x, y, z]}
+    K = np.array(cal["K"])
+    for uv in ([CX, CY], [5.0, 60.0], [50.0, 9.0]):
+        ray = rot.as_matrix() @ np.linalg.solve(K, [uv[0], uv[1], 1.0])
+        s = (0.02 - 0.9) / ray[2]
+        assert s > 0
+        want = (np.array([0.3, -0.2, 0.9]) + s * ray)[:2]
+        np.testing.assert_allclose(table_point(np.array(uv), cal, 0.02), want, atol=1e-12)
+
+
+def test_table_point_at_the_cameras_own_height_is_none():
+    assert table_point(np.array([CX, CY]), _down_calibration(z=0.3), 0.3) is None  # s = 0: no ray forward
+
+
+def test_change_counts_pixels_differing_by_more_than_24_either_way():
+    from models.judge.evidence import _change
+
+    a = np.zeros((1, 4, 3), np.uint8)
+    a[0, :, 0] = [100, 100, 100, 100]
+    b = a.copy()
+    b[0, :, 0] = [124, 125, 76, 90]  # +24, +25, -24, -10: only the +25 differs clearly
+    assert _change(a, b) == 0.25 and _change(b, a) == 0.25
+    b[0, 3, 0] = 75  # -25
+    assert _change(a, b) == 0.5
+
+
+def test_before_end_measures_time_from_the_first_sampled_tick():
+    from models.judge.evidence import _before_end
+
+    def req(ticks):
+        return JudgeRequest("q", "yesno", "push the red cube", "stream", [], {"ticks": ticks})
+
+    assert _before_end(req([100, 110, 120, 130, 140]), 5, 0.8) == 3  # 75 % of 100..140
+    assert _before_end(req([100, 110, 120, 130, 140]), 5, 0.3) == 1
+    assert _before_end(req([0, 1, 1]), 3, 0.5) == 0  # a span of one tick: rel 0, 1 (a tie: the first)
+    assert _before_end(req(None), 4, 0.4) == 1  # no ticks: frame order (rel 0, 1/3, 2/3)
+
+
+def _silhouettes(monkeypatch, shape=(H, W)):
+    """robot_silhouette stood in: one pixel at (row 30, col 40); returns the calls it saw."""
+    from sim_eval import render
+
+    calls = []
+
+    def robot_silhouette(robot, q, grip, X_BC, width, height, K):
+        calls.append((robot, np.asarray(q).tolist(), grip, X_BC, width, height, K))
+        m = np.zeros(shape, bool)
+        m[30, 40] = True
+        return m
+
+    monkeypatch.setattr(render, "robot_silhouette", robot_silhouette)
+    return calls
+
+
+def test_robot_mask_renders_the_recorded_state_from_the_recorded_camera(monkeypatch):
+    from models.judge.evidence import ROBOT_MARGIN_PX, robot_mask
+
+    calls = _silhouettes(monkeypatch)
+    cal = _down_calibration()
+    joints = [[0.1, 0.2], [0.3, 0.4]]
+    req = _request([_scene(None)] * 2, "push the red cube", "stream", robot="so101", joints=joints, gripper=[0.7, 0.9])
+    m = robot_mask(req, 1)
+    assert calls == [("so101", [0.3, 0.4], 0.9, cal["X_BC"], W, H, cal["K"])]
+    assert ROBOT_MARGIN_PX == 2 and m.dtype == bool
+    assert int(m.sum()) == 13 and m[30, 38] and m[28, 40] and m[31, 41] and not m[29, 38]  # a radius-2 diamond
+    no_grip = _request([_scene(None)] * 2, "push the red cube", "stream", robot="so101", joints=joints)
+    robot_mask(no_grip, 0)
+    assert calls[-1][1:3] == ([0.1, 0.2], 0.0)  # no gripper recorded: closed
+    for missing in ("calibration", "joints", "robot"):
+        ctx = {k: v for k, v in no_grip.context.items() if k != missing}
+        bare = JudgeRequest(no_grip.question, "yesno", no_grip.instruction, "stream", no_grip.images, ctx)
+        assert robot_mask(bare, 0) is None, missing
+    assert len(calls) == 2
+
+
+def test_evidence_leaves_the_robot_out_of_the_first_and_last_frame(monkeypatch):
+    from models.judge import evidence as ev_mod
+
+    seen = []
+    robot = np.zeros((H, W), bool)
+    robot[0:8, 0:8] = True  # a red robot link in the corner of every frame
+
+    def robot_mask(request, i):
+        seen.append(i)
+        return robot
+
+    monkeypatch.setattr(ev_mod, "robot_mask", robot_mask)
+    frames = [_scene((20, 30)), _scene((25, 30)), _scene((30, 30))]
+    for f in frames:
+        f[0:4, 0:4] = RED
+    e = _ev(_request(frames, "push the red cube forward", "stream"))
+    assert seen == [0, 2]
+    assert e["object_moved_m"] == pytest.approx(10 / FX * (CAM_Z - OBJECT_HEIGHT_M))  # the cube, not the link
+    assert e["moved_along_m"] == pytest.approx(e["object_moved_m"]) and e["object_area_ratio"] == 1.0
+
+
+def test_evidence_plate_distance_is_to_where_the_plate_ends():
+    start, end = _scene((10, 30), plate_uv=(40, 30)), _scene((38, 30), plate_uv=(45, 30))  # the plate is pushed
+    e = _ev(_request([start, end], "put the red cube on the yellow plate", "stream"))
+    depth_c, depth_p = CAM_Z - OBJECT_HEIGHT_M, CAM_Z - PLATE_HEIGHT_M
+    cube_end = _expected_xy(38 + 1.5, 30 + 1.5, OBJECT_HEIGHT_M)
+    plate_end = _expected_xy(45 + 2.5, 30 + 2.5, PLATE_HEIGHT_M)
+    assert e["plate_distance_m"] == pytest.approx(float(np.linalg.norm(cube_end - plate_end)))
+    assert depth_c != depth_p and e["has_plate"] == 1.0
+    gone = _scene((38, 30))  # the plate no longer seen at the end: the distance to where it started
+    e = _ev(_request([start, gone], "put the red cube on the yellow plate", "stream"))
+    plate_start = _expected_xy(40 + 2.5, 30 + 2.5, PLATE_HEIGHT_M)
+    assert e["plate_distance_m"] == pytest.approx(float(np.linalg.norm(cube_end - plate_start)))
+
+
+def test_evidence_sideways_toward_a_diagonal_plate():
+    # The plate lies diagonally from the cube: the cube moves 10 px along +u and 4 px along +v.
+    start, end = _scene((10, 10), plate_uv=(40, 40)), _scene((20, 14), plate_uv=(40, 40))
+    e = _ev(_request([start, end], "put the red cube on the yellow plate", "stream"))
+    p0 = _expected_xy(11.5, 11.5, OBJECT_HEIGHT_M)
+    p1 = _expected_xy(21.5, 15.5, OBJECT_HEIGHT_M)
+    u = _expected_xy(42.5, 42.5, PLATE_HEIGHT_M) - p0
+    u /= np.linalg.norm(u)
+    d = p1 - p0
+    assert e["moved_along_m"] == pytest.approx(float(d @ u))
+    assert e["moved_sideways_m"] == pytest.approx(abs(d[0] * u[1] - d[1] * u[0]))
+    assert e["moved_sideways_m"] > 0.01
+
+
+def test_evidence_late_and_mid_frames_at_80_and_50_percent():
+    # Ten frames 0..9: 80 % is frame 7, 50 % is frame 4 (ticks in frame order); each changed frame
+    # differs from the last in a different share of pixels.
+    last = _scene((30, 30))
+    frames = [last.copy() for _ in range(10)]
+    frames[7][0:8, :] = 0  # 8 rows of 64 differ: 1/8
+    frames[8][0:16, :] = 0
+    frames[4][0:32, :] = 0  # 1/2
+    frames[5][0:24, :] = 0
+    e = _ev(_request(frames, "push the red cube forward", "stream"))
+    assert e["tail_change"] == pytest.approx(1 / 8) and e["half_to_end_change"] == pytest.approx(1 / 2)
+    one = _ev(_request([last], "push the red cube forward", "stream"))
+    assert one["tail_change"] == 0.0 and one["half_to_end_change"] == 0.0

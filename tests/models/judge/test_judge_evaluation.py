@@ -54,11 +54,12 @@ EMB = {
     "x": [5, 5],
 }
 UIDS = [*EVAL, "s1", "s2", "s3", "x"]  # x has no labels
+DATA = Path("dataset")
 
 
 def _ref(uid: str) -> EpisodeRef:
     cal = None if uid == "e3" else {"uid": uid}
-    return EpisodeRef(uid, "ur5", Path("/nowhere"), UIDS.index(uid), "push the cube", 20, "sha", (), cal)
+    return EpisodeRef(uid, "ur5", DATA, UIDS.index(uid), "push the cube", 20, "sha", (), cal)
 
 
 class FakeJudge:
@@ -72,21 +73,24 @@ class FakeJudge:
 @pytest.fixture
 def stages(monkeypatch):
     """The stand-ins; returns the calls they saw."""
-    calls: dict[str, list] = {"load": [], "decode": [], "frames": [], "encode": 0}
+    calls: dict[str, list] = {"load": [], "decode": [], "frames": [], "encode": 0, "residual": []}
 
     def load_stage(ref, cfg):
         calls["load"].append((ref.uid, cfg))
-        return SimpleNamespace(ref=ref, ticks=np.arange(cfg.frames), q=np.zeros((cfg.frames, 6)), gripper=None)
+        q, gripper = np.full((cfg.frames, 6), UIDS.index(ref.uid)), np.full(cfg.frames, 0.5)
+        return SimpleNamespace(ref=ref, ticks=np.arange(cfg.frames), q=q, gripper=gripper)
 
     def decode_stage(item, query, cfg, raw):
         calls["decode"].append((item.ref.uid, query.name, cfg.frames, cfg.layout, len(raw)))
         return SimpleNamespace(requests=[(query.conditions[0], (item.ref.uid, cfg.frames, cfg.layout))])
 
     def read_tick_frames(dataset_dir, episode_index, ticks):
+        assert dataset_dir == DATA, dataset_dir
         calls["frames"].append(UIDS[episode_index])
         return [np.asarray(EMB[UIDS[episode_index]], float) for _ in ticks]
 
     def residual(robot, frames, q, gripper, cal):
+        calls["residual"].append((cal["uid"], robot, [f.tolist() for f in frames], q[0, 0], gripper.tolist()))
         return SimpleNamespace(score=RESIDUAL[cal["uid"]])
 
     class Encoder:
@@ -137,6 +141,25 @@ def test_judge_and_residual_metrics_with_their_thresholds(stages):
     assert stages["frames"] == list(EVAL) * 2
     assert stages["decode"][:2] == [("e1", "task_success", 2, "tile", 2), ("e1", "task_success", 2, "stream", 2)]
     assert len(stages["decode"]) == 6 * 2 * 2 and stages["encode"] == 0
+    # The residual of each calibrated episode: its robot, its frames, joint states and gripper.
+    assert stages["residual"][:2] == [
+        ("e1", "ur5", [[0.0, 1.0], [0.0, 1.0]], 0.0, [0.5, 0.5]),
+        ("e2", "ur5", [[1.0, 0.0], [1.0, 0.0]], 1.0, [0.5, 0.5]),
+    ]
+    assert [r[0] for r in stages["residual"]] == ["e1", "e2", "e4", "e5", "e6"] * 2  # e3: no calibration
+
+
+def test_baselines_are_on_by_default_and_counts_follow_the_labels(stages):
+    # e1 fails too: 4 failures, 2 successes among the scored; the share: 1 failure, 2 miscalibrated of 3.
+    labels = {**LABELS, "e1": {"success": False, "failure": "stall"}, "s3": {"success": True, "defects": ["miscalibration"]}}  # fmt: skip
+    out = ev.evaluate([_ref(u) for u in UIDS], labels, _trained(), frames=(2,), layouts=("tile",))
+    assert "vectordb/n2" in out["failure"] and "vectordb/n2" in out["calibration"]  # the default: baselines
+    assert out["by_kind"]["success"] == {"n2": {"episodes": 2, "flagged": 1}}  # e4 (0.4) flagged
+    assert out["by_kind"]["stall"] == {"n2": {"episodes": 2, "detected": 0, "missed": 2}}  # e1 0.9, e3 0.5
+    miscal = np.array([False, False, False, True, True, False])
+    assert out["calibration"]["random_known"] == random_baseline(miscal, 2 / 3)  # the share's miscalibrated rate
+    failed = np.array([True, True, True, False, True, False])
+    assert out["failure"]["random_known"] == random_baseline(failed, 1 / 3)  # the share's failure rate
 
 
 def test_random_baselines_use_the_shares_class_ratio(stages):
@@ -171,16 +194,23 @@ def test_embedding_top_k_baseline_ranks_by_cosine_to_the_share_positives(stages)
     assert stages["encode"] == 6 + 3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: evaluation.py nests the calibration top-k baseline under `share_failed.any()`, so a share "
-    "without failures also loses the calibration baseline although it holds miscalibrated episodes",
-)
 def test_calibration_top_k_baseline_does_not_need_failures_in_the_share(stages):
+    # Fixed bug: the calibration baseline was nested under "the share holds a failure".
     labels = {**LABELS, "s1": {"success": True}}  # the share: no failure, s2 still miscalibrated
     out = ev.evaluate([_ref(u) for u in UIDS], labels, _trained(), frames=(2,), layouts=("tile",), baselines=True)
     assert "vectordb/n2" not in out["failure"]  # no positive to rank by: right
-    assert "vectordb/n2" in out["calibration"]
+    assert out["calibration"]["vectordb/n2"] == _metrics(2 / 6, 0, 0, 0)  # ranked by cosine to s2, as above
+    assert stages["encode"] == 6 + 3
+
+
+def test_no_top_k_baseline_when_the_share_has_no_positive_of_either_kind(stages):
+    labels = {**LABELS, "s1": {"success": True}, "s2": {"success": True}}
+    out = ev.evaluate([_ref(u) for u in UIDS], labels, _trained(), frames=(2,), layouts=("tile",), baselines=True)
+    assert "vectordb/n2" not in out["failure"] and "vectordb/n2" not in out["calibration"]
+    assert stages["encode"] == 6  # the share is not encoded for nothing
+    # The random baselines take the share's rate: 0 failures and 0 miscalibrated of 3.
+    assert out["failure"]["random_known"] == random_baseline(np.array([not labels[u]["success"] for u in EVAL]), 0.0)
+    assert out["failure"]["random_known"]["recall"] == 0.0
 
 
 def test_an_untrained_success_head_leaves_only_the_calibration_metrics(stages):
@@ -218,5 +248,15 @@ def test_f1_plot_draws_one_line_per_method_over_frames_and_the_baselines():
         (res,) = cal.get_lines()
         assert res.get_xdata().tolist() == [2, 10] and res.get_ydata().tolist() == [0.8, 0.7]  # 10 after 2
         assert cal.get_xlabel() == "frames per episode" and cal.get_ylabel() == "F1"
+        # How it reads: one figure of two panels, points marked, the baselines dashed (the known
+        # ratio black, the coin flip grey) and named at the left edge in small type.
+        assert fig.get_size_inches().tolist() == [10.0, 4.0]
+        assert lines[0].get_marker() == "o"
+        known, coin = lines[2:]
+        assert (known.get_linestyle(), known.get_linewidth(), known.get_color()) == ("--", 1.0, "k")
+        assert (coin.get_linestyle(), coin.get_linewidth(), coin.get_color()) == ("--", 1.0, "grey")
+        assert [t.get_position()[0] for t in fail.texts] == [fail.get_xlim()[0]] * 2
+        assert [(t.get_fontsize(), t.get_va()) for t in fail.texts] == [(7.0, "bottom")] * 2
+        assert fail.get_legend().get_texts()[0].get_fontsize() == 7.0
     finally:
         plt.close(fig)

@@ -216,3 +216,168 @@ def test_topk_baseline_k_is_number_of_true_positives():
 def test_topk_baseline_no_positive_predicts_none():
     m = topk_baseline(np.eye(3), np.array([[1.0, 0.0, 0.0]]), np.zeros(3, bool))
     assert m == {"accuracy": 1.0, "precision": 0.0, "recall": 0.0, "f1": 0.0}
+
+
+# -- boundaries the mutation run found unpinned ----------------------------------------------------
+
+
+def test_threshold_of_one_residual_lies_above_it():
+    # No gap to choose from: everything at or below the one residual is called calibrated.
+    assert residual_threshold([0.3], [True]) == pytest.approx(1.3)
+
+
+def test_threshold_counts_errors_with_residual_strictly_above():
+    # The candidate between the two equal residuals is t = 1: with ``r > t`` it calls both calibrated
+    # (2 errors), no better than t = 1.5 (2 errors, wider gap), which wins.
+    assert residual_threshold([1.0, 1.0, 2.0], [True, True, True]) == pytest.approx(1.5)
+
+
+def test_share_upper_bound_is_inclusive():
+    refs, splits = _refs_and_splits(50)
+    assert len(judge_share(refs, splits, share=0.2 + 1e-9)) == 10
+    with pytest.raises(ValueError, match=r"must lie in \(0, 0.2\]"):
+        judge_share(refs, splits, share=0.2 + 2e-9)
+
+
+def test_binary_metrics_of_integer_labels_and_equal_tp_fp():
+    # 0/1 integers are read as booleans; tp = fp = 1 gives a precision of 1/2, not "undefined".
+    m = binary_metrics([1, 0, 1, 0], [1, 1, 0, 0])
+    assert m == {"accuracy": 0.5, "precision": 0.5, "recall": 0.5, "f1": 0.5}
+    assert binary_metrics(np.array([1, 0, 1, 0]), np.array([1, 1, 0, 0])) == m
+
+
+def test_random_baseline_defaults_and_a_single_trial():
+    y = np.r_[np.ones(3, bool), np.zeros(7, bool)]
+    assert random_baseline(y, 0.4) == random_baseline(y, 0.4, trials=200, seed=0)
+    assert random_baseline(y, 0.4) != random_baseline(y, 0.4, trials=201, seed=0)
+    assert random_baseline(y, 0.4) != random_baseline(y, 0.4, trials=200, seed=1)
+    one = random_baseline(y, 0.4, trials=1, seed=5)
+    guess = np.random.default_rng(5).random(10) < 0.4
+    assert one == binary_metrics(y, guess)
+
+
+def test_topk_baseline_breaks_ties_by_input_order():
+    # 64 episodes, every one either exactly like the positive or orthogonal to it: the like ones
+    # tie, and the k = 10 flagged are the first 10 of them in input order.
+    like = np.random.default_rng(1).random(64) < 0.5
+    emb_eval = np.where(like[:, None], [1.0, 0.0], [0.0, 1.0])
+    y = np.zeros(64, bool)
+    y[np.flatnonzero(like)[:10]] = True
+    assert topk_baseline(emb_eval, np.array([[3.0, 0.0]]), y) == {"accuracy": 1.0, "precision": 1.0, "recall": 1.0, "f1": 1.0}  # fmt: skip
+
+
+# -- episode_labels / train_judge (the engine's stages, the frames and the residual stood in) ------------
+
+
+def test_episode_labels_reads_each_dataset_once_and_only_labelled_episodes(monkeypatch):
+    from models.judge import training
+
+    files = {Path("a"): {0: {"success": True}, 2: {"success": False}}, Path("b"): {1: {"success": True}}}
+    read = []
+    monkeypatch.setattr(training, "read_episode_labels", lambda d: read.append(d) or files[d])
+    refs = [
+        EpisodeRef("panda/0", "panda", Path("a"), 0, "", 5, "s"),
+        EpisodeRef("panda/1", "panda", Path("a"), 1, "", 5, "s"),  # no labels
+        EpisodeRef("panda/2", "panda", Path("a"), 2, "", 5, "s"),
+        EpisodeRef("ur5/1", "ur5", Path("b"), 1, "", 5, "s"),
+        EpisodeRef("ur5/0", "ur5", Path("b"), 0, "", 5, "s"),  # index 0 is labelled in a, not in b
+    ]
+    assert training.episode_labels(refs) == {
+        "panda/0": {"success": True},
+        "panda/2": {"success": False},
+        "ur5/1": {"success": True},
+    }
+    assert read == [Path("a"), Path("b")]
+
+
+class _FakeJudge:
+    def __init__(self, trained_on):
+        self.trained_on, self.fitted = trained_on, None
+
+    def fit(self, reqs, success, share):
+        self.fitted = (list(reqs), list(success), list(share))
+
+
+@pytest.fixture
+def train_stages(monkeypatch):
+    """train_judge's stand-ins; returns the calls they saw."""
+    from types import SimpleNamespace
+
+    from assets.curation import engine
+    from assets.episodes import frame_reader
+    from models.judge import training
+
+    calls: dict[str, list] = {"load": [], "frames": [], "decode": [], "residual": []}
+    residuals = {"s0": 0.01, "s1": 0.02, "s2": 0.3, "s3": 0.5}
+
+    def load_stage(ref, cfg):
+        calls["load"].append((ref.uid, cfg.frames))
+        return SimpleNamespace(ref=ref, ticks=[0, 4], q=f"q-{ref.uid}", gripper=f"g-{ref.uid}")
+
+    def read_tick_frames(dataset_dir, episode_index, ticks):
+        calls["frames"].append((dataset_dir, episode_index, list(ticks)))
+        return f"frames-{episode_index}"
+
+    def decode_stage(item, query, cfg, raw):
+        calls["decode"].append((item.ref.uid, query.name, raw))
+        return SimpleNamespace(requests=[("task_success", f"req-{item.ref.uid}")])
+
+    def residual(robot, frames, q, gripper, cal):
+        calls["residual"].append((robot, frames, q, gripper, cal["uid"]))
+        return SimpleNamespace(score=residuals[cal["uid"]])
+
+    monkeypatch.setattr(training, "load_stage", load_stage)
+    monkeypatch.setattr(training, "decode_stage", decode_stage)
+    monkeypatch.setattr(frame_reader, "read_tick_frames", read_tick_frames)
+    monkeypatch.setattr(engine, "residual", residual)
+    monkeypatch.setattr(training, "EmbeddedJudge", _FakeJudge)
+    return calls
+
+
+def _share_refs():
+    cal = lambda u: {"uid": u}  # noqa: E731
+    return [
+        EpisodeRef("s0", "so101", Path("d"), 0, "", 9, "h", calibration=cal("s0")),
+        EpisodeRef("s1", "so101", Path("d"), 1, "", 9, "h", calibration=cal("s1")),
+        EpisodeRef("s2", "so101", Path("d"), 2, "", 9, "h", calibration=cal("s2")),
+        EpisodeRef("s3", "so101", Path("d"), 3, "", 9, "h", calibration=cal("s3")),
+        EpisodeRef("s4", "so101", Path("d"), 4, "", 9, "h"),  # no calibration: no residual
+        EpisodeRef("x", "so101", Path("d"), 5, "", 9, "h"),  # not in the share: never read
+    ]
+
+
+def test_train_judge_fits_the_head_and_picks_the_threshold_on_the_share(train_stages):
+    from assets.curation.engine import EngineConfig
+    from models.judge.training import train_judge
+
+    labels = {
+        "s0": {"success": True},
+        "s1": {"success": False},
+        "s2": {"success": True, "defects": ["miscalibration"]},
+        "s3": {"success": False, "defects": ["miscalibration"]},
+        "s4": {"success": False},
+    }
+    share = ["s3", "s0", "s1", "s2", "s4"]
+    t = train_judge(_share_refs(), labels, share, EngineConfig(frames=2))
+    assert t.residual_threshold == pytest.approx(0.16)  # midpoint of 0.02 and 0.3
+    assert (t.share, t.positives, t.notes) == (share, 3, [])
+    assert t.judge.trained_on == ["s0", "s1", "s2", "s3", "s4"]
+    assert t.judge.fitted == ([f"req-{u}" for u in share], [False, True, False, True, False], share)
+    assert train_stages["load"] == [(u, 2) for u in share]
+    assert train_stages["frames"] == [(Path("d"), int(u[1]), [0, 4]) for u in share]
+    assert train_stages["decode"] == [(u, "task_success", f"frames-{u[1]}") for u in share]
+    assert train_stages["residual"] == [("so101", f"frames-{u[1]}", f"q-{u}", f"g-{u}", u) for u in share[:4]]
+
+
+def test_train_judge_with_one_class_says_what_it_could_not_learn(train_stages):
+    from assets.curation.engine import EngineConfig
+    from models.judge.training import train_judge
+
+    labels = {u: {"success": True} for u in ("s0", "s1", "s4")}
+    t = train_judge(_share_refs(), labels, ["s0", "s1", "s4"], EngineConfig())
+    assert t.judge.fitted is None and t.positives == 0
+    assert t.residual_threshold == EngineConfig().residual_threshold == 0.05
+    assert t.notes == [
+        "success head not trained: the share's 3 episodes hold one class only",
+        "residual threshold 0.05 is the default: the share holds one calibration class only",
+    ]

@@ -8,9 +8,8 @@ from models.experiment.comparison import METRICS
 from models.experiment.reports import comparison_table, format_table
 from pipelines.app.cli import build_parser
 from pipelines.app.demo import DemoReport, RunFacts, run_facts, summary_lines, table_1_cells
+from pipelines.definitions import resources_for
 from pipelines.defs.ingest import raw_recordings, recordings_match_manifest, synced_conservation, synced_episodes
-from pipelines.defs.prepare import PrepareResource
-from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource
 from pipelines.defs.validate import recorded_validation
 
 
@@ -40,12 +39,7 @@ def _table_1() -> str:
 
 
 def test_summary_from_real_runs(tmp_path):
-    resources = {
-        "storage": StorageResource(root=str(tmp_path / "data")),
-        "dataset": DatasetResource(profile="tiny"),
-        "prepare": PrepareResource(),
-        "mlflow": MlflowResource(root=str(tmp_path / "data" / "mlflow")),
-    }
+    resources = resources_for(tmp_path / "data", "tiny")
     with DagsterInstance.ephemeral() as instance:
         rec = materialize(
             [raw_recordings, recordings_match_manifest],

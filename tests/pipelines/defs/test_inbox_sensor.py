@@ -23,10 +23,9 @@ from dagster import (
 )
 
 from assets.episodes.inbox import QUARANTINE_DIR, InboxCursor, accepted_recordings
-from pipelines.definitions import INBOX_JOB, MAIN_JOB, defs
+from pipelines.definitions import INBOX_JOB, MAIN_JOB, defs, resources_for
 from pipelines.defs.inbox import ACCEPTED_CHECK, InboxResource, inbox_recordings
 from pipelines.defs.ingest import synced_episodes
-from pipelines.defs.resources import DatasetResource, StorageResource
 
 pytestmark = pytest.mark.slow
 
@@ -42,11 +41,9 @@ def instance(tmp_path):
 
 
 def _resources(tmp_path, **inbox) -> dict:
-    return {
-        "storage": StorageResource(root=str(tmp_path / "data")),
-        "dataset": DatasetResource(profile="tiny"),
-        "inbox": InboxResource(**{"settle_s": 0, "retrain_threshold": 2, **inbox}),
-    }
+    return resources_for(
+        tmp_path / "data", "tiny", inbox=InboxResource(**{"settle_s": 0, "retrain_threshold": 2, **inbox})
+    )
 
 
 class Tick:
@@ -61,8 +58,8 @@ class Tick:
 
 
 def _tick(instance, resources, cursor) -> Tick:
-    ctx = build_sensor_context(instance=instance, cursor=cursor, resources=resources, definitions=defs)
-    return Tick(defs.resolve_sensor_def("inbox_sensor")(ctx))
+    with build_sensor_context(instance=instance, cursor=cursor, resources=resources, definitions=defs) as ctx:
+        return Tick(defs.resolve_sensor_def("inbox_sensor")(ctx))
 
 
 def test_sensor_ingests_new_recordings_once_quarantines_the_bad_one_and_retrains_per_batch(

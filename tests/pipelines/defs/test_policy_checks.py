@@ -4,7 +4,7 @@ import json
 import math
 
 from pipelines.defs.policy import policy_metrics_finite
-from pipelines.defs.resources import DatasetResource, StorageResource
+from pipelines.defs.resources import DatasetResource, ProjectResource, StorageResource
 
 
 def _write(tmp_path, runs):
@@ -18,11 +18,11 @@ def _run(method, ape=0.5, ceg=0.1, rcs=0.5, seed=0):
 
 
 def test_rcs_may_be_missing_only_without_retrieval(tmp_path):
-    storage, dataset = StorageResource(root=str(tmp_path)), DatasetResource(profile="tiny")
+    project = ProjectResource(storage=StorageResource(root=str(tmp_path)), dataset=DatasetResource(profile="tiny"))
     _write(tmp_path, [_run("BC-VLA", rcs=math.nan), _run("Proposed Method")])
-    assert policy_metrics_finite(storage=storage, dataset=dataset).passed
+    assert policy_metrics_finite(project=project).passed
     _write(tmp_path, [_run("BC-VLA", rcs=math.nan), _run("Proposed Method", rcs=math.nan)])
-    res = policy_metrics_finite(storage=storage, dataset=dataset)
+    res = policy_metrics_finite(project=project)
     assert not res.passed and res.metadata["non_finite"].value == ["Proposed Method seed 0: rcs = nan"]
     _write(tmp_path, [_run("BC-VLA", ape=math.inf, rcs=math.nan)])
-    assert not policy_metrics_finite(storage=storage, dataset=dataset).passed
+    assert not policy_metrics_finite(project=project).passed

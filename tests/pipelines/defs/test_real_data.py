@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 from dagster import DagsterInstance, materialize
 
+from pipelines.definitions import resources_for
 from pipelines.defs.ingest import synced_conservation, synced_episodes
-from pipelines.defs.prepare import PrepareResource
-from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource
+from pipelines.defs.resources import DatasetResource
 from pipelines.defs.validate import recorded_validation
 from sim_eval.robots.registry import extra_robots, robot_names
 
@@ -26,12 +26,7 @@ pytestmark = [pytest.mark.shared, pytest.mark.slow]
 
 def _run(tmp_path: Path, bridge: Path, robots: list[str], extra=()):
     (tmp_path / "recordings" / "tiny").mkdir(parents=True)  # no built-in recordings: the real log alone
-    resources = {
-        "storage": StorageResource(root=str(tmp_path)),
-        "dataset": DatasetResource(profile="tiny", robots=robots),
-        "prepare": PrepareResource(),
-        "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
-    }
+    resources = resources_for(tmp_path, "tiny", dataset=DatasetResource(profile="tiny", robots=robots))
     run_config = {"ops": {"synced_episodes": {"config": {"extra_sources": [str(bridge)], "control_rate_hz": 5.0}}}}
     with DagsterInstance.ephemeral() as instance:
         result = materialize(

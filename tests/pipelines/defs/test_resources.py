@@ -4,7 +4,7 @@ import importlib
 
 from dagster import EnvVar
 
-from pipelines.defs.resources import DatasetResource, MlflowResource, StorageResource, prepared
+from pipelines.defs.resources import DatasetResource, MlflowResource, ProjectResource, StorageResource
 
 
 def test_default_resources_bind_environment_variables(monkeypatch, tmp_path):
@@ -14,20 +14,22 @@ def test_default_resources_bind_environment_variables(monkeypatch, tmp_path):
     monkeypatch.setenv("XEMBODY_PROFILE", "tiny")
     monkeypatch.delenv("XEMBODY_MLFLOW", raising=False)
     res = D.default_resources()
-    assert res["storage"].root == EnvVar("XEMBODY_DATA")
-    assert res["dataset"].profile == EnvVar("XEMBODY_PROFILE")
+    # storage and dataset are configured at launch (their own keys in the Launchpad); project nests them.
+    assert res["storage"].data["root"] == EnvVar("XEMBODY_DATA")
+    assert res["dataset"].data["profile"] == EnvVar("XEMBODY_PROFILE")
+    assert res["project"].storage is res["storage"] and res["project"].dataset is res["dataset"]
     assert res["mlflow"].root == str(tmp_path / "mlflow")
     monkeypatch.delenv("XEMBODY_DATA")
     monkeypatch.delenv("XEMBODY_PROFILE")
     res = D.default_resources()
-    assert res["storage"].root == "data" and res["dataset"].profile == "small"
+    assert res["storage"].data == {} and res["dataset"].data == {}  # the fields' defaults: data/, small
     importlib.reload(D)  # module state as the other tests expect it
 
 
 def test_storage_paths_and_prepared_reader(tmp_path):
     storage, dataset = StorageResource(root=str(tmp_path)), DatasetResource(profile="tiny")
     assert storage.path("a", "b") == tmp_path / "a" / "b"
-    data = prepared(storage, dataset)
+    data = ProjectResource(storage=storage, dataset=dataset).prepared()
     assert data.root == tmp_path / "prepared" / "tiny"
     try:
         data.splits()
@@ -38,3 +40,30 @@ def test_storage_paths_and_prepared_reader(tmp_path):
     sha = data.write_json("x.json", {"b": 1, "a": 2})
     assert (data.root / "x.json").read_text() == '{\n "a": 2,\n "b": 1\n}' and len(sha) == 16
     assert MlflowResource(root=str(tmp_path / "m")).config().root == tmp_path / "m"
+
+
+def test_project_sees_the_storage_and_dataset_a_run_configures(monkeypatch, tmp_path):
+    """A UI user (or the demo) configures ``storage`` and ``dataset`` under their own keys; the ``project``
+    resource that the assets take nests exactly those."""
+    from dagster import asset, materialize
+
+    from pipelines.definitions import resources_for
+    from pipelines.defs.resources import project_resources
+
+    @asset
+    def where(project: ProjectResource) -> str:
+        return f"{project.prepared().root}|{project.profile().name}"
+
+    monkeypatch.delenv("XEMBODY_DATA", raising=False)
+    run_config = {
+        "resources": {"storage": {"config": {"root": str(tmp_path)}}, "dataset": {"config": {"profile": "tiny"}}}
+    }
+    result = materialize([where], resources=project_resources(), run_config=run_config)
+    assert result.output_for_node("where") == f"{tmp_path / 'prepared' / 'tiny'}|tiny"
+    result = materialize([where], resources=project_resources({"root": str(tmp_path / "d")}, {"profile": "tiny"}))
+    assert result.output_for_node("where") == f"{tmp_path / 'd' / 'prepared' / 'tiny'}|tiny"
+    # resources_for: an overridden storage or dataset is the one project nests.
+    over = resources_for(tmp_path / "x", "small", dataset=DatasetResource(profile="tiny"))
+    assert (
+        materialize([where], resources=over).output_for_node("where") == f"{tmp_path / 'x' / 'prepared' / 'tiny'}|tiny"
+    )

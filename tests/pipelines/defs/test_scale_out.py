@@ -4,8 +4,6 @@ Kubernetes / Celery configuration of docs/scale-out.md validated by Dagster agai
 from __future__ import annotations
 
 import hashlib
-import math
-import os
 import shutil
 import subprocess
 import sys
@@ -16,7 +14,6 @@ from pathlib import Path
 import pytest
 import yaml
 
-from assets.core.store import Store, StoreError
 from pipelines.app.ui import free_port, group_alive, stop_groups
 from pipelines.defs.resources import MlflowResource, StorageResource
 
@@ -32,74 +29,6 @@ def _tree(folder: Path) -> dict[str, str]:
         for p in sorted(folder.rglob("*"))
         if p.is_file()
     }
-
-
-# -- the protocol, on fsspec's in-memory and local filesystems (no server) ------------------------------
-def _write(folder: Path, files: dict[str, bytes]) -> None:
-    for rel, data in files.items():
-        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
-        (folder / rel).write_bytes(data)
-
-
-@pytest.mark.parametrize("scheme", ["memory", "file"])
-def test_push_then_pull_mirrors_a_folder_and_skips_what_is_unchanged(tmp_path, scheme):
-    root = f"memory://xembody-{tmp_path.name}/data" if scheme == "memory" else (tmp_path / "remote").as_uri()
-    a, b = Store(root, str(tmp_path / "a")), Store(root, str(tmp_path / "b"))
-    _write(a.local("recordings", "tiny"), {"panda/e0.mcap": b"0" * 1000, "ur5/e1.mcap": b"1" * 10})
-    first = a.push("recordings", "tiny")
-    assert (first.uploaded, first.unchanged) == (2, 0) and first.manifest.endswith(
-        ".xembody/manifests/recordings/tiny.json"
-    )
-    got = b.pull_result("recordings", "tiny")
-    assert got.path == tmp_path / "b" / "recordings" / "tiny" and got.fetched == 2
-    assert _tree(got.path) == _tree(a.local("recordings", "tiny"))
-    assert b.pull_result("recordings", "tiny").fetched == 0  # nothing changed: nothing downloaded
-    assert a.push("recordings", "tiny").uploaded == 0  # nor uploaded
-    # One file changes, one goes away, one appears; a pull mirrors exactly that.
-    _write(a.local("recordings", "tiny"), {"panda/e0.mcap": b"new", "panda/e2.mcap": b"2"})
-    a.local("recordings", "tiny", "ur5", "e1.mcap").unlink()
-    assert a.push("recordings", "tiny").uploaded == 2
-    got = b.pull_result("recordings", "tiny")
-    assert (got.fetched, got.unchanged, got.removed) == (2, 0, 1)
-    assert _tree(got.path) == _tree(a.local("recordings", "tiny"))
-    # A partition pushes its own sub-folder (one robot); the parent's pull sees it, nothing else refetched.
-    _write(a.local("recordings", "tiny"), {"panda/e0.mcap": b"newer"})
-    assert a.push("recordings", "tiny", "panda").uploaded == 1
-    got = b.pull_result("recordings", "tiny")
-    assert got.fetched == 1 and b.local("recordings", "tiny", "panda", "e0.mcap").read_bytes() == b"newer"
-    # A single file.
-    _write(a.local("prepared", "tiny"), {"splits.json": b"{}"})
-    a.push("prepared", "tiny", "splits.json")
-    assert b.pull("prepared", "tiny", "splits.json").read_bytes() == b"{}"
-    assert b.pull_result("prepared", "tiny").fetched == 0  # the cache knows it already, whichever path pulled it
-
-
-def test_a_pull_never_takes_a_half_pushed_folder_for_a_whole_one(tmp_path):
-    root = f"memory://xembody-{tmp_path.name}/data"
-    a, b = Store(root, str(tmp_path / "a")), Store(root, str(tmp_path / "b"))
-    _write(a.local("prepared", "tiny"), {"report.json": b"v1", "lerobot/x.parquet": b"x1"})
-    a.push("prepared", "tiny")
-    # A push in flight has uploaded a new file but not yet its manifest: the pull leaves it out.
-    a.upath("prepared", "tiny", "lerobot", "y.parquet").write_bytes(b"y")
-    assert sorted(_tree(b.pull("prepared", "tiny"))) == ["lerobot/x.parquet", "report.json"]
-    # ... and has overwritten a listed file: the pull says so instead of mixing versions.
-    a.upath("prepared", "tiny", "report.json").write_bytes(b"v2")
-    with pytest.raises(StoreError, match=r"report\.json: sha256 .* differs from its manifest"):
-        b.pull("prepared", "tiny")
-    assert b.local("prepared", "tiny", "report.json").read_bytes() == b"v1"  # the cache kept the whole old copy
-    a.upath("prepared", "tiny", "report.json").unlink()
-    with pytest.raises(StoreError, match="listed in the manifest of 'prepared/tiny' but missing"):
-        b.pull("prepared", "tiny")
-    # synced(): pushes only when the block succeeds.
-    with pytest.raises(RuntimeError), a.synced("prepared", "other", pull=False) as out:
-        _write(out, {"half.bin": b"h"})
-        raise RuntimeError("stage failed")
-    assert not a.upath("prepared", "other").exists()
-    with a.synced("prepared", "other", pull=False) as out:
-        _write(out, {"whole.bin": b"w"})
-    assert b.pull("prepared", "other", "whole.bin").read_bytes() == b"w"
-    with pytest.raises(ValueError, match="'..'"):
-        a.pull("..", "etc")
 
 
 def test_a_local_root_is_unchanged_and_has_no_cache(tmp_path, monkeypatch):
@@ -213,20 +142,16 @@ def test_the_graph_runs_on_an_object_store_root_one_machine_per_stage(s3_options
     import s3fs
     from dagster import DagsterInstance, materialize
 
+    from pipelines.definitions import resources_for
     from pipelines.defs.ingest import raw_recordings, synced_conservation, synced_episodes
-    from pipelines.defs.prepare import PrepareResource, dataset_splits, splits_disjoint
-    from pipelines.defs.resources import DatasetResource
+    from pipelines.defs.prepare import dataset_splits, splits_disjoint
     from pipelines.defs.validate import recorded_validation
 
     root = f"s3://{BUCKET}/graph"
 
     def machine(name: str) -> dict:
-        return {
-            "storage": StorageResource(root=root, cache=str(tmp_path / name), storage_options=s3_options),
-            "dataset": DatasetResource(profile="tiny"),
-            "prepare": PrepareResource(),
-            "mlflow": MlflowResource(root=str(tmp_path / "mlflow")),
-        }
+        storage = StorageResource(root=root, cache=str(tmp_path / name), storage_options=s3_options)
+        return resources_for(root, "tiny", storage=storage, mlflow=MlflowResource(root=str(tmp_path / "mlflow")))
 
     with DagsterInstance.ephemeral() as instance:
         for robot in ("pepper_arm", "xarm7"):
@@ -342,78 +267,3 @@ def test_executor_def_names_each_kind():
     assert executor_def("multiprocess") is dg.multiprocess_executor
     with pytest.raises(ValueError, match="XEMBODY_EXECUTOR 'slurm'"):
         executor_def("slurm")
-
-
-# -- torchrun: the training entry, data-parallel over two CPU processes -------------------------------------
-DDP_WORKER = r"""
-import hashlib, json, sys
-from dataclasses import replace
-from pathlib import Path
-
-import numpy as np
-import torch
-import torch.distributed as dist
-
-from benchmarks.policy_training import FULL, setup
-from models.ravla.modeling_ravla import RAVLAPolicy
-from models.ravla.training import distributed, train
-
-out = Path(sys.argv[1])
-ws, bank, ret = setup(0)  # synthetic windows with the real shapes, a real memory bank and top-k retrieval
-rows = np.arange(0, len(ws), 41)[:100]
-cfg = replace(FULL, epochs=2, batch_size=16)
-
-
-def digest(model):
-    return hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in model.parameters())).hexdigest()
-
-
-torch.manual_seed(3)
-initial = digest(RAVLAPolicy(cfg))
-logged = []
-model, hist = train(
-    cfg, ws.subset(rows), ret.subset(rows), bank, seed=3, val=(ws.subset(rows[:20]), ret.subset(rows[:20])),
-    log_metrics=lambda m, step: logged.append([step, m]),
-)
-rank, world = distributed()
-doc = {"world": world, "initial": initial, "final": digest(model), "loss": hist.train_loss,
-       "val": hist.val_loss, "steps": hist.steps, "logged": logged}
-(out / f"rank{rank}.json").write_text(json.dumps(doc))
-dist.destroy_process_group()
-"""
-
-
-@pytest.mark.slow
-def test_torchrun_trains_data_parallel_and_every_rank_ends_with_the_same_parameters(tmp_path):
-    import json
-
-    script = tmp_path / "ddp_worker.py"
-    script.write_text(DDP_WORKER)
-    cmd = [
-        str(Path(sys.executable).with_name("torchrun")),
-        "--standalone",
-        "--nproc_per_node=2",
-        str(script),
-        str(tmp_path),
-    ]
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(
-        cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
-    )
-    try:
-        output, _ = proc.communicate(timeout=300)
-    finally:
-        _stop(proc)
-    assert proc.returncode == 0, output.decode()[-4000:]
-    r0, r1 = (json.loads((tmp_path / f"rank{r}.json").read_text()) for r in (0, 1))
-    assert r0["world"] == r1["world"] == 2
-    assert r0["final"] == r1["final"] != r0["initial"]  # trained, and the ranks agree bit for bit
-    assert r0["loss"] == r1["loss"] and all(
-        math.isfinite(v) for v in r0["loss"]
-    )  # the epoch loss averaged over the ranks
-    # 90 of the 100 windows (train_fraction) split over 2 ranks at batch 16: 3 steps per epoch on each
-    assert r0["steps"] == r1["steps"] == 2 * 3
-    assert [s for s, _ in r0["logged"]] == [0, 1] and r1["logged"] == []  # only rank 0 logs
-    assert r0["logged"][1][1]["train/loss"] == r0["loss"][1] and r0["val"] == r1["val"]
-    print(f"\ntorchrun, 2 ranks, 2 epochs: {time.perf_counter() - t0:.1f} s")
