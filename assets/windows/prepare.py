@@ -79,7 +79,8 @@ def _column_names(dataset_dir: Path, key: str) -> tuple[str, ...]:
 
 
 def load_episode_info(dataset_dir: Path) -> dict[str, dict]:
-    """uid -> instruction and (ground-truth, evaluation-only) task family of each episode."""
+    """uid -> instruction, (ground-truth, evaluation-only) task family and the first camera's recorded
+    calibration (None without a camera) of each episode."""
     from assets.episodes.lerobot_writer import LABELS_FILE
 
     dataset_dir = Path(dataset_dir)
@@ -96,6 +97,7 @@ def load_episode_info(dataset_dir: Path) -> dict[str, dict]:
             "instruction": m["instruction"],
             "task": lab.get("task_family"),
             "robot": m["robot"],
+            "calibration": next(iter(sorted((m.get("calibration") or {}).items())), (None, None))[1],
         }
     return out
 

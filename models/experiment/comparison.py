@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from models.baselines.references import REFERENCES
 from models.experiment.reports import comparison_table, format_table, strongest
 from models.experiment.tracking import (
     METHOD_TAG,
@@ -38,7 +39,7 @@ def build_tables(
         if not rows:
             continue
         if table == "baselines":
-            ref = strongest(rows, "target/ape", exclude=[PROPOSED])
+            ref = strongest(rows, "target/ape", exclude=[PROPOSED, *REFERENCES.values()])
         else:
             ref = PROPOSED if PROPOSED in rows else FULL_BASELINE if FULL_BASELINE in rows else None
         header, body, _ = comparison_table(rows, METRICS, reference=ref)

@@ -9,7 +9,7 @@ retrieved item's frame with ``S_i`` (and its visual, language and embodiment cos
 and ``w_i``.
 
 The work is split so each piece runs on its own: :func:`load_policy` (a model folder, as the
-pyfunc's ``load_context`` reads it), :func:`query_window` (prepared data -> one window),
+MLflow model reads it, ``PolicyFolder.load``), :func:`query_window` (prepared data -> one window),
 :func:`explain_window` (policy + window -> numbers) and :func:`render_explanation` (numbers +
 frames -> image); :func:`explain` chains them from an MLflow run id.
 """
@@ -22,7 +22,6 @@ import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -118,13 +117,11 @@ def _policy_folder(model_dir: Path) -> Path | None:
 
 def load_policy(folder: Path):
     """The policy of a model folder (weights, config, statistics, prompts, memory bank), read as the
-    MLflow model's ``load_context`` reads it; the result has ``cfg``, ``stats``, ``prompts``,
-    ``model`` (in eval mode) and ``bank`` (None without retrieval)."""
-    from models.ravla.pyfunc import RAVLAPythonModel
+    MLflow model reads it (``models.ravla.pyfunc.PolicyFolder.load``); the result has ``cfg``,
+    ``stats``, ``prompts``, ``model`` (in eval mode) and ``bank`` (None without retrieval)."""
+    from models.ravla.pyfunc import PolicyFolder
 
-    policy = RAVLAPythonModel()
-    policy.load_context(SimpleNamespace(artifacts={POLICY_ARTIFACT: str(folder)}))
-    return policy
+    return PolicyFolder.load(folder)
 
 
 # -- the window --------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from assets.core.feature_keys import OBS_STATE
 from assets.windows.prepare import EpisodeArrays
 from assets.windows.prepared import PreparedData
 from assets.windows.windowing import WindowConfig
+from models.baselines.references import BOUNDS, REFERENCES
 from models.experiment import tracking as T
 from models.ravla.compatibility import CompatibilityOracle
 from models.ravla.configuration_ravla import RAVLAConfig
@@ -48,6 +49,10 @@ class Method:
     overrides: Mapping[str, Any] = field(default_factory=dict)  # RAVLAConfig fields (RetrievalConfig for retargeting)
     learned: bool = True
     fine_tune: bool = False
+    reference: str | None = None  # a key of models.baselines.references.REFERENCES: nothing trained
+
+
+REF = REFERENCES  # method name of each reference
 
 
 _NO_ADAPT = {"use_gate": False, "embodiment_decoder": False}
@@ -59,6 +64,10 @@ METHODS: dict[str, Method] = {
         "baselines", {"use_retrieval": False, "embodiment_decoder": False}, fine_tune=True
     ),
     RETARGETING: Method("baselines", {}, learned=False),
+    REF["hold"]: Method("baselines", learned=False, reference="hold"),
+    REF["few_shot_ridge"]: Method("baselines", learned=False, reference="few_shot_ridge"),
+    REF["mean_action"]: Method("baselines", learned=False, reference="mean_action"),
+    REF["tool_ik"]: Method("baselines", learned=False, reference="tool_ik"),
     T.PROPOSED: Method("both", {}),
     "w/o Embodiment-Aware Retrieval": Method("ablations", {"gamma": 0.0}),
     "w/o Compatibility Gate": Method("ablations", {"use_gate": False}),
@@ -242,8 +251,8 @@ def run_learned(
         fine_tune=(p.few_shot, ret["few_shot"]) if fine_tune else None,
         log_metrics=log_metrics,
     )
-    pred_t, w_t = predict(model, p.targets, ret["targets"], p.bank)
-    pred_s, _ = predict(model, p.source_test, ret["source_test"], p.bank)
+    pred_t, w_t = predict(model, p.targets, ret["targets"], p.bank, p.stats)
+    pred_s, _ = predict(model, p.source_test, ret["source_test"], p.bank, p.stats)
     ape_t, ape_s = window_ape(pred_t, p.targets), window_ape(pred_s, p.source_test)
     rcs = float("nan")
     if ret["targets"] is not None:
@@ -262,6 +271,41 @@ def run_learned(
     )
 
 
+def run_reference(p: Prepared, kind: str, budgets: Budgets) -> LearnedResult:
+    """Score one reference (``models.baselines.references``) on the target and source test windows.
+    The few-shot ridge fits each target robot on its few-shot windows and each source robot on its
+    training windows; nothing else is fitted."""
+    from models.baselines import references as R
+    from models.ravla.training import window_ape
+
+    def chunks(ws, fit):
+        if kind == "hold":
+            return R.hold_chunks(ws, p.stats)
+        if kind == "few_shot_ridge":
+            return R.few_shot_ridge(fit, ws, p.stats)[0]
+        if kind == "mean_action":
+            return R.mean_action_chunks(ws)
+        if kind == "tool_ik":
+            return R.tool_ik_chunks(ws, p.stats)
+        raise ValueError(f"unknown reference '{kind}'; known: {', '.join(REFERENCES)}")
+
+    pred_t = chunks(p.targets, p.few_shot)
+    pred_s = chunks(p.source_test, p.train) if len(p.source_test) else np.zeros((0,))
+    ape_t = window_ape(pred_t, p.targets)
+    ape_s = window_ape(pred_s, p.source_test) if len(p.source_test) else np.zeros(0)
+    decoded, q0 = _decoded(p.targets, pred_t, p.stats, budgets.decoded_per_robot)
+    return LearnedResult(
+        ape_target=float(ape_t.mean()),
+        ape_source=float(ape_s.mean()) if len(ape_s) else float("nan"),
+        rcs=float("nan"),
+        ape_by_robot=_by_robot(p.targets, ape_t),
+        decoded=decoded,
+        q_starts=q0,
+        model=None,
+        history=None,
+    )
+
+
 @dataclass(frozen=True)
 class RunRecord:
     run_id: str
@@ -271,6 +315,7 @@ class RunRecord:
     ceg: float
     rcs: float
     has_model: bool = False
+    reference: str | None = None  # "reference" or "bound": never best, never champion
 
 
 def run_policy_experiment(
@@ -292,6 +337,7 @@ def run_policy_experiment(
     ``p`` (the learned methods' inputs) may be None when only the training-free method runs.
     ``log_model(run_id, model, cfg, method)`` logs a trained policy as an MLflow model (True if it did)."""
     records: list[RunRecord] = []
+    ref_results: dict[str, LearnedResult] = {}
     with T.tracked_run(cl, experiment_id, run_name, {**tags, T.POLICY_TAG: "parent"}) as parent:
         if p is not None:
             cl.log_param(parent, "memory_bank.items", str(len(p.bank)))
@@ -306,6 +352,8 @@ def run_policy_experiment(
                     T.TABLE_TAG: spec.table,
                     T.SEED_TAG: str(seed),
                 }
+                if spec.reference is not None:
+                    run_tags[T.REFERENCE_TAG] = "bound" if spec.reference in BOUNDS else "reference"
                 with T.tracked_run(cl, experiment_id, f"{method} / seed {seed}", run_tags, parent) as rid:
                     if spec.learned:
                         if p is None:
@@ -324,6 +372,13 @@ def run_policy_experiment(
                         extra = {"train/seconds": res.history.seconds, "train/steps": float(res.history.steps)}
                         if res.history.val_loss:
                             extra["val/final_loss"] = res.history.val_loss[-1]
+                    elif spec.reference is not None:
+                        if p is None:
+                            raise ValueError(f"reference '{method}' needs the prepared windows")
+                        if spec.reference not in ref_results:  # deterministic: computed once, logged per seed
+                            ref_results[spec.reference] = run_reference(p, spec.reference, budgets)
+                        res = ref_results[spec.reference]
+                        extra = {}
                     else:
                         res = _run_retargeting(data, spec, wcfg, int(seed), cl, rid)
                         extra = {}
@@ -341,7 +396,8 @@ def run_policy_experiment(
                     )
                     T.log_decoded(cl, rid, res.decoded, res.q_starts)
                     has_model = bool(spec.learned and log_model is not None and log_model(rid, res.model, cfg, method))
-                records.append(RunRecord(rid, method, int(seed), res.ape_target, res.ceg, res.rcs, has_model))
+                ref_kind = run_tags.get(T.REFERENCE_TAG)
+                records.append(RunRecord(rid, method, int(seed), res.ape_target, res.ceg, res.rcs, has_model, ref_kind))
                 log(f"{method} seed {seed}: target APE {res.ape_target:.3f}, CEG {res.ceg:.3f}, RCS {res.rcs:.3f}")
         if p is not None:
             p.oracle.save()
@@ -362,7 +418,7 @@ def experiment_inputs(
     from models.ravla.features import load_features
 
     data = policy_data(pdata)
-    if not any(spec.learned for spec in methods.values()):
+    if not any(spec.learned or spec.reference for spec in methods.values()):
         return data, None, None
     feats = load_features(features_path)
     tensors = {e.uid: episode_tensors(e, data.info, data.stats, base) for e in data.memory}
@@ -413,6 +469,8 @@ def policy_input_example(ws: WindowSet, n: int = 2):
                 "instruction_features": ws.arrays["l"][r].tolist(),
                 "state": e.raw.features[OBS_STATE][s].tolist(),
                 "ee_pose": e.raw.features[EE_POSE][s].tolist(),
+                "scene_features": ws.arrays["scene"][r].tolist(),
+                "motion_features": ws.arrays["motion_in"][r].tolist(),
             }
         )
     return pd.DataFrame(rows)

@@ -57,9 +57,11 @@ class TrainingPreset:
 PRESETS: dict[str, TrainingPreset] = {
     PresetName.demo: TrainingPreset(
         "demo",
-        "about 1.5 min of training on 2 cores (small profile); the whole demo graph stays within 10 min",
-        epochs=3,
-        fine_tune_epochs=2,
+        "about 4 min of training and decoding on 2 cores (small profile, 3 seeds); the whole demo graph "
+        "stays within 10 min",
+        epochs=10,
+        fine_tune_epochs=3,
+        seeds=(0, 1, 2),
         sampling=WindowSampling(feature_stride=8, train_stride=8, memory_stride=8, eval_stride=8),
         budgets=Budgets(gate_label_pairs=60, rcs_windows_per_robot=3, decoded_per_robot=4),
     ),

@@ -19,34 +19,17 @@ learned heads decide from it. Nothing here reads labels.
 
 from __future__ import annotations
 
-import re
-from dataclasses import dataclass
-
 import numpy as np
 
 from assets.curation.backend import JudgeRequest
+from models.encoders.scene import (
+    OBJECT_HEIGHT_M,
+    PLATE_HEIGHT_M,
+    color_mask,
+    ground_instruction,
+    table_point,
+)
 
-# Hue ranges (degrees) and minimum saturation / value of the colour words the instructions use.
-COLOR_HUES: dict[str, tuple[tuple[float, float], ...]] = {
-    "red": ((0.0, 15.0), (345.0, 360.0)),
-    "yellow": ((40.0, 70.0),),
-    "green": ((90.0, 160.0),),
-    "blue": ((200.0, 250.0),),
-}
-MIN_SATURATION = 0.55
-MIN_VALUE = 0.25
-# Unit directions in the robot base frame (x forward, y left) of the direction words.
-DIRECTION_WORDS: dict[str, tuple[float, float]] = {
-    "left": (0.0, 1.0),
-    "right": (0.0, -1.0),
-    "forward": (1.0, 0.0),
-    "front": (1.0, 0.0),
-    "backward": (-1.0, 0.0),
-    "back": (-1.0, 0.0),
-}
-TOWARD_BASE = re.compile(r"\b(toward the robot|toward the base|closer)\b")
-OBJECT_HEIGHT_M = 0.02  # the cube's centre above the table
-PLATE_HEIGHT_M = 0.002
 MISSING = -1.0  # value of a distance feature that cannot be measured
 
 EVIDENCE_NAMES = (
@@ -61,66 +44,6 @@ EVIDENCE_NAMES = (
     "half_to_end_change",
     "object_area_ratio",
 )
-
-
-@dataclass(frozen=True)
-class Grounding:
-    """The instruction's object colour, plate colour and direction (base frame), where named."""
-
-    object_color: str | None
-    plate_color: str | None
-    direction: np.ndarray | None  # unit (2,), None where the instruction names none
-    toward_base: bool
-
-
-TASK_KINDS = ("tool", "place", "pull", "push", "move")
-
-
-def task_kind(text: str) -> str:
-    """What kind of motion an instruction asks for, from its verbs: tool (a stick), place (onto a
-    plate), pull, push, or move (pick up and put down elsewhere)."""
-    t = text.lower()
-    if re.search(r"\b(stick|tool)\b", t):
-        return "tool"
-    if re.search(r"\b(plate|disk|disc|bowl)\b", t):
-        return "place"
-    if re.search(r"\b(pull|drag|closer)\b", t):
-        return "pull"
-    if re.search(r"\b(push|slide|nudge|shove|sweep)\b", t):
-        return "push"
-    return "move"
-
-
-def ground_instruction(text: str) -> Grounding:
-    t = text.lower()
-    colors = "|".join(COLOR_HUES)
-    obj = re.search(rf"\b({colors})\s+(?:cube|block|object|box)\b", t)
-    plate = re.search(rf"\b({colors})\s+(?:plate|disk|disc|target|bowl)\b", t)
-    direction = None
-    if not TOWARD_BASE.search(t):
-        for word, vec in DIRECTION_WORDS.items():
-            if re.search(rf"\b{word}\b", t):
-                direction = np.asarray(vec, float)
-                break
-    return Grounding(
-        obj.group(1) if obj else None, plate.group(1) if plate else None, direction, bool(TOWARD_BASE.search(t))
-    )
-
-
-def color_mask(image: np.ndarray, color: str) -> np.ndarray:
-    """Pixels of a saturated colour (bool HxW)."""
-    rgb = np.asarray(image, np.float32) / 255.0
-    mx, mn = rgb.max(-1), rgb.min(-1)
-    delta = mx - mn
-    sat = np.where(mx > 0, delta / np.maximum(mx, 1e-6), 0.0)
-    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
-    d = np.maximum(delta, 1e-6)
-    hue = np.where(mx == r, ((g - b) / d) % 6.0, np.where(mx == g, (b - r) / d + 2.0, (r - g) / d + 4.0)) * 60.0
-    ok = (sat >= MIN_SATURATION) & (mx >= MIN_VALUE)
-    in_hue = np.zeros_like(ok)
-    for lo, hi in COLOR_HUES[color]:
-        in_hue |= (hue >= lo) & (hue < hi)
-    return ok & in_hue
 
 
 def blob_center(
@@ -138,28 +61,6 @@ def blob_center(
         return None, 0
     v, u = np.nonzero(m)
     return np.array([u.mean() + 0.5, v.mean() + 0.5]), n
-
-
-def table_point(uv: np.ndarray, calibration: dict, height: float) -> np.ndarray | None:
-    """The base-frame (x, y) where the pixel's ray meets the plane z = height; None if it never does."""
-    K = np.asarray(calibration["K"], float)
-    X = np.asarray(calibration["X_BC"], float)
-    p, q = X[:3], X[3:7]
-    w, x, y, z = q / np.linalg.norm(q)
-    R = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-    ray = R @ np.linalg.solve(K, np.array([uv[0], uv[1], 1.0]))
-    if abs(ray[2]) < 1e-9:
-        return None
-    s = (height - p[2]) / ray[2]
-    if s <= 0:
-        return None
-    return (p + s * ray)[:2]
 
 
 def split_tiles(request: JudgeRequest) -> list[np.ndarray]:

@@ -29,16 +29,8 @@ import numpy as np
 from assets.core.files import atomic_write_bytes
 from assets.curation.backend import BackendError, JudgeAnswer, JudgeRequest
 from assets.curation.queries import LIBRARY
-from models.judge.evidence import (
-    EVIDENCE_NAMES,
-    TASK_KINDS,
-    blob_center,
-    color_mask,
-    evidence,
-    ground_instruction,
-    split_tiles,
-    task_kind,
-)
+from models.encoders.scene import TASK_KINDS, color_mask, ground_instruction, task_kind
+from models.judge.evidence import EVIDENCE_NAMES, blob_center, evidence, split_tiles
 
 ROUTE_MIN_COS = 0.6
 JUDGE_VERSION = "4"
@@ -159,7 +151,7 @@ def _visibility(frames: list[np.ndarray], color: str | None) -> tuple[float, flo
 
 def _complexity(frame: np.ndarray) -> float:
     """1 - share of the colour vocabulary present in the first frame (fewer objects: simpler)."""
-    from models.judge.evidence import COLOR_HUES
+    from models.encoders.scene import COLOR_HUES
 
     present = sum(int(color_mask(frame, c).sum() >= 3) for c in COLOR_HUES)
     return 1.0 - present / len(COLOR_HUES)

@@ -17,6 +17,9 @@ IMAGE_DIM = 1280  # EfficientNet-Lite0 global-average-pooled features
 TEXT_DIM = 384  # all-MiniLM-L6-v2 sentence embeddings
 EE_DIM = 7  # tool position over the robot's reach (3) + orientation quaternion wxyz (4)
 EE_DELTA_DIM = 7  # canonical end-effector delta: dp (3), rotation vector (3), gripper (1)
+TOOL_DIM = 7  # a tool-space action tick: displacement / reach (3), rotation vector (3), gripper (1)
+SCENE_DIM = 18  # object and plate positions, offsets and found flags, direction, kind (scene_inputs)
+MOTION_DIM = 7  # the tool's last velocity (3) and angular velocity (3), gripper opening (scene_inputs)
 
 
 @dataclass(frozen=True)
@@ -26,6 +29,20 @@ class RAVLAConfig:
     action_width: int = MAX_DOF + 1  # the unified action tensor: every robot's action padded to this width
     state_width: int = MAX_DOF + 1  # joint state (+ gripper) padded likewise
     descriptor_dim: int = VECTOR_DIM
+    # "joint": the unified tensor of normalized joint actions (each body's own joint space);
+    # "tool": the tool's motion in the base frame in units of reach at fixed times after the window's
+    # start (models/ravla/tool_space.py), sampled at the body's ticks and decoded into its commands
+    # through its own kinematics (Drake IK). Chosen on the source robots (docs/policy.md).
+    action_space: Literal["joint", "tool"] = "tool"
+    # "vla": frozen image and sentence features, the embodiment block, joint state and tool pose;
+    # "shared": what means the same on every body: tool pose and last motion, the instructed object's
+    # and plate's positions from the camera (models/ravla/scene_inputs.py). The embodiment block then
+    # conditions only the decoder (FiLM) and the gate.
+    inputs: Literal["vla", "shared"] = "shared"
+    # Tool-space decoding solves the tool positions only (False) or positions and orientations (True).
+    # A 5-DoF body cannot follow every orientation a 6/7-DoF source recorded; the pseudo-targets chose
+    # positions only (docs/policy.md).
+    ik_orientation: bool = False
 
     # Retrieval: S_i = alpha cos(v, v_i) + beta cos(q, q_i) + gamma cos(b, b_i) over the memory bank.
     use_retrieval: bool = True
@@ -49,7 +66,7 @@ class RAVLAConfig:
     w_emb: float = 0.2  # embodiment range regularizer: outputs stay in the robot's normalized range
 
     # Training preset.
-    lr: float = 1e-4
+    lr: float = 1e-3  # 1e-4 left the tool-space policy undertrained at the demo's budget (docs/policy.md)
     weight_decay: float = 1e-4
     batch_size: int = 32
     epochs: int = 30
@@ -71,6 +88,10 @@ class RAVLAConfig:
                 )
             if self.top_k < 1:
                 raise ValueError(f"top_k must be >= 1 when use_retrieval is set; got {self.top_k}")
+        if self.action_space not in ("joint", "tool"):
+            raise ValueError(f"action_space must be 'joint' or 'tool'; got {self.action_space!r}")
+        if self.inputs not in ("vla", "shared"):
+            raise ValueError(f"inputs must be 'vla' or 'shared'; got {self.inputs!r}")
         if self.decoder not in ("mlp", "flow"):
             raise ValueError(f"decoder must be 'mlp' or 'flow'; got {self.decoder!r}")
         if not 0.0 < self.train_fraction <= 1.0:

@@ -40,10 +40,14 @@ def compute_features(
 ) -> tuple[Features, FeatureReport]:
     from models.encoders.cache import FeatureCache, encode_cached, encode_episode_ticks
     from models.encoders.frozen import image_encoder, text_encoder
+    from models.encoders.scene import ColourKeypoints
 
     dirs = {robot: Path(d["path"]) for robot, d in prepared.report()["datasets"].items()}
     img = image_encoder(image_px)
     img_cache = FeatureCache.for_encoder(cache_root, img)
+    kp = ColourKeypoints()
+    kp_cache = FeatureCache.for_encoder(cache_root, kp)
+    scene: dict[str, dict[int, np.ndarray]] = {}
     ticks = needed_ticks(episodes, sampling)
     visual: dict[str, dict[int, np.ndarray]] = {}
     misses = frames = 0
@@ -59,33 +63,40 @@ def compute_features(
         requests = {e.episode_index: ticks[e.uid] for e in eps}
         out = encode_episode_ticks(d, requests, img, img_cache, progress=progress)
         misses += img_cache.last_misses
+        kps = encode_episode_ticks(d, requests, kp, kp_cache)
         for e in eps:
-            feats = out[e.episode_index]
+            feats, kpe = out[e.episode_index], kps[e.episode_index]
             visual[e.uid] = {int(t): feats[j] for j, t in enumerate(ticks[e.uid])}
+            scene[e.uid] = {int(t): kpe[j] for j, t in enumerate(ticks[e.uid])}
             frames += len(ticks[e.uid])
     txt = text_encoder()
     txt_cache = FeatureCache.for_encoder(cache_root, txt)
     texts = texts_needed(episodes, info)
     tf = encode_cached(texts, txt, txt_cache)
     report = FeatureReport(frames, misses, len(texts), txt_cache.last_misses, img.name, txt.name)
-    return Features(visual, {t: tf[i] for i, t in enumerate(texts)}), report
+    return Features(visual, {t: tf[i] for i, t in enumerate(texts)}, scene), report
 
 
 FEATURES_FILE = "frame_features.npz"
 
 
 def save_features(path: Path, features: Features) -> str:
-    """Write the features atomically (uids, ticks, visual rows, texts, text rows); returns the sha256 prefix."""
+    """Write the features atomically (uids, ticks, visual rows, colour keypoints, texts, text rows); returns the
+    sha256 prefix."""
     import io
 
     from assets.core.files import atomic_write_bytes, sha256_bytes
+    from models.encoders.scene import ColourKeypoints
 
-    uids, ticks, rows = [], [], []
+    uids, ticks, rows, kps = [], [], [], []
+    kp_dim = ColourKeypoints().dim
     for uid in sorted(features.visual):
         for t in sorted(features.visual[uid]):
             uids.append(uid)
             ticks.append(t)
             rows.append(features.visual[uid][t])
+            kp = features.scene.get(uid, {}).get(t)
+            kps.append(np.full(kp_dim, np.nan, np.float32) if kp is None else kp)
     texts = sorted(features.text)
     buf = io.BytesIO()
     np.savez(
@@ -93,6 +104,7 @@ def save_features(path: Path, features: Features) -> str:
         uids=np.array(uids, dtype=str),
         ticks=np.array(ticks, np.int64),
         visual=np.stack(rows).astype(np.float32) if rows else np.zeros((0, 1280), np.float32),
+        keypoints=np.stack(kps).astype(np.float32) if kps else np.zeros((0, kp_dim), np.float32),
         texts=np.array(texts, dtype=str),
         text=np.stack([features.text[t] for t in texts]).astype(np.float32),
     )
@@ -108,7 +120,11 @@ def load_features(path: Path) -> Features:
         raise NotMaterializedError(f"{path}: missing; materialize 'frame_features' first")
     with np.load(path) as z:
         visual: dict[str, dict[int, np.ndarray]] = {}
-        for uid, t, row in zip(z["uids"].tolist(), z["ticks"].tolist(), z["visual"]):
+        scene: dict[str, dict[int, np.ndarray]] = {}
+        kps = z["keypoints"] if "keypoints" in z.files else None  # files written before the keypoints had none
+        for i, (uid, t, row) in enumerate(zip(z["uids"].tolist(), z["ticks"].tolist(), z["visual"])):
             visual.setdefault(uid, {})[int(t)] = row
+            if kps is not None and not np.isnan(kps[i]).any():
+                scene.setdefault(uid, {})[int(t)] = kps[i]
         text = {t: row for t, row in zip(z["texts"].tolist(), z["text"])}
-    return Features(visual, text)
+    return Features(visual, text, scene)

@@ -26,10 +26,29 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from models.ravla.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
+from models.ravla.configuration_ravla import (
+    EE_DELTA_DIM,
+    EE_DIM,
+    IMAGE_DIM,
+    MOTION_DIM,
+    SCENE_DIM,
+    TEXT_DIM,
+    TOOL_DIM,
+    RAVLAConfig,
+)
 
 GATE_FLOOR = 1e-6  # keeps the fusion's denominator positive when every gate closes
 STATE_KEYS = ("v", "l", "e_vec", "e_prompt", "state", "state_mask", "ee")  # StateEncoder.forward's inputs, in order
+SHARED_KEYS = ("scene", "motion_in")  # with ``RAVLAConfig.inputs == "shared"``, after STATE_KEYS
+
+
+def state_keys(cfg: RAVLAConfig) -> tuple[str, ...]:
+    return STATE_KEYS + SHARED_KEYS if cfg.inputs == "shared" else STATE_KEYS
+
+
+def out_width(cfg: RAVLAConfig) -> int:
+    """Width of one decoded tick: the unified action tensor, or a tool-space tick."""
+    return TOOL_DIM if cfg.action_space == "tool" else cfg.action_width
 
 
 def _mlp(d_in: int, d_hidden: int, d_out: int, dropout: float) -> nn.Sequential:
@@ -59,21 +78,40 @@ def fuse(g: Tensor, S: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
 
 
 class StateEncoder(nn.Module):
-    """s = [F_v(v); F_l(l); F_e(e); F_q(q)] (each ``d_model`` wide); also returns b = F_e(e)."""
+    """s = [F_v(v); F_l(l); F_e(e); F_q(q)] (each ``d_model`` wide); also returns b = F_e(e).
+
+    With ``inputs == "shared"`` s is F_q over what means the same on every body (tool pose and last
+    motion, object and plate positions), two ``d_model`` blocks wide; b is still computed, for the
+    decoder's FiLM and the gate, but is not part of s."""
 
     def __init__(self, cfg: RAVLAConfig):
         super().__init__()
         d = cfg.d_model
-        self.visual = nn.Sequential(nn.Linear(IMAGE_DIM, d), nn.LayerNorm(d), nn.GELU())
-        self.language = nn.Sequential(nn.Linear(TEXT_DIM, d), nn.LayerNorm(d), nn.GELU())
+        self.shared = cfg.inputs == "shared"
         self.embodiment = _mlp(cfg.descriptor_dim + TEXT_DIM, d, d, 0.0)  # descriptor vector + embodiment prompt
-        self.proprio = _mlp(2 * cfg.state_width + EE_DIM, d, d, 0.0)
-        self.out_dim = 4 * d
+        if self.shared:
+            self.proprio = _mlp(EE_DIM + SCENE_DIM + MOTION_DIM, 2 * d, 2 * d, 0.0)
+            self.out_dim = 2 * d
+        else:
+            self.visual = nn.Sequential(nn.Linear(IMAGE_DIM, d), nn.LayerNorm(d), nn.GELU())
+            self.language = nn.Sequential(nn.Linear(TEXT_DIM, d), nn.LayerNorm(d), nn.GELU())
+            self.proprio = _mlp(2 * cfg.state_width + EE_DIM, d, d, 0.0)
+            self.out_dim = 4 * d
 
     def forward(
-        self, v: Tensor, lang: Tensor, e_vec: Tensor, e_prompt: Tensor, state: Tensor, state_mask: Tensor, ee: Tensor
+        self,
+        v: Tensor,
+        lang: Tensor,
+        e_vec: Tensor,
+        e_prompt: Tensor,
+        state: Tensor,
+        state_mask: Tensor,
+        ee: Tensor,
+        *shared: Tensor,
     ):
         b = self.embodiment(torch.cat([e_vec, e_prompt], -1))
+        if self.shared:
+            return self.proprio(torch.cat([ee, *shared], -1)), b
         q = self.proprio(torch.cat([state * state_mask, state_mask.to(state.dtype), ee], -1))
         return torch.cat([self.visual(v), self.language(lang), b, q], -1), b
 
@@ -87,7 +125,7 @@ class ChunkDecoder(nn.Module):
         self.cfg = cfg
         self.inp = nn.Linear(d_in, d)
         self.hidden = nn.Linear(d, d)
-        self.out = nn.Linear(d, cfg.chunk_size * cfg.action_width)
+        self.out = nn.Linear(d, cfg.chunk_size * out_width(cfg))
         self.film = nn.Linear(d, 4 * d) if cfg.embodiment_decoder else None
         self.drop = nn.Dropout(cfg.dropout)
 
@@ -99,7 +137,7 @@ class ChunkDecoder(nn.Module):
         h = F.gelu(self.hidden(self.drop(h)))
         if self.film is not None:
             h = h * (1 + g2) + b2
-        return self.out(h).view(-1, self.cfg.chunk_size, self.cfg.action_width)
+        return self.out(h).view(-1, self.cfg.chunk_size, out_width(self.cfg))
 
 
 class RAVLAPolicy(nn.Module):
@@ -110,10 +148,11 @@ class RAVLAPolicy(nn.Module):
         self.state_encoder = StateEncoder(cfg)
         ds = self.state_encoder.out_dim
         C, W = cfg.chunk_size, cfg.action_width
-        self.item_encoder = _mlp(ds + C * EE_DELTA_DIM + 3 * C * W, d, cfg.d_item, cfg.dropout)
+        item_tool = C * TOOL_DIM if cfg.action_space == "tool" else 0  # the item's tool motion, as it is
+        self.item_encoder = _mlp(ds + C * EE_DELTA_DIM + 3 * C * W + item_tool, d, cfg.d_item, cfg.dropout)
         self.gate = nn.Linear(2 * ds + 2 * d, 1)  # W_g, c_g
         self.generator = _mlp(ds + cfg.d_item, d, d, cfg.dropout)
-        flat = C * W
+        flat = C * out_width(cfg)
         if cfg.decoder == "mlp":
             self.decoder = ChunkDecoder(cfg, d)
         else:  # velocity field v(x_tau, tau | z, b) of a conditional flow from noise to the chunk
@@ -125,12 +164,13 @@ class RAVLAPolicy(nn.Module):
 
     # -- pieces ---------------------------------------------------------------------------
     def encode_state(self, batch: dict[str, Tensor], prefix: str = "") -> tuple[Tensor, Tensor]:
-        return self.state_encoder(*(batch[prefix + n] for n in STATE_KEYS))
+        return self.state_encoder(*(batch[prefix + n] for n in state_keys(self.cfg)))
 
     def encode_with_items(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
         """(s_t, b) of the query windows and (s_i, b_i) (B k rows) of their items, in one state-encoder pass."""
         B, k = batch["item_score"].shape
-        x = [torch.cat([batch[n], batch["item_" + n].reshape(B * k, *batch[n].shape[1:])]) for n in STATE_KEYS]
+        keys = state_keys(self.cfg)
+        x = [torch.cat([batch[n], batch["item_" + n].reshape(B * k, *batch[n].shape[1:])]) for n in keys]
         s, b = self.state_encoder(*x)
         return s[:B], b[:B], (s[B:], b[B:])
 
@@ -143,7 +183,7 @@ class RAVLAPolicy(nn.Module):
         C, W = self.cfg.chunk_size, self.cfg.action_width
         flat = {n[5:]: t.reshape(B * k, *t.shape[2:]) for n, t in batch.items() if n.startswith("item_")}
         if items is None:
-            s_i, b_i = self.state_encoder(*(flat[n] for n in STATE_KEYS))
+            s_i, b_i = self.state_encoder(*(flat[n] for n in state_keys(self.cfg)))
         else:
             s_i, b_i = items
         acts = flat["actions"] * flat["action_mask"]
@@ -155,6 +195,7 @@ class RAVLAPolicy(nn.Module):
                     acts.reshape(B * k, C * W),
                     flat["action_mask"].reshape(B * k, C * W).to(acts.dtype),
                     flat["dq"].reshape(B * k, C * W),
+                    *([flat["tool"].reshape(B * k, C * TOOL_DIM)] if self.cfg.action_space == "tool" else []),
                 ],
                 -1,
             )
@@ -186,15 +227,30 @@ class RAVLAPolicy(nn.Module):
         B = x.shape[0]
         return self.decoder(torch.cat([z, x.reshape(B, -1), tau.reshape(B, 1)], -1), b)
 
+    def base(self, batch: dict[str, Tensor]) -> Tensor:
+        """What the decoder's output is added to: the current joint state for joint-position robots
+        (B, 1, W); nothing in tool space, whose chunk is already relative to the current tool pose."""
+        if self.cfg.action_space == "tool":
+            return batch["tool"].new_zeros(1, 1, TOOL_DIM)
+        return batch["residual"][:, None, :]
+
+    def targets(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(what is predicted, its validity mask) in the policy's action space."""
+        if self.cfg.action_space == "tool":  # every time of the grid is a target (past the end: at rest)
+            return batch["tool"], torch.ones_like(batch["tool"], dtype=torch.bool)
+        return batch["actions"], batch["action_mask"]
+
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Normalized action chunk (B, C, W) as decoded (not clipped), with the gate and fusion weights."""
+        """The chunk as decoded (not clipped) in the policy's action space: normalized actions (B, C, W),
+        or tool motion (B, C, 7) for ``models.ravla.tool_space.decode_tool_chunks``; with the gate and
+        fusion weights."""
         c = self.condition(batch)
-        base = batch["residual"][:, None, :]  # (B, 1, W): the current joint state for joint-position robots
+        base = self.base(batch)
         if self.cfg.decoder == "mlp":
             actions = base + self.decoder(c["z"], c["b"])
         else:  # Euler integration of the flow from x_0 = 0 (the noise mean: deterministic decoding)
             B = c["z"].shape[0]
-            x = c["z"].new_zeros(B, self.cfg.chunk_size, self.cfg.action_width)
+            x = c["z"].new_zeros(B, self.cfg.chunk_size, out_width(self.cfg))
             n = self.cfg.flow_steps
             for i in range(n):
                 tau = x.new_full((B,), i / n)
@@ -205,9 +261,9 @@ class RAVLAPolicy(nn.Module):
     def loss(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """1.0 MSE (or flow matching) + 0.3 L_ret + 0.2 L_emb on one batch; each term is returned too."""
         cfg = self.cfg
-        mask = batch["action_mask"]
-        base = batch["residual"][:, None, :]
-        target = batch["actions"] - base  # what the decoder must produce: the change from the current state
+        goal, mask = self.targets(batch)
+        base = self.base(batch)
+        target = goal - base  # what the decoder must produce: the change from the current state
         c = self.condition(batch)
         if cfg.decoder == "mlp":
             pred = self.decoder(c["z"], c["b"])
@@ -220,10 +276,14 @@ class RAVLAPolicy(nn.Module):
             v = self._velocity(x_tau, tau, c["z"], c["b"])
             mse = masked_mean((v - (target - x0)) ** 2, mask)
             pred = x_tau + (1 - t) * v  # the one-step estimate of the chunk, for the range term
-        # L_emb: stay inside the embodiment's normalized range on its valid dims, and at 0 on padding.
+        # L_emb: stay inside the embodiment's normalized range on its valid dims, and at 0 on padding
+        # (in tool space only the gripper column is a normalized command).
         pred = pred + base
-        over = F.relu(pred.abs() - 1.0) ** 2
-        emb = masked_mean(over, mask) + masked_mean(pred**2, ~mask)
+        if cfg.action_space == "tool":
+            emb = masked_mean(F.relu(pred[..., -1:].abs() - 1.0) ** 2, mask[..., -1:])
+        else:
+            over = F.relu(pred.abs() - 1.0) ** 2
+            emb = masked_mean(over, mask) + masked_mean(pred**2, ~mask)
         ret = target.new_zeros(())
         if cfg.use_retrieval and cfg.use_gate and "item_label" in batch:
             y = batch["item_label"]

@@ -4,19 +4,24 @@ The model folder carries everything a prediction needs: the weights, the configu
 normalization statistics, the memory bank (items and index) and the embodiment-prompt
 features of every registered robot. Its input is one row per window: the robot's name, the
 frozen-encoder features of the frame (``models.encoders.frozen``, 1280) and of the instruction (384),
-the raw joint state and the tool pose; its output is the action chunk in the robot's own units,
-as decoded (``actions``), and clipped to the robot's joint limits (``actions_clipped``).
+the raw joint state and the tool pose, and for a policy on the shared inputs the scene vector
+(object and plate positions, ``models.ravla.scene_inputs.scene_inputs``) and the tool's last motion
+(``motion_inputs``); its output is the action chunk in the robot's own units, as decoded
+(``actions``; a tool-space policy's chunk decoded through the robot's Drake kinematics), and
+clipped to the robot's joint limits (``actions_clipped``).
 """
 
 from __future__ import annotations
 
 import json
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from models.ravla.configuration_ravla import EE_DELTA_DIM, RAVLAConfig
+from models.ravla.configuration_ravla import EE_DELTA_DIM, MOTION_DIM, SCENE_DIM, TOOL_DIM, RAVLAConfig
 
 WEIGHTS = "weights.pt"
 CONFIG = "config.json"
@@ -24,7 +29,57 @@ STATS = "normalization_stats.json"
 PROMPTS = "embodiment_prompts.npz"
 BANK = "memory_bank"
 INPUT_COLUMNS = ("robot", "image_features", "instruction_features", "state", "ee_pose")
+SHARED_COLUMNS = ("scene_features", "motion_features")  # also required when ``RAVLAConfig.inputs == "shared"``
 MODEL_URI_TAG = "xembody.model_uri"  # run tag: the URI of the policy model logged with it
+
+
+@dataclass
+class PolicyFolder:
+    """Everything a prediction needs, as one folder holds it (the save/load pair of the trained policy):
+    the module, its configuration, the normalization statistics, the embodiment-prompt features and the
+    memory bank (None without retrieval)."""
+
+    model: Any
+    cfg: RAVLAConfig
+    stats: dict
+    prompts: dict[str, np.ndarray]
+    bank: Any = None
+
+    def save(self, folder: Path) -> None:
+        import torch
+
+        folder.mkdir(parents=True, exist_ok=True)
+        torch.save(self.model.state_dict(), folder / WEIGHTS)
+        (folder / CONFIG).write_text(json.dumps(self.cfg.to_dict(), sort_keys=True))
+        (folder / STATS).write_text(json.dumps({"groups": self.stats["groups"], "version": self.stats.get("version")}))
+        np.savez(folder / PROMPTS, **self.prompts)
+        if self.bank is not None:
+            from models.retrieval.index import RetrievalWeights
+
+            splits = {u: {"split": "train", "platform": "source"} for u in self.bank.uids}
+            self.bank.save(folder / BANK, splits, RetrievalWeights(self.cfg.alpha, self.cfg.beta, self.cfg.gamma))
+
+    @classmethod
+    def load(cls, folder: Path) -> PolicyFolder:
+        """The policy of a folder ``save`` wrote, its module in eval mode."""
+        import torch
+
+        from models.ravla.memory_bank import MemoryBank
+        from models.ravla.modeling_ravla import RAVLAPolicy
+
+        folder = Path(folder)
+        cfg = RAVLAConfig.from_dict(json.loads((folder / CONFIG).read_text()))
+        stats = json.loads((folder / STATS).read_text())
+        with np.load(folder / PROMPTS) as z:
+            prompts = {k: z[k] for k in z.files}
+        model = RAVLAPolicy(cfg)
+        model.load_state_dict(torch.load(folder / WEIGHTS, weights_only=True))
+        model.eval()
+        bank = MemoryBank.load(folder / BANK, None) if cfg.use_retrieval else None
+        return cls(model, cfg, stats, prompts, bank)
+
+    def predict(self, df) -> dict[str, list]:
+        return predict_frame(self.model, self.cfg, self.stats, self.prompts, self.bank, df)
 
 
 def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndarray]):
@@ -34,9 +89,10 @@ def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndar
     from models.ravla.windows import PolicyInputError, kinematic_map
     from sim_eval.robots.descriptor import descriptor_for
 
-    missing = [c for c in INPUT_COLUMNS if c not in df.columns]
+    needed = INPUT_COLUMNS + (SHARED_COLUMNS if cfg.inputs == "shared" else ())
+    missing = [c for c in needed if c not in df.columns]
     if missing:
-        raise PolicyInputError(f"policy input: missing column(s) {missing}; expected {list(INPUT_COLUMNS)}")
+        raise PolicyInputError(f"policy input: missing column(s) {missing}; expected {list(needed)}")
     n = len(df)
     C, W, Ws = cfg.chunk_size, cfg.action_width, cfg.state_width
     a = {
@@ -53,7 +109,16 @@ def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndar
         "residual": np.zeros((n, W), np.float32),
         "disp": np.zeros((n, C, 3), np.float32),
         "jmap": np.zeros((n, W, 3), np.float32),
+        "tool": np.zeros((n, C, TOOL_DIM), np.float32),
+        "scene": np.zeros((n, SCENE_DIM), np.float32),
+        "motion_in": np.zeros((n, MOTION_DIM), np.float32),
     }
+    if cfg.inputs == "shared":
+        for key, col, dim in (("scene", "scene_features", SCENE_DIM), ("motion_in", "motion_features", MOTION_DIM)):
+            x = np.stack([np.asarray(v, np.float32) for v in df[col]])
+            if x.shape[1] != dim:
+                raise PolicyInputError(f"policy input: '{col}' has {x.shape[1]} values per row, expected {dim}")
+            a[key] = x
     widths = []
     for row, (robot, state, pose) in enumerate(zip(df["robot"], df["state"], df["ee_pose"])):
         d = descriptor_for(robot)
@@ -89,25 +154,12 @@ class RAVLAPythonModel:
     """``mlflow.pyfunc.PythonModel`` behaviour (the base class is attached in :func:`python_model`)."""
 
     def load_context(self, context) -> None:
-        import torch
-
-        from models.ravla.memory_bank import MemoryBank
-        from models.ravla.modeling_ravla import RAVLAPolicy
-
-        root = Path(context.artifacts["policy"])
-        self.cfg = RAVLAConfig.from_dict(json.loads((root / CONFIG).read_text()))
-        self.stats = json.loads((root / STATS).read_text())
-        with np.load(root / PROMPTS) as z:
-            self.prompts = {k: z[k] for k in z.files}
-        self.model = RAVLAPolicy(self.cfg)
-        self.model.load_state_dict(torch.load(root / WEIGHTS, weights_only=True))
-        self.model.eval()
-        self.bank = MemoryBank.load(root / BANK, None) if self.cfg.use_retrieval else None
+        self.policy = PolicyFolder.load(Path(context.artifacts["policy"]))
 
     def predict(self, context, model_input, params=None):
         import pandas as pd
 
-        return pd.DataFrame(predict_frame(self.model, self.cfg, self.stats, self.prompts, self.bank, model_input))
+        return pd.DataFrame(self.policy.predict(model_input))
 
 
 def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df) -> dict[str, list]:
@@ -115,7 +167,7 @@ def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df)
     from assets.core.feature_keys import ACTION
     from assets.windows.prepare import normalizer
     from models.ravla.memory_bank import EpisodeStub
-    from models.ravla.training import Retrieved, predict
+    from models.ravla.training import Retrieved, predict_raw
     from models.ravla.windows import WindowSet, action_columns
     from models.retrieval.index import RetrievalWeights
     from sim_eval.robots.descriptor import descriptor_for
@@ -127,10 +179,12 @@ def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df)
     if bank is not None:
         idx, score = bank.retrieve(ws, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma), cfg.top_k)
         ret = Retrieved(idx, score.astype(np.float32), np.full(idx.shape, np.nan, np.float32))
-    pred, _ = predict(model, ws, ret, bank)
+    pred, _ = predict_raw(model, ws, ret, bank)
     raw, clipped = [], []
-    for chunk, (robot, conv, width) in zip(pred, widths):
+    for i, (chunk, (robot, conv, width)) in enumerate(zip(pred, widths)):
         cols = action_columns(width, cfg.action_width)
+        if cfg.action_space == "tool":
+            chunk = decode_tool_row(cfg, stats, robot, conv, cols, df["state"].iloc[i], df["ee_pose"].iloc[i], chunk)
         out = normalizer(stats, robot, conv, ACTION).unnormalize(chunk[:, cols].astype(float), clip=False)
         raw.append(out.tolist())
         d = descriptor_for(robot)
@@ -138,6 +192,27 @@ def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df)
         hi = np.concatenate([np.asarray(d.joint_upper), [np.inf] * (width - d.dof)])
         clipped.append((np.clip(out, lo, hi) if conv == "joint_position" else out).tolist())
     return {"actions": raw, "actions_clipped": clipped}
+
+
+def decode_tool_row(cfg: RAVLAConfig, stats: dict, robot: str, conv: str, cols, state, pose, traj) -> np.ndarray:
+    """(C, W) normalized actions of one robot for a tool-space policy's (C, 7) time-grid output."""
+    from models.ravla.tool_space import at_ticks, decode_at, time_grid
+    from sim_eval.robots.descriptor import descriptor_for
+
+    d = descriptor_for(robot)
+    chunk = at_ticks(np.asarray(traj, float), time_grid(cfg.chunk_size), d.control_rate_hz, cfg.chunk_size)
+    return decode_at(
+        robot,
+        conv,
+        np.asarray(state, float),
+        np.asarray(pose, float),
+        float(d.workspace["p95_reach"]),
+        cols,
+        chunk,
+        stats,
+        cfg.action_width,
+        cfg.ik_orientation,
+    )
 
 
 def python_model():
@@ -152,18 +227,7 @@ def python_model():
 def save_policy_folder(
     folder: Path, model, cfg: RAVLAConfig, stats: dict, bank, prompts: dict[str, np.ndarray]
 ) -> None:
-    import torch
-
-    folder.mkdir(parents=True, exist_ok=True)
-    torch.save(model.state_dict(), folder / WEIGHTS)
-    (folder / CONFIG).write_text(json.dumps(cfg.to_dict(), sort_keys=True))
-    (folder / STATS).write_text(json.dumps({"groups": stats["groups"], "version": stats.get("version")}))
-    np.savez(folder / PROMPTS, **prompts)
-    if bank is not None:
-        from models.retrieval.index import RetrievalWeights
-
-        splits = {u: {"split": "train", "platform": "source"} for u in bank.uids}
-        bank.save(folder / BANK, splits, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma))
+    PolicyFolder(model, cfg, stats, prompts, bank).save(folder)
 
 
 def log_policy_model(cl, run_id: str, model, cfg: RAVLAConfig, stats: dict, bank, prompts, input_example) -> str:

@@ -254,9 +254,11 @@ def train(
     return model, hist
 
 
-def predict(model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBank | None, batch: int = 512):
-    """(normalized chunks (N, C, W) as decoded, fusion weights (N, k) or (N, 0))."""
+def predict_raw(model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBank | None, batch: int = 512):
+    """(chunks in the policy's action space (N, C, W) or (N, C, 7) as decoded, fusion weights (N, k) or (N, 0))."""
     import torch
+
+    from models.ravla.modeling_ravla import out_width
 
     model.eval()
     acts, weights = [], []
@@ -267,8 +269,27 @@ def predict(model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBank | None
             acts.append(out["actions"].numpy())
             weights.append(out["weights"].numpy())
     if not acts:
-        return np.zeros((0, model.cfg.chunk_size, model.cfg.action_width), np.float32), np.zeros((0, 0), np.float32)
+        return np.zeros((0, model.cfg.chunk_size, out_width(model.cfg)), np.float32), np.zeros((0, 0), np.float32)
     return np.concatenate(acts), np.concatenate(weights)
+
+
+def predict(
+    model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBank | None, stats: dict | None = None, batch: int = 512
+):
+    """(normalized chunks (N, C, W) of each window's own robot as decoded, fusion weights (N, k) or (N, 0)).
+    A tool-space policy's chunks are decoded through each robot's kinematics (``stats`` required)."""
+    acts, weights = predict_raw(model, ws, ret, bank, batch)
+    if model.cfg.action_space == "tool":
+        from models.ravla.tool_space import decode_policy_chunks
+
+        if stats is None:
+            raise ValueError("decoding a tool-space policy's chunks needs the normalization statistics")
+        acts = (
+            decode_policy_chunks(ws, acts, stats, model.cfg.ik_orientation)
+            if len(ws)
+            else np.zeros((0, *ws.arrays["actions"].shape[1:]))
+        )
+    return acts.astype(np.float32), weights
 
 
 def window_ape(pred: np.ndarray, ws: WindowSet) -> np.ndarray:
@@ -279,13 +300,17 @@ def window_ape(pred: np.ndarray, ws: WindowSet) -> np.ndarray:
 
 
 def validation_loss(model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBank | None) -> float:
-    """Masked MSE of the decoded normalized chunks (comparable across decoders)."""
+    """Masked MSE of the chunks as decoded, in the policy's action space (comparable across decoders)."""
     if len(ws) == 0:
         return float("nan")
-    pred, _ = predict(model, ws, ret, bank)
-    m = ws.arrays["action_mask"]
+    pred, _ = predict_raw(model, ws, ret, bank)
+    if model.cfg.action_space == "tool":
+        goal = ws.arrays["tool"]
+        m = np.ones_like(goal, bool)
+    else:
+        goal, m = ws.arrays["actions"], ws.arrays["action_mask"]
     model.train()
-    return float((((pred - ws.arrays["actions"]) ** 2) * m).sum() / max(m.sum(), 1))
+    return float((((pred - goal) ** 2) * m).sum() / max(m.sum(), 1))
 
 
 def weighted_rcs(

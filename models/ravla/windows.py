@@ -17,7 +17,16 @@ import numpy as np
 
 from assets.core.feature_keys import ACTION, EE_DELTA, EE_POSE, OBS_STATE
 from assets.windows.prepare import EpisodeArrays, normalizer
-from models.ravla.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
+from models.ravla.configuration_ravla import (
+    EE_DELTA_DIM,
+    EE_DIM,
+    IMAGE_DIM,
+    MOTION_DIM,
+    SCENE_DIM,
+    TEXT_DIM,
+    TOOL_DIM,
+    RAVLAConfig,
+)
 from sim_eval.robots.descriptor import descriptor_for
 
 JACOBIAN_DAMPING = 0.02  # [m] damped least squares: a singular arm maps a tool motion to a bounded joint change
@@ -67,6 +76,8 @@ class EpisodeTensors:
     joint_scale: np.ndarray  # (dof,) 2 / span of each joint's action: radians -> normalized units (joint-position)
     motion: np.ndarray  # (T, 7) normalized canonical end-effector delta
     raw: EpisodeArrays  # the unnormalized episode (Drake retargeting, denormalization)
+    rate_hz: float = 0.0  # the robot's control rate
+    calibration: dict | None = None  # the first camera's recorded calibration (K, X_BC, width, height)
 
     @property
     def n_ticks(self) -> int:
@@ -132,7 +143,8 @@ def episode_tensors(ep: EpisodeArrays, info: Mapping[str, dict], stats: dict, cf
     reach = float(descriptor_for(ep.robot).workspace["p95_reach"])
     ee = np.column_stack([pose[:, :3] / reach, pose[:, 3:7]]).astype(np.float32)
     m = info.get(ep.uid, {})
-    n_j = ep.features[OBS_STATE].shape[1] if ep.convention == "joint_position" else 0
+    # the arm's joints: the action's dims but the gripper (a state may carry the gripper too)
+    n_j = min(ep.features[OBS_STATE].shape[1], act.shape[1] - 1) if ep.convention == "joint_position" else 0
     span = n_act.span[:n_j]
     joint_scale = np.where(span > 1e-12, 2.0 / np.where(span > 1e-12, span, 1.0), 0.0)
     return EpisodeTensors(
@@ -152,6 +164,8 @@ def episode_tensors(ep: EpisodeArrays, info: Mapping[str, dict], stats: dict, cf
         joint_scale=joint_scale,
         motion=n_delta.normalize(ep.features[EE_DELTA], clip=False).astype(np.float32),
         raw=ep,
+        rate_hz=float(descriptor_for(ep.robot).control_rate_hz),
+        calibration=m.get("calibration"),
     )
 
 
@@ -161,7 +175,7 @@ class WindowSet:
 
     episode: np.ndarray  # (N,) index into ``episodes``
     start: np.ndarray  # (N,)
-    arrays: dict[str, np.ndarray]  # v l e_vec e_prompt state state_mask ee actions action_mask motion
+    arrays: dict[str, np.ndarray]  # v l e_vec e_prompt state state_mask ee actions action_mask motion tool scene ...
     episodes: list[EpisodeTensors] = field(repr=False)
 
     def __len__(self) -> int:
@@ -181,6 +195,7 @@ class Features:
 
     visual: dict[str, dict[int, np.ndarray]]  # uid -> tick -> (1280,)
     text: dict[str, np.ndarray]  # instruction or embodiment prompt -> (384,)
+    scene: dict[str, dict[int, np.ndarray]] = field(default_factory=dict)  # uid -> tick -> colour keypoints
 
     def v(self, uid: str, tick: int) -> np.ndarray:
         per = self.visual.get(uid)
@@ -188,6 +203,15 @@ class Features:
             return np.zeros(IMAGE_DIM, np.float32)  # no camera: a zero image feature
         if tick not in per:
             raise KeyError(f"{uid}: no image feature for tick {tick} (encode it in frame_features first)")
+        return per[tick]
+
+    def keypoints(self, uid: str, tick: int) -> np.ndarray | None:
+        """The frame's colour keypoints (``models.encoders.scene``); None without a camera."""
+        per = self.scene.get(uid)
+        if per is None:
+            return None
+        if tick not in per:
+            raise KeyError(f"{uid}: no colour keypoints for tick {tick} (encode them in frame_features first)")
         return per[tick]
 
     def t(self, text: str) -> np.ndarray:
@@ -227,6 +251,10 @@ def window_set(
 ) -> WindowSet:
     """Every window starting at ``offset + stride * n`` of each episode (``kinematic_map``: compute each
     window's Drake Jacobian map, which query windows need and memory items do not)."""
+    from models.ravla.scene_inputs import motion_inputs, scene_inputs
+    from models.ravla.tool_space import time_grid, tool_trajectory
+
+    grid = time_grid(cfg.chunk_size)
     C = cfg.chunk_size
     ep_idx, starts = [], []
     for i, e in enumerate(episodes):
@@ -251,6 +279,9 @@ def window_set(
         "residual": np.zeros((n, W), np.float32),
         "disp": np.zeros((n, C, 3), np.float32),  # tool displacement over the chunk / reach
         "jmap": np.zeros((n, W, 3), np.float32),  # tool displacement / reach -> normalized joint change
+        "tool": np.zeros((n, C, TOOL_DIM), np.float32),  # tool motion on the time grid (models.ravla.tool_space)
+        "scene": np.zeros((n, SCENE_DIM), np.float32),  # object and plate positions (models.ravla.scene_inputs)
+        "motion_in": np.zeros((n, MOTION_DIM), np.float32),  # the tool's last motion, gripper, control period
     }
     desc: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for row, (i, s) in enumerate(zip(episode, start)):
@@ -276,6 +307,9 @@ def window_set(
         ]
         if kinematic_map:
             a["jmap"][row] = kinematic_map_of(e, int(s), W)
+        a["tool"][row] = tool_trajectory(e, int(s), grid)
+        a["scene"][row] = scene_inputs(e, int(s), features.keypoints(e.uid, int(s)), e.calibration)
+        a["motion_in"][row] = motion_inputs(e, int(s), e.rate_hz)
     return WindowSet(episode, start, a, list(episodes))
 
 

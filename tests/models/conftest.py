@@ -54,3 +54,88 @@ def synthetic():
     visual = {e.uid: {t: rng.normal(size=1280).astype(np.float32) for t in range(0, e.n_ticks, 2)} for e in eps}
     text = {t: rng.normal(size=384).astype(np.float32) for t in texts_needed(eps, info)}
     return {"episodes": eps, "splits": splits, "info": info, "stats": stats, "features": Features(visual, text)}
+
+
+# --- episodes whose tool poses are the robot's own Drake forward kinematics ------------------------
+KIN_CONVENTIONS = {"so101": "joint_position", "panda": "joint_position", "ur5": "ee_delta"}
+KIN_CENTRES = {  # well inside the joint limits and away from singular (stretched) configurations
+    "so101": (0.1, 0.4, -0.5, 0.3, 0.2),
+    "panda": (0.0, -0.5, 0.0, -2.3, 0.0, 1.9, 0.785),
+    "ur5": (0.0, -1.9, 1.9, -1.57, -1.57, 0.0),
+}
+
+
+def quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) of a rotation matrix (pydrake)."""
+    from pydrake.math import RotationMatrix
+
+    q = RotationMatrix(np.asarray(R, float)).ToQuaternion()
+    return np.array([q.w(), q.x(), q.y(), q.z()])
+
+
+def kinematic_episode_from_path(robot: str, n: int, q: np.ndarray, g: np.ndarray) -> EpisodeArrays:
+    """An episode of joint path ``q`` (T, dof) and gripper ``g`` (T,): state [q, g], tool poses by FK,
+    actions as the generator writes them (``assets.generator.generator._ee_actions``: row k commands
+    tick k + 1, the last row repeats the last tick): [q_next, g_next] or per-tick [dp, rotvec, g_next]."""
+    from assets.episodes.features import canonical_ee_delta
+    from sim_eval.kinematics import kinematics_for
+
+    P, Rs = kinematics_for(robot).tool_poses(q)
+    pose = np.column_stack([P, [quat_wxyz(R) for R in Rs]])
+    g_next = np.concatenate([g[1:], g[-1:]])
+    delta = canonical_ee_delta(pose, g[:, None])
+    if KIN_CONVENTIONS[robot] == "joint_position":
+        action = np.column_stack([np.vstack([q[1:], q[-1:]]), g_next])
+    else:
+        action = delta
+    return EpisodeArrays(
+        uid=f"{robot}/kin{n}",
+        robot=robot,
+        episode_index=n,
+        convention=KIN_CONVENTIONS[robot],
+        features={OBS_STATE: np.column_stack([q, g]), ACTION: action, EE_POSE: pose, EE_DELTA: delta},
+    )
+
+
+def sine_joint_path(robot: str, T: int, seed: int, amp: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth joint path around ``KIN_CENTRES[robot]`` (inside the descriptor's joint limits) and gripper."""
+    from sim_eval.robots.descriptor import descriptor_for
+
+    d = descriptor_for(robot)
+    rng = np.random.default_rng(seed)
+    centre = np.asarray(KIN_CENTRES[robot])
+    t = np.arange(T) / max(T - 1, 1)
+    q = centre + amp * np.sin(
+        2 * np.pi * rng.uniform(0.5, 1.5, len(centre)) * t[:, None] + rng.uniform(0, 6.3, len(centre))
+    )
+    assert (q > np.asarray(d.joint_lower)).all() and (q < np.asarray(d.joint_upper)).all()
+    g = 0.5 + 0.5 * np.cos(np.pi * t + rng.uniform(0, np.pi))
+    return q, g
+
+
+def kinematic_episode(robot: str, n: int, T: int = 24, amp: float = 0.25) -> EpisodeArrays:
+    q, g = sine_joint_path(robot, T, seed=n, amp=amp)
+    return kinematic_episode_from_path(robot, n, q, g)
+
+
+@pytest.fixture(scope="session")
+def kinematic_data():
+    """Three sine-path episodes per robot of ``KIN_CONVENTIONS`` (all train) and their statistics."""
+    eps = [kinematic_episode(robot, n) for robot in KIN_CONVENTIONS for n in range(3)]
+    splits = {e.uid: {"split": "train", "platform": "source", "robot": e.robot} for e in eps}
+    return {"episodes": eps, "stats": build_stats(eps, splits, "v0")}
+
+
+@pytest.fixture(scope="session")
+def kin_tools():
+    """The builders above, for test modules (conftest is not importable by name)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(
+        conventions=KIN_CONVENTIONS,
+        centres=KIN_CENTRES,
+        quat_wxyz=quat_wxyz,
+        from_path=kinematic_episode_from_path,
+        sine_path=sine_joint_path,
+        episode=kinematic_episode,
+    )

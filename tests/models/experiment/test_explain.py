@@ -18,7 +18,7 @@ from models.experiment.explain import (
 from models.ravla.configuration_ravla import RAVLAConfig
 from models.ravla.memory_bank import MemoryBank
 from models.ravla.pyfunc import save_policy_folder
-from models.ravla.training import batch_arrays, predict, retrieve, train
+from models.ravla.training import batch_arrays, predict_raw, retrieve, train
 from models.ravla.windows import as_torch, episode_tensors, window_set
 from models.retrieval.index import RetrievalWeights
 
@@ -78,7 +78,7 @@ def test_numbers_are_the_models_retrieval_gate_and_fusion_weights(synthetic, tra
     gate = np.array([it.gate for it in ex.items])
     weight = np.array([it.weight for it in ex.items])
     assert np.allclose(gate, out["gate"][0].numpy(), atol=1e-6)
-    _, w = predict(model, targets, ret, bank)
+    _, w = predict_raw(model, targets, ret, bank)
     assert np.allclose(weight, w[row], atol=1e-6) and np.isclose(weight.sum(), 1.0)
     assert np.allclose(weight, gate * np.exp(S[row]) / (gate * np.exp(S[row])).sum(), atol=1e-5)
 

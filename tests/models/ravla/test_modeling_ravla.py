@@ -7,10 +7,24 @@ import numpy as np
 import pytest
 import torch
 
-from models.ravla.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
+from models.ravla.configuration_ravla import (
+    EE_DELTA_DIM,
+    EE_DIM,
+    IMAGE_DIM,
+    MOTION_DIM,
+    SCENE_DIM,
+    TEXT_DIM,
+    TOOL_DIM,
+    RAVLAConfig,
+)
 from models.ravla.modeling_ravla import RAVLAPolicy, compatibility_gate, fuse, masked_mean
 
-SMALL = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, dropout=0.0, epochs=1)
+# The equations are checked on the joint-space variant with today's VLA inputs; the tool-space policy
+# on the shared inputs (the default) has its own tests at the end.
+SMALL = RAVLAConfig(
+    chunk_size=4, d_model=16, d_item=16, top_k=3, dropout=0.0, epochs=1, action_space="joint", inputs="vla"
+)
+TOOL = replace(SMALL, action_space="tool", inputs="shared")
 
 
 def _batch(cfg: RAVLAConfig, B: int = 6, seed: int = 0, dof: int = 5) -> dict[str, torch.Tensor]:
@@ -36,6 +50,9 @@ def _batch(cfg: RAVLAConfig, B: int = 6, seed: int = 0, dof: int = 5) -> dict[st
         "residual": torch.zeros(B, W),
         "disp": r(B, C, 3),
         "jmap": r(B, W, 3),
+        "tool": r(B, C, TOOL_DIM) * 0.1,
+        "scene": r(B, SCENE_DIM),
+        "motion_in": r(B, MOTION_DIM),
     }
     for n, t in list(q.items()):
         q["item_" + n] = torch.stack([t.roll(j + 1, 0) for j in range(k)], 1)
@@ -164,3 +181,49 @@ def test_config_rejects_bad_values_with_the_field_named():
     assert RAVLAConfig.from_dict(SMALL.to_dict()) == SMALL
     assert SMALL.flat_params()["policy.top_k"] == "3"
     assert np.isfinite(SMALL.lr)
+
+
+@pytest.mark.parametrize("overrides", [{}, {"use_retrieval": False}, {"decoder": "flow"}, {"use_gate": False}])
+def test_tool_space_policy_predicts_the_time_grid_and_reads_only_shared_inputs(overrides):
+    cfg = replace(TOOL, **overrides)
+    torch.manual_seed(0)
+    model = RAVLAPolicy(cfg).eval()
+    batch = _batch(cfg)
+    out = model(batch)
+    assert out["actions"].shape == (6, cfg.chunk_size, TOOL_DIM)  # tool motion, not joint commands
+    # the images, the sentence, the joint state and the embodiment's vector never reach the chunk
+    # except through the decoder's FiLM and the gate: without those, changing them changes nothing
+    plain = replace(cfg, embodiment_decoder=False, use_gate=False)
+    torch.manual_seed(0)
+    m2 = RAVLAPolicy(plain).eval()
+    other = dict(batch)
+    for k in ("v", "l", "state", "e_vec", "e_prompt", "item_v", "item_l", "item_state", "item_e_vec", "item_e_prompt"):
+        other[k] = batch[k] + 1.0
+    assert torch.allclose(m2(batch)["actions"], m2(other)["actions"], atol=1e-6)
+    # ... while the scene vector does
+    moved = dict(batch, scene=batch["scene"] + 1.0)
+    assert not torch.allclose(m2(batch)["actions"], m2(moved)["actions"], atol=1e-4)
+    loss = RAVLAPolicy(cfg).loss(batch)
+    assert torch.isfinite(loss["loss"]) and loss["mse"] > 0
+
+
+def test_tool_space_loss_is_the_mse_to_the_time_grid_and_learns():
+    torch.manual_seed(0)
+    cfg = replace(TOOL, use_retrieval=False, embodiment_decoder=False, lr=1e-2)
+    model = RAVLAPolicy(cfg)
+    batch = _batch(cfg)
+    model.eval()
+    with torch.no_grad():
+        pred = model(batch)["actions"]
+        mse = model.loss(batch)["mse"]
+    assert torch.isclose(mse, ((pred - batch["tool"]) ** 2).mean(), atol=1e-6)  # every grid time counts
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    model.train()
+    first = None
+    for _ in range(60):
+        loss = model.loss(batch)["loss"]
+        first = loss.item() if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.2 * first

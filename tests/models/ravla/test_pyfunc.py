@@ -46,7 +46,7 @@ def _prompts():
 def test_training_logs_losses_and_is_seeded(synthetic, trained):
     model, bank, targets, _, hist = trained
     assert len(hist.train_loss) == 1 and hist.steps > 0 and np.isfinite(hist.train_loss[0])
-    a, w = predict(model, targets, retrieve(targets, bank, CFG), bank)
+    a, w = predict(model, targets, retrieve(targets, bank, CFG), bank, synthetic["stats"])
     assert a.shape == (len(targets), 4, CFG.action_width) and w.shape == (len(targets), 3)
 
 
@@ -68,7 +68,7 @@ def test_mlflow_model_reloads_and_predicts_the_same_actions(tmp_path, synthetic,
     for a, b in zip(out["actions"], here["actions"]):
         assert np.allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6)
     # and both equal the chunk the experiment decodes for the same window
-    pred, _ = predict(model, targets, retrieve(targets, bank, CFG), bank)
+    pred, _ = predict(model, targets, retrieve(targets, bank, CFG), bank, synthetic["stats"])
     e = targets.episodes[targets.episode[0]]
     assert np.allclose(
         np.asarray(out["actions"][0], float), denormalize_actions(e, pred[0], synthetic["stats"]), atol=1e-5

@@ -1,0 +1,260 @@
+"""Which policy design transfers to a body it never trained on, chosen on the source robots only.
+
+Leave-one-source-robot-out: each source robot in turn is the pseudo-target; a small policy of each
+design is trained on the other sources' train windows and scored (``window_ape``) on the
+pseudo-target's test windows, beside the references (hold, the few-shot ridge on the pseudo-target's
+own train windows, and the bounds that see the truth). The real targets' test windows are not read
+unless ``--read-targets`` is given, once, for the design the pseudo-targets chose. Usage::
+
+    uv run python benchmarks/transfer_design.py --data data --profile small
+
+Needs the main job materialized for the profile (prepared data and ``frame_features``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+INPUT_SETS = {
+    "vla": ("v", "l", "e_vec", "e_prompt", "state", "state_mask", "ee"),  # what BC-VLA reads today
+    "shared": ("l", "ee", "motion_in"),  # instruction, tool pose and motion: the same on every body
+    "shared+scene": ("l", "ee", "motion_in", "scene"),  # + object / plate positions from the camera
+    "scene-only": ("ee", "motion_in", "scene"),  # without the sentence embedding
+    "scene-static": ("ee", "grip_in", "scene"),  # without the tool's last velocity
+}
+
+
+@dataclass(frozen=True)
+class Design:
+    inputs: str  # key of INPUT_SETS
+    space: str  # "joint": the unified normalized tensor (change from hold); "tool": tool motion + IK;
+    # "tool_time": tool motion at fixed times after the start, sampled at the body's ticks, + IK
+    orientation: bool = True  # IK on position and orientation (False: position only)
+
+
+DESIGNS = {
+    "joint/vla": Design("vla", "joint"),
+    "joint/shared+scene": Design("shared+scene", "joint"),
+    "tool/vla": Design("vla", "tool"),
+    "tool/shared": Design("shared", "tool"),
+    "tool/shared+scene": Design("shared+scene", "tool"),
+    "tool/scene-only": Design("scene-only", "tool"),
+    "tool_time/scene-only": Design("scene-only", "tool_time"),
+    "tool_time/shared+scene": Design("shared+scene", "tool_time"),
+    "tool_time/scene-static": Design("scene-static", "tool_time"),
+    "tool_time/scene-only/position-ik": Design("scene-only", "tool_time", orientation=False),
+}
+
+
+def add_shared_inputs(ws, keypoints: dict, info: dict) -> None:
+    """ws.arrays['scene'] and ['motion_in'] for every window (``models.ravla.scene_inputs``)."""
+    from models.ravla.scene_inputs import MOTION_DIM, SCENE_DIM, motion_inputs, scene_inputs
+    from sim_eval.robots.descriptor import descriptor_for
+
+    n = len(ws)
+    scene = np.zeros((n, SCENE_DIM), np.float32)
+    motion = np.zeros((n, MOTION_DIM), np.float32)
+    for r in range(n):
+        e = ws.episodes[ws.episode[r]]
+        s = int(ws.start[r])
+        kp = keypoints.get(e.uid, {}).get(s)
+        scene[r] = scene_inputs(e, s, kp, info.get(e.uid, {}).get("calibration"))
+        motion[r] = motion_inputs(e, s, descriptor_for(e.robot).control_rate_hz)
+    ws.arrays["scene"], ws.arrays["motion_in"] = scene, motion
+    ws.arrays["grip_in"] = motion[:, 6:]
+
+
+def inputs_of(ws, design: Design) -> np.ndarray:
+    parts = []
+    for k in INPUT_SETS[design.inputs]:
+        a = ws.arrays[k].astype(np.float32)
+        parts.append(a.reshape(len(ws), -1))
+    return np.concatenate(parts, 1)
+
+
+def fit_mlp(X, Y, M, seed: int, epochs: int, hidden: int = 256):
+    """A 2-hidden-layer MLP, inputs standardized, masked MSE, Adam. Returns predict(X) -> Y."""
+    import torch
+
+    torch.manual_seed(seed)
+    mu, sd = X.mean(0), X.std(0)
+    sd = np.where(sd < 1e-3, 1.0, sd)  # a constant input stays in its own units (no blow-up on a new body)
+    Xt = torch.from_numpy((X - mu) / sd).float()
+    Yt, Mt = torch.from_numpy(Y).float(), torch.from_numpy(M).float()
+    net = torch.nn.Sequential(
+        torch.nn.Linear(X.shape[1], hidden),
+        torch.nn.GELU(),
+        torch.nn.Linear(hidden, hidden),
+        torch.nn.GELU(),
+        torch.nn.Linear(hidden, Y.shape[1]),
+    )
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3, weight_decay=1e-4)
+    rng = np.random.default_rng(seed)
+    for _ in range(epochs):
+        order = rng.permutation(len(X))
+        for b in range(0, len(X), 128):
+            i = torch.from_numpy(order[b : b + 128])
+            loss = (((net(Xt[i]) - Yt[i]) ** 2) * Mt[i]).sum() / Mt[i].sum().clamp_min(1)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+    def predict(Xq):
+        with torch.no_grad():
+            return net(torch.from_numpy((Xq - mu) / sd).float()).numpy()
+
+    return predict
+
+
+def targets_of(ws, design: Design, stats):
+    from models.baselines.references import hold_chunks
+    from models.ravla.tool_space import tool_chunks
+
+    C, W = ws.arrays["actions"].shape[1:]
+    if design.space == "joint":
+        hold = hold_chunks(ws, stats)
+        m = ws.arrays["action_mask"]
+        return ((ws.arrays["actions"] - hold) * m).reshape(len(ws), -1), m.reshape(len(ws), -1).astype(np.float32)
+    if design.space == "tool_time":
+        from models.ravla.tool_space import time_grid, tool_trajectory
+
+        g = time_grid(C)
+        tc = np.stack([tool_trajectory(ws.episodes[i], int(s), g) for i, s in zip(ws.episode, ws.start)])
+        return tc.reshape(len(ws), -1), np.ones((len(ws), tc[0].size), np.float32)
+    tc = tool_chunks(ws)
+    m = np.broadcast_to(ws.arrays["action_mask"].any(2, keepdims=True), tc.shape).astype(np.float32)
+    return tc.reshape(len(ws), -1), m.reshape(len(ws), -1)
+
+
+def decode(ws, design: Design, pred: np.ndarray, stats) -> np.ndarray:
+    from models.baselines.references import hold_chunks
+    from models.ravla.tool_space import TOOL_DIM, decode_tool_chunks
+
+    C, W = ws.arrays["actions"].shape[1:]
+    if design.space == "joint":
+        return (hold_chunks(ws, stats) + pred.reshape(len(ws), C, W)) * ws.arrays["action_mask"]
+    if design.space == "tool_time":
+        from models.ravla.tool_space import at_ticks, time_grid
+
+        g = time_grid(C)
+        pred = np.stack(
+            [at_ticks(p.reshape(C, TOOL_DIM), g, ws.episodes[i].rate_hz, C) for p, i in zip(pred, ws.episode)]
+        )
+    return (
+        decode_tool_chunks(ws, pred.reshape(len(ws), C, TOOL_DIM), stats, design.orientation) * ws.arrays["action_mask"]
+    )
+
+
+def references(fit_ws, eval_ws, stats) -> dict[str, float]:
+    from models.baselines.references import few_shot_ridge, hold_chunks, mean_action_chunks, tool_ik_chunks
+    from models.ravla.training import window_ape
+
+    return {
+        "hold": float(window_ape(hold_chunks(eval_ws, stats), eval_ws).mean()),
+        "few_shot_ridge": float(window_ape(few_shot_ridge(fit_ws, eval_ws, stats)[0], eval_ws).mean()),
+        "bound/mean_action": float(window_ape(mean_action_chunks(eval_ws), eval_ws).mean()),
+        "bound/tool_ik": float(window_ape(tool_ik_chunks(eval_ws, stats), eval_ws).mean()),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default="data")
+    ap.add_argument("--profile", default="small")
+    ap.add_argument("--designs", nargs="*", default=list(DESIGNS))
+    ap.add_argument("--pseudo-targets", nargs="*", default=[], help="source robots to hold out (default: all)")
+    ap.add_argument("--epochs", type=int, default=40)
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--train-stride", type=int, default=2)
+    ap.add_argument("--eval-stride", type=int, default=8)
+    ap.add_argument("--read-targets", action="store_true", help="also score on the real targets' test split")
+    ap.add_argument("--out", default="", help="write the results as JSON here")
+    args = ap.parse_args()
+
+    from assets.windows.prepared import PreparedData
+    from models.encoders.cache import FeatureCache, encode_episode_ticks
+    from models.encoders.scene import ColourKeypoints
+    from models.experiment.policy_experiment import policy_data
+    from models.ravla.configuration_ravla import RAVLAConfig
+    from models.ravla.features import FEATURES_FILE, load_features
+    from models.ravla.training import window_ape
+    from models.ravla.windows import episode_tensors, window_set
+
+    data = Path(args.data).resolve()
+    prepared = PreparedData(data / "prepared" / args.profile)
+    pdata = policy_data(prepared)
+    feats = load_features(prepared.path(FEATURES_FILE))
+    cfg = RAVLAConfig()
+    t0 = time.perf_counter()
+    eps = pdata.all_episodes
+    enc = ColourKeypoints()
+    cache = FeatureCache.for_encoder(data / "features", enc)
+    dirs = {robot: Path(d["path"]) for robot, d in prepared.report()["datasets"].items()}
+    keypoints: dict[str, dict[int, np.ndarray]] = {}
+    for robot in sorted({e.robot for e in eps}):
+        mine = [e for e in eps if e.robot == robot]
+        req = {e.episode_index: np.arange(0, e.n_ticks, 2) for e in mine}
+        out = encode_episode_ticks(dirs[robot], req, enc, cache)
+        for e in mine:
+            keypoints[e.uid] = {int(t): out[e.episode_index][j] for j, t in enumerate(req[e.episode_index])}
+    print(f"colour keypoints of {sum(len(v) for v in keypoints.values())} frames in {time.perf_counter() - t0:.0f} s")
+
+    tensors = {e.uid: episode_tensors(e, pdata.info, pdata.stats, cfg) for e in eps}
+
+    def ws_of(episodes, stride):
+        ws = window_set([tensors[e.uid] for e in episodes], stride, feats, cfg, kinematic_map=False)
+        add_shared_inputs(ws, keypoints, pdata.info)
+        return ws
+
+    sources = sorted({e.robot for e in pdata.memory})
+    pseudo = args.pseudo_targets or sources
+    results: dict = {"pseudo_targets": {}, "targets": {}}
+    for held in pseudo:
+        train = ws_of([e for e in pdata.memory if e.robot != held], args.train_stride)
+        fit = ws_of([e for e in pdata.memory if e.robot == held], args.train_stride)
+        test = ws_of([e for e in pdata.source_test if e.robot == held], args.eval_stride)
+        row = references(fit, test, pdata.stats)
+        for name in args.designs:
+            d = DESIGNS[name]
+            Y, M = targets_of(train, d, pdata.stats)
+            apes = []
+            for seed in range(args.seeds):
+                f = fit_mlp(inputs_of(train, d), Y, M, seed, args.epochs)
+                apes.append(float(window_ape(decode(test, d, f(inputs_of(test, d)), pdata.stats), test).mean()))
+            row[name] = float(np.mean(apes))
+        results["pseudo_targets"][held] = row
+        print(held, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
+    mean = {k: float(np.mean([r[k] for r in results["pseudo_targets"].values()])) for k in row}
+    results["pseudo_targets"]["mean"] = mean
+    print("mean", json.dumps({k: round(v, 3) for k, v in mean.items()}))
+    if args.read_targets:
+        train = ws_of(pdata.memory, args.train_stride)
+        few = ws_of(pdata.few_shot, args.train_stride)
+        test = ws_of(pdata.targets, args.eval_stride)
+        row = references(few, test, pdata.stats)
+        for name in args.designs:
+            d = DESIGNS[name]
+            Y, M = targets_of(train, d, pdata.stats)
+            apes = []
+            for seed in range(args.seeds):
+                f = fit_mlp(inputs_of(train, d), Y, M, seed, args.epochs)
+                per = window_ape(decode(test, d, f(inputs_of(test, d)), pdata.stats), test)
+                apes.append(float(per.mean()))
+                robots = np.array(test.robots)
+                print(name, {r: round(float(per[robots == r].mean()), 3) for r in sorted(set(robots))})
+            row[name] = float(np.mean(apes))
+        results["targets"] = row
+        print("targets", json.dumps({k: round(v, 3) for k, v in row.items()}))
+    if args.out:
+        Path(args.out).write_text(json.dumps(results, indent=1))
+    print(f"done in {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
