@@ -163,6 +163,55 @@ def references(fit_ws, eval_ws, stats) -> dict[str, float]:
     }
 
 
+def pseudo_target_data(pdata, held: str):
+    """The experiment's data roles with source robot ``held`` played as the target: its test episodes
+    are the target test set, its train episodes the few-shot share; the other sources keep theirs."""
+    from dataclasses import replace
+
+    keep = lambda eps: [e for e in eps if e.robot != held]  # noqa: E731
+    return replace(
+        pdata,
+        memory=keep(pdata.memory),
+        val=keep(pdata.val),
+        few_shot=[e for e in pdata.memory if e.robot == held],
+        targets=[e for e in pdata.source_test if e.robot == held],
+        source_test=keep(pdata.source_test),
+    )
+
+
+def ravla_on_pseudo_targets(pdata, feats, held_out, methods, lrs, epochs, seeds, stride, data_dir) -> dict:
+    """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target, per learning rate."""
+    from dataclasses import replace
+
+    from models.experiment.policy_experiment import METHODS, Budgets, prepare_experiment, run_learned
+    from models.ravla.compatibility import CompatibilityOracle
+    from models.ravla.configuration_ravla import RAVLAConfig
+    from models.ravla.memory_bank import MemoryBank
+    from models.ravla.windows import WindowSampling, episode_tensors, window_set
+
+    out: dict = {}
+    sampling = WindowSampling(feature_stride=2, train_stride=stride, memory_stride=max(stride, 4), eval_stride=8)
+    for held in held_out:
+        d = pseudo_target_data(pdata, held)
+        for lr in lrs:
+            base = replace(RAVLAConfig(), epochs=epochs, lr=lr)
+            tensors = {e.uid: episode_tensors(e, d.info, d.stats, base) for e in d.memory}
+            items = window_set(
+                [tensors[e.uid] for e in d.memory], sampling.memory_stride, feats, base, kinematic_map=False
+            )
+            oracle = CompatibilityOracle(base.chunk_size, data_dir / f"compat-pseudo-{held}.json")
+            p = prepare_experiment(d, feats, MemoryBank.build(items), base, sampling, oracle)
+            for m in methods:
+                spec = METHODS[m]
+                apes = [
+                    run_learned(p, replace(base, **spec.overrides), s, Budgets(60, 3, 4), spec.fine_tune).ape_target
+                    for s in range(seeds)
+                ]
+                out.setdefault(held, {})[f"{m} @ lr {lr:g}"] = float(np.mean(apes))
+                print(held, m, f"lr {lr:g}", round(float(np.mean(apes)), 3), flush=True)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="data")
@@ -175,6 +224,14 @@ def main() -> None:
     ap.add_argument("--eval-stride", type=int, default=8)
     ap.add_argument("--read-targets", action="store_true", help="also score on the real targets' test split")
     ap.add_argument("--out", default="", help="write the results as JSON here")
+    ap.add_argument(
+        "--ravla-lr",
+        nargs="*",
+        type=float,
+        default=[],
+        help="also train the full model's BC-VLA and "
+        "Proposed Method on the pseudo-targets at these learning rates (the demo's budget)",
+    )
     args = ap.parse_args()
 
     from assets.windows.prepared import PreparedData
@@ -214,6 +271,13 @@ def main() -> None:
 
     sources = sorted({e.robot for e in pdata.memory})
     pseudo = args.pseudo_targets or sources
+    if args.ravla_lr:
+        res = ravla_on_pseudo_targets(
+            pdata, feats, pseudo, ["BC-VLA", "Proposed Method"], args.ravla_lr, 10, args.seeds, 8, data
+        )
+        if args.out:
+            Path(args.out).write_text(json.dumps(res, indent=1))
+        return
     results: dict = {"pseudo_targets": {}, "targets": {}}
     for held in pseudo:
         train = ws_of([e for e in pdata.memory if e.robot != held], args.train_stride)

@@ -59,7 +59,7 @@ PRESETS: dict[str, TrainingPreset] = {
         "demo",
         "about 4 min of training and decoding on 2 cores (small profile, 3 seeds); the whole demo graph "
         "stays within 10 min",
-        epochs=10,
+        epochs=8,
         fine_tune_epochs=3,
         seeds=(0, 1, 2),
         sampling=WindowSampling(feature_stride=8, train_stride=8, memory_stride=8, eval_stride=8),

@@ -195,20 +195,21 @@ def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df)
 
 
 def decode_tool_row(cfg: RAVLAConfig, stats: dict, robot: str, conv: str, cols, state, pose, traj) -> np.ndarray:
-    """(C, W) normalized actions of one robot for a tool-space policy's (C, 7) time-grid output."""
-    from models.ravla.tool_space import at_ticks, decode_at, time_grid
+    """(C, W) normalized actions of one robot for a tool-space policy's (C, 7) time-grid output, decoded as
+    the experiment decodes it (``models.ravla.tool_space.decode_trajectory``)."""
+    from models.ravla.tool_space import decode_trajectory
     from sim_eval.robots.descriptor import descriptor_for
 
     d = descriptor_for(robot)
-    chunk = at_ticks(np.asarray(traj, float), time_grid(cfg.chunk_size), d.control_rate_hz, cfg.chunk_size)
-    return decode_at(
+    return decode_trajectory(
         robot,
         conv,
         np.asarray(state, float),
         np.asarray(pose, float),
         float(d.workspace["p95_reach"]),
+        float(d.control_rate_hz),
         cols,
-        chunk,
+        np.asarray(traj, float),
         stats,
         cfg.action_width,
         cfg.ik_orientation,

@@ -69,7 +69,8 @@ def decode_tool_chunk(
 ) -> np.ndarray:
     """(C, W) the body's normalized actions (unified layout) for a (C, 7) per-tick tool-space chunk from
     the window at ``start``: IK on the robot's Drake model (joint position) or per-tick deltas (ee delta).
-    ``orientation=False`` solves the tool positions only."""
+    ``orientation=False`` decodes the tool positions only (IK on positions; an end-effector-delta robot is
+    commanded no rotation)."""
     return decode_at(
         e.robot,
         e.convention,
@@ -112,8 +113,9 @@ def decode_at(
         q0 = np.asarray(state, float)[: kin.dof]
         qs, _ = solve_ik_chain(kin, P, Rs if orientation else None, q0)
         native[:, : dims - 1] = qs[:, : dims - 1]
-    else:
-        native[:, : dims - 1] = ee_deltas_from_poses(p0, R0, P, Rs)[:, : dims - 1]
+    else:  # positions only: the orientation is held (no rotation commanded)
+        R_path = Rs if orientation else np.broadcast_to(R0, Rs.shape)
+        native[:, : dims - 1] = ee_deltas_from_poses(p0, R0, P, R_path)[:, : dims - 1]
     out = np.zeros((C, width), np.float32)
     out[:, action_cols] = n_act.normalize(native, clip=False)
     out[:, action_cols[-1]] = chunk[:, 6]  # the gripper is already in normalized units
@@ -179,43 +181,74 @@ VELOCITY_HEADROOM = 0.95  # time-scaled chunks use at most this share of each jo
 TIME_SCALING_ROUNDS = 3  # re-solves after slowing down (IK's path changes with the targets' spacing)
 
 
-def joint_speed_ratio(e: EpisodeTensors, start: int, chunk: np.ndarray, stats: dict) -> float:
+def joint_speed_ratio(robot: str, convention: str, state, action_cols, rate_hz: float, chunk, stats: dict) -> float:
     """The largest |dq| * rate / velocity limit over a decoded normalized (C, W) chunk of a joint-position
-    robot, from its joint state at ``start`` (0 for other conventions)."""
+    robot, from its raw joint state ``state`` (0 for other conventions)."""
     from sim_eval.robots.descriptor import descriptor_for
 
-    if e.convention != "joint_position":
+    if convention != "joint_position":
         return 0.0
-    d = descriptor_for(e.robot)
-    n_act = normalizer(stats, e.robot, e.convention, ACTION)
-    q = n_act.unnormalize(np.asarray(chunk, float)[:, e.action_cols], clip=False)[:, : d.dof]
-    q = np.vstack([np.asarray(e.raw.features[OBS_STATE][start], float)[: d.dof], q])
-    return float((np.abs(np.diff(q, axis=0)) * e.rate_hz / np.asarray(d.joint_velocity, float)).max())
+    d = descriptor_for(robot)
+    n_act = normalizer(stats, robot, convention, ACTION)
+    q = n_act.unnormalize(np.asarray(chunk, float)[:, action_cols], clip=False)[:, : d.dof]
+    q = np.vstack([np.asarray(state, float)[: d.dof], q])
+    return float((np.abs(np.diff(q, axis=0)) * rate_hz / np.asarray(d.joint_velocity, float)).max())
 
 
-def decode_policy_chunks(ws, trajectories: np.ndarray, stats: dict, orientation: bool = False) -> np.ndarray:
-    """(N, C, W) each window's normalized actions for a tool-space policy's (N, C, 7) time-grid output:
-    sampled at the window's robot's ticks (``at_ticks``), then ``decode_tool_chunk``.
+def decode_trajectory(
+    robot: str,
+    convention: str,
+    state: np.ndarray,
+    pose: np.ndarray,
+    reach: float,
+    rate_hz: float,
+    action_cols: np.ndarray,
+    trajectory: np.ndarray,
+    stats: dict,
+    width: int,
+    orientation: bool = False,
+) -> np.ndarray:
+    """(C, W) normalized actions of one robot for a tool-space policy's (C, 7) time-grid output: sampled at
+    the robot's ticks (``at_ticks``) and decoded (``decode_at``).
 
     The time grid is the same on every body, but a body's joints may not follow a tool motion as fast as
     the sources' did: where the decoded joints of a joint-position robot would move faster than
     ``VELOCITY_HEADROOM`` of a velocity limit, the motion is sampled slower by that factor (uniform time
     scaling of the predicted path with the body's own limits, part of decoding for that body) and
-    solved again."""
+    solved again, up to ``TIME_SCALING_ROUNDS`` times."""
+    C = len(trajectory)
+    grid = time_grid(C)
+    args = (robot, convention, state, pose, reach, action_cols)
+    out = decode_at(*args, at_ticks(trajectory, grid, rate_hz, C), stats, width, orientation)
+    slow = 1.0
+    for _ in range(TIME_SCALING_ROUNDS):
+        ratio = joint_speed_ratio(robot, convention, state, action_cols, rate_hz, out, stats) / VELOCITY_HEADROOM
+        if ratio <= 1.0:
+            break
+        slow *= ratio
+        out = decode_at(*args, at_ticks(trajectory, grid, rate_hz * slow, C), stats, width, orientation)
+    return out
+
+
+def decode_policy_chunks(ws, trajectories: np.ndarray, stats: dict, orientation: bool = False) -> np.ndarray:
+    """(N, C, W) each window's normalized actions for a tool-space policy's (N, C, 7) time-grid output
+    (``decode_trajectory`` with the window's robot, joint state and tool pose)."""
     C, W = ws.arrays["actions"].shape[1:]
-    grid = time_grid(trajectories.shape[1])
     out = np.zeros((len(ws), C, W), np.float32)
     for r in range(len(ws)):
         e = ws.episodes[ws.episode[r]]
         s = int(ws.start[r])
-        chunk = at_ticks(trajectories[r], grid, e.rate_hz, C)
-        out[r] = decode_tool_chunk(e, s, chunk, stats, W, orientation)
-        slow = 1.0
-        for _ in range(TIME_SCALING_ROUNDS):
-            ratio = joint_speed_ratio(e, s, out[r], stats) / VELOCITY_HEADROOM
-            if ratio <= 1.0:
-                break
-            slow *= ratio
-            chunk = at_ticks(trajectories[r], grid, e.rate_hz * slow, C)
-            out[r] = decode_tool_chunk(e, s, chunk, stats, W, orientation)
+        out[r] = decode_trajectory(
+            e.robot,
+            e.convention,
+            e.raw.features[OBS_STATE][s],
+            e.raw.features[EE_POSE][s],
+            e.reach,
+            e.rate_hz,
+            e.action_cols,
+            trajectories[r],
+            stats,
+            W,
+            orientation,
+        )
     return out

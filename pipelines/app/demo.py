@@ -287,15 +287,23 @@ def _table_1_line(report: DemoReport, here: Path) -> str:
         m = re.match(r"\s*([-\d.]+)", rows[method][0])
         return float(m.group(1)) if m else math.inf
 
-    ranked = sorted(rows, key=ape)
+    from models.baselines.references import REFERENCES
+
+    refs = set(REFERENCES.values())
+    ranked = sorted((m for m in rows if m not in refs), key=ape)  # references and bounds are not ranked
     path = report.data / "reports" / report.profile / "baselines.txt"
     path = path.relative_to(here) if path.is_relative_to(here) else path
     if PROPOSED in rows:
         line = f"{PROPOSED} APE {rows[PROPOSED][0]}, {ranked.index(PROPOSED) + 1} of {len(ranked)} by APE"
         if ref and ref in rows and ref != PROPOSED:
             line += f"; strongest baseline {ref} {rows[ref][0]}"
-    else:
+    elif ranked:
         line = f"best APE {ranked[0]} {rows[ranked[0]][0]} ({len(ranked)} methods)"
+    else:
+        line = "no learned or baseline method"
+    hold = REFERENCES["hold"]
+    if hold in rows:
+        line += f"; {hold} {rows[hold][0].split(' (')[0]}"
     return f"{line}  [{path}]"
 
 

@@ -115,7 +115,9 @@ def test_mean_action_is_at_most_hold_and_masked(kinematic_data):
     mean, hold = mean_action_chunks(ws), hold_chunks(ws, stats)
     m = ws.arrays["action_mask"]
     assert mean.shape == ws.arrays["actions"].shape and mean.dtype == np.float32
-    np.testing.assert_array_equal(mean[~m], 0.0)  # padding columns and ticks past the end
+    cols = m.any(1)  # (N, W): each window's robot's columns
+    np.testing.assert_array_equal(mean[~np.broadcast_to(cols[:, None, :], m.shape)], 0.0)  # padding columns
+    np.testing.assert_array_equal(mean, np.broadcast_to(mean[:, :1], mean.shape))  # held, also past the end
     a_mean, a_hold = window_ape(mean, ws), window_ape(hold, ws)
     assert (a_mean <= a_hold + 1e-7).all()  # the masked mean is the best constant chunk; hold is a constant chunk
     assert (a_mean < a_hold).mean() > 0.9 and a_hold.min() > 0.01
@@ -217,7 +219,8 @@ def test_tool_ik_bound_on_real_kinematics(kinematic_data):
     by = _by_uid(kinematic_data)
     ws = _windows([by["so101/kin0"], by["ur5/kin0"]], stats, stride=2)
     out = tool_ik_chunks(ws, stats)
-    np.testing.assert_array_equal(out[~ws.arrays["action_mask"]], 0.0)
+    m = ws.arrays["action_mask"]
+    np.testing.assert_array_equal(out[~np.broadcast_to(m.any(1)[:, None, :], m.shape)], 0.0)  # padding columns
     ape = window_ape(out, ws)
     robots = np.array(ws.robots)
     assert ape[robots == "so101"].max() < 0.01  # measured 0.0022 (the IK's tolerance)

@@ -160,9 +160,20 @@ def test_round_trip_ur5_is_exact_to_float_precision(kinematic_data):
     stats = kinematic_data["stats"]
     for uid in ("ur5/kin0", "ur5/kin1"):
         e = _tensors(_by_uid(kinematic_data)[uid], stats)
-        for orientation in (True, False):  # an ee-delta body has no IK to leave the orientation out of
-            worst_n, _ = _round_trip(e, stats, orientation)
-            assert worst_n < 2e-6, (uid, orientation)  # measured 6e-7: the float32 chunk
+        worst_n, _ = _round_trip(e, stats, True)
+        assert worst_n < 2e-6, uid  # measured 6e-7: the float32 chunk
+
+
+def test_position_only_decode_of_an_ee_delta_body_commands_no_rotation(kinematic_data):
+    stats = kinematic_data["stats"]
+    e = _tensors(_by_uid(kinematic_data)["ur5/kin0"], stats)
+    n_act = normalizer(stats, e.robot, e.convention, ACTION)
+    zero_rot = n_act.normalize(np.zeros((1, len(e.action_cols))), clip=False)[0][3:6]
+    for s in (0, 5, e.n_ticks - 1):
+        dec = decode_tool_chunk(e, s, tool_chunk(e, s, C), stats, W, orientation=False)
+        full = decode_tool_chunk(e, s, tool_chunk(e, s, C), stats, W, orientation=True)
+        np.testing.assert_allclose(dec[:, e.action_cols[:3]], full[:, e.action_cols[:3]], atol=2e-6)  # positions
+        np.testing.assert_allclose(dec[:, e.action_cols[3:6]], np.broadcast_to(zero_rot, (C, 3)), atol=1e-6)
 
 
 def test_position_only_decode_on_5_dof(kinematic_data, kin_tools):
@@ -309,7 +320,7 @@ def test_decode_policy_chunks_shape_columns_and_the_recorded_motion(kinematic_da
         assert np.abs(out[r][:, e.action_cols]).max() > 0
     # ur5 runs at 10 Hz: its ticks are the grid's times, so the recorded trajectory decodes to its actions.
     ur = np.flatnonzero(np.array(ws.robots) == "ur5")
-    dec = decode_policy_chunks(ws.subset(ur), ws.arrays["tool"][ur], stats)
+    dec = decode_policy_chunks(ws.subset(ur), ws.arrays["tool"][ur], stats, orientation=True)
     m = ws.arrays["action_mask"][ur]
     np.testing.assert_allclose(dec * m, ws.arrays["actions"][ur], atol=2e-5)
     # and equals decode_tool_chunk of tool_chunks on those windows

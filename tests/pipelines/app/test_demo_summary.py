@@ -28,6 +28,8 @@ def _table_1() -> str:
         "Proposed Method": [1.20, 1.22, 1.18],
         "BC-VLA": [1.50, 1.52, 1.49],
         "Retrieval + Retargeting (no training)": [1.90, 2.00, 1.95],
+        "Hold (no motion)": [1.40, 1.40, 1.40],  # a reference: shown beside the rank, not ranked
+        "Bound: true tool motion + IK (sees truth)": [0.01, 0.01, 0.01],  # a bound: never first
     }
     values = {
         m: {"target/ape": dict(enumerate(v)), "drake/executable_rate": {0: 1.0, 1: 1.0, 2: 1.0}}
@@ -97,6 +99,7 @@ def test_summary_from_real_runs(tmp_path):
     assert "Proposed Method 0.750 as decoded, 1.000 repaired (gate 0.5; champion moved to it)" in text
     assert "Proposed Method APE 1.200 ± 0.020 (p=" in text and "1 of 3 by APE" in text
     assert "strongest baseline BC-VLA 1.503 ± 0.015" in text and "[data/reports/tiny/baselines.txt]" in text
+    assert "; Hold (no motion) 1.400 ± 0.000  [" in text
     assert "wall time   generate 4.0s, recordings 2.0s (1 run), main 30.0s" in text
     assert "main steps  synced_episodes " in text or "main steps  recorded_validation " in text
     assert "Open both UIs:  uv run xembody ui\n" in text + "\n"  # data is ./data of the working folder
@@ -123,6 +126,12 @@ def test_summary_says_what_did_not_run(tmp_path):
 
 def test_table_1_cells_read_the_report_table():
     ref, rows = table_1_cells(_table_1())
-    assert ref == "BC-VLA" and set(rows) == {"Proposed Method", "BC-VLA", "Retrieval + Retargeting (no training)"}
+    assert ref == "BC-VLA" and set(rows) == {
+        "Proposed Method",
+        "BC-VLA",
+        "Retrieval + Retargeting (no training)",
+        "Hold (no motion)",
+        "Bound: true tool motion + IK (sees truth)",
+    }
     assert rows["BC-VLA"][0] == "1.503 ± 0.015" and rows["Proposed Method"][0].startswith("1.200 ± 0.020 (p=")
     assert table_1_cells("") == (None, {})
