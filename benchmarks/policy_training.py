@@ -32,7 +32,16 @@ import numpy as np
 import torch
 
 from benchmarks.timing import time_rounds
-from models.ravla.configuration_ravla import EE_DELTA_DIM, EE_DIM, IMAGE_DIM, TEXT_DIM, RAVLAConfig
+from models.ravla.configuration_ravla import (
+    EE_DELTA_DIM,
+    EE_DIM,
+    IMAGE_DIM,
+    MOTION_DIM,
+    SCENE_DIM,
+    TEXT_DIM,
+    TOOL_DIM,
+    RAVLAConfig,
+)
 from models.ravla.memory_bank import EpisodeStub, MemoryBank
 from models.ravla.modeling_ravla import RAVLAPolicy
 from models.ravla.training import Retrieved, batch_arrays, make_optimizer, retrieve, training_step
@@ -72,8 +81,8 @@ def synthetic_windows(cfg: RAVLAConfig, seed: int = 0) -> tuple[WindowSet, Windo
     a_cols[np.arange(W)[None] < dofs[robot][:, None]] = True
     s_mask = np.arange(Ws)[None] < dofs[robot][:, None]
     arrays = {
-        "v": np.maximum(task_v[task] + 0.3 * _unit(drift), 0).astype(np.float32),
-        "l": instr[task, ep % 3],
+        "image": np.maximum(task_v[task] + 0.3 * _unit(drift), 0).astype(np.float32),
+        "instruction": instr[task, ep % 3],
         "e_vec": e_vec[robot],
         "e_prompt": e_prompt[robot],
         "state": (rng.normal(0, 0.5, (N, Ws)) * s_mask).astype(np.float32),
@@ -84,6 +93,9 @@ def synthetic_windows(cfg: RAVLAConfig, seed: int = 0) -> tuple[WindowSet, Windo
         "residual": (rng.normal(0, 0.5, (N, W)) * a_cols).astype(np.float32),
         "disp": (rng.normal(0, 0.05, (N, C, 3)) * valid[:, :, None]).astype(np.float32),
         "jmap": (rng.normal(0, 1.0, (N, W, 3)) * a_cols[:, :, None]).astype(np.float32),
+        "tool": rng.normal(0, 0.05, (N, C, TOOL_DIM)).astype(np.float32),  # tool motion on the time grid
+        "scene": rng.normal(0, 0.3, (N, SCENE_DIM)).astype(np.float32),
+        "motion_in": rng.normal(0, 0.3, (N, MOTION_DIM)).astype(np.float32),
     }
     arrays["actions"] = (rng.uniform(-1, 1, (N, C, W)) * arrays["action_mask"]).astype(np.float32)
     ws = WindowSet(ep, start, arrays, episodes)

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 INPUT_SETS = {
-    "vla": ("v", "l", "e_vec", "e_prompt", "state", "state_mask", "ee"),  # what BC-VLA reads today
-    "shared": ("l", "ee", "motion_in"),  # instruction, tool pose and motion: the same on every body
-    "shared+scene": ("l", "ee", "motion_in", "scene"),  # + object / plate positions from the camera
+    "vla": ("image", "instruction", "e_vec", "e_prompt", "state", "state_mask", "ee"),  # what BC-VLA reads today
+    "shared": ("instruction", "ee", "motion_in"),  # instruction, tool pose and motion: the same on every body
+    "shared+scene": ("instruction", "ee", "motion_in", "scene"),  # + object / plate positions from the camera
     "scene-only": ("ee", "motion_in", "scene"),  # without the sentence embedding
     "scene-static": ("ee", "grip_in", "scene"),  # without the tool's last velocity
 }

@@ -465,8 +465,8 @@ def policy_input_example(ws: WindowSet, n: int = 2):
         rows.append(
             {
                 "robot": e.robot,
-                "image_features": ws.arrays["v"][r].tolist(),
-                "instruction_features": ws.arrays["l"][r].tolist(),
+                "image_features": ws.arrays["image"][r].tolist(),
+                "instruction_features": ws.arrays["instruction"][r].tolist(),
                 "state": e.raw.features[OBS_STATE][s].tolist(),
                 "ee_pose": e.raw.features[EE_POSE][s].tolist(),
                 "scene_features": ws.arrays["scene"][r].tolist(),

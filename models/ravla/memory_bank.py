@@ -30,7 +30,7 @@ from models.retrieval.index import RetrievalWeights, WeightedCosineIndex
 ITEMS_FILE = "items.parquet"
 MANIFEST_FILE = "manifest.json"
 INDEX_DIR = "index"
-BLOCKS = {"visual": "v", "language": "l", "embodiment": "e_vec"}
+BLOCKS = {"visual": "image", "language": "instruction", "embodiment": "e_vec"}
 
 
 @dataclass

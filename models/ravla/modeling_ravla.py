@@ -38,7 +38,15 @@ from models.ravla.configuration_ravla import (
 )
 
 GATE_FLOOR = 1e-6  # keeps the fusion's denominator positive when every gate closes
-STATE_KEYS = ("v", "l", "e_vec", "e_prompt", "state", "state_mask", "ee")  # StateEncoder.forward's inputs, in order
+STATE_KEYS = (
+    "image",
+    "instruction",
+    "e_vec",
+    "e_prompt",
+    "state",
+    "state_mask",
+    "ee",
+)  # StateEncoder.forward's inputs, in order
 SHARED_KEYS = ("scene", "motion_in")  # with ``RAVLAConfig.inputs == "shared"``, after STATE_KEYS
 
 

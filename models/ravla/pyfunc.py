@@ -96,8 +96,8 @@ def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndar
     n = len(df)
     C, W, Ws = cfg.chunk_size, cfg.action_width, cfg.state_width
     a = {
-        "v": np.stack([np.asarray(x, np.float32) for x in df["image_features"]]),
-        "l": np.stack([np.asarray(x, np.float32) for x in df["instruction_features"]]),
+        "image": np.stack([np.asarray(x, np.float32) for x in df["image_features"]]),
+        "instruction": np.stack([np.asarray(x, np.float32) for x in df["instruction_features"]]),
         "e_vec": np.zeros((n, cfg.descriptor_dim), np.float32),
         "e_prompt": np.zeros((n, prompts[next(iter(prompts))].shape[0]), np.float32),
         "state": np.zeros((n, Ws), np.float32),

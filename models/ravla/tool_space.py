@@ -206,7 +206,7 @@ def decode_trajectory(
     trajectory: np.ndarray,
     stats: dict,
     width: int,
-    orientation: bool = False,
+    orientation: bool,
 ) -> np.ndarray:
     """(C, W) normalized actions of one robot for a tool-space policy's (C, 7) time-grid output: sampled at
     the robot's ticks (``at_ticks``) and decoded (``decode_at``).
@@ -230,9 +230,10 @@ def decode_trajectory(
     return out
 
 
-def decode_policy_chunks(ws, trajectories: np.ndarray, stats: dict, orientation: bool = False) -> np.ndarray:
+def decode_policy_chunks(ws, trajectories: np.ndarray, stats: dict, orientation: bool) -> np.ndarray:
     """(N, C, W) each window's normalized actions for a tool-space policy's (N, C, 7) time-grid output
-    (``decode_trajectory`` with the window's robot, joint state and tool pose)."""
+    (``decode_trajectory`` with the window's robot, joint state and tool pose; ``orientation``: the
+    policy's ``RAVLAConfig.ik_orientation``)."""
     C, W = ws.arrays["actions"].shape[1:]
     out = np.zeros((len(ws), C, W), np.float32)
     for r in range(len(ws)):

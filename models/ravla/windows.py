@@ -175,7 +175,9 @@ class WindowSet:
 
     episode: np.ndarray  # (N,) index into ``episodes``
     start: np.ndarray  # (N,)
-    arrays: dict[str, np.ndarray]  # v l e_vec e_prompt state state_mask ee actions action_mask motion tool scene ...
+    arrays: dict[
+        str, np.ndarray
+    ]  # image instruction e_vec e_prompt state state_mask ee actions action_mask motion tool scene ...
     episodes: list[EpisodeTensors] = field(repr=False)
 
     def __len__(self) -> int:
@@ -266,8 +268,8 @@ def window_set(
     n = len(episode)
     W, Ws = cfg.action_width, cfg.state_width
     a = {
-        "v": np.zeros((n, IMAGE_DIM), np.float32),
-        "l": np.zeros((n, TEXT_DIM), np.float32),
+        "image": np.zeros((n, IMAGE_DIM), np.float32),
+        "instruction": np.zeros((n, TEXT_DIM), np.float32),
         "e_vec": np.zeros((n, cfg.descriptor_dim), np.float32),
         "e_prompt": np.zeros((n, TEXT_DIM), np.float32),
         "state": np.zeros((n, Ws), np.float32),
@@ -289,8 +291,8 @@ def window_set(
         if e.robot not in desc:
             d = descriptor_for(e.robot)
             desc[e.robot] = (d.to_vector().astype(np.float32), features.t(d.to_prompt()))
-        a["v"][row] = features.v(e.uid, int(s))
-        a["l"][row] = features.t(e.instruction)
+        a["image"][row] = features.v(e.uid, int(s))
+        a["instruction"][row] = features.t(e.instruction)
         a["e_vec"][row], a["e_prompt"][row] = desc[e.robot]
         a["state"][row] = e.state[s]
         a["state_mask"][row] = e.state_mask

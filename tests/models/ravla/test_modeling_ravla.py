@@ -37,8 +37,8 @@ def _batch(cfg: RAVLAConfig, B: int = 6, seed: int = 0, dof: int = 5) -> dict[st
     smask = torch.zeros(B, Ws, dtype=torch.bool)
     smask[:, :dof] = True
     q = {
-        "v": r(B, IMAGE_DIM),
-        "l": r(B, TEXT_DIM),
+        "image": r(B, IMAGE_DIM),
+        "instruction": r(B, TEXT_DIM),
         "e_vec": r(B, cfg.descriptor_dim),
         "e_prompt": r(B, TEXT_DIM),
         "state": r(B, Ws) * smask,
@@ -197,7 +197,18 @@ def test_tool_space_policy_predicts_the_time_grid_and_reads_only_shared_inputs(o
     torch.manual_seed(0)
     m2 = RAVLAPolicy(plain).eval()
     other = dict(batch)
-    for k in ("v", "l", "state", "e_vec", "e_prompt", "item_v", "item_l", "item_state", "item_e_vec", "item_e_prompt"):
+    for k in (
+        "image",
+        "instruction",
+        "state",
+        "e_vec",
+        "e_prompt",
+        "item_image",
+        "item_instruction",
+        "item_state",
+        "item_e_vec",
+        "item_e_prompt",
+    ):
         other[k] = batch[k] + 1.0
     assert torch.allclose(m2(batch)["actions"], m2(other)["actions"], atol=1e-6)
     # ... while the scene vector does

@@ -312,7 +312,7 @@ def test_decode_policy_chunks_shape_columns_and_the_recorded_motion(kinematic_da
     assert len(ws) == 8 and ws.robots == ["so101"] * 4 + ["ur5"] * 4
     np.testing.assert_array_equal(ws.arrays["scene"][:, :10], 0.0)  # no keypoints: no positions
     rng = np.random.default_rng(0)
-    out = decode_policy_chunks(ws, rng.normal(0, 0.01, (len(ws), C, TOOL_DIM)).astype(np.float32), stats)
+    out = decode_policy_chunks(ws, rng.normal(0, 0.01, (len(ws), C, TOOL_DIM)).astype(np.float32), stats, False)
     assert out.shape == (len(ws), C, W) and out.dtype == np.float32
     for r in range(len(ws)):
         e = ws.episodes[ws.episode[r]]

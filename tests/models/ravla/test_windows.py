@@ -50,7 +50,7 @@ def test_windows_pad_past_the_end_and_round_trip_to_robot_units(synthetic):
     assert np.all(ws.arrays["actions"][-1][~last] == 0)
     raw = denormalize_actions(e, ws.arrays["actions"][0], synthetic["stats"])
     assert np.allclose(raw, by["panda/ep0"].features[ACTION][0:4], atol=1e-6)
-    assert np.allclose(ws.arrays["v"][1], synthetic["features"].v("panda/ep0", 2))
+    assert np.allclose(ws.arrays["image"][1], synthetic["features"].v("panda/ep0", 2))
 
 
 def test_bad_input_is_named(synthetic):
