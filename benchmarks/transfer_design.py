@@ -163,6 +163,23 @@ def references(fit_ws, eval_ws, stats) -> dict[str, float]:
     }
 
 
+def score_designs(train, fit, test, stats, designs, seeds: int, epochs: int) -> dict[str, float]:
+    """The references on ``test`` (the ridge fitted on ``fit``) and the mean APE over seeds of each design
+    trained on ``train``."""
+    from models.ravla.training import window_ape
+
+    row = references(fit, test, stats)
+    for name in designs:
+        d = DESIGNS[name]
+        Y, M = targets_of(train, d, stats)
+        apes = []
+        for seed in range(seeds):
+            f = fit_mlp(inputs_of(train, d), Y, M, seed, epochs)
+            apes.append(float(window_ape(decode(test, d, f(inputs_of(test, d)), stats), test).mean()))
+        row[name] = float(np.mean(apes))
+    return row
+
+
 def pseudo_target_data(pdata, held: str):
     """The experiment's data roles with source robot ``held`` played as the target: its test episodes
     are the target test set, its train episodes the few-shot share; the other sources keep theirs."""
@@ -240,7 +257,6 @@ def main() -> None:
     from models.experiment.policy_experiment import policy_data
     from models.ravla.configuration_ravla import RAVLAConfig
     from models.ravla.features import FEATURES_FILE, load_features
-    from models.ravla.training import window_ape
     from models.ravla.windows import episode_tensors, window_set
 
     data = Path(args.data).resolve()
@@ -283,15 +299,7 @@ def main() -> None:
         train = ws_of([e for e in pdata.memory if e.robot != held], args.train_stride)
         fit = ws_of([e for e in pdata.memory if e.robot == held], args.train_stride)
         test = ws_of([e for e in pdata.source_test if e.robot == held], args.eval_stride)
-        row = references(fit, test, pdata.stats)
-        for name in args.designs:
-            d = DESIGNS[name]
-            Y, M = targets_of(train, d, pdata.stats)
-            apes = []
-            for seed in range(args.seeds):
-                f = fit_mlp(inputs_of(train, d), Y, M, seed, args.epochs)
-                apes.append(float(window_ape(decode(test, d, f(inputs_of(test, d)), pdata.stats), test).mean()))
-            row[name] = float(np.mean(apes))
+        row = score_designs(train, fit, test, pdata.stats, args.designs, args.seeds, args.epochs)
         results["pseudo_targets"][held] = row
         print(held, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
     mean = {k: float(np.mean([r[k] for r in results["pseudo_targets"].values()])) for k in row}
@@ -301,18 +309,7 @@ def main() -> None:
         train = ws_of(pdata.memory, args.train_stride)
         few = ws_of(pdata.few_shot, args.train_stride)
         test = ws_of(pdata.targets, args.eval_stride)
-        row = references(few, test, pdata.stats)
-        for name in args.designs:
-            d = DESIGNS[name]
-            Y, M = targets_of(train, d, pdata.stats)
-            apes = []
-            for seed in range(args.seeds):
-                f = fit_mlp(inputs_of(train, d), Y, M, seed, args.epochs)
-                per = window_ape(decode(test, d, f(inputs_of(test, d)), pdata.stats), test)
-                apes.append(float(per.mean()))
-                robots = np.array(test.robots)
-                print(name, {r: round(float(per[robots == r].mean()), 3) for r in sorted(set(robots))})
-            row[name] = float(np.mean(apes))
+        row = score_designs(train, few, test, pdata.stats, args.designs, args.seeds, args.epochs)
         results["targets"] = row
         print("targets", json.dumps({k: round(v, 3) for k, v in row.items()}))
     if args.out:

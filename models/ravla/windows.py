@@ -175,9 +175,9 @@ class WindowSet:
 
     episode: np.ndarray  # (N,) index into ``episodes``
     start: np.ndarray  # (N,)
-    arrays: dict[
-        str, np.ndarray
-    ]  # image instruction e_vec e_prompt state state_mask ee actions action_mask motion tool scene ...
+    # image instruction e_vec e_prompt state state_mask ee actions action_mask motion residual disp jmap
+    # tool scene motion_in (see window_set)
+    arrays: dict[str, np.ndarray]
     episodes: list[EpisodeTensors] = field(repr=False)
 
     def __len__(self) -> int:
