@@ -6,7 +6,7 @@ Per window start tick:
 * ``scene`` (``SCENE_DIM``): the instructed object's and plate's table positions (colour keypoints
   of the frame cast onto the table through the episode's recorded calibration), each with a
   found flag and its offset from the tool, the instruction's direction and task kind (its words,
-  ``models.judge.evidence``);
+  ``models.encoders.scene.ground_instruction``, the grounding the curation judge uses too);
 * ``motion_in`` (``MOTION_DIM``): the tool's velocity over the last tick in reach per second and
   its angular velocity [rad/s] and the gripper command in force. Neither the control
   period (it would be extrapolated on a faster body) nor how much of the episode has elapsed (a
