@@ -94,15 +94,7 @@ def iter_records(path: Path | str, check_crc: bool = True) -> Iterator[TFRecord]
     framing itself cannot be read: a header cut short, a bad length CRC, a length running past
     the end of the file. The records before it have been yielded by then.
     """
-    path = Path(path)
-    size = path.stat().st_size
-    with open(path, "rb") as f:
-        pos, index = 0, 0
-        while pos < size:
-            f.seek(pos)
-            rec = _read_record(f, path, pos, size, check_crc, index)
-            yield rec
-            pos, index = rec.end, index + 1
+    yield from _walk(path, check_crc, read_payload=True)
 
 
 def count_records(path: Path | str, check_crc: bool = True) -> int:
@@ -113,15 +105,26 @@ def count_records(path: Path | str, check_crc: bool = True) -> int:
     ``iter_records`` would: a header cut short, a bad length CRC, a length running past the end
     of the file. A bad payload CRC is not seen (the payload is not read).
     """
+    return sum(1 for _ in _walk(path, check_crc, read_payload=False))
+
+
+def _walk(path: Path | str, check_crc: bool, read_payload: bool) -> Iterator[TFRecord | int]:
+    """Each record of the file in order: the record (``read_payload``) or, from its header alone, the
+    byte offset where the next one starts. Framing damage raises ``TFRecordError`` as ``_read_length`` does."""
     path = Path(path)
     size = path.stat().st_size
     with open(path, "rb") as f:
         pos, index = 0, 0
         while pos < size:
             f.seek(pos)
-            length = _read_length(f, path, pos, size, check_crc, index)
-            pos, index = pos + HEADER_BYTES + length + FOOTER_BYTES, index + 1
-    return index
+            if read_payload:
+                rec = _read_record(f, path, pos, size, check_crc, index)
+                yield rec
+                pos = rec.end
+            else:
+                pos += HEADER_BYTES + _read_length(f, path, pos, size, check_crc, index) + FOOTER_BYTES
+                yield pos
+            index += 1
 
 
 def iter_tfrecord(path: Path | str, check_crc: bool = True) -> Iterator[tuple[int, bytes]]:

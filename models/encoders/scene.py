@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim_eval.rotations import quat_to_matrix
+
 # Hue ranges (degrees) and minimum saturation / value of the colour words the instructions use.
 COLOR_HUES: dict[str, tuple[tuple[float, float], ...]] = {
     "red": ((0.0, 15.0), (345.0, 360.0)),
@@ -107,15 +109,7 @@ def table_point(uv: np.ndarray, calibration: dict, height: float) -> np.ndarray 
     """The base-frame (x, y) where the pixel's ray meets the plane z = height; None if it never does."""
     K = np.asarray(calibration["K"], float)
     X = np.asarray(calibration["X_BC"], float)
-    p, q = X[:3], X[3:7]
-    w, x, y, z = q / np.linalg.norm(q)
-    R = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    p, R = X[:3], quat_to_matrix(X[3:7])
     ray = R @ np.linalg.solve(K, np.array([uv[0], uv[1], 1.0]))
     if abs(ray[2]) < 1e-9:
         return None

@@ -18,6 +18,8 @@ recording claims, the task kind from the instruction's words.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from assets.core.feature_keys import EE_POSE
@@ -28,9 +30,15 @@ from models.ravla.configuration_ravla import MOTION_DIM, SCENE_DIM
 assert SCENE_DIM == 2 + 1 + 2 + 1 + 2 + 2 + 2 + 1 + len(TASK_KINDS)
 
 
+@functools.lru_cache(maxsize=4096)
+def _grounding(text: str):
+    """``ground_instruction`` once per instruction: every window of an episode asks for the same one."""
+    return ground_instruction(text)
+
+
 def instruction_code(text: str) -> np.ndarray:
     """(2 + 1 + len(TASK_KINDS),) direction (unit, base frame, zero if none), toward-the-base flag, kind one-hot."""
-    g = ground_instruction(text)
+    g = _grounding(text)
     out = np.zeros(3 + len(TASK_KINDS), np.float32)
     if g.direction is not None:
         out[:2] = g.direction
@@ -45,7 +53,7 @@ def scene_vector(
     """(SCENE_DIM,) for one frame, positions in metres (base frame); ``tool_xy`` the tool's (x, y) [m]."""
     from models.encoders.scene import table_xy
 
-    g = ground_instruction(instruction)
+    g = _grounding(instruction)
     out = np.zeros(SCENE_DIM, np.float32)
     if keypoints is not None:
         obj = table_xy(keypoints, g.object_color, calibration, OBJECT_HEIGHT_M)
@@ -71,8 +79,8 @@ def motion_inputs(e, tick: int, rate_hz: float) -> np.ndarray:
     gripper command in force (normalized; the unified tensor's last column, the same on every body,
     whereas the joint state's gripper entry is not recorded alike). At tick 0 the velocities are 0 and
     the gripper command is the first one."""
-    from models.ravla.tool_space import quat_to_matrix
     from sim_eval.kinematics import matrix_to_rotvec
+    from sim_eval.rotations import quat_to_matrix
 
     pose = e.raw.features[EE_POSE]
     out = np.zeros(MOTION_DIM, np.float32)

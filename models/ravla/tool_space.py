@@ -23,21 +23,10 @@ import numpy as np
 from assets.core.feature_keys import ACTION, EE_POSE, OBS_STATE
 from assets.windows.prepare import normalizer
 from models.ravla.configuration_ravla import TOOL_DIM
+from sim_eval.rotations import quat_to_matrix
 
 if TYPE_CHECKING:
     from models.ravla.windows import EpisodeTensors
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a (w, x, y, z) quaternion (normalized here)."""
-    w, x, y, z = np.asarray(q, float) / max(float(np.linalg.norm(q)), 1e-12)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def tool_chunk(e: EpisodeTensors, start: int, chunk_size: int) -> np.ndarray:

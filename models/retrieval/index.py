@@ -170,11 +170,7 @@ class WeightedCosineIndex:
         Raises:
             ValueError: a query has fewer than k eligible items (the message names how many), bad k or shapes.
         """
-        bank = self._bank
-        k = check_k(k)
-        qw, qunit = bank.queries(queries)
-        ex = bank.exclusions(len(qw), exclude_groups, exclude_robots)
-        bank.check_eligible(ex, k)
+        k, qw, qunit, ex = self._prepare(queries, k, exclude_groups, exclude_robots)
         n_q = len(qw)
         idx = np.empty((n_q, k), dtype=np.int64)
         sco = np.empty((n_q, k), dtype=np.float64)
@@ -184,6 +180,14 @@ class WeightedCosineIndex:
             idx[q], sco[q], comp[q] = self._search_chunk(qw, qunit, ex, k, q)
         return search_result(idx, sco, comp)
 
+    def _prepare(self, queries, k, exclude_groups, exclude_robots):
+        """(k checked, weighted query blocks, unit query blocks, exclusions) as both searches start."""
+        k = check_k(k)
+        qw, qunit = self._bank.queries(queries)
+        ex = self._bank.exclusions(len(qw), exclude_groups, exclude_robots)
+        self._bank.check_eligible(ex, k)
+        return k, qw, qunit, ex
+
     def brute_force_search(
         self,
         queries: Mapping[str, np.ndarray],
@@ -192,12 +196,8 @@ class WeightedCosineIndex:
         exclude_robots: np.ndarray | Set[int] | None = None,
     ) -> SearchResult:
         """``search`` by numpy brute force over this bank's stored vectors (the reference; no faiss)."""
-        bank = self._bank
-        k = check_k(k)
-        qw, qunit = bank.queries(queries)
-        ex = bank.exclusions(len(qw), exclude_groups, exclude_robots)
-        bank.check_eligible(ex, k)
-        return search_result(*bank.brute_force(qw, qunit, ex, k, np.arange(len(qw))))
+        k, qw, qunit, ex = self._prepare(queries, k, exclude_groups, exclude_robots)
+        return search_result(*self._bank.brute_force(qw, qunit, ex, k, np.arange(len(qw))))
 
     def _segments(self, ex: QueryExclusions, q: np.ndarray) -> list[tuple[int, int, int, np.ndarray]]:
         """(shard or -1 for the whole flat index, first row, end row, queries) searched in one call each."""

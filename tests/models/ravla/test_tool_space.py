@@ -19,7 +19,6 @@ from models.ravla.tool_space import (
     at_ticks,
     decode_policy_chunks,
     decode_tool_chunk,
-    quat_to_matrix,
     time_grid,
     tool_chunk,
     tool_chunks,
@@ -27,6 +26,7 @@ from models.ravla.tool_space import (
 )
 from models.ravla.windows import Features, episode_tensors, texts_needed, window_set
 from sim_eval.kinematics import kinematics_for, matrix_to_rotvec, rotvec_to_matrix, solve_ik_chain
+from sim_eval.rotations import quat_to_matrix
 
 CFG = RAVLAConfig()
 C, W = CFG.chunk_size, CFG.action_width
@@ -57,18 +57,6 @@ def _ik_path(kin_tools, robot: str, T: int, orientation: bool) -> tuple[np.ndarr
     qs, res = solve_ik_chain(kin, P, Rs, q0)
     assert all(r.success for r in res)
     return np.vstack([q0, qs]), 0.5 + 0.5 * np.cos(np.pi * np.arange(T) / (T - 1))
-
-
-# --- quaternions ---------------------------------------------------------------------------------
-def test_quat_to_matrix_matches_drake_for_random_quaternions():
-    rng = np.random.default_rng(0)
-    for _ in range(50):
-        q = rng.normal(size=4)
-        ref = RotationMatrix(Quaternion(q / np.linalg.norm(q))).matrix()
-        np.testing.assert_allclose(quat_to_matrix(q), ref, atol=1e-12)
-        np.testing.assert_allclose(quat_to_matrix(3.7 * q), ref, atol=1e-12)  # normalized here
-        np.testing.assert_allclose(quat_to_matrix(-q), ref, atol=1e-12)  # q and -q: the same rotation
-    np.testing.assert_array_equal(quat_to_matrix(np.array([1.0, 0, 0, 0])), np.eye(3))
 
 
 # --- tool_chunk ----------------------------------------------------------------------------------
