@@ -27,6 +27,7 @@ INPUT_SETS = {
     "shared+scene": ("instruction", "ee", "motion_in", "scene"),  # + object / plate positions from the camera
     "scene-only": ("ee", "motion_in", "scene"),  # without the sentence embedding
     "scene-static": ("ee", "grip_in", "scene"),  # without the tool's last velocity
+    "scene+pace": ("ee", "motion_in", "scene", "pace"),  # + the body's pace (log reach/s, ``body_speed``)
 }
 
 
@@ -36,6 +37,9 @@ class Design:
     space: str  # "joint": the unified normalized tensor (change from hold); "tool": tool motion + IK;
     # "tool_time": tool motion at fixed times after the start, sampled at the body's ticks, + IK
     orientation: bool = True  # IK on position and orientation (False: position only)
+    clock: str = "wall"  # tool_time only: "wall" seconds, or the body's own clock ("body", "body-clamped":
+    # the pace predicted from the body's speed capability, kept inside the sources' range)
+    headroom: float = 0.0  # > 0: decode time-scaled to this share of the velocity limits (``decode_trajectory``)
 
 
 DESIGNS = {
@@ -49,7 +53,31 @@ DESIGNS = {
     "tool_time/shared+scene": Design("shared+scene", "tool_time"),
     "tool_time/scene-static": Design("scene-static", "tool_time"),
     "tool_time/scene-only/position-ik": Design("scene-only", "tool_time", orientation=False),
+    "tool_time/scene-only/position-ik/scaled-0.95": Design("scene-only", "tool_time", False, headroom=0.95),
+    "tool_time/scene-only/position-ik/scaled-0.6": Design("scene-only", "tool_time", False, headroom=0.6),
+    "tool_time/scene+pace/position-ik": Design("scene+pace", "tool_time", orientation=False),
+    "body_time/scene-only/position-ik": Design("scene-only", "tool_time", False, clock="body"),
+    "body_time/scene-only/position-ik/clamped": Design("scene-only", "tool_time", False, clock="body-clamped"),
+    "body_time/scene-only/position-ik/scaled-0.6": Design("scene-only", "tool_time", False, "body", 0.6),
 }
+
+
+def add_clock(ws, model, clamped: bool) -> None:
+    """ws.arrays['clock'] (each window's body clock, reference seconds per second) and ['pace'] (log of its
+    body's pace) from a ``SpeedModel`` fitted on the training sources."""
+    from dataclasses import replace
+
+    m = replace(model, clamp=clamped)
+    f = np.array([m.time_factor(r) for r in ws.robots], np.float32)
+    ws.arrays["clock_clamped" if clamped else "clock"] = f
+    if not clamped:
+        ws.arrays["pace"] = np.log(f * m.reference)[:, None].astype(np.float32)
+
+
+def clock_of(ws, design: Design) -> np.ndarray:
+    if design.clock == "wall":
+        return np.ones(len(ws), np.float32)
+    return ws.arrays["clock_clamped" if design.clock == "body-clamped" else "clock"]
 
 
 def add_shared_inputs(ws, keypoints: dict, info: dict) -> None:
@@ -125,7 +153,10 @@ def targets_of(ws, design: Design, stats):
         from models.ravla.tool_space import time_grid, tool_trajectory
 
         g = time_grid(C)
-        tc = np.stack([tool_trajectory(ws.episodes[i], int(s), g) for i, s in zip(ws.episode, ws.start)])
+        f = clock_of(ws, design)
+        tc = np.stack(
+            [tool_trajectory(ws.episodes[i], int(s), g / f[r]) for r, (i, s) in enumerate(zip(ws.episode, ws.start))]
+        )
         return tc.reshape(len(ws), -1), np.ones((len(ws), tc[0].size), np.float32)
     tc = tool_chunks(ws)
     m = np.broadcast_to(ws.arrays["action_mask"].any(2, keepdims=True), tc.shape).astype(np.float32)
@@ -140,11 +171,22 @@ def decode(ws, design: Design, pred: np.ndarray, stats) -> np.ndarray:
     if design.space == "joint":
         return (hold_chunks(ws, stats) + pred.reshape(len(ws), C, W)) * ws.arrays["action_mask"]
     if design.space == "tool_time":
-        from models.ravla.tool_space import at_ticks, time_grid
+        from models.ravla.tool_space import _episode_args, at_ticks, decode_trajectory, time_grid
 
         g = time_grid(C)
+        f = clock_of(ws, design)
+        if design.headroom > 0:
+            out = np.zeros((len(ws), C, W), np.float32)
+            for r, (p, i) in enumerate(zip(pred, ws.episode)):
+                e = ws.episodes[i]
+                args = (*_episode_args(e, int(ws.start[r])), e.rate_hz, e.action_cols, p.reshape(C, TOOL_DIM))
+                out[r] = decode_trajectory(*args, stats, W, design.orientation, float(f[r]), design.headroom)
+            return out * ws.arrays["action_mask"]
         pred = np.stack(
-            [at_ticks(p.reshape(C, TOOL_DIM), g, ws.episodes[i].rate_hz, C) for p, i in zip(pred, ws.episode)]
+            [
+                at_ticks(p.reshape(C, TOOL_DIM), g, ws.episodes[i].rate_hz / f[r], C)
+                for r, (p, i) in enumerate(zip(pred, ws.episode))
+            ]
         )
     return (
         decode_tool_chunks(ws, pred.reshape(len(ws), C, TOOL_DIM), stats, design.orientation) * ws.arrays["action_mask"]
@@ -172,22 +214,48 @@ def score_designs(train, fit, test, stats, designs, seeds: int, epochs: int) -> 
     for name in designs:
         d = DESIGNS[name]
         Y, M = targets_of(train, d, stats)
-        apes = []
+        apes, tool = [], []
         for seed in range(seeds):
             f = fit_mlp(inputs_of(train, d), Y, M, seed, epochs)
-            apes.append(float(window_ape(decode(test, d, f(inputs_of(test, d)), stats), test).mean()))
+            pred = f(inputs_of(test, d))
+            apes.append(float(window_ape(decode(test, d, pred, stats), test).mean()))
+            if d.space == "tool_time":
+                tool.append(tool_position_error(test, d, pred))
         row[name] = float(np.mean(apes))
+        if tool:
+            row[f"{name} [tool]"] = float(np.mean(tool))
     return row
+
+
+def tool_position_error(ws, design: Design, pred: np.ndarray) -> float:
+    """RMS [reach] of the predicted tool positions at the body's ticks against the recorded ones: the error
+    before any decoding, the same quantity on every body whatever its action convention."""
+    from models.ravla.tool_space import TOOL_DIM, at_ticks, time_grid, tool_chunks
+
+    C = ws.arrays["actions"].shape[1]
+    g, f = time_grid(C), clock_of(ws, design)
+    at = np.stack(
+        [
+            at_ticks(p.reshape(C, TOOL_DIM), g, ws.episodes[i].rate_hz / f[r], C)
+            for r, (p, i) in enumerate(zip(pred, ws.episode))
+        ]
+    )
+    return float(np.sqrt(((at[..., :3] - tool_chunks(ws)[..., :3]) ** 2).sum(-1).mean()))
 
 
 def pseudo_target_data(pdata, held: str):
     """The experiment's data roles with source robot ``held`` played as the target: its test episodes
-    are the target test set, its train episodes the few-shot share; the other sources keep theirs."""
+    are the target test set, its train episodes the few-shot share; the other sources keep theirs (and
+    the body clock's speed model is fitted on them alone)."""
     from dataclasses import replace
 
+    from models.ravla.body_speed import BODY_CLOCK_KEY, with_body_clock
+
     keep = lambda eps: [e for e in eps if e.robot != held]  # noqa: E731
+    stats = {k: v for k, v in pdata.stats.items() if k != BODY_CLOCK_KEY}
     return replace(
         pdata,
+        stats=with_body_clock(stats, keep(pdata.memory)),
         memory=keep(pdata.memory),
         val=keep(pdata.val),
         few_shot=[e for e in pdata.memory if e.robot == held],
@@ -196,8 +264,11 @@ def pseudo_target_data(pdata, held: str):
     )
 
 
-def ravla_on_pseudo_targets(pdata, feats, held_out, methods, lrs, epochs, seeds, stride, data_dir) -> dict:
-    """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target, per learning rate."""
+def ravla_on_pseudo_targets(
+    pdata, feats, held_out, methods, lrs, epochs, seeds, stride, data_dir, clocks=("body",)
+) -> dict:
+    """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target, per learning rate
+    and body clock (``RAVLAConfig.clock``)."""
     from dataclasses import replace
 
     from models.experiment.policy_experiment import METHODS, Budgets, prepare_experiment, run_learned
@@ -210,8 +281,8 @@ def ravla_on_pseudo_targets(pdata, feats, held_out, methods, lrs, epochs, seeds,
     sampling = WindowSampling(feature_stride=2, train_stride=stride, memory_stride=max(stride, 4), eval_stride=8)
     for held in held_out:
         d = pseudo_target_data(pdata, held)
-        for lr in lrs:
-            base = replace(RAVLAConfig(), epochs=epochs, lr=lr)
+        for lr, clock in [(lr, c) for lr in lrs for c in clocks]:
+            base = replace(RAVLAConfig(), epochs=epochs, lr=lr, clock=clock)
             tensors = {e.uid: episode_tensors(e, d.info, d.stats, base) for e in d.memory}
             items = window_set(
                 [tensors[e.uid] for e in d.memory], sampling.memory_stride, feats, base, kinematic_map=False
@@ -224,8 +295,8 @@ def ravla_on_pseudo_targets(pdata, feats, held_out, methods, lrs, epochs, seeds,
                     run_learned(p, replace(base, **spec.overrides), s, Budgets(60, 3, 4), spec.fine_tune).ape_target
                     for s in range(seeds)
                 ]
-                out.setdefault(held, {})[f"{m} @ lr {lr:g}"] = float(np.mean(apes))
-                print(held, m, f"lr {lr:g}", round(float(np.mean(apes)), 3), flush=True)
+                out.setdefault(held, {})[f"{m} @ lr {lr:g}, {clock} clock"] = float(np.mean(apes))
+                print(held, m, f"lr {lr:g}", clock, round(float(np.mean(apes)), 3), flush=True)
     return out
 
 
@@ -249,12 +320,15 @@ def main() -> None:
         help="also train the full model's BC-VLA and "
         "Proposed Method on the pseudo-targets at these learning rates (the demo's budget)",
     )
+    ap.add_argument("--ravla-clock", nargs="*", default=["body"], choices=["wall", "body"])
+    ap.add_argument("--ravla-methods", nargs="*", default=["BC-VLA", "Proposed Method"])
     args = ap.parse_args()
 
     from assets.windows.prepared import PreparedData
     from models.encoders.cache import FeatureCache, encode_episode_ticks
     from models.encoders.scene import ColourKeypoints
     from models.experiment.policy_experiment import policy_data
+    from models.ravla.body_speed import SpeedModel, body_capability, moving_speed
     from models.ravla.configuration_ravla import RAVLAConfig
     from models.ravla.features import FEATURES_FILE, load_features
     from models.ravla.windows import episode_tensors, window_set
@@ -289,16 +363,34 @@ def main() -> None:
     pseudo = args.pseudo_targets or sources
     if args.ravla_lr:
         res = ravla_on_pseudo_targets(
-            pdata, feats, pseudo, ["BC-VLA", "Proposed Method"], args.ravla_lr, 10, args.seeds, 8, data
+            pdata, feats, pseudo, args.ravla_methods, args.ravla_lr, 10, args.seeds, 8, data, args.ravla_clock
         )
         if args.out:
             Path(args.out).write_text(json.dumps(res, indent=1))
         return
     results: dict = {"pseudo_targets": {}, "targets": {}}
+
+    def with_clock(wss, sources):
+        model = SpeedModel.fit(
+            moving_speed([tensors[e.uid] for e in pdata.memory if e.robot in sources]),
+            {r: body_capability(r) for r in sources},
+        )
+        print("speed model", {k: round(v, 3) for k, v in vars(model).items() if k != "measured"})
+        for ws in wss:
+            add_clock(ws, model, clamped=False)
+            add_clock(ws, model, clamped=True)
+        return wss
+
     for held in pseudo:
         train = ws_of([e for e in pdata.memory if e.robot != held], args.train_stride)
         fit = ws_of([e for e in pdata.memory if e.robot == held], args.train_stride)
         test = ws_of([e for e in pdata.source_test if e.robot == held], args.eval_stride)
+        with_clock([train, fit, test], [r for r in sources if r != held])
+        print(
+            held,
+            "pace measured",
+            round(moving_speed([tensors[e.uid] for e in pdata.memory if e.robot == held])[held], 3),
+        )
         row = score_designs(train, fit, test, pdata.stats, args.designs, args.seeds, args.epochs)
         results["pseudo_targets"][held] = row
         print(held, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
@@ -309,6 +401,7 @@ def main() -> None:
         train = ws_of(pdata.memory, args.train_stride)
         few = ws_of(pdata.few_shot, args.train_stride)
         test = ws_of(pdata.targets, args.eval_stride)
+        with_clock([train, few, test], sources)
         row = score_designs(train, few, test, pdata.stats, args.designs, args.seeds, args.epochs)
         results["targets"] = row
         print("targets", json.dumps({k: round(v, 3) for k, v in row.items()}))

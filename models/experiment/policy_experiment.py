@@ -27,6 +27,7 @@ from assets.windows.prepared import PreparedData
 from assets.windows.windowing import WindowConfig
 from models.baselines.references import BOUNDS, REFERENCES
 from models.experiment import tracking as T
+from models.ravla.body_speed import with_body_clock
 from models.ravla.compatibility import CompatibilityOracle
 from models.ravla.configuration_ravla import RAVLAConfig
 from models.ravla.memory_bank import MemoryBank
@@ -118,12 +119,13 @@ def policy_data(prepared: PreparedData) -> PolicyData:
     def pick(platform: str, split: str) -> list[EpisodeArrays]:
         return [e for e in episodes if splits[e.uid]["platform"] == platform and splits[e.uid]["split"] == split]
 
+    source_train = pick("source", "train")
     data = PolicyData(
         version=prepared.report()["fingerprint"],
-        stats=stats,
+        stats=with_body_clock(stats, source_train) if source_train else stats,
         info=prepared.episode_info(),
         splits=splits,
-        memory=pick("source", "train"),
+        memory=source_train,
         val=pick("source", "val"),
         few_shot=pick("target", "train"),
         targets=pick("target", "test"),

@@ -43,6 +43,11 @@ class RAVLAConfig:
     # A 5-DoF body cannot follow every orientation a 6/7-DoF source recorded; the pseudo-targets chose
     # positions only (docs/policy.md).
     ik_orientation: bool = False
+    # The time grid of a tool-space policy runs on "wall" seconds, or on each body's own clock ("body"):
+    # a body whose demonstrations move f times the sources' reference pace runs the grid f times faster,
+    # f predicted from its joint velocity limits and kinematics (models/ravla/body_speed.py). Chosen on
+    # the source robots (docs/policy.md).
+    clock: Literal["wall", "body"] = "body"
 
     # Retrieval: S_i = alpha cos(v, v_i) + beta cos(q, q_i) + gamma cos(b, b_i) over the memory bank.
     use_retrieval: bool = True
@@ -90,6 +95,8 @@ class RAVLAConfig:
                 raise ValueError(f"top_k must be >= 1 when use_retrieval is set; got {self.top_k}")
         if self.action_space not in ("joint", "tool"):
             raise ValueError(f"action_space must be 'joint' or 'tool'; got {self.action_space!r}")
+        if self.clock not in ("wall", "body"):
+            raise ValueError(f"clock must be 'wall' or 'body'; got {self.clock!r}")
         if self.inputs not in ("vla", "shared"):
             raise ValueError(f"inputs must be 'vla' or 'shared'; got {self.inputs!r}")
         if self.decoder not in ("mlp", "flow"):

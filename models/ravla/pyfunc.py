@@ -197,6 +197,7 @@ def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df)
 def decode_tool_row(cfg: RAVLAConfig, stats: dict, robot: str, conv: str, cols, state, pose, traj) -> np.ndarray:
     """(C, W) normalized actions of one robot for a tool-space policy's (C, 7) time-grid output, decoded as
     the experiment decodes it (``models.ravla.tool_space.decode_trajectory``)."""
+    from models.ravla.body_speed import clock_factor
     from models.ravla.tool_space import decode_trajectory
     from sim_eval.robots.descriptor import descriptor_for
 
@@ -213,6 +214,7 @@ def decode_tool_row(cfg: RAVLAConfig, stats: dict, robot: str, conv: str, cols, 
         stats,
         cfg.action_width,
         cfg.ik_orientation,
+        clock_factor(stats, robot) if cfg.clock == "body" else 1.0,
     )
 
 

@@ -190,22 +190,25 @@ def decode_trajectory(
     stats: dict,
     width: int,
     orientation: bool,
+    time_factor: float = 1.0,
+    headroom: float = VELOCITY_HEADROOM,
 ) -> np.ndarray:
     """(C, W) normalized actions of one robot for a tool-space policy's (C, 7) time-grid output: sampled at
-    the robot's ticks (``at_ticks``) and decoded (``decode_at``).
+    the robot's ticks (``at_ticks``; on the body's clock, ``time_factor`` reference seconds per second,
+    ``models.ravla.body_speed``) and decoded (``decode_at``).
 
     The time grid is the same on every body, but a body's joints may not follow a tool motion as fast as
     the sources' did: where the decoded joints of a joint-position robot would move faster than
-    ``VELOCITY_HEADROOM`` of a velocity limit, the motion is sampled slower by that factor (uniform time
+    ``headroom`` of a velocity limit, the motion is sampled slower by that factor (uniform time
     scaling of the predicted path with the body's own limits, part of decoding for that body) and
     solved again, up to ``TIME_SCALING_ROUNDS`` times."""
     C = len(trajectory)
     grid = time_grid(C)
     args = (robot, convention, state, pose, reach, action_cols)
-    out = decode_at(*args, at_ticks(trajectory, grid, rate_hz, C), stats, width, orientation)
-    slow = 1.0
+    slow = 1.0 / time_factor
+    out = decode_at(*args, at_ticks(trajectory, grid, rate_hz * slow, C), stats, width, orientation)
     for _ in range(TIME_SCALING_ROUNDS):
-        ratio = joint_speed_ratio(robot, convention, state, action_cols, rate_hz, out, stats) / VELOCITY_HEADROOM
+        ratio = joint_speed_ratio(robot, convention, state, action_cols, rate_hz, out, stats) / headroom
         if ratio <= 1.0:
             break
         slow *= ratio
@@ -215,14 +218,14 @@ def decode_trajectory(
 
 def decode_policy_chunks(ws, trajectories: np.ndarray, stats: dict, orientation: bool) -> np.ndarray:
     """(N, C, W) each window's normalized actions for a tool-space policy's (N, C, 7) time-grid output
-    (``decode_trajectory`` with the window's robot, joint state and tool pose; ``orientation``: the
-    policy's ``RAVLAConfig.ik_orientation``)."""
+    (``decode_trajectory`` with the window's robot, joint state, tool pose and body clock; ``orientation``:
+    the policy's ``RAVLAConfig.ik_orientation``)."""
     C, W = ws.arrays["actions"].shape[1:]
     out = np.zeros((len(ws), C, W), np.float32)
     for r in range(len(ws)):
         e = ws.episodes[ws.episode[r]]
         s = int(ws.start[r])
         out[r] = decode_trajectory(
-            *_episode_args(e, s), e.rate_hz, e.action_cols, trajectories[r], stats, W, orientation
+            *_episode_args(e, s), e.rate_hz, e.action_cols, trajectories[r], stats, W, orientation, e.clock
         )
     return out

@@ -17,6 +17,7 @@ import numpy as np
 
 from assets.core.feature_keys import ACTION, EE_DELTA, EE_POSE, OBS_STATE
 from assets.windows.prepare import EpisodeArrays, normalizer
+from models.ravla.body_speed import clock_factor
 from models.ravla.configuration_ravla import (
     EE_DELTA_DIM,
     EE_DIM,
@@ -78,6 +79,7 @@ class EpisodeTensors:
     raw: EpisodeArrays  # the unnormalized episode (Drake retargeting, denormalization)
     rate_hz: float = 0.0  # the robot's control rate
     calibration: dict | None = None  # the first camera's recorded calibration (K, X_BC, width, height)
+    clock: float = 1.0  # reference seconds per second of this body (``models.ravla.body_speed``; 1: wall clock)
 
     @property
     def n_ticks(self) -> int:
@@ -166,6 +168,7 @@ def episode_tensors(ep: EpisodeArrays, info: Mapping[str, dict], stats: dict, cf
         raw=ep,
         rate_hz=float(descriptor_for(ep.robot).control_rate_hz),
         calibration=m.get("calibration"),
+        clock=clock_factor(stats, ep.robot) if cfg.clock == "body" else 1.0,
     )
 
 
@@ -309,7 +312,7 @@ def window_set(
         ]
         if kinematic_map:
             a["jmap"][row] = kinematic_map_of(e, int(s), W)
-        a["tool"][row] = tool_trajectory(e, int(s), grid)
+        a["tool"][row] = tool_trajectory(e, int(s), grid / e.clock)  # the grid on the body's clock
         a["scene"][row] = scene_inputs(e, int(s), features.keypoints(e.uid, int(s)), e.calibration)
         a["motion_in"][row] = motion_inputs(e, int(s), e.rate_hz)
     return WindowSet(episode, start, a, list(episodes))
