@@ -40,6 +40,8 @@ class Design:
     clock: str = "wall"  # tool_time only: "wall" seconds, or the body's own clock ("body", "body-clamped":
     # the pace predicted from the body's speed capability, kept inside the sources' range)
     headroom: float = 0.0  # > 0: decode time-scaled to this share of the velocity limits (``decode_trajectory``)
+    learner: str = "mlp"  # "mlp", or "knn": the mean target of the k nearest training windows (standardized
+    # inputs, Euclidean, at most one window per episode): what retrieval alone carries
 
 
 DESIGNS = {
@@ -59,7 +61,28 @@ DESIGNS = {
     "body_time/scene-only/position-ik": Design("scene-only", "tool_time", False, clock="body"),
     "body_time/scene-only/position-ik/clamped": Design("scene-only", "tool_time", False, clock="body-clamped"),
     "body_time/scene-only/position-ik/scaled-0.6": Design("scene-only", "tool_time", False, "body", 0.6),
+    "knn/body_time/scene-only/position-ik": Design("scene-only", "tool_time", False, "body", learner="knn"),
 }
+
+
+def fit_knn(X, Y, groups: np.ndarray, k: int = 5):
+    """Returns predict(X) -> the mean of Y over each query's k nearest training rows (inputs standardized
+    as ``fit_mlp`` does, Euclidean), at most one row per group (episode)."""
+    mu, sd = X.mean(0), X.std(0)
+    sd = np.where(sd < 1e-3, 1.0, sd)
+    Z = (X - mu) / sd
+
+    def predict(Xq):
+        Q = (Xq - mu) / sd
+        out = np.zeros((len(Q), Y.shape[1]), np.float32)
+        for a in range(0, len(Q), 256):
+            d2 = ((Q[a : a + 256, None, :] - Z[None]) ** 2).sum(-1)
+            for j, row in enumerate(np.argsort(d2, 1)):
+                _, first = np.unique(groups[row], return_index=True)
+                out[a + j] = Y[row[np.sort(first)[:k]]].mean(0)
+        return out
+
+    return predict
 
 
 def add_clock(ws, model, clamped: bool) -> None:
@@ -215,8 +238,12 @@ def score_designs(train, fit, test, stats, designs, seeds: int, epochs: int) -> 
         d = DESIGNS[name]
         Y, M = targets_of(train, d, stats)
         apes, tool = [], []
-        for seed in range(seeds):
-            f = fit_mlp(inputs_of(train, d), Y, M, seed, epochs)
+        for seed in range(seeds if d.learner == "mlp" else 1):
+            f = (
+                fit_mlp(inputs_of(train, d), Y, M, seed, epochs)
+                if d.learner == "mlp"
+                else fit_knn(inputs_of(train, d), Y, np.asarray(train.episode))
+            )
             pred = f(inputs_of(test, d))
             apes.append(float(window_ape(decode(test, d, pred, stats), test).mean()))
             if d.space == "tool_time":
@@ -265,7 +292,7 @@ def pseudo_target_data(pdata, held: str):
 
 
 def ravla_on_pseudo_targets(
-    pdata, feats, held_out, methods, lrs, epochs, seeds, stride, data_dir, clocks=("body",)
+    pdata, feats, held_out, methods, lrs, epochs, seeds, stride, data_dir, clocks=("body",), keys=("frozen",)
 ) -> dict:
     """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target, per learning rate
     and body clock (``RAVLAConfig.clock``)."""
@@ -281,22 +308,23 @@ def ravla_on_pseudo_targets(
     sampling = WindowSampling(feature_stride=2, train_stride=stride, memory_stride=max(stride, 4), eval_stride=8)
     for held in held_out:
         d = pseudo_target_data(pdata, held)
-        for lr, clock in [(lr, c) for lr in lrs for c in clocks]:
-            base = replace(RAVLAConfig(), epochs=epochs, lr=lr, clock=clock)
+        for lr, clock, key in [(lr, c, k) for lr in lrs for c in clocks for k in keys]:
+            per = 1 if key == "shared" else 0  # the shared keys come with one item per episode
+            base = replace(RAVLAConfig(), epochs=epochs, lr=lr, clock=clock, retrieval_keys=key, items_per_episode=per)
             tensors = {e.uid: episode_tensors(e, d.info, d.stats, base) for e in d.memory}
             items = window_set(
                 [tensors[e.uid] for e in d.memory], sampling.memory_stride, feats, base, kinematic_map=False
             )
             oracle = CompatibilityOracle(base.chunk_size, data_dir / f"compat-pseudo-{held}.json")
-            p = prepare_experiment(d, feats, MemoryBank.build(items), base, sampling, oracle)
+            p = prepare_experiment(d, feats, MemoryBank.build(items, keys=base.retrieval_keys), base, sampling, oracle)
             for m in methods:
                 spec = METHODS[m]
                 apes = [
                     run_learned(p, replace(base, **spec.overrides), s, Budgets(60, 3, 4), spec.fine_tune).ape_target
                     for s in range(seeds)
                 ]
-                out.setdefault(held, {})[f"{m} @ lr {lr:g}, {clock} clock"] = float(np.mean(apes))
-                print(held, m, f"lr {lr:g}", clock, round(float(np.mean(apes)), 3), flush=True)
+                out.setdefault(held, {})[f"{m} @ lr {lr:g}, {clock} clock, {key} keys"] = float(np.mean(apes))
+                print(held, m, f"lr {lr:g}", clock, key, round(float(np.mean(apes)), 3), flush=True)
     return out
 
 
@@ -321,6 +349,7 @@ def main() -> None:
         "Proposed Method on the pseudo-targets at these learning rates (the demo's budget)",
     )
     ap.add_argument("--ravla-clock", nargs="*", default=["body"], choices=["wall", "body"])
+    ap.add_argument("--ravla-keys", nargs="*", default=["frozen"], choices=["frozen", "shared"])
     ap.add_argument("--ravla-methods", nargs="*", default=["BC-VLA", "Proposed Method"])
     args = ap.parse_args()
 
@@ -363,7 +392,17 @@ def main() -> None:
     pseudo = args.pseudo_targets or sources
     if args.ravla_lr:
         res = ravla_on_pseudo_targets(
-            pdata, feats, pseudo, args.ravla_methods, args.ravla_lr, 10, args.seeds, 8, data, args.ravla_clock
+            pdata,
+            feats,
+            pseudo,
+            args.ravla_methods,
+            args.ravla_lr,
+            10,
+            args.seeds,
+            8,
+            data,
+            args.ravla_clock,
+            args.ravla_keys,
         )
         if args.out:
             Path(args.out).write_text(json.dumps(res, indent=1))

@@ -178,7 +178,9 @@ def retrieve_with_components(bank, ws: WindowSet, cfg):
     """``MemoryBank.search`` under the model's weights: indices, S_i and the per-block cosines."""
     from models.retrieval.index import RetrievalWeights
 
-    return bank.search(ws, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma), cfg.top_k)
+    return bank.search(
+        ws, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma), cfg.top_k, per_episode=cfg.items_per_episode
+    )
 
 
 def explain_window(policy, ws: WindowSet, row: int = 0, info: Mapping[str, dict] | None = None) -> Explanation:

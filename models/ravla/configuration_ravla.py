@@ -56,6 +56,12 @@ class RAVLAConfig:
     gamma: float = 1.0  # embodiment (0: not embodiment-aware)
     top_k: int = 5
     use_gate: bool = True  # g_i = sigmoid(W_g [s_t; s_i; b; b_i] + c_g); False: g_i = 1
+    # What the visual block of the retrieval key is: "frozen" image features, or "shared": the scene key
+    # (object and plate positions, instruction direction and kind, tool position and motion, in reach
+    # units; models/ravla/memory_bank.py). At most items_per_episode items of one episode in a top-k
+    # (0: no limit). Chosen on the source robots (docs/policy.md).
+    retrieval_keys: Literal["frozen", "shared"] = "shared"
+    items_per_episode: int = 1
 
     # Architecture.
     d_model: int = 128  # width of each projected input block and of the hidden layers
@@ -95,6 +101,10 @@ class RAVLAConfig:
                 raise ValueError(f"top_k must be >= 1 when use_retrieval is set; got {self.top_k}")
         if self.action_space not in ("joint", "tool"):
             raise ValueError(f"action_space must be 'joint' or 'tool'; got {self.action_space!r}")
+        if self.retrieval_keys not in ("frozen", "shared"):
+            raise ValueError(f"retrieval_keys must be 'frozen' or 'shared'; got {self.retrieval_keys!r}")
+        if self.items_per_episode < 0:
+            raise ValueError(f"items_per_episode must be >= 0; got {self.items_per_episode}")
         if self.clock not in ("wall", "body"):
             raise ValueError(f"clock must be 'wall' or 'body'; got {self.clock!r}")
         if self.inputs not in ("vla", "shared"):

@@ -15,8 +15,9 @@ index for the default weights) and ``manifest.json``.
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from assets.core.files import atomic_write_bytes
+from models.ravla.configuration_ravla import RAVLAConfig
 from models.ravla.windows import EpisodeTensors, WindowSet
 from models.retrieval.index import RetrievalWeights, WeightedCosineIndex
 
@@ -31,6 +33,18 @@ ITEMS_FILE = "items.parquet"
 MANIFEST_FILE = "manifest.json"
 INDEX_DIR = "index"
 BLOCKS = {"visual": "image", "language": "instruction", "embodiment": "e_vec"}
+# With ``keys="shared"`` the visual block is the scene key instead of the frozen image features: what
+# means the same on every body (``models.ravla.scene_inputs``: the instructed object's and plate's
+# positions and offsets from the tool, the instruction's direction and kind; the tool's position and
+# last motion, all in reach units), standardized over the bank so that no quantity's units dominate.
+SCENE_KEY_PARTS = ("scene", "ee", "motion_in")
+
+
+def scene_key(ws: WindowSet) -> np.ndarray:
+    """(N, SCENE_DIM + 3 + MOTION_DIM) the shared retrieval key of every window (tool position, not its
+    orientation: bodies hold the tool differently)."""
+    a = ws.arrays
+    return np.concatenate([a["scene"], a["ee"][:, :3], a["motion_in"]], 1).astype(np.float32)
 
 
 @dataclass
@@ -50,22 +64,43 @@ class MemoryBank:
     uids: list[str]  # per item
     robots: list[str]  # per item
     center: dict[str, np.ndarray]  # block -> mean over the bank
+    keys: str = "frozen"  # "frozen": image features as the visual block; "shared": the scene key
+    scale: dict[str, np.ndarray] = field(default_factory=dict)  # block -> std over the bank (shared keys)
 
     def __len__(self) -> int:
         return len(self.items)
 
     @classmethod
-    def build(cls, items: WindowSet) -> MemoryBank:
+    def build(cls, items: WindowSet, keys: str = RAVLAConfig.retrieval_keys) -> MemoryBank:
         if len(items) == 0:
             raise EmptyMemoryBankError(
                 "the memory bank is empty: no source-platform train windows (check the splits' target robots)"
             )
-        center = {b: items.arrays[k].mean(0) for b, k in BLOCKS.items()}
-        return cls(items, [items.episodes[i].uid for i in items.episode], items.robots, center)
+        if keys not in ("frozen", "shared"):
+            raise ValueError(f"memory bank keys must be 'frozen' or 'shared'; got {keys!r}")
+        raw = cls._raw_blocks(items, keys)
+        center = {b: x.mean(0) for b, x in raw.items()}
+        scale = {}
+        if keys == "shared":
+            sd = raw["visual"].std(0)
+            scale["visual"] = np.where(sd > 1e-6, sd, 1.0).astype(np.float32)  # a constant entry stays 0
+        return cls(items, [items.episodes[i].uid for i in items.episode], items.robots, center, keys, scale)
+
+    @staticmethod
+    def _raw_blocks(ws: WindowSet, keys: str) -> dict[str, np.ndarray]:
+        out = {b: ws.arrays[k] for b, k in BLOCKS.items()}
+        if keys == "shared":
+            out["visual"] = scene_key(ws)
+        return out
 
     def blocks(self, ws: WindowSet) -> dict[str, np.ndarray]:
-        """Centred retrieval blocks of any window set (the index normalizes them)."""
-        return {b: (ws.arrays[k] - self.center[b]).astype(np.float32) for b, k in BLOCKS.items()}
+        """Centred (and, for shared keys, standardized) retrieval blocks of any window set (the index
+        normalizes them)."""
+        out = {}
+        for b, x in self._raw_blocks(ws, self.keys).items():
+            y = x - self.center[b]
+            out[b] = (y / self.scale[b] if b in self.scale else y).astype(np.float32)
+        return out
 
     def index(self, weights: RetrievalWeights) -> WeightedCosineIndex:
         uid_ids = {u: i for i, u in enumerate(sorted(set(self.uids)))}
@@ -77,22 +112,39 @@ class MemoryBank:
             robots=np.array([robot_ids[r] for r in self.robots], np.int64),
         )
 
-    def search(self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True):
+    def search(
+        self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True, per_episode: int = 0
+    ):
         """Each window's top-k items as a ``SearchResult`` (indices, S_i, and its per-block cosines), never
         from the window's own episode and (by default) never from its own robot: at test time every item
-        comes from another body, so training retrieves the same way."""
+        comes from another body, so training retrieves the same way. ``per_episode`` > 0 keeps at most that
+        many items of one episode in a top-k (``diverse``)."""
         index = self.index(weights)
         uid_ids = {u: i for i, u in enumerate(sorted(set(self.uids)))}
         robot_ids = {r: i for i, r in enumerate(sorted(set(self.robots)))}
         groups = np.array([uid_ids.get(ws.episodes[i].uid, -1) for i in ws.episode], np.int64)
         robots = np.array([robot_ids.get(r, -1) for r in ws.robots], np.int64) if exclude_own_robot else None
-        return index.search(self.blocks(ws), k, exclude_groups=groups, exclude_robots=robots)
+        blocks = self.blocks(ws)
+        if per_episode <= 0:
+            return index.search(blocks, k, exclude_groups=groups, exclude_robots=robots)
+        item_groups = np.array([uid_ids[u] for u in self.uids], np.int64)
+        # an episode is one robot's: without its robot, a query has no item of its own episode either
+        own = Counter(self.robots) if exclude_own_robot else Counter(self.uids)
+        mine = ws.robots if exclude_own_robot else [ws.episodes[i].uid for i in ws.episode]
+        eligible = len(self) - np.array([own[m] for m in mine], np.int64)
+        fetch = min(4 * k, int(eligible.min()))
+        while True:
+            res = index.search(blocks, max(fetch, k), exclude_groups=groups, exclude_robots=robots)
+            out, short = diverse(res, item_groups, k, per_episode)
+            if not short.any() or fetch >= int(eligible.min()):
+                return out
+            fetch = min(2 * fetch, int(eligible.min()))
 
     def retrieve(
-        self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True
+        self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True, per_episode: int = 0
     ) -> tuple[np.ndarray, np.ndarray]:
         """(indices (N, k), scores S_i (N, k)) of :meth:`search`."""
-        res = self.search(ws, weights, k, exclude_own_robot)
+        res = self.search(ws, weights, k, exclude_own_robot, per_episode)
         return res.indices, res.scores
 
     # -- storage --------------------------------------------------------------------------
@@ -121,6 +173,8 @@ class MemoryBank:
             "shapes": {k: list(v.shape[1:]) for k, v in self.items.arrays.items()},
             "weights": {"alpha": weights.alpha, "beta": weights.beta, "gamma": weights.gamma},
             "center": {b: c.tolist() for b, c in self.center.items()},
+            "keys": self.keys,
+            "scale": {b: c.tolist() for b, c in self.scale.items()},
         }
         atomic_write_bytes(folder / MANIFEST_FILE, json.dumps(manifest, sort_keys=True).encode())
         return manifest
@@ -152,7 +206,35 @@ class MemoryBank:
             np.array([pos[u] for u in uids], np.int64), table.column("start").to_numpy().astype(np.int64), arrays, eps
         )
         center = {b: np.asarray(c, np.float32) for b, c in manifest["center"].items()}
-        return cls(items, uids, robots, center)
+        scale = {b: np.asarray(c, np.float32) for b, c in manifest.get("scale", {}).items()}
+        return cls(items, uids, robots, center, manifest.get("keys", "frozen"), scale)
+
+
+def diverse(res, item_groups: np.ndarray, k: int, per_episode: int):
+    """(the first ``k`` items of each row of a best-first ``SearchResult`` that keep at most ``per_episode``
+    items of one episode, (Q,) bool rows that had fewer such items than ``k``). A short row is completed
+    with its best remaining items in order, so every row still has ``k``."""
+    from models.retrieval.scoring import SearchResult
+
+    Q = len(res.indices)
+    pick = np.zeros((Q, k), np.int64)
+    short = np.zeros(Q, bool)
+    for q in range(Q):
+        seen: dict[int, int] = {}
+        keep, rest = [], []
+        for j, item in enumerate(res.indices[q]):
+            g = int(item_groups[item])
+            if seen.get(g, 0) < per_episode:
+                seen[g] = seen.get(g, 0) + 1
+                keep.append(j)
+            else:
+                rest.append(j)
+            if len(keep) == k:
+                break
+        short[q] = len(keep) < k
+        pick[q] = (keep + rest)[:k]
+    rows = np.arange(Q)[:, None]
+    return SearchResult(res.indices[rows, pick], res.scores[rows, pick], res.components[rows, pick]), short
 
 
 def leakage(folder_or_table: Path | pa.Table, splits: Mapping[str, dict]) -> list[str]:

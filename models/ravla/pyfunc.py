@@ -177,7 +177,8 @@ def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df)
     ws = WindowSet(np.arange(len(df)), np.zeros(len(df), np.int64), arrays, stubs)
     ret = None
     if bank is not None:
-        idx, score = bank.retrieve(ws, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma), cfg.top_k)
+        weights = RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma)
+        idx, score = bank.retrieve(ws, weights, cfg.top_k, per_episode=cfg.items_per_episode)
         ret = Retrieved(idx, score.astype(np.float32), np.full(idx.shape, np.nan, np.float32))
     pred, _ = predict_raw(model, ws, ret, bank)
     raw, clipped = [], []

@@ -45,7 +45,9 @@ class Retrieved:
 def retrieve(ws: WindowSet, bank: MemoryBank, cfg: RAVLAConfig) -> Retrieved | None:
     if not cfg.use_retrieval:
         return None
-    idx, score = bank.retrieve(ws, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma), cfg.top_k)
+    idx, score = bank.retrieve(
+        ws, RetrievalWeights(cfg.alpha, cfg.beta, cfg.gamma), cfg.top_k, per_episode=cfg.items_per_episode
+    )
     return Retrieved(idx, score.astype(np.float32), np.full(idx.shape, np.nan, np.float32))
 
 

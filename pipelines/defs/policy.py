@@ -121,7 +121,8 @@ def memory_bank(
     cfg = training.base_config(prepare)
     feats = load_features(features_path(project))
     tensors = [episode_tensors(e, pdata.info, pdata.stats, cfg) for e in pdata.memory]
-    bank = MemoryBank.build(window_set(tensors, training.sampling().memory_stride, feats, cfg, kinematic_map=False))
+    items = window_set(tensors, training.sampling().memory_stride, feats, cfg, kinematic_map=False)
+    bank = MemoryBank.build(items, keys=cfg.retrieval_keys)
     manifest = bank.save(
         data.path(MEMORY_DIR), pdata.splits, RetrievalWeights(training.alpha, training.beta, training.gamma)
     )

@@ -60,7 +60,7 @@ def test_numbers_are_the_models_retrieval_gate_and_fusion_weights(synthetic, tra
     assert ex.robot == "so101" and ex.instruction == synthetic["info"][ex.uid]["instruction"]
     assert (ex.alpha, ex.beta, ex.gamma) == (1.0, 0.5, 2.0) and ex.use_gate
     # the items are what the bank retrieves for this window at test time (own robot and episode excluded) ...
-    idx, S = bank.retrieve(targets, RetrievalWeights(1.0, 0.5, 2.0), CFG.top_k)
+    idx, S = bank.retrieve(targets, RetrievalWeights(1.0, 0.5, 2.0), CFG.top_k, per_episode=CFG.items_per_episode)
     assert [it.item for it in ex.items] == idx[row].tolist()
     assert np.allclose([it.score for it in ex.items], S[row], atol=1e-6)
     assert all(it.robot != "so101" for it in ex.items)

@@ -24,7 +24,7 @@ def _tensors(synthetic, pred):
 @pytest.fixture(scope="module")
 def bank(synthetic):
     mem = _tensors(synthetic, lambda s: s["platform"] == "source" and s["split"] == "train")
-    return MemoryBank.build(window_set(mem, 4, synthetic["features"], CFG))
+    return MemoryBank.build(window_set(mem, 4, synthetic["features"], CFG), keys="frozen")
 
 
 def test_bank_holds_source_train_windows_only(synthetic, bank):
@@ -82,3 +82,78 @@ def test_an_empty_bank_is_a_clear_error(synthetic):
     empty = window_set([], 4, synthetic["features"], CFG)
     with pytest.raises(EmptyMemoryBankError, match="the memory bank is empty"):
         MemoryBank.build(empty)
+
+
+@pytest.fixture(scope="module")
+def shared_bank(synthetic):
+    mem = _tensors(synthetic, lambda s: s["platform"] == "source" and s["split"] == "train")
+    return MemoryBank.build(window_set(mem, 4, synthetic["features"], CFG), keys="shared")
+
+
+def test_shared_keys_are_the_standardized_scene_key(synthetic, shared_bank):
+    from models.ravla.memory_bank import scene_key
+
+    key = scene_key(shared_bank.items)
+    blocks = shared_bank.blocks(shared_bank.items)
+    assert blocks["visual"].shape == key.shape == (20, 18 + 3 + 7)
+    np.testing.assert_allclose(blocks["visual"].mean(0), 0.0, atol=1e-5)
+    varying = key.std(0) > 1e-6
+    np.testing.assert_allclose(blocks["visual"][:, varying].std(0), 1.0, rtol=1e-4)
+    np.testing.assert_array_equal(blocks["visual"][:, ~varying], 0.0)  # a constant entry stays 0, not NaN
+    # the other blocks are as with frozen keys: centred, not scaled
+    np.testing.assert_allclose(
+        blocks["language"], shared_bank.items.arrays["instruction"] - shared_bank.center["language"]
+    )
+    with pytest.raises(ValueError, match="'frozen' or 'shared'"):
+        MemoryBank.build(shared_bank.items, keys="pixels")
+
+
+def test_shared_keys_round_trip_through_storage(tmp_path, synthetic, shared_bank):
+    shared_bank.save(tmp_path / "mb", synthetic["splits"], RetrievalWeights(1, 1, 1))
+    back = MemoryBank.load(tmp_path / "mb", None)
+    assert back.keys == "shared"
+    np.testing.assert_array_equal(back.scale["visual"], shared_bank.scale["visual"])
+    q = window_set(_tensors(synthetic, lambda s: s["platform"] == "target"), 8, synthetic["features"], CFG)
+    a = shared_bank.retrieve(q, RetrievalWeights(1, 1, 1), k=3)
+    b = back.retrieve(q, RetrievalWeights(1, 1, 1), k=3)
+    np.testing.assert_array_equal(a[0], b[0])
+
+
+def test_one_item_per_episode(synthetic, bank):
+    from models.ravla.memory_bank import diverse
+
+    q = window_set(_tensors(synthetic, lambda s: s["platform"] == "target"), 8, synthetic["features"], CFG)
+    w = RetrievalWeights(1, 1, 1)
+    # so101 queries see the 4 source episodes: k = 4 can take one of each, best first
+    res = bank.search(q, w, k=4, per_episode=1)
+    for r in range(len(q)):
+        assert sorted(bank.uids[i] for i in res.indices[r]) == ["panda/ep0", "panda/ep1", "ur5/ep0", "ur5/ep1"]
+        assert np.all(np.diff(res.scores[r]) <= 1e-6)
+    full = bank.search(q, w, k=20)  # every eligible item, best first
+    for r in range(len(q)):
+        firsts, seen = [], set()
+        for i in full.indices[r]:
+            if bank.uids[i] not in seen:
+                seen.add(bank.uids[i])
+                firsts.append(i)
+        np.testing.assert_array_equal(res.indices[r], firsts)  # the best item of each episode, in order
+    # on the boundary: k = 5 > 4 episodes, so one row gets its best remaining (second) item last
+    res5 = bank.search(q, w, k=5, per_episode=1)
+    np.testing.assert_array_equal(res5.indices[:, :4], res.indices)
+    two = bank.search(q, w, k=5, per_episode=2)
+    for r in range(len(q)):
+        counts = np.unique([bank.uids[i] for i in two.indices[r]], return_counts=True)[1]
+        assert counts.max() <= 2
+    # diverse() on a hand-made result: groups 0 0 1 0 2, k = 3, one per episode
+    from models.retrieval.scoring import SearchResult
+
+    r0 = SearchResult(np.array([[10, 11, 12, 13, 14]]), np.array([[5.0, 4, 3, 2, 1]]), np.zeros((1, 5, 3)))
+    g = np.zeros(15, np.int64)
+    g[[12]], g[[14]] = 1, 2
+    out, short = diverse(r0, g, 3, 1)
+    np.testing.assert_array_equal(out.indices, [[10, 12, 14]])
+    np.testing.assert_array_equal(out.scores, [[5.0, 3, 1]])
+    assert not short.any()
+    out, short = diverse(r0, g, 4, 1)  # only 3 episodes: completed with the best duplicate
+    np.testing.assert_array_equal(out.indices, [[10, 12, 14, 11]])
+    assert short.all()

@@ -322,3 +322,33 @@ def test_window_set_with_the_gripper_in_the_joint_state(kinematic_data):
     ws = window_set([e], 6, feats, CFG)  # kinematic_map=True, as query windows are built
     assert len(e.joint_scale) == 5
     assert ws.arrays["jmap"].shape == (4, W, 3) and np.abs(ws.arrays["jmap"][:, :5]).max() > 0
+
+
+def test_body_clock_runs_the_grid_at_the_bodys_pace_in_targets_and_decoding(kinematic_data):
+    """A body clock of 2 (the body moves twice the reference pace): its windows' tool targets are the
+    recorded motion at half the grid's times, and decoding them gives back the recorded actions for the
+    ticks the grid covers (0.8 s of a 10 Hz ur5's 1.6 s chunk), the grid's last value after."""
+    from dataclasses import replace
+
+    from models.ravla.body_speed import BODY_CLOCK_KEY, SpeedModel
+
+    e0 = _by_uid(kinematic_data)["ur5/kin0"]
+    info = {e0.uid: INFO_NONE}
+    stats = {**kinematic_data["stats"], BODY_CLOCK_KEY: SpeedModel(0.0, 0.0, 0.2, {"ur5": 0.4}).to_dict()}
+    e = episode_tensors(e0, info, stats, CFG)
+    assert e.clock == pytest.approx(2.0)
+    assert episode_tensors(e0, info, stats, replace(CFG, clock="wall")).clock == 1.0
+    feats = Features(visual={}, text={t: np.zeros(384, np.float32) for t in texts_needed([e0], info)})
+    ws = window_set([e], 6, feats, CFG, kinematic_map=False)
+    for r, s in enumerate(ws.start):
+        np.testing.assert_allclose(ws.arrays["tool"][r], tool_trajectory(e, int(s), time_grid(C) / 2.0), atol=1e-7)
+    dec = decode_policy_chunks(ws, ws.arrays["tool"], stats, orientation=True)
+    m = ws.arrays["action_mask"]
+    covered = C // 2
+    np.testing.assert_allclose((dec * m)[:, :covered], ws.arrays["actions"][:, :covered], atol=2e-5)
+    # the same targets decoded on wall seconds (an episode whose clock is 1) are another motion
+    wall_e = episode_tensors(e0, info, stats, replace(CFG, clock="wall"))
+    wall = decode_policy_chunks(
+        window_set([wall_e], 6, feats, CFG, kinematic_map=False), ws.arrays["tool"], stats, True
+    )
+    assert np.abs((wall * m)[:, :covered] - ws.arrays["actions"][:, :covered]).max() > 1e-3  # the clock matters
