@@ -80,23 +80,9 @@ class JudgeRequest:
     @classmethod
     def from_messages(cls, messages: list[dict]) -> JudgeRequest:
         """The request behind messages made by ``to_messages`` (raises ValueError naming what is missing)."""
-        texts: list[str] = []
-        images: list[np.ndarray] = []
-        for m in messages:
-            if m.get("role") != "user":
-                continue
-            content = m.get("content")
-            if isinstance(content, str):
-                texts.append(content)
-                continue
-            for part in content or []:
-                if part.get("type") == "text":
-                    texts.append(part.get("text", ""))
-                elif part.get("type") == "image_url":
-                    url = part.get("image_url", {})
-                    images.append(decode_data_url(url.get("url", "") if isinstance(url, dict) else str(url)))
-        text = "\n".join(texts)
-        q = re.search(r"^Question: (.*)$", text, re.M)
+        texts, images = user_content(messages)
+        text = "\n".join(t for parts in texts for t in parts)
+        q = QUESTION_LINE.search(text)
         if q is None:
             raise ValueError("the user message has no 'Question: ...' line")
         ins = re.search(r'^The robot was instructed: "(.*)"\.$', text, re.M)
@@ -107,6 +93,48 @@ class JudgeRequest:
         return cls(q.group(1).strip(), kind, ins.group(1) if ins else "", layout, images, context)
 
 
+QUESTION_LINE = re.compile(r"^Question: (.*)$", re.M)
+
+
+def user_content(messages: list[dict]) -> tuple[list[list[str]], list[np.ndarray]]:
+    """(the text parts of each user message, in order; every user message's images decoded, in order).
+    Raises ValueError for an image that is not a base64 data URL PIL can read."""
+    texts: list[list[str]] = []
+    images: list[np.ndarray] = []
+    for m in messages:
+        if m.get("role") != "user":
+            continue
+        content = m.get("content")
+        parts: list[str] = []
+        texts.append(parts)
+        if isinstance(content, str):
+            parts.append(content)
+            continue
+        for part in content or []:
+            if part.get("type") == "text":
+                parts.append(part.get("text", ""))
+            elif part.get("type") == "image_url":
+                url = part.get("image_url", {})
+                images.append(decode_data_url(url.get("url", "") if isinstance(url, dict) else str(url)))
+    return texts, images
+
+
+def has_question_line(messages: list[dict]) -> bool:
+    """Whether the user messages carry the structured prompt's ``Question: ...`` line (no image is decoded)."""
+    for m in messages:
+        if m.get("role") != "user":
+            continue
+        content = m.get("content")
+        parts = (
+            [content]
+            if isinstance(content, str)
+            else [p.get("text", "") for p in content or [] if isinstance(p, dict) and p.get("type") == "text"]
+        )
+        if any(isinstance(t, str) and QUESTION_LINE.search(t) for t in parts):
+            return True
+    return False
+
+
 @dataclass
 class JudgeAnswer:
     value: float  # P(yes) for a yes/no condition, the score / 10 for a graded one, in [0, 1]
@@ -114,7 +142,10 @@ class JudgeAnswer:
 
 
 class Backend(Protocol):
-    """Anything that answers judge requests. ``name`` and ``model`` go into cache keys and provenance."""
+    """Anything that answers judge requests. ``name`` and ``model`` go into cache keys and provenance.
+
+    A backend may also carry ``answerable``, the library condition names it answers from frames
+    alone (the judge server's free-text questions; without it, all of them)."""
 
     name: str
     model: str

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -167,6 +168,9 @@ class EmbeddedJudge:
     name: str = "embedded"
     model: str = f"xembody-judge-v{JUDGE_VERSION}"
     _question_vecs: dict | None = field(default=None, repr=False)
+    # The library conditions it answers from frames alone (the judge server's free-text questions):
+    # calibration needs the recording's joint states and calibration for the residual.
+    answerable: ClassVar[tuple[str, ...]] = tuple(n for n in LIBRARY if n != "calibration_correct")
 
     # -- routing ------------------------------------------------------------------------------------
     def route(self, question: str) -> str:

@@ -137,7 +137,9 @@ def add_commands(sub, data_and_profile) -> None:
     q.add_argument("--out", default=None, help="write the results as JSON here")
     data_and_profile(q)
     q.set_defaults(func=cmd_query)
-    s = sub.add_parser("serve-judge", help="serve the embedded judge as an OpenAI-compatible API")
+    s = sub.add_parser(
+        "serve-judge", help="serve the embedded judge as an OpenAI-compatible API (also plain questions)"
+    )
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
     s.add_argument("--judge", default=None, help="judge folder (default <data>/prepared/<profile>/curation/judge)")
