@@ -194,7 +194,7 @@ def decode(ws, design: Design, pred: np.ndarray, stats) -> np.ndarray:
     if design.space == "joint":
         return (hold_chunks(ws, stats) + pred.reshape(len(ws), C, W)) * ws.arrays["action_mask"]
     if design.space == "tool_time":
-        from models.ravla.tool_space import _episode_args, at_ticks, decode_trajectory, time_grid
+        from models.ravla.tool_space import episode_args, at_ticks, decode_trajectory, time_grid
 
         g = time_grid(C)
         f = clock_of(ws, design)
@@ -202,7 +202,7 @@ def decode(ws, design: Design, pred: np.ndarray, stats) -> np.ndarray:
             out = np.zeros((len(ws), C, W), np.float32)
             for r, (p, i) in enumerate(zip(pred, ws.episode)):
                 e = ws.episodes[i]
-                args = (*_episode_args(e, int(ws.start[r])), e.rate_hz, e.action_cols, p.reshape(C, TOOL_DIM))
+                args = (*episode_args(e, int(ws.start[r])), e.rate_hz, e.action_cols, p.reshape(C, TOOL_DIM))
                 out[r] = decode_trajectory(*args, stats, W, design.orientation, float(f[r]), design.headroom)
             return out * ws.arrays["action_mask"]
         pred = np.stack(

@@ -60,10 +60,10 @@ def decode_tool_chunk(
     the window at ``start``: IK on the robot's Drake model (joint position) or per-tick deltas (ee delta).
     ``orientation=False`` decodes the tool positions only (IK on positions; an end-effector-delta robot is
     commanded no rotation)."""
-    return decode_at(*_episode_args(e, start), e.action_cols, chunk, stats, width, orientation)
+    return decode_at(*episode_args(e, start), e.action_cols, chunk, stats, width, orientation)
 
 
-def _episode_args(e: EpisodeTensors, start: int) -> tuple:
+def episode_args(e: EpisodeTensors, start: int) -> tuple:
     """(robot, convention, joint state, tool pose, reach) of an episode at ``start``, as the decoders take them."""
     return e.robot, e.convention, e.raw.features[OBS_STATE][start], e.raw.features[EE_POSE][start], e.reach
 
@@ -226,6 +226,6 @@ def decode_policy_chunks(ws, trajectories: np.ndarray, stats: dict, orientation:
         e = ws.episodes[ws.episode[r]]
         s = int(ws.start[r])
         out[r] = decode_trajectory(
-            *_episode_args(e, s), e.rate_hz, e.action_cols, trajectories[r], stats, W, orientation, e.clock
+            *episode_args(e, s), e.rate_hz, e.action_cols, trajectories[r], stats, W, orientation, e.clock
         )
     return out
