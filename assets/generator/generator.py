@@ -21,17 +21,17 @@ from pydrake.math import RigidTransform, RollPitchYaw
 
 from assets.core import mcap_schema as S
 from assets.generator.expert import Plan, Rollout, UnreachableTargetError, evaluate_plan, plan_waypoints, tick_times
+from assets.generator.outcome import outcome, wrong_goal
 from assets.generator.profiles import DefectRates, Profile
-from assets.generator.scene import CUBE_SIZE, TARGET_RADIUS, scene_for
+from assets.generator.scene import CUBE_SIZE, scene_for
 from assets.generator.tasks import TASK_FAMILIES, Layout, sample_layout, waypoints_for
 from sim_eval.robots.descriptor import descriptor_for, intrinsic_matrix, look_at, pose_to_list
 from sim_eval.robots.plant import Robot, load_robot
 from sim_eval.robots.registry import RobotSpec, builtin_robot_names, get_spec
 
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"  # 3: decidable failure labels (assets/generator/outcome.py)
 MAX_LAYOUT_TRIES = 25
 EPOCH_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z: recordings get absolute log times
-SUCCESS_TOLERANCE_M = 0.03
 JPEG_QUALITY = 90
 
 
@@ -114,9 +114,8 @@ def _plan_episode(robot: Robot, family: str, rng: np.random.Generator, rates: De
         if failure == "missed_grasp":
             a = rng.uniform(0, 2 * np.pi)
             grasp_offset = (CUBE_SIZE / 2 + rng.uniform(0.025, 0.04)) * np.array([np.cos(a), np.sin(a)])
-        elif failure == "wrong_place":
-            a = rng.uniform(0, 2 * np.pi)
-            wrong = layout.goal_xy + rng.uniform(0.08, 0.12) * np.array([np.cos(a), np.sin(a)])
+        elif failure == "wrong_place":  # decidable from the recording (assets/generator/outcome.py)
+            wrong = wrong_goal(rng, layout.obj_xy, layout.goal_xy, layout.goal_xy if layout.target else None)
             expert_layout = dataclasses.replace(layout, goal_xy=wrong)
         try:
             wps = waypoints_for(expert_layout, hover, grasp_offset if family != "tool_use" else None)
@@ -348,9 +347,16 @@ def generate_episode(robot_name: str, family: str, index: int, profile: Profile)
         qd = np.where((t >= stall_at)[:, None], 0.0, qd)
     action, X_WG = _ee_actions(robot, q, g, spec.action_convention)
     final_obj = np.array(obj_all[-1][layout.obj][:2])
-    success = failure is None and np.linalg.norm(final_obj - layout.goal_xy) < SUCCESS_TOLERANCE_M + (
-        TARGET_RADIUS if layout.target else 0.0
-    )
+    seen = outcome(layout.obj_xy, layout.goal_xy, final_obj, layout.goal_xy if layout.target else None)
+    details["outcome"] = seen.as_dict()
+    # the visible outcome decides success; a missed grasp or a stall is a failure whatever the object did
+    success = seen.success and failure not in ("missed_grasp", "stall")
+    if not success and failure is None:
+        failure = "wrong_place"  # the expert itself left the object where a person sees a failure
+        defects.insert(0, failure)
+    if success and failure == "wrong_place":  # cannot happen with outcome.wrong_goal's margins; if it
+        failure = None  # did, the label would follow what the recording shows
+        defects.remove("wrong_place")
     details["final_object_xy"] = final_obj.round(4).tolist()
     details["goal_xy"] = np.asarray(layout.goal_xy).round(4).tolist()
 

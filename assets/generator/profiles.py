@@ -71,6 +71,9 @@ PROFILES: dict[str, Profile] = {
         "tiny", ("pepper_arm", "xarm7", "ur5"), TASK_FAMILIES, 1, defects=DefectRates(0.2, 0.2, 0.1, 0.2, 0.1, 0.1)
     ),
     "small": Profile("small", tuple(builtin_robot_names()), TASK_FAMILIES, 6),
+    # small drawn again with another seed: other layouts, instructions, defects and failures, for
+    # measuring what was designed on small (the curation judge) on data it has not seen
+    "small-b": Profile("small-b", tuple(builtin_robot_names()), TASK_FAMILIES, 6, seed=1),
     "paper": Profile("paper", tuple(builtin_robot_names()), TASK_FAMILIES, 30),
 }
 

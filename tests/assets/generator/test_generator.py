@@ -9,6 +9,7 @@ from assets.core import mcap_schema as S
 from assets.generator.build import TIMINGS_FILE, generate_robot, verify_manifest
 from assets.generator.expert import UnreachableTargetError, Waypoint, plan_waypoints
 from assets.generator.generator import episode_to_mcap, generate_episode
+from assets.generator.outcome import outcome
 from assets.generator.profiles import DefectRates, Profile, UnknownProfileError, get_profile
 from assets.generator.tasks import TASK_FAMILIES
 from assets.readers.own_mcap import RecordingError, read_recording
@@ -157,8 +158,15 @@ def test_labels_match_injected_defects(defect_profile):
             if lab.failure == "missed_grasp":
                 assert all(att is None for att in ep.attached)
                 np.testing.assert_allclose(obj_final, ep.layout.obj_xy, atol=1e-6)  # stored with 6 decimals
+            # every label is what its recording shows (assets/generator/outcome.py)
+            plate = goal if ep.layout.target else None
+            seen = outcome(ep.layout.obj_xy, goal, obj_final, plate).as_dict()
+            got = dict(lab.details["outcome"])
+            assert (got.pop("success"), got.pop("reason")) == (seen.pop("success"), seen.pop("reason"))
+            assert got == pytest.approx(seen, rel=1e-3, abs=2e-4)  # positions are stored rounded
             if lab.failure == "wrong_place":
-                assert np.linalg.norm(obj_final - goal) > 0.06
+                assert lab.details["outcome"]["success"] is False
+                assert lab.details["outcome"]["reason"] in ("ends off the plate", "moved the wrong way", "hardly moved")
             if lab.failure == "stall":
                 t_stall = lab.details["stall_at_s"]
                 later = ep.t > t_stall
@@ -174,6 +182,7 @@ def test_clean_episodes_succeed():
         ep = generate_episode("xarm7", family, 0, prof)
         assert ep.labels.defects == [] and ep.labels.failure is None
         assert ep.labels.success, (family, ep.labels.details)
+        assert ep.labels.details["outcome"]["success"] is True
 
 
 def test_truncated_file_is_reported_with_its_name(tmp_path):
@@ -229,7 +238,7 @@ def test_regenerating_a_robot_of_tiny_gives_a_byte_identical_manifest(tiny_datas
 
 
 def test_bad_profile_and_robot_are_named():
-    with pytest.raises(UnknownProfileError, match="unknown profile 'huge'.*tiny, small, paper"):
+    with pytest.raises(UnknownProfileError, match="unknown profile 'huge'.*tiny, small, small-b, paper"):
         get_profile("huge")
     with pytest.raises(UnknownRobotError, match="robby"):
         Profile("x", ("robby",), ("push",), 1)
