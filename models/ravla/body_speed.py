@@ -91,8 +91,9 @@ class SpeedModel:
     @classmethod
     def fit(cls, measured: dict[str, float], capability: dict[str, float], clamp: bool = False) -> SpeedModel:
         robots = sorted(measured)
-        if len(robots) < 2:
-            raise ValueError(f"a speed model needs at least two source bodies with moving ticks, got {robots}")
+        if not robots:
+            raise ValueError("a speed model needs at least one source body whose tool moves")
+        # one body, or bodies of equal capability, give no slope: every body gets their mean pace
         x = np.log([capability[r] for r in robots])
         y = np.log([measured[r] for r in robots])
         slope, intercept = np.polyfit(x, y, 1) if np.ptp(x) > 0 else (0.0, float(y.mean()))
@@ -136,8 +137,9 @@ def with_body_clock(stats: dict, source_train: Iterable) -> dict:
     """A copy of the normalization statistics that also carries the ``SpeedModel`` of the source robots'
     train episodes (``source_train``): what a tool-space policy's body clock reads at training, evaluation
     and serving time, saved with the model like the statistics. Nothing of a target robot is in it."""
-    eps = list(source_train)
-    measured = moving_speed(eps)
+    measured = moving_speed(list(source_train))
+    if not measured:  # no source tool ever moves: nothing to set a clock by, every body runs on wall seconds
+        return dict(stats)
     model = SpeedModel.fit(measured, {r: body_capability(r) for r in measured})
     return {**stats, BODY_CLOCK_KEY: model.to_dict()}
 

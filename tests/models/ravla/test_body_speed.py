@@ -79,9 +79,11 @@ def test_speed_model_fits_the_log_log_line_and_predicts_new_bodies():
     assert c.pace("new", capability=4.0) == pytest.approx(0.4)  # the boundary itself is inside
 
 
-def test_speed_model_needs_two_bodies_and_survives_equal_capabilities():
-    with pytest.raises(ValueError, match="at least two source bodies"):
-        SpeedModel.fit({"a": 0.1}, {"a": 1.0})
+def test_speed_model_of_one_body_or_equal_capabilities_has_no_slope():
+    with pytest.raises(ValueError, match="at least one source body"):
+        SpeedModel.fit({}, {})
+    one = SpeedModel.fit({"a": 0.1}, {"a": 1.0})
+    assert one.slope == 0.0 and one.time_factor("new", capability=50.0) == pytest.approx(1.0)
     m = SpeedModel.fit({"a": 0.1, "b": 0.4}, {"a": 2.0, "b": 2.0})
     assert m.slope == 0.0
     assert m.pace("new", capability=9.0) == pytest.approx(0.2)
@@ -123,5 +125,6 @@ def test_statistics_carry_the_source_clock_without_changing_the_rest():
     assert m.measured == pytest.approx({"panda": 0.3, "xarm7": 0.45})
     assert clock_factor(out, "panda") == pytest.approx(0.3 / np.sqrt(0.3 * 0.45))
     assert clock_factor(stats, "panda") == 1.0  # statistics without a clock: wall seconds
+    assert with_body_clock(stats, [_moving("panda", 0.0, 5)]) == stats  # no moving source tool: no clock
     # a body without data is predicted from its capability, which for so101's fast joints is a fast clock
     assert clock_factor(out, "so101") > clock_factor(out, "kinova")
