@@ -87,13 +87,16 @@ class PreparedData:
         keep = self.splits()
         return [e for e in self.episodes() if e.uid in keep]
 
-    def registered_episodes(self) -> list[EpisodeArrays]:
+    def registered_episodes(self, curated: bool = True) -> list[EpisodeArrays]:
         """``curated_episodes`` of robots in the embodiment registry: the learning stages need each
-        robot's descriptor (Drake), so an ``unregistered_robot`` episode stays out of them."""
+        robot's descriptor (Drake), so an ``unregistered_robot`` episode stays out of them. With
+        ``curated=False``, every kept episode of those robots, whatever the curation mask says (the
+        curation comparison's mixed arm, ``models.experiment.curation_payoff``)."""
         from sim_eval.robots.registry import robot_names
 
         known = set(robot_names())
-        return [e for e in self.curated_episodes() if e.robot in known]
+        episodes = self.curated_episodes() if curated else self.episodes()
+        return [e for e in episodes if e.robot in known]
 
     def episode_info(self) -> dict[str, dict]:
         info: dict[str, dict] = {}

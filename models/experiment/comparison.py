@@ -9,12 +9,21 @@ from pathlib import Path
 import numpy as np
 
 from models.baselines.references import REFERENCES
-from models.experiment.reports import comparison_table, format_table, strongest
+from models.experiment.reports import (
+    CURATION_COUNTS,
+    CURATION_METRICS,
+    CURATION_TITLE,
+    comparison_table,
+    curation_table,
+    format_table,
+    strongest,
+)
 from models.experiment.tracking import (
     METHOD_TAG,
     PROPOSED,
     TrackingConfig,
     client,
+    curation_arm_values,
     default_tracking_root,
     policy_metric_values,
     policy_runs,
@@ -46,6 +55,21 @@ def build_tables(
         note = f"p: paired t-test over seeds against '{ref}'" if ref else ""
         out[table] = (f"{title}\n{note}" if note else title, header, body)
     return out
+
+
+CURATION_FILE = "curation_payoff.txt"
+
+
+def build_curation_table(
+    cl, experiment: str, run_ids: list[str] | None = None
+) -> tuple[str, list[str], list[list[str]]] | None:
+    """Table 4, "Curation pays off?", from the curation comparison's arm runs (``run_ids``, by default the
+    latest comparison's); None when there is none."""
+    method, values = curation_arm_values(cl, experiment, [*CURATION_METRICS, *CURATION_COUNTS], run_ids)
+    if method is None:
+        return None
+    title, header, rows, _ = curation_table(method, values)
+    return title, header, rows
 
 
 def ape_per_robot_plot(cl, experiment: str, run_ids: list[str] | None = None):
@@ -155,14 +179,36 @@ def val_loss_plot(cl, experiment: str, run_ids: list[str] | None = None):
 
 
 def write_report(
-    cl, experiment: str, out: Path, parent_run: str | None = None, run_ids: list[str] | None = None
+    cl,
+    experiment: str,
+    out: Path,
+    parent_run: str | None = None,
+    run_ids: list[str] | None = None,
+    curation_runs: list[str] | None = None,
+    curation_note: str = "",
 ) -> list[Path]:
+    """Tables 1 and 2 of the policy runs ``run_ids`` (default: the latest experiment's), Table 4 of the
+    curation comparison's runs ``curation_runs`` (default: the latest comparison's when ``run_ids`` is None,
+    else none), and the plots. ``curation_note`` (why the comparison did not run) is written as Table 4
+    where there are no comparison runs."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = []
     for name, (title, header, rows) in build_tables(cl, experiment, run_ids).items():
         p = out / f"{name}.txt"
         p.write_text(format_table(header, rows, title) + "\n")
+        files.append(p)
+    curation = build_curation_table(
+        cl, experiment, [] if curation_runs is None and run_ids is not None else curation_runs
+    )
+    if curation is not None or curation_note:
+        p = out / CURATION_FILE
+        text = (
+            format_table(curation[1], curation[2], curation[0])
+            if curation
+            else f"Table 4. {CURATION_TITLE} {curation_note}"
+        )
+        p.write_text(text + "\n")
         files.append(p)
     import matplotlib.pyplot as plt
 
@@ -191,6 +237,9 @@ def run_compare(experiment: str = "xembody", out: str = "reports", tracking: str
         return 0
     for _name, (title, header, rows) in tables.items():
         print(format_table(header, rows, title) + "\n")
+    curation = build_curation_table(cl, experiment)
+    if curation is not None:
+        print(format_table(curation[1], curation[2], curation[0]) + "\n")
     files = write_report(cl, experiment, Path(out))
     print(f"tables and plots written: {', '.join(str(f) for f in files)}")
     return 0

@@ -112,18 +112,41 @@ def normalizable(episodes: list[EpisodeArrays], stats: dict) -> tuple[list[Episo
 
 
 def policy_data(prepared: PreparedData) -> PolicyData:
-    stats = prepared.stats()
-    episodes, left_out = normalizable(prepared.registered_episodes(), stats)
-    splits = prepared.splits()
+    """The data roles of the curated episodes of robots in the registry (``PreparedData.registered_episodes``)."""
+    stats = prepared.stats()  # first: a missing statistics file names its asset before anything is read
+    return policy_roles(
+        prepared.registered_episodes(),
+        prepared.splits(),
+        stats,
+        prepared.episode_info(),
+        prepared.report()["fingerprint"],
+    )
+
+
+def policy_roles(
+    episodes: Sequence[EpisodeArrays],
+    splits: Mapping[str, dict],
+    stats: dict,
+    info: dict[str, dict],
+    version: str,
+) -> PolicyData:
+    """The data roles of ``episodes`` by their ``splits`` (uid -> split and platform), the episodes that
+    cannot be normalized with ``stats`` left out (``normalizable``).
+
+    Raises:
+        ValueError: no episode is a target robot's test episode.
+    """
+    episodes, left_out = normalizable(list(episodes), stats)
+    splits = dict(splits)
 
     def pick(platform: str, split: str) -> list[EpisodeArrays]:
         return [e for e in episodes if splits[e.uid]["platform"] == platform and splits[e.uid]["split"] == split]
 
     source_train = pick("source", "train")
     data = PolicyData(
-        version=prepared.report()["fingerprint"],
+        version=version,
         stats=with_body_clock(stats, source_train) if source_train else stats,
-        info=prepared.episode_info(),
+        info=info,
         splits=splits,
         memory=source_train,
         val=pick("source", "val"),
@@ -138,6 +161,15 @@ def policy_data(prepared: PreparedData) -> PolicyData:
             f"(targets: {sorted({s['robot'] for s in splits.values() if s['platform'] == 'target'}) or 'none'})"
         )
     return data
+
+
+def build_memory_bank(
+    episodes: Sequence[EpisodeTensors], stride: int, features: Features, cfg: RAVLAConfig
+) -> MemoryBank:
+    """The memory bank of ``episodes`` (the source train split): one item per window every ``stride`` ticks,
+    without the Drake Jacobian map (items do not need it), keyed as ``cfg.retrieval_keys`` says."""
+    items = window_set(list(episodes), stride, features, cfg, kinematic_map=False)
+    return MemoryBank.build(items, keys=cfg.retrieval_keys)
 
 
 @dataclass(frozen=True)
@@ -414,13 +446,16 @@ def experiment_inputs(
     features_path,
     memory_dir: str,
     log_models: str = "proposed",
+    windows: bool = False,
 ):
     """(policy data, the learned methods' prepared inputs or None if no method learns, a model logger
-    ``log_model(cl, run_id, model, cfg, method) -> bool`` or None) from what the earlier assets wrote."""
+    ``log_model(cl, run_id, model, cfg, method) -> bool`` or None) from what the earlier assets wrote.
+    ``windows``: prepare the inputs even when no method of ``methods`` needs them (the curation
+    comparison trains on them)."""
     from models.ravla.features import load_features
 
     data = policy_data(pdata)
-    if not any(spec.learned or spec.reference for spec in methods.values()):
+    if not windows and not any(spec.learned or spec.reference for spec in methods.values()):
         return data, None, None
     feats = load_features(features_path)
     tensors = {e.uid: episode_tensors(e, data.info, data.stats, base) for e in data.memory}

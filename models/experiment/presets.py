@@ -38,6 +38,9 @@ class TrainingPreset:
     seeds: tuple[int, ...] = DEFAULT_SEEDS
     sampling: WindowSampling = field(default_factory=WindowSampling)
     budgets: Budgets = field(default_factory=Budgets)
+    # After the experiment, train one method on the curated vs every kept source-train episode
+    # (models/experiment/curation_payoff.py): two runs per seed, and frame_features encodes the filtered episodes.
+    curation_payoff: bool = True
 
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.fine_tune_epochs < 0:
@@ -51,6 +54,7 @@ class TrainingPreset:
             f"{self.name}: {len(METHODS)} methods x {len(self.seeds)} seeds, {self.epochs} epochs "
             f"(fine-tuning {self.fine_tune_epochs}), training windows every {s.train_stride} ticks, "
             f"frames encoded every {s.feature_stride}; {self.cost}"
+            + ("; then the curation comparison (2 arms x the seeds)" if self.curation_payoff else "")
         )
 
 
@@ -64,6 +68,10 @@ PRESETS: dict[str, TrainingPreset] = {
         seeds=(0, 1, 2),
         sampling=WindowSampling(feature_stride=8, train_stride=8, memory_stride=8, eval_stride=8),
         budgets=Budgets(gate_label_pairs=60, rcs_windows_per_robot=3, decoded_per_robot=4),
+        # Off: 6 more BC-VLA runs (2 arms x 3 seeds), estimated at 20-40 s from the demo's measured `policies`
+        # (287 s for 30 learned runs, BC-VLA's step a third of the full method's; docs/benchmarks.md), would
+        # take the demo (588 s) past its 10 minutes. benchmarks/curation_payoff.py runs it at this budget.
+        curation_payoff=False,
     ),
     PresetName.full: TrainingPreset("full", "several hours on 2 cores (small profile); minutes on a GPU"),
 }

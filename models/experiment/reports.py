@@ -154,3 +154,72 @@ def format_table(header: list[str], rows: list[list[str]], title: str = "") -> s
     out = [title] if title else []
     out += [line(header), line(["-" * w for w in widths])] + [line(r) for r in rows]
     return "\n".join(out)
+
+
+CURATION_TITLE = "Curation pays off?"
+CURATION_METRICS = ("target/ape", "source/ape")
+CURATION_COUNTS = ("train/episodes", "train/windows")
+
+
+def _p_text(p: float | None) -> str:
+    if p is None:
+        return "n/a"  # fewer than two seeds both arms ran
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def _count_text(per_seed: dict[int, float]) -> str:
+    v = sorted({int(round(x)) for x in per_seed.values()})
+    return "n/a" if not v else str(v[0]) if len(v) == 1 else f"{v[0]}–{v[-1]}"
+
+
+def curation_verdict(cells: dict[str, dict[str, Cell]], alpha: float = 0.05) -> str:
+    """What the target APE of the two arms says, read off the cells of ``curation_table``."""
+    from models.experiment.tracking import CURATED_ARM, MIXED_ARM
+
+    c, m = cells.get(CURATED_ARM, {}).get("target/ape"), cells.get(MIXED_ARM, {}).get("target/ape")
+    if c is None or m is None or math.isnan(c.mean) or math.isnan(m.mean):
+        return "no verdict: an arm has no target APE"
+    d = m.mean - c.mean
+    said = f"mixed − curated target APE {d:+.3f}"
+    if m.p is None:
+        return f"no verdict: {said}, fewer than 2 paired seeds"
+    if m.p >= alpha:
+        return f"not shown: {said}, p = {_p_text(m.p)} (not below {alpha})"
+    if d > 0:
+        return f"yes: {said}, p = {_p_text(m.p)}"
+    return f"no, the mixed arm is better: {said}, p = {_p_text(m.p)}"
+
+
+def curation_table(
+    method: str, values: dict[str, dict[str, dict[int, float]]], alpha: float = 0.05
+) -> tuple[str, list[str], list[list[str]], dict[str, dict[str, Cell]]]:
+    """Seed 002's Table IV here: one row per arm (curated, mixed) of ``values`` (arm -> metric -> seed ->
+    value, with ``CURATION_METRICS`` and ``CURATION_COUNTS``): its training episodes and windows, target
+    and source APE (mean ± SD over seeds) and the two-sided paired t-test over seeds of the mixed arm
+    against the curated one (``paired_p``: only seeds both arms ran are paired).
+
+    Returns:
+        (title with the method, the seeds, the test and the verdict; header; rows; cells by arm and metric).
+    """
+    from models.experiment.tracking import CURATED_ARM, CURATION_ARMS
+
+    arms = [a for a in CURATION_ARMS if a in values] + sorted(set(values) - set(CURATION_ARMS))
+    ref = CURATED_ARM if CURATED_ARM in values else None
+    _, _, cells = comparison_table({a: values[a] for a in arms}, CURATION_METRICS, reference=ref)
+    header = ["Arm", "Train episodes", "Train windows", "Target APE ↓", "p (target)", "Source APE ↓", "p (source)"]
+    rows = []
+    for a in arms:
+        row = [a] + [_count_text(values[a].get(k, {})) for k in CURATION_COUNTS]
+        for m in CURATION_METRICS:
+            cell = cells[a][m]
+            row += [Cell(cell.mean, cell.sd, cell.n).text(), "ref." if a == ref else _p_text(cell.p)]
+        rows.append(row)
+    seeds = sorted({s for per in values.values() for s in per.get("target/ape", {})})
+    title = (
+        f"Table 4. {CURATION_TITLE} {method} trained on the curated source-train episodes vs every kept one "
+        f"(mixed), same epochs, window stride and evaluation windows; mean ± SD over seeds "
+        f"{', '.join(map(str, seeds)) or 'none'}\n"
+        f"p: paired t-test over seeds against the curated arm. Curation pays off on the targets: "
+        f"{curation_verdict(cells, alpha)}"
+    )
+    return title, header, rows, cells

@@ -238,11 +238,21 @@ REFERENCE_TAG = "xembody.reference"  # "reference" (nothing learned) or "bound" 
 PROPOSED = "Proposed Method"
 
 
-def policy_runs(cl, experiment: str, run_ids: list[str] | None = None):
+# The curation comparison (models.experiment.curation_payoff): one run per arm x seed, under its own parent.
+CURATION_ARM_TAG = "xembody.curation_arm"  # CURATED_ARM | MIXED_ARM
+CURATED_ARM, MIXED_ARM = "curated", "mixed"
+CURATION_ARMS = (CURATED_ARM, MIXED_ARM)
+# POLICY_TAG of an arm run: not "policy", so Tables 1 and 2, the Drake validation and the champion never read it.
+CURATION_RUN = "curation_arm"
+CURATION_PARENT = "curation_parent"
+
+
+def _runs_of_kind(cl, experiment: str, kind: str, run_ids: list[str] | None):
+    """The runs tagged ``POLICY_TAG = kind``: those of ``run_ids``, or by default those of the latest parent run."""
     exp = cl.get_experiment_by_name(experiment)
     if exp is None:
         raise KeyError(f"no MLflow experiment named '{experiment}'")
-    runs = cl.search_runs([exp.experiment_id], filter_string=f"tags.`{POLICY_TAG}` = 'policy'", max_results=5000)
+    runs = cl.search_runs([exp.experiment_id], filter_string=f"tags.`{POLICY_TAG}` = '{kind}'", max_results=5000)
     if run_ids is not None:
         wanted = set(run_ids)
         runs = [r for r in runs if r.info.run_id in wanted]
@@ -250,6 +260,37 @@ def policy_runs(cl, experiment: str, run_ids: list[str] | None = None):
         latest = max(runs, key=lambda r: r.info.start_time).data.tags.get("mlflow.parentRunId")
         runs = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == latest]
     return runs
+
+
+def policy_runs(cl, experiment: str, run_ids: list[str] | None = None):
+    return _runs_of_kind(cl, experiment, "policy", run_ids)
+
+
+def curation_arm_values(
+    cl, experiment: str, metrics: list[str], run_ids: list[str] | None = None
+) -> tuple[str | None, dict[str, dict[str, dict[int, float]]]]:
+    """(the method, {arm: {metric: {seed: value}}}) of the curation comparison's arm runs: those of
+    ``run_ids``, by default the latest comparison's. The method is None when there is no run.
+
+    Raises:
+        ValueError: the runs are of more than one method (``run_ids`` mixes two comparisons).
+    """
+    runs = _runs_of_kind(cl, experiment, CURATION_RUN, run_ids)
+    methods = sorted({r.data.tags.get(METHOD_TAG, "?") for r in runs})
+    if len(methods) > 1:
+        raise ValueError(
+            f"curation comparison runs of several methods ({', '.join(methods)}): pass one comparison's runs"
+        )
+    out: dict[str, dict[str, dict[int, float]]] = {}
+    for r in runs:
+        arm, seed = r.data.tags.get(CURATION_ARM_TAG), r.data.tags.get(SEED_TAG)
+        if arm is None or seed is None:
+            continue
+        row = out.setdefault(arm, {})
+        for m in metrics:
+            if m in r.data.metrics:
+                row.setdefault(m, {})[int(seed)] = float(r.data.metrics[m])
+    return (methods[0] if methods else None), out
 
 
 def policy_metric_values(cl, experiment: str, metrics: list[str], run_ids: list[str] | None = None) -> dict[str, dict]:

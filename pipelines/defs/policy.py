@@ -15,6 +15,7 @@ from dagster import (
 from pydantic import Field
 
 from models.encoders.frozen import DEFAULT_IMAGE_PX
+from models.experiment.curation_payoff import DEFAULT_METHOD as DEFAULT_PAYOFF_METHOD
 from models.experiment.presets import PresetName, TrainingPreset, get_preset, presets_text
 from models.ravla.configuration_ravla import RAVLAConfig
 from models.ravla.windows import WindowSampling
@@ -38,9 +39,16 @@ class TrainingResource(ConfigurableResource):
     beta: float = Field(RAVLAConfig.beta, description="retrieval weight of the language block")
     gamma: float = Field(RAVLAConfig.gamma, description="retrieval weight of the embodiment block")
     cache: str = Field("features", description="feature cache under the storage root (content-hash keyed)")
+    curation_payoff: bool | None = Field(
+        None,
+        description="after the experiment, train one method on the curated vs every kept source-train episode "
+        "(seed 002 Table IV); frame_features then encodes the filtered episodes too. Unset: the preset's "
+        "(on in full, off in demo)",
+    )
 
     def training_preset(self) -> TrainingPreset:
-        return get_preset(self.preset)
+        preset = get_preset(self.preset)
+        return preset if self.curation_payoff is None else replace(preset, curation_payoff=self.curation_payoff)
 
     def sampling(self) -> WindowSampling:
         return self.training_preset().sampling
@@ -69,10 +77,13 @@ def frame_features(
 ) -> MaterializeResult:
     from tqdm import tqdm
 
+    from models.experiment.curation_payoff import filtered_source_train
     from models.ravla.features import compute_features, save_features
 
     data = project.prepared()
     episodes = data.registered_episodes()
+    if training.training_preset().curation_payoff:  # the comparison's mixed arm trains on them too
+        episodes += filtered_source_train(data)
     total = sum(len(range(0, e.n_ticks, training.sampling().feature_stride)) for e in episodes)
     with tqdm(total=total, desc="frame features", unit="frame", disable=None) as bar:
         feats, rep = compute_features(
@@ -110,10 +121,9 @@ def frame_features(
 def memory_bank(
     context: AssetExecutionContext, project: ProjectResource, prepare: PrepareResource, training: TrainingResource
 ) -> MaterializeResult:
-    from models.experiment.policy_experiment import policy_data
+    from models.experiment.policy_experiment import build_memory_bank, policy_data
     from models.ravla.features import load_features
-    from models.ravla.memory_bank import MemoryBank
-    from models.ravla.windows import episode_tensors, window_set
+    from models.ravla.windows import episode_tensors
     from models.retrieval.index import RetrievalWeights
 
     data = project.prepared()
@@ -121,8 +131,7 @@ def memory_bank(
     cfg = training.base_config(prepare)
     feats = load_features(features_path(project))
     tensors = [episode_tensors(e, pdata.info, pdata.stats, cfg) for e in pdata.memory]
-    items = window_set(tensors, training.sampling().memory_stride, feats, cfg, kinematic_map=False)
-    bank = MemoryBank.build(items, keys=cfg.retrieval_keys)
+    bank = build_memory_bank(tensors, training.sampling().memory_stride, feats, cfg)
     manifest = bank.save(
         data.path(MEMORY_DIR), pdata.splits, RetrievalWeights(training.alpha, training.beta, training.gamma)
     )
@@ -176,6 +185,11 @@ class PoliciesConfig(Config):
     log_models: str = Field(
         "proposed", description='which learned runs log an MLflow model: "proposed" (the full method), "all", "none"'
     )
+    curation_method: str = Field(
+        DEFAULT_PAYOFF_METHOD,
+        description="the method of the curation comparison (when the preset runs it): any learned method "
+        "without target fine-tuning",
+    )
 
     def preset(self, base: TrainingPreset) -> TrainingPreset:
         """``base`` with this run's overrides."""
@@ -198,6 +212,8 @@ class PoliciesConfig(Config):
     "The retrieval-augmented VLA, its baselines and ablations, trained on the source robots and scored "
     "on held-out target robots: one MLflow run per method and seed (nested under a parent run) with per-epoch "
     "losses, APE, CEG, RCS, the decoded target chunks and, for the full method, the policy as an MLflow model. "
+    "Where the preset says so (`curation_payoff`), then the curation comparison: one method on the curated vs "
+    "every kept source-train episode, per seed, with paired p-values (models/experiment/curation_payoff.py). "
     f"Budget: the `training` resource's preset ({presets_text()}).",
 )
 def policies(
@@ -208,6 +224,7 @@ def policies(
     training: TrainingResource,
     mlflow: MlflowResource,
 ) -> MaterializeResult:
+    from models.experiment.curation_payoff import payoff_experiment, payoff_method
     from models.experiment.policy_experiment import METHODS, experiment_inputs, run_policy_experiment
 
     unknown = sorted(set(config.methods) - set(METHODS))
@@ -217,6 +234,8 @@ def policies(
         raise ValueError(f'policies: log_models must be "proposed", "all" or "none"; got {config.log_models!r}')
     methods = {m: spec for m, spec in METHODS.items() if not config.methods or m in config.methods}
     preset = config.preset(training.training_preset())
+    if preset.curation_payoff:
+        payoff_method(config.curation_method)  # a bad name fails before anything trains
     context.log.info(f"policies: preset {preset.summary()}")
     data, p, log_model = experiment_inputs(
         project.prepared(),
@@ -226,14 +245,16 @@ def policies(
         features_path(project),
         MEMORY_DIR,
         config.log_models,
+        windows=preset.curation_payoff,
     )
     for uid, why in sorted(data.left_out.items()):
         context.log.warning(f"policies: {uid} left out ({why})")
     cl = mlflow.client()
+    experiment_id = mlflow.experiment_id(cl)
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": data.version}
     parent, runs = run_policy_experiment(
         cl,
-        mlflow.experiment_id(cl),
+        experiment_id,
         data,
         p,
         prepare.window_config(),
@@ -246,6 +267,25 @@ def policies(
         log_model=(lambda rid, model, cfg, method: log_model(cl, rid, model, cfg, method)) if log_model else None,
     )
     doc = {"parent_run": parent, "runs": [r.__dict__ for r in runs], "dataset_version": data.version}
+    if preset.curation_payoff:
+        from models.ravla.features import load_features
+
+        doc["curation_payoff"] = payoff_experiment(
+            cl,
+            experiment_id,
+            project.prepared(),
+            data,
+            p,
+            load_features(features_path(project)),
+            preset.sampling,
+            list(preset.seeds),
+            tags,
+            config.curation_method,
+            preset.budgets,
+            parent_run_id=parent,
+            run_name=f"curation payoff/{project.profile().name}",
+            log=context.log.info,
+        )
     project.prepared().write_json(POLICIES_FILE, doc, allow_nan=True)
     project.publish(POLICIES_FILE)
     mean_ape = {
@@ -260,8 +300,18 @@ def policies(
             "parent_run": parent,
             "target_ape": MetadataValue.json(mean_ape),
             "left_out": MetadataValue.json(data.left_out),
+            "curation_payoff": MetadataValue.md(payoff_markdown(doc.get("curation_payoff"))),
         }
     )
+
+
+def payoff_markdown(record: dict | None) -> str:
+    """The curation comparison's table (or why it did not run) for the asset's metadata."""
+    if record is None:
+        return "not run: the preset's `curation_payoff` is off (on in `full`; benchmarks/curation_payoff.py)"
+    if "skipped" in record:
+        return f"not run: {record['skipped']}"
+    return f"```\n{record['table']}\n```"
 
 
 def policies_doc(project: ProjectResource) -> dict:

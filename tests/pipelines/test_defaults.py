@@ -127,3 +127,14 @@ def test_curation_defaults_have_one_source():
     assert res.judge_share == DEFAULT_SHARE
     ev = EvaluationConfig()
     assert tuple(ev.frames) == EVAL_FRAMES and tuple(ev.layouts) == LAYOUTS
+
+
+def test_the_curation_comparison_is_on_in_full_off_in_demo_and_has_one_default_method():
+    from models.experiment.curation_payoff import DEFAULT_METHOD, payoff_method
+
+    assert get_preset("full").curation_payoff and not get_preset("demo").curation_payoff
+    assert TrainingResource().training_preset() == get_preset("demo")  # unset: the preset's
+    assert TrainingResource(curation_payoff=True).training_preset().curation_payoff
+    assert not TrainingResource(preset="full", curation_payoff=False).training_preset().curation_payoff
+    assert PoliciesConfig().curation_method == DEFAULT_METHOD == "BC-VLA"
+    assert payoff_method(DEFAULT_METHOD).learned
