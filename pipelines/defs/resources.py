@@ -66,13 +66,14 @@ class DatasetResource(ConfigurableResource):
     """The built-in dataset profile (tiny / small / paper), its seed, and the robots files to register."""
 
     profile: str = DEFAULT_PROFILE
-    seed: int = 0
+    seed: int | None = None  # None: the profile's own seed (small-b is small drawn with seed 1)
     robots: list[str] = []  # robots YAML files added to the registry before a stage runs (docs/robots.md)
 
     def register_robots_and_load_profile(self) -> Profile:
-        """Register the robots files (``robots``), then return the profile with this resource's seed."""
+        """Register the robots files (``robots``), then return the profile, with this resource's seed if set."""
         self.register_robots()
-        return get_profile(self.profile or DEFAULT_PROFILE).with_overrides(seed=self.seed)
+        prof = get_profile(self.profile or DEFAULT_PROFILE)
+        return prof if self.seed is None else prof.with_overrides(seed=self.seed)
 
     def register_robots(self) -> None:
         from sim_eval.robots.registry import register_robots_file

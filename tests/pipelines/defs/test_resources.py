@@ -67,3 +67,10 @@ def test_project_sees_the_storage_and_dataset_a_run_configures(monkeypatch, tmp_
     assert (
         materialize([where], resources=over).output_for_node("where") == f"{tmp_path / 'x' / 'prepared' / 'tiny'}|tiny"
     )
+
+
+def test_the_dataset_keeps_the_profiles_own_seed_unless_told():
+    """small-b is small drawn with seed 1: the resource must not reset it to 0 (it regenerated small)."""
+    assert DatasetResource(profile="small-b").register_robots_and_load_profile().seed == 1
+    assert DatasetResource(profile="small").register_robots_and_load_profile().seed == 0
+    assert DatasetResource(profile="small-b", seed=3).register_robots_and_load_profile().seed == 3
