@@ -53,6 +53,7 @@ from models.experiment.policy_experiment import (
     Prepared,
     build_memory_bank,
     normalizable,
+    result_metrics,
     run_learned,
 )
 from models.experiment.reports import CURATION_COUNTS, CURATION_METRICS, curation_table, format_table
@@ -279,11 +280,7 @@ def run_curation_payoff(
                         cl,
                         rid,
                         {
-                            "target/ape": res.ape_target,
-                            "source/ape": res.ape_source,
-                            "target/ceg": res.ceg,
-                            "target/rcs": res.rcs,
-                            **{f"target/{rb}/ape": v for rb, v in res.ape_by_robot.items()},
+                            **result_metrics(res),
                             "train/episodes": float(n_eps),
                             "train/windows": float(len(p.train)),
                             "train/steps": float(res.history.steps),

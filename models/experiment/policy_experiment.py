@@ -172,6 +172,18 @@ def build_memory_bank(
     return MemoryBank.build(items, keys=cfg.retrieval_keys)
 
 
+def result_metrics(res) -> dict[str, float]:
+    """The MLflow metrics every method's run logs from its result: target and source APE, CEG, RCS and
+    the target APE per robot."""
+    return {
+        "target/ape": res.ape_target,
+        "source/ape": res.ape_source,
+        "target/ceg": res.ceg,
+        "target/rcs": res.rcs,
+        **{f"target/{rb}/ape": v for rb, v in res.ape_by_robot.items()},
+    }
+
+
 @dataclass(frozen=True)
 class Budgets:
     """How much Drake work and logging an experiment spends (per materialization, cached across runs)."""
@@ -419,14 +431,7 @@ def run_policy_experiment(
                     T.log_metrics(
                         cl,
                         rid,
-                        {
-                            "target/ape": res.ape_target,
-                            "source/ape": res.ape_source,
-                            "target/ceg": res.ceg,
-                            "target/rcs": res.rcs,
-                            **{f"target/{rb}/ape": v for rb, v in res.ape_by_robot.items()},
-                            **extra,
-                        },
+                        {**result_metrics(res), **extra},
                     )
                     T.log_decoded(cl, rid, res.decoded, res.q_starts)
                     has_model = bool(spec.learned and log_model is not None and log_model(rid, res.model, cfg, method))
