@@ -194,7 +194,7 @@ def decode(ws, design: Design, pred: np.ndarray, stats) -> np.ndarray:
     if design.space == "joint":
         return (hold_chunks(ws, stats) + pred.reshape(len(ws), C, W)) * ws.arrays["action_mask"]
     if design.space == "tool_time":
-        from models.ravla.tool_space import episode_args, at_ticks, decode_trajectory, time_grid
+        from models.ravla.tool_space import at_ticks, decode_trajectory, episode_args, time_grid
 
         g = time_grid(C)
         f = clock_of(ws, design)
