@@ -5,7 +5,9 @@ the normalized action chunk and the episode it came from. The retrieval keys are
 language and embodiment blocks, centred on the bank's mean (cosine on raw ReLU features or on
 descriptors that share most entries would call everything similar) and unit-normalized, so
 ``S_i = alpha cos(v, v_i) + beta cos(q, q_i) + gamma cos(b, b_i)`` is one inner product
-(``models/retrieval/index.py``).
+(``models/retrieval/index.py``). A bank built with ``keys="shared"`` puts the standardized scene key
+(``scene_key``) in the visual block's place; ``MemoryBank.search(per_episode=1)`` keeps at most one item
+of an episode in a top-k.
 
 On disk (``<prepared>/memory_bank/``): ``items.parquet`` (one row per item: episode, robot,
 start, split, platform, and every array as a fixed-size list column), ``index/`` (the faiss
@@ -37,7 +39,6 @@ BLOCKS = {"visual": "image", "language": "instruction", "embodiment": "e_vec"}
 # means the same on every body (``models.ravla.scene_inputs``: the instructed object's and plate's
 # positions and offsets from the tool, the instruction's direction and kind; the tool's position and
 # last motion, all in reach units), standardized over the bank so that no quantity's units dominate.
-SCENE_KEY_PARTS = ("scene", "ee", "motion_in")
 
 
 def scene_key(ws: WindowSet) -> np.ndarray:
