@@ -91,6 +91,7 @@ def test_speed_model_of_one_body_or_equal_capabilities_has_no_slope():
 
 def test_speed_model_round_trips_through_a_dict():
     m = SpeedModel.fit({"a": 0.1, "b": 0.3, "c": 0.5}, {"a": 0.5, "b": 2.0, "c": 3.0}, clamp=True)
+    assert m.reference == pytest.approx((0.1 * 0.3 * 0.5) ** (1 / 3))  # geometric mean, not the median (0.3)
     assert SpeedModel.from_dict(m.to_dict()) == m
 
 
