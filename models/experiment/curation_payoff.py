@@ -54,7 +54,7 @@ from models.experiment.policy_experiment import (
     build_memory_bank,
     normalizable,
     result_metrics,
-    run_learned,
+    run_learned_logged,
 )
 from models.experiment.reports import CURATION_COUNTS, CURATION_METRICS, curation_table, format_table
 from models.ravla.configuration_ravla import RAVLAConfig
@@ -266,15 +266,7 @@ def run_curation_payoff(
                     T.CURATION_ARM_TAG: arm,
                 }
                 with T.tracked_run(cl, experiment_id, f"{method} / {arm} / seed {seed}", run_tags, parent) as rid:
-                    for k, v in cfg.flat_params().items():
-                        cl.log_param(rid, k, v)
-                    res = run_learned(
-                        p,
-                        cfg,
-                        int(seed),
-                        budgets,
-                        log_metrics=lambda m, step, rid=rid: T.log_metrics(cl, rid, m, step=step),
-                    )
+                    res = run_learned_logged(cl, rid, p, cfg, int(seed), budgets)
                     n_eps = len(data[arm].memory)
                     T.log_metrics(
                         cl,

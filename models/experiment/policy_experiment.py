@@ -280,6 +280,18 @@ def _decoded(ws: WindowSet, pred: np.ndarray, stats: dict, per_robot: int):
     return {k: np.stack(v) for k, v in decoded.items()}, {k: np.stack(v) for k, v in q0.items()}
 
 
+def run_learned_logged(
+    cl, run_id: str, p: Prepared, cfg: RAVLAConfig, seed: int, budgets: Budgets, fine_tune: bool = False
+):
+    """``run_learned`` inside the MLflow run ``run_id``: the flattened config as its params, the per-epoch
+    losses as its metrics."""
+    for k, v in cfg.flat_params().items():
+        cl.log_param(run_id, k, v)
+    return run_learned(
+        p, cfg, seed, budgets, fine_tune=fine_tune, log_metrics=lambda m, step: T.log_metrics(cl, run_id, m, step=step)
+    )
+
+
 def run_learned(
     p: Prepared, cfg: RAVLAConfig, seed: int, budgets: Budgets, fine_tune: bool = False, log_metrics=None
 ) -> LearnedResult:
@@ -405,16 +417,7 @@ def run_policy_experiment(
                         if p is None:
                             raise ValueError(f"method '{method}' is learned but no training data was prepared")
                         cfg = replace(p.base, **spec.overrides)
-                        for k, v in cfg.flat_params().items():
-                            cl.log_param(rid, k, v)
-                        res = run_learned(
-                            p,
-                            cfg,
-                            int(seed),
-                            budgets,
-                            fine_tune=spec.fine_tune,
-                            log_metrics=lambda m, step, rid=rid: T.log_metrics(cl, rid, m, step=step),
-                        )
+                        res = run_learned_logged(cl, rid, p, cfg, int(seed), budgets, spec.fine_tune)
                         extra = {"train/seconds": res.history.seconds, "train/steps": float(res.history.steps)}
                         if res.history.val_loss:
                             extra["val/final_loss"] = res.history.val_loss[-1]
