@@ -95,7 +95,7 @@ def _hover(reach: float) -> float:
     return float(np.clip(0.18 * reach, 0.06, 0.15))
 
 
-def _plan_episode(robot: Robot, family: str, rng: np.random.Generator, rates: DefectRates):
+def plan_episode(robot: Robot, family: str, rng: np.random.Generator, rates: DefectRates):
     """Sample a layout the expert can execute; resample unreachable ones."""
     desc = descriptor_for(robot.name)
     reach = desc.workspace["p95_reach"]
@@ -330,7 +330,7 @@ def generate_episode(robot_name: str, family: str, index: int, profile: Profile)
     robot = load_robot(robot_name)
     rates = profile.defects
     rng = _rng(profile.seed, robot_name, family, index)
-    layout, expert_layout, plan, failure, grasp_offset = _plan_episode(robot, family, rng, rates)
+    layout, expert_layout, plan, failure, grasp_offset = plan_episode(robot, family, rng, rates)
     defects: list[str] = [failure] if failure else []
 
     t = tick_times(plan, spec.control_rate_hz)
