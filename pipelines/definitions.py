@@ -25,6 +25,7 @@ from dagster import (
     define_asset_job,
 )
 
+from pipelines.defs.closed_loop import closed_loop_eval, closed_loop_references
 from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS, CurationResource
 from pipelines.defs.inbox import (
     INBOX_JOB,
@@ -184,6 +185,7 @@ defs = Definitions(
         frame_features,
         memory_bank,
         policies,
+        closed_loop_eval,
         experiment_report,
     ],
     asset_checks=[
@@ -196,6 +198,7 @@ defs = Definitions(
         memory_bank_no_leakage,
         policy_metrics_finite,
         kinematic_validation,
+        closed_loop_references,
     ],
     jobs=[recordings_job, inbox_job, main_job],
     schedules=[weekly_rebuild],

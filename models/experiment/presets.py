@@ -26,7 +26,8 @@ class PresetName(StrEnum):
 
 
 DEFAULT_SEEDS = (0, 1, 2, 3, 4)
-FULL_FINE_TUNE_EPOCHS = 10  # the target fine-tuning baseline's epochs on the few-shot share
+FULL_FINE_TUNE_EPOCHS = 10
+CLOSED_LOOP_METHODS = ("champion", "logged")  # the target fine-tuning baseline's epochs on the few-shot share
 
 
 @dataclass(frozen=True)
@@ -41,12 +42,22 @@ class TrainingPreset:
     # After the experiment, train one method on the curated vs every kept source-train episode
     # (models/experiment/curation_payoff.py): two runs per seed, and frame_features encodes the filtered episodes.
     curation_payoff: bool = True
+    # Closed-loop evaluation (models/experiment/closed_loop.py): unseen scenes per target robot, and whose
+    # models run beside the expert and hold: "champion" (the registered champion) or "logged" (every
+    # policy run that logged a model).
+    closed_loop_scenes: int = 20
+    closed_loop_methods: str = "logged"
 
     def __post_init__(self) -> None:
         if self.epochs < 0 or self.fine_tune_epochs < 0:
             raise ValueError(f"preset {self.name!r}: epochs must be >= 0; got {self.epochs}, {self.fine_tune_epochs}")
         if not self.seeds:
             raise ValueError(f"preset {self.name!r}: at least one seed")
+        if self.closed_loop_scenes < 0 or self.closed_loop_methods not in CLOSED_LOOP_METHODS:
+            raise ValueError(
+                f"preset {self.name!r}: closed_loop_scenes must be >= 0 and closed_loop_methods one of "
+                f"{CLOSED_LOOP_METHODS}; got {self.closed_loop_scenes}, {self.closed_loop_methods!r}"
+            )
 
     def summary(self) -> str:
         s = self.sampling
@@ -72,6 +83,8 @@ PRESETS: dict[str, TrainingPreset] = {
         # (287 s for 30 learned runs, BC-VLA's step a third of the full method's; docs/benchmarks.md), would
         # take the demo (588 s) past its 10 minutes. benchmarks/curation_payoff.py runs it at this budget.
         curation_payoff=False,
+        closed_loop_scenes=10,
+        closed_loop_methods="champion",
     ),
     PresetName.full: TrainingPreset("full", "several hours on 2 cores (small profile); minutes on a GPU"),
 }

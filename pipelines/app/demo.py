@@ -307,6 +307,17 @@ def _table_1_line(report: DemoReport, here: Path) -> str:
     return f"{line}  [{path}]"
 
 
+def _closed_loop_lines(md: dict[str, Any] | None) -> list[str]:
+    """Closed-loop success per method and target robot on the unseen scenes, a line per method."""
+    if md is None:
+        return ["  closed loop not run (closed_loop_eval did not run)"]
+    out = [f"  closed loop success on {md.get('scenes_per_robot', '?')} unseen scenes per target robot (95 % CI):"]
+    for method, by_robot in (md.get("rates") or {}).items():
+        cells = ", ".join(f"{r} {v[0]:.2f} [{v[1]:.2f}, {v[2]:.2f}]" for r, v in by_robot.items())
+        out.append(f"              {method}: {cells}")
+    return out
+
+
 def summary_lines(report: DemoReport, cwd: Path | None = None) -> list[str]:
     """What ``xembody demo`` prints last: the counts per stage, the filter's F1, Table 1, Drake, wall times, UIs."""
     from pipelines.app.ui import UiSettings, shell_commands
@@ -355,6 +366,7 @@ def summary_lines(report: DemoReport, cwd: Path | None = None) -> list[str]:
     out.append("  Drake exec  " + ("; ".join(drake) if drake else "not validated (no Drake stage ran)"))
     here = (cwd or Path.cwd()).resolve()
     out.append("  Table 1     " + _table_1_line(report, here))
+    out += _closed_loop_lines(_find(report, "closed_loop_eval"))
     # Wall time: generation, each run, then the slowest steps.
     rec = [r for r in report.runs if r.label.startswith("recordings")]
     times = [f"generate {_secs(report.generation_seconds)}"]

@@ -71,6 +71,13 @@ def test_summary_from_real_runs(tmp_path):
             "curation_evaluation": {"failure_f1": 0.8, "calibration_f1": 1.0, "episodes": 4},
             "policies": {"runs": 15},
             "experiment_report": {"table_1": _table_1()},
+            "closed_loop_eval": {
+                "scenes_per_robot": 10,
+                "rates": {
+                    "Scripted expert": {"so101": [1.0, 0.7225, 1.0]},
+                    "Hold (no motion)": {"so101": [0.0, 0.0, 0.2775]},
+                },
+            },
         },
         checks={
             **f_main.checks,
@@ -89,7 +96,7 @@ def test_summary_from_real_runs(tmp_path):
     assert report.ok
     lines = summary_lines(report, cwd=tmp_path)
     text = "\n".join(lines)
-    assert len(lines) <= 12 and max(len(line) for line in lines[:-2]) < 200  # read in ten seconds
+    assert len(lines) <= 15 and max(len(line) for line in lines[:-2]) < 200  # read in ten seconds
     assert lines[0].startswith("xembody demo: 2/2 runs ok in 40.0s (profile 'tiny'")
     assert f"5 recorded -> ingestion kept {synced['kept']}, quarantined {synced['quarantined']}" in text
     assert f"curation kept {synced['kept'] - 1}, filtered 1 (score 1)" in text
@@ -100,6 +107,8 @@ def test_summary_from_real_runs(tmp_path):
     assert "Proposed Method APE 1.200 ± 0.020 (p=" in text and "1 of 3 by APE" in text
     assert "strongest baseline BC-VLA 1.503 ± 0.015" in text and "[data/reports/tiny/baselines.txt]" in text
     assert "; Hold (no motion) 1.400 ± 0.000  [" in text
+    assert "closed loop success on 10 unseen scenes per target robot (95 % CI):" in text
+    assert "Scripted expert: so101 1.00 [0.72, 1.00]" in text and "Hold (no motion): so101 0.00 [0.00, 0.28]" in text
     assert "wall time   generate 4.0s, recordings 2.0s (1 run), main 30.0s" in text
     assert "main steps  synced_episodes " in text or "main steps  recorded_validation " in text
     assert "Open both UIs:  uv run xembody ui\n" in text + "\n"  # data is ./data of the working folder
@@ -122,6 +131,7 @@ def test_summary_says_what_did_not_run(tmp_path):
     assert "not measured (curation_evaluation did not run)" in text
     assert "not validated (no Drake stage ran)" in text and "not produced (experiment_report did not run)" in text
     assert "main steps  synced_episodes 2.5s" in text
+    assert "closed loop not run (closed_loop_eval did not run)" in text
 
 
 def test_table_1_cells_read_the_report_table():
