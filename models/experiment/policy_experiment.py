@@ -26,6 +26,7 @@ from assets.windows.prepare import EpisodeArrays
 from assets.windows.prepared import PreparedData
 from assets.windows.windowing import WindowConfig
 from models.baselines.references import BOUNDS, REFERENCES
+from models.encoders.frozen import DEFAULT_IMAGE_PX
 from models.experiment import tracking as T
 from models.ravla.body_speed import with_body_clock
 from models.ravla.compatibility import CompatibilityOracle
@@ -455,11 +456,13 @@ def experiment_inputs(
     memory_dir: str,
     log_models: str = "proposed",
     windows: bool = False,
+    image_px: int = DEFAULT_IMAGE_PX,
 ):
     """(policy data, the learned methods' prepared inputs or None if no method learns, a model logger
     ``log_model(cl, run_id, model, cfg, method) -> bool`` or None) from what the earlier assets wrote.
     ``windows``: prepare the inputs even when no method of ``methods`` needs them (the curation
-    comparison trains on them)."""
+    comparison trains on them). ``image_px``: the resolution the frame features were encoded at, which
+    the logged model's image encoder uses too."""
     from models.ravla.features import load_features
 
     data = policy_data(pdata)
@@ -478,7 +481,8 @@ def experiment_inputs(
         if log_models == "none" or (log_models == "proposed" and method != T.PROPOSED):
             return False
         bank_ = bank if cfg.use_retrieval else None
-        log_policy_model(cl, rid, model, cfg, data.stats, bank_, prompts, policy_input_example(p.targets))
+        example = policy_input_example(p.targets)
+        log_policy_model(cl, rid, model, cfg, data.stats, bank_, prompts, example, image_px=image_px)
         return True
 
     return data, p, log_model
@@ -498,27 +502,56 @@ def embodiment_prompts(features: Features) -> dict[str, np.ndarray]:
 
 
 def policy_input_example(ws: WindowSet, n: int = 2):
-    """A few rows of the MLflow model's input (``models.ravla.pyfunc.INPUT_COLUMNS``) from real windows."""
+    """A few raw rows of the MLflow model's input (``models.ravla.pyfunc.RAW_COLUMNS`` and
+    ``OPTIONAL_COLUMNS``) from real windows: the robot's camera frame rendered at the window's joint
+    state (the instruction's cube and plate on the table, as a base64 PNG), the instruction, the state,
+    the tool pose of this and of the previous tick, the gripper command in force and the recorded
+    calibration (None where the window has no previous tick or the episode no calibration)."""
     import pandas as pd
 
-    from assets.core.feature_keys import EE_POSE
+    from assets.core.feature_keys import ACTION, EE_POSE
 
     rows = []
     for r in range(min(n, len(ws))):
         e = ws.episodes[ws.episode[r]]
         s = int(ws.start[r])
+        f = e.raw.features
+        g = float(np.clip(f[ACTION][s - 1, -1], 0.0, 1.0)) if s > 0 else None
         rows.append(
             {
                 "robot": e.robot,
-                "image_features": ws.arrays["image"][r].tolist(),
-                "instruction_features": ws.arrays["instruction"][r].tolist(),
-                "state": e.raw.features[OBS_STATE][s].tolist(),
-                "ee_pose": e.raw.features[EE_POSE][s].tolist(),
-                "scene_features": ws.arrays["scene"][r].tolist(),
-                "motion_features": ws.arrays["motion_in"][r].tolist(),
+                "image": _example_frame(e.robot, f[OBS_STATE][s], 1.0 if g is None else g, e.instruction),
+                "instruction": e.instruction,
+                "state": f[OBS_STATE][s].tolist(),
+                "ee_pose": f[EE_POSE][s].tolist(),
+                "previous_ee_pose": f[EE_POSE][s - 1].tolist() if s > 0 else None,
+                "gripper_command": g,
+                "calibration": json.dumps(e.calibration) if e.calibration else None,
             }
         )
     return pd.DataFrame(rows)
+
+
+def _example_frame(robot: str, state: np.ndarray, gripper: float, instruction: str) -> str:
+    """A base64 PNG of the robot's camera frame at ``state`` with the instruction's cube and plate
+    (``models.encoders.scene.ground_instruction``) placed in front of it."""
+    from pydrake.math import RigidTransform
+
+    from assets.generator.scene import COLORS, scene_for
+    from models.deploy.observation import encode_image
+    from models.encoders.scene import ground_instruction
+    from sim_eval.robots.descriptor import descriptor_for
+
+    d = descriptor_for(robot)
+    reach = float(d.workspace["p95_reach"])
+    g = ground_instruction(instruction)
+    poses = {}
+    if g.object_color in COLORS:
+        poses[f"cube_{g.object_color}"] = RigidTransform([0.55 * reach, 0.15 * reach, 0.02])
+    if g.plate_color in COLORS:
+        poses[f"target_{g.plate_color}"] = RigidTransform([0.55 * reach, -0.2 * reach, 0.002])
+    q = np.asarray(state, float)[: d.dof]
+    return encode_image(scene_for(robot).render(q, gripper, poses))
 
 
 def _run_retargeting(data: PolicyData, spec: Method, wcfg: WindowConfig, seed: int, cl, rid: str):

@@ -246,6 +246,7 @@ def policies(
         MEMORY_DIR,
         config.log_models,
         windows=preset.curation_payoff,
+        image_px=training.image_px,
     )
     for uid, why in sorted(data.left_out.items()):
         context.log.warning(f"policies: {uid} left out ({why})")

@@ -91,6 +91,7 @@ def test_cli_errors_are_clear(tmp_path):
 
 @pytest.mark.slow
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
+    from pipelines.defs.closed_loop import closed_loop_eval, closed_loop_references
     from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS
     from pipelines.defs.ingest import synced_conservation, synced_episodes
     from pipelines.defs.policy import (
@@ -131,6 +132,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
             "policies": {"config": policy_config},
             "semantic_scores": {"config": {"query": "calibration_correct"}},
             "curation_evaluation": {"config": {"frames": [4], "layouts": ["tile"], "baselines": False}},
+            "closed_loop_eval": {"config": {"scenes_per_robot": 2, "videos_per_robot": 1}},
         }
     }
     main = [
@@ -152,6 +154,8 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         policy_metrics_finite,
         kinematic_validation,
         experiment_report,
+        closed_loop_eval,
+        closed_loop_references,
     ]
     with DagsterInstance.ephemeral() as instance:
         for robot in ("pepper_arm", "xarm7", "ur5"):
@@ -159,13 +163,13 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         first = materialize(main, resources=resources, instance=instance, run_config=run_config)
         assert first.success
         checks = first.get_asset_check_evaluations()
-        assert len(checks) == 9 and all(c.passed for c in checks)
+        assert len(checks) == 10 and all(c.passed for c in checks)
         from pipelines.app.demo import _summarize
 
         capsys.readouterr()
         assert _summarize(first, 1.0, "main")  # what `xembody demo` prints for a run: a few lines
         shown = capsys.readouterr().out.splitlines()
-        assert len(shown) <= 12 and "ok, 13 asset(s), 9 check(s) passed" in shown[0]
+        assert len(shown) <= 12 and "ok, 14 asset(s), 10 check(s) passed" in shown[0]
         assert any("synced_episodes: " in line and "kept=" in line for line in shown)
         md = {
             n: first.asset_materializations_for_node(n)[0].metadata
@@ -194,13 +198,23 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         champ = cl.get_model_version_by_alias("xembody-policy", "champion")
         m = cl.get_run(champ.run_id).data.metrics
         assert "drake/executable_rate" in m and "target/ape" in m and "drake/pepper_arm/executable_rate" in m
+        # closed loop: the champion, the expert and hold on 2 unseen pepper_arm scenes, with a GIF each
+        cle = json.loads((tmp_path / "prepared/tiny/closed_loop.json").read_text())
+        by_method = {m["method"]: m for m in cle["methods"]}
+        assert by_method["Scripted expert"]["rates"]["pepper_arm"]["rate"] == 1.0
+        assert by_method["Hold (no motion)"]["rates"]["pepper_arm"]["rate"] == 0.0
+        champ_cl = [m for m in cle["methods"] if m["policy_run"] == champ.run_id]
+        assert len(champ_cl) == 1 and champ_cl[0]["rates"]["pepper_arm"]["n"] == 2
+        assert "closed_loop/success_rate/pepper_arm" in m and "closed_loop/ci_high/pepper_arm" in m
+        gifs = cl.list_artifacts(champ_cl[0]["run_id"], "rollouts")
+        assert len(gifs) == 1 and gifs[0].path.endswith(".gif")
         cur = first.asset_materializations_for_node("curated_episodes")[0].metadata
         assert cur["kept"].value + cur["filtered"].value == md["synced_episodes"]["kept"].value
         mask = json.loads((tmp_path / "prepared/tiny/curated_episodes.json").read_text())
         filtered = {u for u, e in mask["episodes"].items() if e["status"] == "filtered"}
         windows_eps = set(pq.read_table(tmp_path / "prepared/tiny/windows.parquet").column("uid").to_pylist())
         assert not filtered & windows_eps  # what curation filtered never reaches the windows
-        again = {"ops": {k: v for k, v in run_config["ops"].items() if k != "policies"}}
+        again = {"ops": {k: v for k, v in run_config["ops"].items() if k not in ("policies", "closed_loop_eval")}}
         second = materialize(main[:14], resources=resources, instance=instance, run_config=again)
         sc = second.asset_materializations_for_node("semantic_scores")[0].metadata
         assert sc["backend_calls"].value == 0  # unchanged query and data: answers come from the cache

@@ -1,4 +1,5 @@
-"""A trained policy logged as an MLflow model reloads with mlflow.pyfunc and predicts the same actions."""
+"""A trained policy logged as an MLflow model reloads with mlflow.pyfunc and, from raw robot rows (a rendered
+frame, the instruction, the joint state), predicts the actions the engine predicts from the same rows' features."""
 
 from dataclasses import replace
 
@@ -50,36 +51,92 @@ def test_training_logs_losses_and_is_seeded(synthetic, trained):
     assert a.shape == (len(targets), 4, CFG.action_width) and w.shape == (len(targets), 3)
 
 
+def feature_example(ws, n: int):
+    """Rows of the engine's feature input (``INPUT_COLUMNS`` + ``SHARED_COLUMNS``) from ``ws``'s own arrays."""
+    import pandas as pd
+
+    from assets.core.feature_keys import EE_POSE, OBS_STATE
+
+    rows = []
+    for r in range(min(n, len(ws))):
+        e = ws.episodes[ws.episode[r]]
+        s = int(ws.start[r])
+        rows.append(
+            {
+                "robot": e.robot,
+                "image_features": ws.arrays["image"][r].tolist(),
+                "instruction_features": ws.arrays["instruction"][r].tolist(),
+                "state": e.raw.features[OBS_STATE][s].tolist(),
+                "ee_pose": e.raw.features[EE_POSE][s].tolist(),
+                "scene_features": ws.arrays["scene"][r].tolist(),
+                "motion_features": ws.arrays["motion_in"][r].tolist(),
+            }
+        )
+    return pd.DataFrame(rows)
+
+
+def featurized(example, stats):
+    """The engine's feature rows of raw rows, computed with the installed encoders (not the model's copies)."""
+    import pandas as pd
+
+    from models.deploy.observation import feature_row, parse_observations
+    from models.encoders.frozen import image_encoder, text_encoder
+    from models.encoders.scene import ColourKeypoints
+
+    obs = parse_observations(example, stats, _prompts())
+    frames = [o.frame for o in obs]
+    img, txt = image_encoder().encode(frames), text_encoder().encode([o.instruction for o in obs])
+    kp = ColourKeypoints().encode(frames)
+    return pd.DataFrame([feature_row(o, img[i], txt[i], kp[i], stats) for i, o in enumerate(obs)])
+
+
 def test_mlflow_model_reloads_and_predicts_the_same_actions(tmp_path, synthetic, trained):
     import mlflow
+
+    from models.ravla.pyfunc import RAW_COLUMNS
 
     model, bank, targets, prompts, _ = trained
     cfg = T.TrackingConfig(tmp_path / "mlflow")
     cl = T.client(cfg)
     exp = T.experiment_id(cl, "policies", cfg)
     example = policy_input_example(targets, n=3)
+    assert set(RAW_COLUMNS) <= set(example.columns) and example["previous_ee_pose"].iloc[0] is None
     with T.tracked_run(cl, exp, "policy", {T.POLICY_TAG: "policy"}) as rid:
         uri = log_policy_model(cl, rid, model, CFG, synthetic["stats"], bank, prompts, example)
     assert cl.get_run(rid).data.tags[T.MODEL_URI_TAG] == uri
     assert cl.get_run(rid).info.status == "FINISHED"
     loaded = mlflow.pyfunc.load_model(uri)
     out = loaded.predict(example)
-    here = predict_frame(model, CFG, synthetic["stats"], prompts, bank, example)
+    feats = featurized(example, synthetic["stats"])
+    here = predict_frame(model, CFG, synthetic["stats"], prompts, bank, feats)
     for a, b in zip(out["actions"], here["actions"]):
         assert np.allclose(np.asarray(a, float), np.asarray(b, float), atol=1e-6)
-    # and both equal the chunk the experiment decodes for the same window
-    pred, _ = predict(model, targets, retrieve(targets, bank, CFG), bank, synthetic["stats"])
-    e = targets.episodes[targets.episode[0]]
-    assert np.allclose(
-        np.asarray(out["actions"][0], float), denormalize_actions(e, pred[0], synthetic["stats"]), atol=1e-5
-    )
+    # and both equal the chunk the experiment decodes for a window with the same features
+    ws = targets.subset(np.arange(len(example)))
+    for key, col in (("image", "image_features"), ("instruction", "instruction_features")):
+        ws.arrays[key] = np.stack(feats[col].to_list()).astype(np.float32)
+    ws.arrays["scene"] = np.stack(feats["scene_features"].to_list())
+    ws.arrays["motion_in"] = np.stack(feats["motion_features"].to_list())
+    pred, _ = predict(model, ws, retrieve(ws, bank, CFG), bank, synthetic["stats"])
+    for r in range(len(ws)):
+        e = ws.episodes[ws.episode[r]]
+        assert np.allclose(
+            np.asarray(out["actions"][r], float), denormalize_actions(e, pred[r], synthetic["stats"]), atol=1e-5
+        )
     version = T.register_version(cl, "xembody-policy", rid)
     assert cl.get_model_version("xembody-policy", version).source == uri
 
 
+def test_logging_wants_raw_rows(tmp_path, synthetic, trained):
+    model, bank, targets, prompts, _ = trained
+    cl = T.client(T.TrackingConfig(tmp_path / "mlflow"))
+    with pytest.raises(ValueError, match=r"lacks the raw column\(s\) \['image', 'instruction'\]"):
+        log_policy_model(cl, "r", model, CFG, synthetic["stats"], bank, prompts, feature_example(targets, 1))
+
+
 def test_model_input_errors_are_named(synthetic, trained):
     model, bank, targets, prompts, _ = trained
-    example = policy_input_example(targets, n=1)
+    example = feature_example(targets, n=1)
     from models.ravla.windows import PolicyInputError
 
     with pytest.raises(PolicyInputError, match=r"missing column\(s\) \['ee_pose'\]"):
