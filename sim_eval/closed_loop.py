@@ -335,4 +335,5 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # the interval always holds p; min / max keep rounding (1 - 1e-16 at 10 of 10) from putting it outside
+    return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))

@@ -144,7 +144,7 @@ def rates_figure(outcomes: Sequence[MethodOutcome], robots: Sequence[str]):
     for i, out in enumerate(outcomes):
         vals = [out.rate(r) for r in robots]
         rate = np.array([v[0] for v in vals])
-        err = np.array([[v[0] - v[1] for v in vals], [v[2] - v[0] for v in vals]])
+        err = np.clip(np.array([[v[0] - v[1] for v in vals], [v[2] - v[0] for v in vals]]), 0.0, None)
         ax.bar(x + (i - (len(outcomes) - 1) / 2) * width, rate, width, yerr=err, capsize=3, label=out.method)
     ax.set_xticks(x, robots)
     ax.set_ylim(0, 1.05)

@@ -15,6 +15,7 @@ from models.experiment.closed_loop import (
     gif_bytes,
     method_metrics,
     pooled,
+    rates_figure,
     reference_methods,
     run_closed_loop,
     summary_table,
@@ -45,6 +46,14 @@ def test_pooled_merges_the_seeds_of_a_method():
     assert [o.method for o in p] == ["BC", "hold"] and p[0].rate("so101")[0] == 0.5 and p[0].rate("so101")[3] == 2
     table = summary_table(p, ["so101"])
     assert "| BC | 0.50 [0.09, 0.91] (n=2) |" in table
+
+
+def test_the_plot_draws_rates_of_all_and_none():
+    # 10 of 10: the Wilson bound and the rate are both exactly 1, so no error bar is negative
+    full = MethodOutcome("expert", {"so101": [_res("so101", True)] * 10})
+    none = MethodOutcome("hold", {"so101": [_res("so101", False)] * 10})
+    fig = rates_figure([full, none], ["so101"])
+    assert len(fig.axes[0].patches) == 2
 
 
 def test_gif_bytes_is_an_animation_of_every_frame():
