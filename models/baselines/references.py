@@ -17,7 +17,9 @@ All return normalized chunks in the unified layout, as decoded, for ``window_ape
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -98,27 +100,78 @@ def _loo_ridge(
     return _ridge(X, Y, best[1]), best[1]
 
 
-def few_shot_ridge(fit_ws, eval_ws, stats: dict) -> tuple[np.ndarray, dict[str, float]]:
-    """(N, C, W) chunks for ``eval_ws``: per robot, ridge on [state, tool pose] -> change from hold,
-    fitted on that robot's windows of ``fit_ws``; a robot without fit windows gets ``hold``.
-    Returns the chunks and each robot's chosen lambda."""
-    C, W = eval_ws.arrays["actions"].shape[1:]
-    out = hold_chunks(eval_ws, stats)
+@dataclass(frozen=True)
+class RidgeFit:
+    """The few-shot ridge of each robot fitted: ``coef[robot]`` maps ``[state * mask, tool pose, 1]``
+    (``state_width + 7 + 1``) to the chunk's change from ``hold`` (``chunk_size * action_width``, the
+    unified layout, normalized)."""
+
+    coef: dict[str, np.ndarray]
+    lambdas: dict[str, float]
+    chunk_size: int
+    action_width: int
+    state_width: int
+
+    def save(self, path) -> None:
+        np.savez(
+            path,
+            **{f"coef/{r}": b for r, b in self.coef.items()},
+            meta=json.dumps(
+                {
+                    "lambdas": self.lambdas,
+                    "chunk_size": self.chunk_size,
+                    "action_width": self.action_width,
+                    "state_width": self.state_width,
+                }
+            ),
+        )
+
+    @classmethod
+    def load(cls, path) -> RidgeFit:
+        with np.load(path) as z:
+            meta = json.loads(str(z["meta"]))
+            coef = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("coef/")}
+        return cls(coef, meta["lambdas"], int(meta["chunk_size"]), int(meta["action_width"]), int(meta["state_width"]))
+
+
+def fit_few_shot_ridge(fit_ws, stats: dict, robots=None) -> RidgeFit:
+    """Per robot (of ``robots``, default all) with at least two windows in ``fit_ws``: ridge on [state,
+    tool pose] -> change from hold, lambda by leave-one-episode-out."""
+    C, W = fit_ws.arrays["actions"].shape[1:]
     fit_hold = hold_chunks(fit_ws, stats) if len(fit_ws) else np.zeros((0, C, W), np.float32)
-    fit_robots, eval_robots = np.array(fit_ws.robots), np.array(eval_ws.robots)
-    lambdas: dict[str, float] = {}
-    for robot in sorted(set(eval_robots)):
+    fit_robots = np.array(fit_ws.robots)
+    coef, lambdas = {}, {}
+    for robot in sorted(set(fit_robots) if robots is None else set(robots)):
         f = np.flatnonzero(fit_robots == robot)
-        ev = np.flatnonzero(eval_robots == robot)
         if len(f) < 2:
             continue
         X = _ridge_inputs(fit_ws.subset(f))
         m = fit_ws.arrays["action_mask"][f]
         Y = ((fit_ws.arrays["actions"][f] - fit_hold[f]) * m).reshape(len(f), -1)
-        B, lambdas[robot] = _loo_ridge(X, Y, fit_ws.episode[f])
-        pred = (_ridge_inputs(eval_ws.subset(ev)) @ B).reshape(len(ev), C, W)
-        out[ev] = out[ev] + pred.astype(np.float32) * eval_ws.arrays["action_mask"][ev]
-    return out, lambdas
+        coef[robot], lambdas[robot] = _loo_ridge(X, Y, fit_ws.episode[f])
+    return RidgeFit(coef, lambdas, int(C), int(W), int(fit_ws.arrays["state"].shape[1]))
+
+
+def ridge_chunks(fit: RidgeFit, eval_ws, stats: dict) -> np.ndarray:
+    """(N, C, W) chunks for ``eval_ws``: hold plus the robot's ridge prediction (masked like the actions);
+    a robot without a fit gets ``hold``."""
+    C, W = eval_ws.arrays["actions"].shape[1:]
+    out = hold_chunks(eval_ws, stats)
+    eval_robots = np.array(eval_ws.robots)
+    for robot, B in fit.coef.items():
+        ev = np.flatnonzero(eval_robots == robot)
+        if len(ev):
+            pred = (_ridge_inputs(eval_ws.subset(ev)) @ B).reshape(len(ev), C, W)
+            out[ev] = out[ev] + pred.astype(np.float32) * eval_ws.arrays["action_mask"][ev]
+    return out
+
+
+def few_shot_ridge(fit_ws, eval_ws, stats: dict) -> tuple[np.ndarray, dict[str, float]]:
+    """(N, C, W) chunks for ``eval_ws``: per robot, ridge on [state, tool pose] -> change from hold,
+    fitted on that robot's windows of ``fit_ws``; a robot without fit windows gets ``hold``.
+    Returns the chunks and each robot's chosen lambda."""
+    fit = fit_few_shot_ridge(fit_ws, stats, robots=eval_ws.robots)
+    return ridge_chunks(fit, eval_ws, stats), fit.lambdas
 
 
 def tool_ik_chunks(ws, stats: dict, orientation: bool = True) -> np.ndarray:
@@ -135,3 +188,54 @@ REFERENCES: Mapping[str, str] = {
     "tool_ik": "Bound: true tool motion + IK (sees truth)",
 }
 BOUNDS = frozenset({"mean_action", "tool_ik"})
+
+
+class RidgeController:
+    """The few-shot ridge in closed loop: at an empty queue it predicts a chunk from the observed joint
+    state and tool pose exactly as ``ridge_chunks`` does from a window (hold plus the robot's ridge),
+    unnormalizes it into the robot's units and plays it one row per call (the gripper column as predicted,
+    the hold's gripper being the command in force; open at the start)."""
+
+    needs_camera = False
+
+    def __init__(self, fit: RidgeFit, stats: dict, robot: str):
+        from models.ravla.windows import action_columns
+        from sim_eval.robots.descriptor import descriptor_for
+
+        d = descriptor_for(robot)
+        self.fit, self.stats, self.robot = fit, stats, robot
+        self.conv, self.reach = d.action_convention, float(d.workspace["p95_reach"])
+        self.n_state = normalizer(stats, robot, self.conv, OBS_STATE)
+        self.n_act = normalizer(stats, robot, self.conv, ACTION)
+        self.cols = action_columns(len(self.n_act.span), fit.action_width)
+        self.queue: list[np.ndarray] = []
+        self.gripper = 1.0
+
+    def reset(self) -> None:
+        self.queue, self.gripper = [], 1.0
+
+    def chunk(self, state: np.ndarray, ee_pose: np.ndarray) -> np.ndarray:
+        """(C, action_dim) in the robot's units."""
+        C, W, dims = self.fit.chunk_size, self.fit.action_width, len(self.cols)
+        s = self.n_state.normalize(np.asarray(state, float)[None], clip=False)[0]
+        x_state = np.zeros(self.fit.state_width)
+        x_state[: s.shape[0]] = s
+        pose = np.asarray(ee_pose, float)
+        X = np.concatenate([x_state, pose[:3] / self.reach, pose[3:7], [1.0]])
+        native = np.zeros(dims)
+        if self.conv == "joint_position":
+            native[: dims - 1] = np.asarray(state, float)[: dims - 1]
+        native[dims - 1] = state[dims - 1] if len(state) >= dims else self.gripper
+        hold = np.zeros((C, W))
+        hold[:, self.cols] = self.n_act.normalize(native[None], clip=False)[0]
+        B = self.fit.coef.get(self.robot)
+        pred = hold if B is None else hold + (X @ B).reshape(C, W)
+        return self.n_act.unnormalize(pred[:, self.cols], clip=False)
+
+    def select_action(self, observation) -> np.ndarray:
+        if not self.queue:
+            state = np.asarray(observation["observation.state"], float).reshape(-1)
+            self.queue = list(self.chunk(state, np.asarray(observation["observation.ee_pose"], float).reshape(-1)))
+        row = self.queue.pop(0)
+        self.gripper = float(row[-1])
+        return row

@@ -89,6 +89,26 @@ def policy_method(
     return ClosedLoopMethod(name, make, policy_run=policy_run, seed=seed)
 
 
+def ridge_method(cl, run_id: str, stats: dict) -> ClosedLoopMethod:
+    """The few-shot ridge of a policy run that logged its target fit (``RIDGE_ARTIFACT``), in closed loop."""
+    import mlflow
+
+    from models.baselines.references import REFERENCES, RidgeController, RidgeFit
+    from models.experiment.policy_experiment import RIDGE_ARTIFACT
+
+    path = mlflow.artifacts.download_artifacts(
+        run_id=run_id, artifact_path=RIDGE_ARTIFACT, tracking_uri=cl.tracking_uri
+    )
+    fit = RidgeFit.load(path)
+    return ClosedLoopMethod(
+        REFERENCES["few_shot_ridge"],
+        lambda scene: RidgeController(fit, stats, scene.robot),
+        reference="reference",
+        policy_run=run_id,
+        needs_camera=False,
+    )
+
+
 def reference_methods() -> list[ClosedLoopMethod]:
     from assets.generator.closed_loop import ExpertController, HoldController
 

@@ -348,7 +348,8 @@ def run_reference(p: Prepared, kind: str, budgets: Budgets) -> LearnedResult:
             return R.tool_ik_chunks(ws, p.stats)
         raise ValueError(f"unknown reference '{kind}'; known: {', '.join(REFERENCES)}")
 
-    pred_t = chunks(p.targets, p.few_shot)
+    fit = R.fit_few_shot_ridge(p.few_shot, p.stats, p.targets.robots) if kind == "few_shot_ridge" else None
+    pred_t = R.ridge_chunks(fit, p.targets, p.stats) if fit is not None else chunks(p.targets, p.few_shot)
     pred_s = chunks(p.source_test, p.train) if len(p.source_test) else np.zeros((0,))
     ape_t = window_ape(pred_t, p.targets)
     ape_s = window_ape(pred_s, p.source_test) if len(p.source_test) else np.zeros(0)
@@ -360,9 +361,12 @@ def run_reference(p: Prepared, kind: str, budgets: Budgets) -> LearnedResult:
         ape_by_robot=_by_robot(p.targets, ape_t),
         decoded=decoded,
         q_starts=q0,
-        model=None,
+        model=fit,  # the few-shot ridge's target fit (models.baselines.references.RidgeFit), logged with its runs
         history=None,
     )
+
+
+RIDGE_ARTIFACT = "reference/few_shot_ridge.npz"  # a few-shot ridge run's target fit, for closed-loop evaluation
 
 
 @dataclass(frozen=True)
@@ -429,6 +433,8 @@ def run_policy_experiment(
                             ref_results[spec.reference] = run_reference(p, spec.reference, budgets)
                         res = ref_results[spec.reference]
                         extra = {}
+                        if res.model is not None:
+                            _log_ridge(cl, rid, res.model)
                     else:
                         res = _run_retargeting(data, spec, wcfg, int(seed), cl, rid)
                         extra = {}
@@ -445,6 +451,16 @@ def run_policy_experiment(
         if p is not None:
             p.oracle.save()
     return parent, records
+
+
+def _log_ridge(cl, run_id: str, fit) -> None:
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / Path(RIDGE_ARTIFACT).name
+        fit.save(path)
+        cl.log_artifact(run_id, str(path), str(Path(RIDGE_ARTIFACT).parent))
 
 
 def experiment_inputs(

@@ -1,5 +1,6 @@
 """Closed-loop success in simulation, after the policies: the champion (or every logged policy model),
-the scripted expert and hold on unseen scenes of each target robot (models/experiment/closed_loop.py)."""
+the scripted expert, hold and the few-shot ridge on unseen scenes of each target robot
+(models/experiment/closed_loop.py)."""
 
 from dagster import AssetCheckResult, AssetExecutionContext, Config, MaterializeResult, MetadataValue
 from pydantic import Field
@@ -24,11 +25,19 @@ class ClosedLoopConfig(Config):
     seed: int = Field(0, description="seed of the scenes' layouts (a stream no recording is drawn from)")
 
 
-def _learned_methods(cl, which: str, model_name: str, doc: dict, log):
+def _policy_methods(cl, which: str, model_name: str, doc: dict, stats: dict, log):
+    """The few-shot ridge (its fit from the first of its runs: every seed's is the same), then the champion
+    (``which == "champion"``) or every policy run that logged a model (``"logged"``)."""
+    from models.baselines.references import REFERENCES
     from models.experiment import tracking as T
-    from models.experiment.closed_loop import policy_method
+    from models.experiment.closed_loop import policy_method, ridge_method
+    from models.experiment.policy_experiment import RIDGE_ARTIFACT
     from models.ravla.pyfunc import MODEL_URI_TAG
 
+    out = []
+    ridge = next((r for r in doc["runs"] if r["method"] == REFERENCES["few_shot_ridge"]), None)
+    if ridge is not None and any(a.path == RIDGE_ARTIFACT for a in cl.list_artifacts(ridge["run_id"], "reference")):
+        out.append(ridge_method(cl, ridge["run_id"], stats))
     if which == "champion":
         from mlflow.exceptions import MlflowException
 
@@ -36,12 +45,13 @@ def _learned_methods(cl, which: str, model_name: str, doc: dict, log):
             mv = cl.get_model_version_by_alias(model_name, T.CHAMPION)
         except MlflowException:
             log(f"closed loop: no '{model_name}@champion' yet; only the references run")
-            return []
+            return out
         run = cl.get_run(mv.run_id)
         method = run.data.tags.get(T.METHOD_TAG, "policy")
         seed = run.data.tags.get(T.SEED_TAG)
-        return [policy_method(f"{method} (champion v{mv.version})", mv.source, mv.run_id, int(seed) if seed else None)]
-    out = []
+        return out + [
+            policy_method(f"{method} (champion v{mv.version})", mv.source, mv.run_id, int(seed) if seed else None)
+        ]
     for r in doc["runs"]:
         if r.get("has_model"):
             uri = cl.get_run(r["run_id"]).data.tags.get(MODEL_URI_TAG)
@@ -56,8 +66,8 @@ def _learned_methods(cl, which: str, model_name: str, doc: dict, log):
     "Closed-loop success in Drake on scenes no recording used: each control tick renders the robot's camera, "
     "runs the policy through its LeRobot-style face and executes the action through the validator's clipping "
     "and rate limits; objects follow the generator's grasp, carry, push and release rules; success by the "
-    "labels' rule. The champion (demo) or every logged model (full), with the scripted expert and hold as "
-    "references; per robot the success rate and its 95 % interval as MLflow metrics, a plot and rollout GIFs.",
+    "labels' rule. The champion (demo) or every logged model (full), with the scripted expert, hold and the "
+    "few-shot ridge as references; per robot the success rate and its 95 % interval as MLflow metrics, a plot and rollout GIFs.",
 )
 def closed_loop_eval(
     context: AssetExecutionContext,
@@ -83,7 +93,8 @@ def closed_loop_eval(
     scenes = {r: eval_scenes(r, n, config.seed) for r in robots}
     cl = mlflow.client()
     doc = policies_doc(project)
-    methods = reference_methods() + _learned_methods(cl, which, champion.model_name, doc, context.log.info)
+    stats = project.prepared().stats()
+    methods = reference_methods() + _policy_methods(cl, which, champion.model_name, doc, stats, context.log.info)
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": doc.get("dataset_version", "")}
     parent, outcomes = run_closed_loop(
         cl,

@@ -115,7 +115,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
     from pipelines.defs.validate import recorded_validation
 
     resources = resources_for(tmp_path, "tiny", champion=ChampionGateResource(min_executable_rate=0.0))
-    methods = ["BC-VLA", "Proposed Method", "Retrieval + Retargeting (no training)"]
+    methods = ["BC-VLA", "Proposed Method", "Retrieval + Retargeting (no training)", "Few-shot ridge (target data)"]
     policy_config = {
         "seeds": [0, 1],
         "methods": methods,
@@ -182,7 +182,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         rv = first.asset_materializations_for_node("recorded_validation")[0].metadata
         assert 0.0 <= rv["executable_rate"].value <= 1.0 and rv["chunks"].value > 0
         pm = first.asset_materializations_for_node("policies")[0].metadata
-        assert pm["runs"].value == 6  # 3 methods x 2 seeds
+        assert pm["runs"].value == 8  # 4 methods x 2 seeds
         assert pm["preset"].value == "demo" and pm["epochs"].value == 2  # the preset, with the run's override
         mb = first.asset_materializations_for_node("memory_bank")[0].metadata
         assert mb["items"].value > 0 and set(mb["robots"].value) == {"xarm7", "ur5"}  # sources only
@@ -203,6 +203,7 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
         by_method = {m["method"]: m for m in cle["methods"]}
         assert by_method["Scripted expert"]["rates"]["pepper_arm"]["rate"] == 1.0
         assert by_method["Hold (no motion)"]["rates"]["pepper_arm"]["rate"] == 0.0
+        assert by_method["Few-shot ridge (target data)"]["rates"]["pepper_arm"]["n"] == 2  # its logged target fit
         champ_cl = [m for m in cle["methods"] if m["policy_run"] == champ.run_id]
         assert len(champ_cl) == 1 and champ_cl[0]["rates"]["pepper_arm"]["n"] == 2
         assert "closed_loop/success_rate/pepper_arm" in m and "closed_loop/ci_high/pepper_arm" in m

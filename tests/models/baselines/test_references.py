@@ -234,3 +234,29 @@ def test_the_reference_table():
     assert all(REFERENCES[b].startswith("Bound:") for b in BOUNDS)
     assert not any(REFERENCES[r].startswith("Bound:") for r in set(REFERENCES) - BOUNDS)
     assert RIDGE_LAMBDAS == (0.01, 0.1, 1.0, 10.0, 100.0)
+
+
+def test_the_ridge_controller_predicts_what_ridge_chunks_predicts_for_a_window(kinematic_data, tmp_path):
+    from assets.core.feature_keys import EE_POSE
+    from models.baselines.references import RidgeController, RidgeFit, fit_few_shot_ridge, ridge_chunks
+
+    stats = kinematic_data["stats"]
+    by = _by_uid(kinematic_data)
+    fit = fit_few_shot_ridge(_windows([by["so101/kin0"], by["so101/kin1"]], stats, 2), stats)
+    fit.save(tmp_path / "ridge.npz")
+    fit = RidgeFit.load(tmp_path / "ridge.npz")  # what closed-loop evaluation reads back
+    assert set(fit.coef) == {"so101"} and (fit.chunk_size, fit.action_width, fit.state_width) == (C, W, CFG.state_width)
+    ev = _windows([by["so101/kin2"]], stats, 3, full_only=True)
+    want = ridge_chunks(fit, ev, stats)
+    ctl = RidgeController(fit, stats, "so101")
+    n_act = normalizer(stats, "so101", "joint_position", ACTION)
+    for r in range(len(ev)):
+        e, s = ev.episodes[ev.episode[r]], int(ev.start[r])
+        got = ctl.chunk(e.raw.features[OBS_STATE][s], e.raw.features[EE_POSE][s])
+        np.testing.assert_allclose(got, n_act.unnormalize(want[r][:, e.action_cols], clip=False), atol=1e-5)
+    # played one row per call, a new chunk once the queue is empty
+    obs = {"observation.state": e.raw.features[OBS_STATE][s], "observation.ee_pose": e.raw.features[EE_POSE][s]}
+    ctl.reset()
+    rows = [ctl.select_action(obs) for _ in range(C + 1)]
+    np.testing.assert_allclose(rows[C], rows[0])
+    assert ctl.gripper == rows[C][-1]
