@@ -3,7 +3,8 @@
 :class:`XembodyPolicy` reads LeRobot's observation keys (``observation.images.<camera>`` as LeRobot's
 (1, 3, H, W) float tensors in [0, 1] or an HxWx3 uint8 frame, ``observation.state``, ``task``, and
 optionally ``observation.ee_pose``) and answers ``select_action`` with one action (1, action_dim) in the
-robot's units, clipped to its joint limits. Like LeRobot's chunking policies it predicts a chunk when
+robot's units, clipped to its joint limits (``clip=False``: as decoded, for a simulator that clips itself
+and counts what it had to). Like LeRobot's chunking policies it predicts a chunk when
 its queue is empty and plays its first ``n_action_steps`` rows one per call; ``reset`` empties the queue
 at an episode's start. Between calls it remembers the tool pose of the previous control tick and the
 gripper command it last emitted: the motion features the policy was trained with
@@ -93,7 +94,14 @@ class XembodyPolicy(torch.nn.Module):
 
     name = "xembody"
 
-    def __init__(self, model: RobotPolicy, robot: str, n_action_steps: int | None = None, camera: str | None = None):
+    def __init__(
+        self,
+        model: RobotPolicy,
+        robot: str,
+        n_action_steps: int | None = None,
+        camera: str | None = None,
+        clip: bool = True,
+    ):
         super().__init__()
         if robot not in model.robots:
             raise PolicyInputError(f"robot '{robot}': this model knows {model.robots}")
@@ -103,6 +111,7 @@ class XembodyPolicy(torch.nn.Module):
             raise ValueError(f"n_action_steps must be in 1..{C} (the chunk size), got {n_action_steps}")
         self.model = model
         self.robot = robot
+        self.clip = bool(clip)  # False: the chunk as decoded, for a simulator that clips and counts what it had to
         self.config = XembodyPolicyConfig(robot, C, n, camera)
         self.predictions = 0  # chunks predicted since construction
         self.last_timing: dict[str, float] = {}
@@ -112,11 +121,16 @@ class XembodyPolicy(torch.nn.Module):
 
     @classmethod
     def from_pretrained(
-        cls, path: str | Path, robot: str, n_action_steps: int | None = None, camera: str | None = None
+        cls,
+        path: str | Path,
+        robot: str,
+        n_action_steps: int | None = None,
+        camera: str | None = None,
+        clip: bool = True,
     ) -> XembodyPolicy:
         """The policy of a local MLflow model folder (the one holding ``MLmodel``) or a ``models:/...`` /
         ``runs:/...`` URI (downloaded)."""
-        return cls(RobotPolicy.from_model_dir(local_model_dir(path)), robot, n_action_steps, camera)
+        return cls(RobotPolicy.from_model_dir(local_model_dir(path)), robot, n_action_steps, camera, clip)
 
     @property
     def queue_length(self) -> int:
@@ -185,7 +199,7 @@ class XembodyPolicy(torch.nn.Module):
             out = self.model.predict_chunks([self._row(observation, state, pose)])
             self.last_timing = dict(self.model.last_timing)
             self.predictions += 1
-            chunk = np.asarray(out["actions_clipped"][0], np.float32)
+            chunk = np.asarray(out["actions_clipped" if self.clip else "actions"][0], np.float32)
             self._queue.extend(chunk[: self.config.n_action_steps])
         action = self._queue.popleft()
         self._previous_pose = pose

@@ -83,7 +83,10 @@ def policy_method(
 
     def make(scene):
         if scene.robot not in faces:
-            faces[scene.robot] = XembodyPolicy.from_pretrained(folder, robot=scene.robot, n_action_steps=n_action_steps)
+            # unclipped: the simulator clips, and its raw_ok_share counts what the policy commanded
+            faces[scene.robot] = XembodyPolicy.from_pretrained(
+                folder, robot=scene.robot, n_action_steps=n_action_steps, clip=False
+            )
         return faces[scene.robot]
 
     return ClosedLoopMethod(name, make, policy_run=policy_run, seed=seed)

@@ -130,6 +130,23 @@ def test_lerobot_tensors_and_numpy_frames_give_the_same_action(policy, logged):
     assert torch.allclose(other.select_action(obs), a, atol=1e-6)
 
 
+def test_unclipped_face_hands_out_the_chunk_as_decoded(policy):
+    raw = XembodyPolicy(policy.model, "so101", n_action_steps=2, clip=False)
+    obs = _observation(Q0, 1.0)
+    a = raw.select_action(obs)[0].numpy()
+    row = {"robot": "so101", "image": _frame(Q0, 1.0), "instruction": TASK, "state": Q0.astype(float).tolist()}
+    out = policy.model.predict_chunks([row])
+    np.testing.assert_allclose(a, out["actions"][0][0], atol=1e-6)
+    assert np.allclose(np.clip(out["actions"][0][0][:5], *_limits()), out["actions_clipped"][0][0][:5])
+
+
+def _limits():
+    from sim_eval.robots.descriptor import descriptor_for
+
+    d = descriptor_for("so101")
+    return np.asarray(d.joint_lower), np.asarray(d.joint_upper)
+
+
 def test_bad_settings_and_observations_are_named(policy, logged):
     with pytest.raises(ValueError, match=r"n_action_steps must be in 1..4"):
         XembodyPolicy(policy.model, "so101", n_action_steps=5)
