@@ -7,6 +7,7 @@ windowing and statistics stages need only the numeric columns.
 from __future__ import annotations
 
 import json
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -132,14 +133,31 @@ def build_stats(episodes: list[EpisodeArrays], splits: dict[str, dict[str, str]]
     return {"version": version, "source_split": "train", "groups": groups, "episode_sketches": per_ep}
 
 
+_NORMALIZERS: OrderedDict[tuple, tuple[dict, Normalizer]] = OrderedDict()
+NORMALIZER_CACHE = 256  # (stats, robot, convention, feature) normalizers kept; a stats dict is not changed once built
+
+
 def normalizer(stats: dict, robot: str, convention: str, feature: str) -> Normalizer:
+    """The normalizer of one robot's feature. Building it reads the quantiles off the feature's sketch, which
+    costs more the more episodes the statistics merged; it is built once per statistics object and kept
+    (the entry holds the statistics themselves, so a new object at a recycled address is never mistaken
+    for it)."""
+    key = (id(stats), robot, convention, feature)
+    hit = _NORMALIZERS.get(key)
+    if hit is not None and hit[0] is stats:
+        _NORMALIZERS.move_to_end(key)
+        return hit[1]
     try:
         g = stats["groups"][f"{robot}|{convention}"]
-        return Normalizer.from_sketch(FeatureSketch.from_dict(g["features"][feature]["sketch"]))
+        norm = Normalizer.from_sketch(FeatureSketch.from_dict(g["features"][feature]["sketch"]))
     except KeyError:
         raise KeyError(
             f"no normalization stats for robot '{robot}', convention '{convention}', feature '{feature}'"
         ) from None
+    _NORMALIZERS[key] = (stats, norm)
+    while len(_NORMALIZERS) > NORMALIZER_CACHE:
+        _NORMALIZERS.popitem(last=False)
+    return norm
 
 
 def build_window_index(episodes: list[EpisodeArrays], splits: dict[str, dict[str, str]], cfg: WindowConfig) -> pa.Table:

@@ -84,11 +84,11 @@ class Vocabulary:
         return v / max(np.linalg.norm(v), 1e-12)
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
+def unit(v: np.ndarray) -> np.ndarray:
     return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
-def _pos_feature(robot: str, ee_xyz: np.ndarray) -> np.ndarray:
+def position_feature(robot: str, ee_xyz: np.ndarray) -> np.ndarray:
     ws = descriptor_for(robot).workspace
     return np.asarray(ee_xyz, float) / ws["p95_reach"]  # where the tool is, in units of the robot's reach
 
@@ -103,7 +103,7 @@ def make_items(
             continue
         m = meta[e.uid]
         if e.robot not in emb_cache:
-            emb_cache[e.robot] = _unit(descriptor_for(e.robot).to_vector().astype(float))
+            emb_cache[e.robot] = unit(descriptor_for(e.robot).to_vector().astype(float))
         starts = starts_of(e) if starts_of else range(0, e.n_ticks, stride)
         for s in starts:
             items.append(
@@ -112,7 +112,7 @@ def make_items(
                     e.uid,
                     int(s),
                     vocab.vector(m["instruction"]),
-                    _pos_feature(e.robot, e.features[EE_POSE][s, :3]),
+                    position_feature(e.robot, e.features[EE_POSE][s, :3]),
                     emb_cache[e.robot],
                     e,
                     m.get("task"),
@@ -142,16 +142,20 @@ class Decoded:
     raw_executable: bool  # ``actions`` passed validation on the target as they are
 
 
-def decode(q: Item, best: Item, wcfg: WindowConfig) -> Decoded:
-    """The retrieved chunk retargeted onto the query's robot, starting from the query's state.
+def retarget_from(q_dst: np.ndarray, robot: str, best: Item, wcfg: WindowConfig) -> Decoded:
+    """``best``'s action chunk retargeted onto ``robot``, starting from the joint state ``q_dst``.
 
     ``actions`` is the retargeted chunk itself, so what is scored (APE) and gated (Drake) is what
     the policy produced; the validator's repair is kept beside it."""
     a_src, _ = _chunk(best.episode, best.start, wcfg)
     q_src = best.episode.features[OBS_STATE][best.start]
-    q_dst = q.episode.features[OBS_STATE][q.start]
-    res = retarget(a_src, best.robot, q.robot, q_src, q_dst, fit_workspace=best.robot != q.robot)
+    res = retarget(a_src, best.robot, robot, q_src, q_dst, fit_workspace=best.robot != robot)
     return Decoded(res.actions, res.validation.repaired, not res.ik_failures, bool(res.validation.executable))
+
+
+def decode(q: Item, best: Item, wcfg: WindowConfig) -> Decoded:
+    """The retrieved chunk retargeted onto the query's robot, starting from the query's state."""
+    return retarget_from(q.episode.features[OBS_STATE][q.start], q.robot, best, wcfg)
 
 
 def ape(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, stats: dict, robot: str, convention: str) -> float:

@@ -28,7 +28,7 @@ from models.experiment import tracking as T
 CLOSED_LOOP_RUN, CLOSED_LOOP_PARENT = "closed_loop", "closed_loop_parent"
 SOURCE_RUN_TAG = "xembody.policy_run"  # the policy run a closed-loop method's model came from
 EXPERT, HOLD = "Scripted expert", "Hold (no motion)"
-GIF_FPS = 10
+GIF_FPS = 5  # rollout GIFs keep a frame every 0.2 s
 
 
 @dataclass
@@ -41,6 +41,7 @@ class ClosedLoopMethod:
     policy_run: str | None = None  # the policy run whose model it is
     needs_camera: bool = True
     seed: int | None = None  # the policy run's training seed
+    videos: bool = True  # log the first rollouts of each robot as GIFs
 
 
 @dataclass
@@ -74,19 +75,18 @@ def policy_method(
 ):
     """A closed-loop method of a logged policy model, driven through its LeRobot-style face (one face per
     robot, loaded once; the rollout resets it before every scene)."""
-    import mlflow
+    from models.deploy.lerobot_policy import XembodyPolicy, local_model_dir
+    from models.deploy.robot_model import RobotPolicy
 
-    from models.deploy.lerobot_policy import XembodyPolicy
-
-    folder = mlflow.artifacts.download_artifacts(model_uri) if "://" in model_uri or ":/" in model_uri else model_uri
+    loaded: list[RobotPolicy] = []  # the model loads on the first scene, once for every robot
     faces: dict[str, XembodyPolicy] = {}
 
     def make(scene):
+        if not loaded:
+            loaded.append(RobotPolicy.from_model_dir(local_model_dir(model_uri)))
         if scene.robot not in faces:
             # unclipped: the simulator clips, and its raw_ok_share counts what the policy commanded
-            faces[scene.robot] = XembodyPolicy.from_pretrained(
-                folder, robot=scene.robot, n_action_steps=n_action_steps, clip=False
-            )
+            faces[scene.robot] = XembodyPolicy(loaded[0], scene.robot, n_action_steps, clip=False)
         return faces[scene.robot]
 
     return ClosedLoopMethod(name, make, policy_run=policy_run, seed=seed)
@@ -112,12 +112,30 @@ def ridge_method(cl, run_id: str, stats: dict) -> ClosedLoopMethod:
     )
 
 
+def retarget_method(memory, meta: dict, policy_run: str | None = None) -> ClosedLoopMethod:
+    """The training-free retrieval + retargeting policy in closed loop, retrieving from ``memory`` (the
+    source robots' train episodes; ``meta`` their instructions and tasks)."""
+    from models.baselines.retarget_controller import RetargetController
+    from models.experiment.policy_experiment import RETARGETING
+
+    controllers: dict[str, RetargetController] = {}
+
+    def make(scene):
+        if scene.robot not in controllers:
+            controllers[scene.robot] = RetargetController.of(memory, meta, scene.robot)
+        return controllers[scene.robot]
+
+    return ClosedLoopMethod(RETARGETING, make, policy_run=policy_run, needs_camera=False)
+
+
 def reference_methods() -> list[ClosedLoopMethod]:
     from assets.generator.closed_loop import ExpertController, HoldController
 
     return [
         ClosedLoopMethod(EXPERT, ExpertController, reference="bound", needs_camera=False),
-        ClosedLoopMethod(HOLD, lambda scene: HoldController(scene.robot), reference="reference", needs_camera=False),
+        ClosedLoopMethod(
+            HOLD, lambda scene: HoldController(scene.robot), reference="reference", needs_camera=False, videos=False
+        ),
     ]
 
 
@@ -237,7 +255,7 @@ def run_closed_loop(
                 run_tags[T.SEED_TAG] = str(method.seed)
             label = method.name + (f" / seed {method.seed}" if method.seed is not None else "")
             with T.tracked_run(cl, experiment_id, f"closed loop / {label}", run_tags, parent) as rid:
-                out = evaluate_method(method, scenes, videos_per_robot, log)
+                out = evaluate_method(method, scenes, videos_per_robot if method.videos else 0, log)
                 out.run_id = rid
                 metrics = method_metrics(out)
                 T.log_metrics(cl, rid, metrics)

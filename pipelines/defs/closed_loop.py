@@ -1,5 +1,6 @@
 """Closed-loop success in simulation, after the policies: the champion (or every logged policy model),
-the scripted expert, hold and the few-shot ridge on unseen scenes of each target robot
+the scripted expert, hold, the few-shot ridge and the training-free retargeting policy on unseen scenes of
+each target robot
 (models/experiment/closed_loop.py)."""
 
 from dagster import AssetCheckResult, AssetExecutionContext, Config, MaterializeResult, MetadataValue
@@ -25,16 +26,21 @@ class ClosedLoopConfig(Config):
     seed: int = Field(0, description="seed of the scenes' layouts (a stream no recording is drawn from)")
 
 
-def _policy_methods(cl, which: str, model_name: str, doc: dict, stats: dict, log):
-    """The few-shot ridge (its fit from the first of its runs: every seed's is the same), then the champion
-    (``which == "champion"``) or every policy run that logged a model (``"logged"``)."""
+def _policy_methods(cl, which: str, model_name: str, doc: dict, stats: dict, memory, meta: dict, log):
+    """The few-shot ridge (its fit from the first of its runs: every seed's is the same) where ``policies``
+    ran it, then the champion (``which == "champion"``), or the training-free retrieval + retargeting
+    policy (on ``memory``, the source train episodes) and every policy run that logged a model
+    (``"logged"``)."""
     from models.baselines.references import REFERENCES
     from models.experiment import tracking as T
-    from models.experiment.closed_loop import policy_method, ridge_method
-    from models.experiment.policy_experiment import RIDGE_ARTIFACT
+    from models.experiment.closed_loop import policy_method, retarget_method, ridge_method
+    from models.experiment.policy_experiment import RETARGETING, RIDGE_ARTIFACT
     from models.ravla.pyfunc import MODEL_URI_TAG
 
     out = []
+    retargeting = next((r for r in doc["runs"] if r["method"] == RETARGETING), None)
+    if retargeting is not None and which == "logged":  # ~10 s per 10 scenes of 2 robots: not in the demo
+        out.append(retarget_method(memory, meta, retargeting["run_id"]))
     ridge = next((r for r in doc["runs"] if r["method"] == REFERENCES["few_shot_ridge"]), None)
     if ridge is not None and any(a.path == RIDGE_ARTIFACT for a in cl.list_artifacts(ridge["run_id"], "reference")):
         out.append(ridge_method(cl, ridge["run_id"], stats))
@@ -66,8 +72,8 @@ def _policy_methods(cl, which: str, model_name: str, doc: dict, stats: dict, log
     "Closed-loop success in Drake on scenes no recording used: each control tick renders the robot's camera, "
     "runs the policy through its LeRobot-style face and executes the action through the validator's clipping "
     "and rate limits; objects follow the generator's grasp, carry, push and release rules; success by the "
-    "labels' rule. The champion (demo) or every logged model (full), with the scripted expert, hold and the "
-    "few-shot ridge as references; per robot the success rate and its 95 % interval as MLflow metrics, a plot and rollout GIFs.",
+    "labels' rule. The scripted expert, hold and the few-shot ridge, with the champion (demo) or every logged "
+    "model and the training-free retargeting policy (full); per robot the success rate and its 95 % interval as MLflow metrics, a plot and rollout GIFs.",
 )
 def closed_loop_eval(
     context: AssetExecutionContext,
@@ -93,8 +99,13 @@ def closed_loop_eval(
     scenes = {r: eval_scenes(r, n, config.seed) for r in robots}
     cl = mlflow.client()
     doc = policies_doc(project)
-    stats = project.prepared().stats()
-    methods = reference_methods() + _policy_methods(cl, which, champion.model_name, doc, stats, context.log.info)
+    from models.experiment.policy_experiment import policy_data
+
+    pdata = policy_data(project.prepared())
+    learned = _policy_methods(
+        cl, which, champion.model_name, doc, pdata.stats, pdata.memory, pdata.info, context.log.info
+    )
+    methods = reference_methods() + learned
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": doc.get("dataset_version", "")}
     parent, outcomes = run_closed_loop(
         cl,

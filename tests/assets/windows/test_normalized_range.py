@@ -61,3 +61,22 @@ def test_quantiles_at_a_point_mass_are_exact():
     s = FeatureSketch.of(joint).summary()
     assert s["q01"] == [-2.5]
     assert abs(s["q99"][0] - np.quantile(joint, 0.99)) <= 0.011 * 1.2  # elsewhere: within the sketch's bound
+
+
+def test_a_normalizer_is_built_once_per_statistics_object():
+    from assets.windows.prepare import normalizer
+
+    rng = np.random.default_rng(1)
+    train = _episode("ur5/a", rng.uniform(-1, 1, (50, 2)))
+    splits = {train.uid: {"split": "train", "platform": "source"}}
+    stats = build_stats([train], splits, "v")
+    first = normalizer(stats, "ur5", "ee_delta", "action")
+    assert normalizer(stats, "ur5", "ee_delta", "action") is first
+    # equal statistics in another object, or the same object's other feature: built anew
+    import copy
+
+    other = normalizer(copy.deepcopy(stats), "ur5", "ee_delta", "action")
+    assert other is not first and np.array_equal(other.low, first.low)
+    assert normalizer(stats, "ur5", "ee_delta", "observation.state") is not first
+    with pytest.raises(KeyError, match="no normalization stats for robot 'panda'"):
+        normalizer(stats, "panda", "joint_position", "action")

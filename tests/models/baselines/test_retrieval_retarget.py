@@ -289,3 +289,37 @@ def test_query_subsampling_is_seeded_and_an_empty_memory_is_an_error(world, monk
         evaluate([bare], [world["target"]], [], world["meta"], world["stats"], RetrievalConfig(), WCFG, 0)
     nothing = evaluate([world["m1"]], [], [], world["meta"], world["stats"], RetrievalConfig(), WCFG, 0)
     assert np.isnan(nothing.ape_target) and np.isnan(nothing.ape_source) and np.isnan(nothing.rcs)
+
+
+# ---------------------------------------------------------------------------------------------
+# the same baseline in closed loop
+
+
+@pytest.mark.parametrize("gate", [True, False])
+def test_closed_loop_controller_retargets_what_evaluate_would_for_the_window(world, gate):
+    from models.baselines.retarget_controller import RetargetController
+
+    cfg = RetrievalConfig(top_k=3, memory_stride=4, gate=gate)
+    ctl = RetargetController.of([world["m1"], world["m2"]], world["meta"], "so101", cfg, WCFG)
+    vocab = Vocabulary([m["instruction"] for m in world["meta"].values()])
+    memory = make_items([world["m1"], world["m2"]], world["meta"], vocab, 4)
+    t = world["target"]
+    for s in (0, 3):
+        q = make_items([t], world["meta"], vocab, 1)[s]
+        order = np.argsort(-scores(q, memory, cfg))[: 3 if gate else 1]
+        want = None
+        for i in order:  # evaluate's gate, with the real Drake decode
+            d = decode(q, memory[int(i)], WCFG)
+            want = d.actions if want is None else want
+            if not gate or d.raw_executable:
+                want = d.actions
+                break
+        got = ctl.chunk(t.features[OBS_STATE][s], t.features[EE_POSE][s, :3], world["meta"][t.uid]["instruction"])
+        np.testing.assert_allclose(got, want, atol=1e-9)
+    obs = {"observation.state": t.features[OBS_STATE][0], "observation.ee_pose": t.features[EE_POSE][0],
+           "task": "push the red cube"}  # fmt: skip
+    ctl.reset()
+    rows = [ctl.select_action(obs) for _ in range(WCFG.chunk_size)]
+    np.testing.assert_allclose(
+        np.stack(rows), ctl.chunk(obs["observation.state"], obs["observation.ee_pose"][:3], obs["task"])
+    )
