@@ -22,20 +22,15 @@ sqlite MLflow; the model's size is then not a real one's, but the encoders and t
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import signal
-import socket
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
+
+from models.deploy.serving import post_json, served_model
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -143,56 +138,19 @@ def request_rows(robot: str, n: int) -> list[dict]:
     return rows
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _post(url: str, row: dict) -> dict:
     cols = list(row)
-    body = json.dumps({"dataframe_split": {"columns": cols, "data": [[row[c] for c in cols]]}}).encode()
-    req = urllib.request.Request(url, data=body, headers={"Content-Type": "application/json"}, method="POST")
-    try:
-        with urllib.request.urlopen(req, timeout=300) as r:
-            return json.loads(r.read())
-    except urllib.error.HTTPError as exc:
-        raise RuntimeError(f"the server answered {exc.code}: {exc.read()[:2000]!r}") from None
+    status, body = post_json(url, {"dataframe_split": {"columns": cols, "data": [[row[c] for c in cols]]}})
+    if status != 200:
+        raise RuntimeError(f"the server answered {status}: {str(body)[:2000]}")
+    return body
 
 
 def served_latencies(model_uri: str, tracking_uri: str | None, rows: list[dict], warmup: int, log: Path) -> list[float]:
     """Seconds per request of ``rows[warmup:]`` POSTed one at a time to ``mlflow models serve``, after the
     first ``warmup`` rows untimed."""
-    port = _free_port()
-    env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    if tracking_uri:
-        env["MLFLOW_TRACKING_URI"] = tracking_uri
-    mlflow_cli = Path(sys.executable).parent / "mlflow"  # the environment's own CLI (what `uv run mlflow` runs)
-    cmd = [str(mlflow_cli), "models", "serve", "-m", model_uri, "--env-manager", "local"]
-    out = open(log, "w")
-    proc = subprocess.Popen(
-        [*cmd, "-h", "127.0.0.1", "-p", str(port)],
-        env=env,
-        stdout=out,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-    base = f"http://127.0.0.1:{port}"
-    try:
-        t0 = time.monotonic()
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError("the server exited:\n" + log.read_text()[-3000:])
-            try:
-                with urllib.request.urlopen(base + "/ping", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            if time.monotonic() - t0 > 300:
-                raise RuntimeError("no /ping within 300 s:\n" + log.read_text()[-3000:])
-            time.sleep(0.5)
-        print(f"server up in {time.monotonic() - t0:.1f} s (port {port})")
+    with served_model(model_uri, log, tracking_uri) as (base, up_s):
+        print(f"server up in {up_s:.1f} s")
         for row in rows[:warmup]:
             _post(base + "/invocations", row)
         times = []
@@ -204,14 +162,6 @@ def served_latencies(model_uri: str, tracking_uri: str | None, rows: list[dict],
             if not np.isfinite(chunk).all():
                 raise RuntimeError("the server answered a non-finite chunk")
         return times
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        out.close()
 
 
 def in_process_stages(model_dir: str, rows: list[dict], warmup: int) -> dict[str, list[float]]:

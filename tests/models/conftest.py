@@ -139,3 +139,55 @@ def kin_tools():
         sine_path=sine_joint_path,
         episode=kinematic_episode,
     )
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(synthetic, request):
+    """A policy of the test module's ``CFG`` trained for its epochs on the synthetic episodes' source train
+    windows (so101 the target), with its memory bank, the target test windows and the embodiment-prompt
+    features of the three robots: ``{"model", "bank", "targets", "prompts", "history"}``."""
+    from models.ravla.memory_bank import MemoryBank
+    from models.ravla.training import retrieve, train
+    from models.ravla.windows import episode_tensors, window_set
+    from sim_eval.robots.descriptor import descriptor_for
+
+    cfg = request.module.CFG
+    tensors = {e.uid: episode_tensors(e, synthetic["info"], synthetic["stats"], cfg) for e in synthetic["episodes"]}
+
+    def role(platform, split):
+        return [
+            t
+            for uid, t in tensors.items()
+            if synthetic["splits"][uid]["platform"] == platform and synthetic["splits"][uid]["split"] == split
+        ]
+
+    feats = synthetic["features"]
+    bank = MemoryBank.build(window_set(role("source", "train"), 4, feats, cfg))
+    train_ws = window_set(role("source", "train"), 2, feats, cfg)
+    model, hist = train(cfg, train_ws, retrieve(train_ws, bank, cfg), bank, seed=0)
+    targets = window_set(role("target", "test"), 8, feats, cfg)
+    prompts = {r: feats.t(descriptor_for(r).to_prompt()) for r in ROBOTS}
+    return {"model": model, "bank": bank, "targets": targets, "prompts": prompts, "history": hist}
+
+
+@pytest.fixture(scope="module")
+def logged_policy(synthetic, tiny_policy, tmp_path_factory, request):
+    """``tiny_policy`` logged with ``log_policy_model`` to a sqlite MLflow and downloaded: ``tiny_policy``'s
+    keys with ``cl`` (the client), ``uri`` (the model URI) and ``dir`` (the local model folder)."""
+    import mlflow
+
+    from models.experiment import tracking as T
+    from models.experiment.policy_experiment import policy_input_example
+    from models.ravla.pyfunc import log_policy_model
+
+    p = tiny_policy
+    root = tmp_path_factory.mktemp("mlflow")
+    cfg = T.TrackingConfig(root / "mlflow")
+    cl = T.client(cfg)
+    example = policy_input_example(p["targets"])
+    with T.tracked_run(cl, T.experiment_id(cl, "policies", cfg), "policy", {T.POLICY_TAG: "policy"}) as rid:
+        uri = log_policy_model(
+            cl, rid, p["model"], request.module.CFG, synthetic["stats"], p["bank"], p["prompts"], example
+        )
+    local = mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(root / "model"))
+    return {**p, "cl": cl, "uri": uri, "dir": local}

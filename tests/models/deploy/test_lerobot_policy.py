@@ -6,13 +6,8 @@ import pytest
 import torch
 
 from models.deploy.lerobot_policy import XembodyPolicy
-from models.experiment import tracking as T
-from models.experiment.policy_experiment import policy_input_example
 from models.ravla.configuration_ravla import RAVLAConfig
-from models.ravla.memory_bank import MemoryBank
-from models.ravla.pyfunc import log_policy_model
-from models.ravla.training import retrieve, train
-from models.ravla.windows import PolicyInputError, episode_tensors, window_set
+from models.ravla.windows import PolicyInputError
 
 CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0)
 Q0 = np.array([0.1, 0.4, -0.5, 0.3, 0.2])  # so101, inside its joint limits
@@ -21,34 +16,9 @@ TICKS = 12
 
 
 @pytest.fixture(scope="module")
-def logged(synthetic, tmp_path_factory):
-    """A tiny policy trained on the synthetic episodes (so101 the target), logged; its URI and local folder."""
-    import mlflow
-
-    from sim_eval.robots.descriptor import descriptor_for
-
-    tensors = {e.uid: episode_tensors(e, synthetic["info"], synthetic["stats"], CFG) for e in synthetic["episodes"]}
-
-    def role(platform, split):
-        chosen = []
-        for uid, t in tensors.items():
-            s = synthetic["splits"][uid]
-            if s["platform"] == platform and s["split"] == split:
-                chosen.append(t)
-        return chosen
-
-    feats = synthetic["features"]
-    bank = MemoryBank.build(window_set(role("source", "train"), 4, feats, CFG))
-    train_ws = window_set(role("source", "train"), 2, feats, CFG)
-    model, _ = train(CFG, train_ws, retrieve(train_ws, bank, CFG), bank, seed=0)
-    prompts = {r: feats.t(descriptor_for(r).to_prompt()) for r in ("panda", "ur5", "so101")}
-    root = tmp_path_factory.mktemp("mlflow")
-    cfg = T.TrackingConfig(root / "mlflow")
-    cl = T.client(cfg)
-    example = policy_input_example(window_set(role("target", "test"), 8, feats, CFG))
-    with T.tracked_run(cl, T.experiment_id(cl, "policies", cfg), "policy", {T.POLICY_TAG: "policy"}) as rid:
-        uri = log_policy_model(cl, rid, model, CFG, synthetic["stats"], bank, prompts, example)
-    return uri, mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(root / "model"))
+def logged(logged_policy):
+    """The logged tiny policy's model URI and local folder."""
+    return logged_policy["uri"], logged_policy["dir"]
 
 
 @pytest.fixture(scope="module")

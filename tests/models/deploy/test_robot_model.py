@@ -4,13 +4,9 @@ chunk the engine answers for the training features of the same inputs, in-proces
 import numpy as np
 import pytest
 
-from models.experiment import tracking as T
-from models.experiment.policy_experiment import policy_input_example
 from models.ravla.configuration_ravla import RAVLAConfig
-from models.ravla.memory_bank import MemoryBank
-from models.ravla.pyfunc import log_policy_model, predict_frame
-from models.ravla.training import retrieve, train
-from models.ravla.windows import PolicyInputError, episode_tensors, window_set
+from models.ravla.pyfunc import predict_frame
+from models.ravla.windows import PolicyInputError
 
 CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0)
 ROBOTS = ("panda", "ur5", "so101")
@@ -18,35 +14,8 @@ Q0 = np.array([0.1, 0.4, -0.5, 0.3, 0.2])  # so101, inside its joint limits
 
 
 @pytest.fixture(scope="module")
-def logged(synthetic, tmp_path_factory):
-    """A tiny policy trained on the synthetic episodes (so101 the target), logged to a sqlite MLflow."""
-    import mlflow
-
-    from sim_eval.robots.descriptor import descriptor_for
-
-    tensors = {e.uid: episode_tensors(e, synthetic["info"], synthetic["stats"], CFG) for e in synthetic["episodes"]}
-
-    def role(platform, split):
-        chosen = []
-        for uid, t in tensors.items():
-            s = synthetic["splits"][uid]
-            if s["platform"] == platform and s["split"] == split:
-                chosen.append(t)
-        return chosen
-
-    feats = synthetic["features"]
-    bank = MemoryBank.build(window_set(role("source", "train"), 4, feats, CFG))
-    train_ws = window_set(role("source", "train"), 2, feats, CFG)
-    model, _ = train(CFG, train_ws, retrieve(train_ws, bank, CFG), bank, seed=0)
-    targets = window_set(role("target", "test"), 8, feats, CFG)
-    prompts = {r: feats.t(descriptor_for(r).to_prompt()) for r in ROBOTS}
-    root = tmp_path_factory.mktemp("mlflow")
-    cfg = T.TrackingConfig(root / "mlflow")
-    cl = T.client(cfg)
-    with T.tracked_run(cl, T.experiment_id(cl, "policies", cfg), "policy", {T.POLICY_TAG: "policy"}) as rid:
-        uri = log_policy_model(cl, rid, model, CFG, synthetic["stats"], bank, prompts, policy_input_example(targets))
-    local = mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(root / "model"))
-    return {"cl": cl, "uri": uri, "dir": local, "model": model, "bank": bank, "prompts": prompts, "targets": targets}
+def logged(logged_policy):
+    return logged_policy
 
 
 def _frame(q=Q0, gripper=1.0):
@@ -156,68 +125,16 @@ def test_bad_raw_input_is_named(logged):
         RobotPolicy.from_model_dir(logged["dir"] + "/nothing")
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _post(url: str, payload: dict, timeout: float = 120.0):
-    import json
-    import urllib.error
-    import urllib.request
-
-    req = urllib.request.Request(
-        url, data=json.dumps(payload).encode(), headers={"Content-Type": "application/json"}, method="POST"
-    )
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as r:
-            return r.status, json.loads(r.read())
-    except urllib.error.HTTPError as exc:
-        return exc.code, json.loads(exc.read())
-
-
 @pytest.mark.slow
 def test_the_served_model_answers_a_real_frame(tmp_path, logged):
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-    import urllib.request
-    from pathlib import Path
-
     from models.deploy.robot_model import RobotPolicy
+    from models.deploy.serving import post_json, served_model
 
-    port = _free_port()
-    mlflow_cli = Path(sys.executable).parent / "mlflow"  # what `uv run mlflow` runs, without a re-sync
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "MLFLOW_TRACKING_URI": logged["cl"].tracking_uri}
-    cmd = [str(mlflow_cli), "models", "serve", "-m", logged["uri"], "--env-manager", "local"]
-    log = open(tmp_path / "serve.log", "w")
-    proc = subprocess.Popen(
-        [*cmd, "-h", "127.0.0.1", "-p", str(port)],
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        start_new_session=True,
-    )
-    try:
-        deadline = time.monotonic() + 150
-        while True:
-            assert proc.poll() is None, "the server exited:\n" + (tmp_path / "serve.log").read_text()[-3000:]
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            assert time.monotonic() < deadline, "no /ping in time:\n" + (tmp_path / "serve.log").read_text()[-3000:]
-            time.sleep(0.5)
+    log = tmp_path / "serve.log"
+    with served_model(logged["uri"], log, logged["cl"].tracking_uri, start_timeout_s=150) as (base, _up_s):
         rows = _rows()
         split = rows.astype(object).where(rows.notna(), None).to_dict(orient="split", index=False)
-        status, body = _post(f"http://127.0.0.1:{port}/invocations", {"dataframe_split": split})
+        status, body = post_json(f"{base}/invocations", {"dataframe_split": split})
         assert status == 200, body
         pred = body["predictions"]
         served = {k: [p[k] for p in pred] for k in ("actions", "actions_clipped")}
@@ -226,13 +143,5 @@ def test_the_served_model_answers_a_real_frame(tmp_path, logged):
         for key in ("actions", "actions_clipped"):
             assert np.allclose(np.asarray(served[key], float), np.asarray(here[key], float), atol=1e-5)
         bad = {"dataframe_split": {**split, "data": [[*split["data"][0][:1], "@@", *split["data"][0][2:]]]}}
-        status, body = _post(f"http://127.0.0.1:{port}/invocations", bad)
+        status, body = post_json(f"{base}/invocations", bad)
         assert status == 400 and "column 'image': not a base64 string" in body["message"]
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        log.close()

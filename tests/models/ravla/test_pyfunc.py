@@ -9,33 +9,17 @@ import pytest
 from models.experiment import tracking as T
 from models.experiment.policy_experiment import policy_input_example
 from models.ravla.configuration_ravla import RAVLAConfig
-from models.ravla.memory_bank import MemoryBank
 from models.ravla.pyfunc import log_policy_model, predict_frame
-from models.ravla.training import predict, retrieve, train
-from models.ravla.windows import denormalize_actions, episode_tensors, window_set
+from models.ravla.training import predict, retrieve
+from models.ravla.windows import denormalize_actions
 
 CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0)
 
 
 @pytest.fixture(scope="module")
-def trained(synthetic):
-    tensors = {e.uid: episode_tensors(e, synthetic["info"], synthetic["stats"], CFG) for e in synthetic["episodes"]}
-
-    def role(platform, split):
-        chosen = []
-        for uid, t in tensors.items():
-            s = synthetic["splits"][uid]
-            if s["platform"] == platform and s["split"] == split:
-                chosen.append(t)
-        return chosen
-
-    feats = synthetic["features"]
-    bank = MemoryBank.build(window_set(role("source", "train"), 4, feats, CFG))
-    train_ws = window_set(role("source", "train"), 2, feats, CFG)
-    model, hist = train(CFG, train_ws, retrieve(train_ws, bank, CFG), bank, seed=0)
-    targets = window_set(role("target", "test"), 8, feats, CFG)
-    prompts = {r: feats.t(t) for r, t in _prompts().items()}
-    return model, bank, targets, prompts, hist
+def trained(tiny_policy):
+    p = tiny_policy
+    return p["model"], p["bank"], p["targets"], p["prompts"], p["history"]
 
 
 def _prompts():
