@@ -262,7 +262,7 @@ def rollout(task: SimTask, controller: Controller, video_every: int = 0) -> Roll
     tick's camera frame (the first and the last included)."""
     import time
 
-    from sim_eval.kinematics import kinematics_for
+    from sim_eval.kinematics import kinematics_for, pose_vector
 
     t0 = time.perf_counter()
     kin = kinematics_for(task.robot)
@@ -289,8 +289,8 @@ def rollout(task: SimTask, controller: Controller, video_every: int = 0) -> Roll
         row = np.asarray(controller.select_action(obs), float).reshape(-1)
         rendered += obs.rendered
         ex = execute_row(task.robot, q, row)
-        for q_sub, g_sub in substeps(kin, q, g, ex.q, ex.gripper):
-            world.step(kin.pose(q_sub)[0], g_sub)
+        for _, g_sub, p_sub in substeps(kin, q, g, p, ex.q, ex.gripper):
+            world.step(p_sub, g_sub)
         q, g = ex.q, ex.gripper
         ok += ex.raw_ok
     if video_every > 0 and task.render:
@@ -310,21 +310,20 @@ def rollout(task: SimTask, controller: Controller, video_every: int = 0) -> Roll
     )
 
 
-def substeps(kin, q0: np.ndarray, g0: float, q1: np.ndarray, g1: float, max_step_m: float = MAX_SUBSTEP_M):
-    """The tick from (``q0``, ``g0``) to (``q1``, ``g1``) in joint-space steps whose tool points lie at most
-    about ``max_step_m`` apart, ending at (``q1``, ``g1``): a slow body (10 Hz) moves its tool several
-    centimetres a tick, and a contact test at the ticks alone would let the tool pass through a cube."""
-    dist = float(np.linalg.norm(kin.pose(q1)[0] - kin.pose(q0)[0]))
-    n = max(1, int(math.ceil(dist / max_step_m)))
-    return [(q0 + (q1 - q0) * (i / n), g0 + (g1 - g0) * (i / n)) for i in range(1, n + 1)]
-
-
-def pose_vector(p: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """[x y z qw qx qy qz] of a tool pose, the quaternion as Drake (and so the recordings) writes it."""
-    from pydrake.math import RotationMatrix
-
-    quat = RotationMatrix(np.asarray(R, float)).ToQuaternion()
-    return np.array([*np.asarray(p, float), quat.w(), quat.x(), quat.y(), quat.z()])
+def substeps(
+    kin, q0: np.ndarray, g0: float, p0: np.ndarray, q1: np.ndarray, g1: float, max_step_m: float = MAX_SUBSTEP_M
+) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """The tick from (``q0``, ``g0``; tool point ``p0``) to (``q1``, ``g1``) as joint-space steps whose tool
+    points lie at most about ``max_step_m`` apart, each with its tool point, ending exactly at (``q1``,
+    ``g1``): a slow body (10 Hz) moves its tool several centimetres a tick, and a contact test at the
+    ticks alone would let the tool pass through a cube. Forward kinematics runs once per step."""
+    p1 = kin.pose(q1)[0]
+    n = max(1, int(math.ceil(float(np.linalg.norm(p1 - p0)) / max_step_m)))
+    out = []
+    for i in range(1, n):
+        q = q0 + (q1 - q0) * (i / n)
+        out.append((q, g0 + (g1 - g0) * (i / n), kin.pose(q)[0]))
+    return out + [(q1, g1, p1)]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:

@@ -413,6 +413,12 @@ def _kinematics(spec: RobotSpec) -> RobotKinematics:
 
 
 # --- tool pose sequences and IK along a chunk -------------------------------------------------
+def pose_vector(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """[x y z qw qx qy qz] of a tool pose, the quaternion as Drake (and so the recordings) writes it."""
+    quat = RotationMatrix(np.asarray(R, float)).ToQuaternion()
+    return np.array([*np.asarray(p, float), quat.w(), quat.x(), quat.y(), quat.z()])
+
+
 def integrate_ee_deltas(p0: np.ndarray, R0: np.ndarray, deltas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Commanded tool poses p_WG (T,3) and R_WG (T,3,3) from a start pose and (T, 6) ee deltas."""
     T = len(deltas)

@@ -33,18 +33,26 @@ def hold_chunk(e, start: int, chunk_size: int, stats: dict, width: int) -> np.nd
     """(C, W) the current command held: joint position -> the current joint state (+ gripper);
     end-effector delta -> zero motion with the current gripper."""
     n_act = normalizer(stats, e.robot, e.convention, ACTION)
-    dims = len(e.action_cols)
-    state = np.asarray(e.raw.features[OBS_STATE][start], float)
-    native = np.zeros(dims)
-    if e.convention == "joint_position":
-        native[: dims - 1] = state[: dims - 1]
-    if state.shape[0] >= dims:  # the state records the gripper: keep its opening
-        native[dims - 1] = state[dims - 1]
+    native, records_gripper = _held_command(e.convention, e.raw.features[OBS_STATE][start], len(e.action_cols))
     out = np.zeros((chunk_size, width), np.float32)
     out[:, e.action_cols] = n_act.normalize(native[None], clip=False)[0]
-    if state.shape[0] < dims:  # only the joints: keep the gripper command in force (the first one at tick 0)
+    if not records_gripper:  # only the joints: keep the gripper command in force (the first one at tick 0)
         out[:, e.action_cols[-1]] = e.actions[max(start - 1, 0), e.action_cols[-1]]
     return out
+
+
+def _held_command(convention: str, state, dims: int) -> tuple[np.ndarray, bool]:
+    """(the held command in the robot's units, whether ``state`` records the gripper): a joint-position
+    robot repeats its joint state, an end-effector-delta robot commands no motion; the gripper keeps the
+    opening the state records (0 where it records none: the caller puts the command in force there)."""
+    state = np.asarray(state, float)
+    native = np.zeros(dims)
+    if convention == "joint_position":
+        native[: dims - 1] = state[: dims - 1]
+    records_gripper = state.shape[0] >= dims
+    if records_gripper:
+        native[dims - 1] = state[dims - 1]
+    return native, records_gripper
 
 
 def hold_chunks(ws, stats: dict) -> np.ndarray:
@@ -222,10 +230,9 @@ class RidgeController:
         x_state[: s.shape[0]] = s
         pose = np.asarray(ee_pose, float)
         X = np.concatenate([x_state, pose[:3] / self.reach, pose[3:7], [1.0]])
-        native = np.zeros(dims)
-        if self.conv == "joint_position":
-            native[: dims - 1] = np.asarray(state, float)[: dims - 1]
-        native[dims - 1] = state[dims - 1] if len(state) >= dims else self.gripper
+        native, records_gripper = _held_command(self.conv, state, dims)
+        if not records_gripper:
+            native[dims - 1] = self.gripper
         hold = np.zeros((C, W))
         hold[:, self.cols] = self.n_act.normalize(native[None], clip=False)[0]
         B = self.fit.coef.get(self.robot)

@@ -118,13 +118,9 @@ def default_calibration(robot: str) -> dict:
 def tool_pose(robot: str, q_arm) -> np.ndarray:
     """(7,) the tool pose [x y z qw qx qy qz] (base frame) of an arm configuration, by the robot's Drake
     forward kinematics: the quantity a recording's ``observation.ee_pose`` holds."""
-    from pydrake.math import RotationMatrix
+    from sim_eval.kinematics import kinematics_for, pose_vector
 
-    from sim_eval.kinematics import kinematics_for
-
-    p, R = kinematics_for(robot).pose(np.asarray(q_arm, float))
-    q = RotationMatrix(np.asarray(R, float)).ToQuaternion()
-    return np.array([*p, q.w(), q.x(), q.y(), q.z()], float)
+    return pose_vector(*kinematics_for(robot).pose(np.asarray(q_arm, float)))
 
 
 # -- features ----------------------------------------------------------------------------------------

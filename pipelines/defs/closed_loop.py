@@ -99,12 +99,14 @@ def closed_loop_eval(
     scenes = {r: eval_scenes(r, n, config.seed) for r in robots}
     cl = mlflow.client()
     doc = policies_doc(project)
-    from models.experiment.policy_experiment import policy_data
+    prepared = project.prepared()
+    memory, meta = [], {}
+    if which == "logged":  # the retargeting policy retrieves from the source train episodes: read them only then
+        from models.experiment.policy_experiment import policy_data
 
-    pdata = policy_data(project.prepared())
-    learned = _policy_methods(
-        cl, which, champion.model_name, doc, pdata.stats, pdata.memory, pdata.info, context.log.info
-    )
+        pdata = policy_data(prepared)
+        memory, meta = pdata.memory, pdata.info
+    learned = _policy_methods(cl, which, champion.model_name, doc, prepared.stats(), memory, meta, context.log.info)
     methods = reference_methods() + learned
     tags = {"dagster.run_id": context.run.run_id, "xembody.dataset_version": doc.get("dataset_version", "")}
     parent, outcomes = run_closed_loop(

@@ -173,7 +173,7 @@ def test_substeps_bound_the_tool_step_and_end_on_the_target():
 
     kin = kinematics_for("so101")
     q0, q1 = np.zeros(5), np.array([0.6, 0.3, 0.0, 0.0, 0.0])
-    steps = substeps(kin, q0, 1.0, q1, 0.0, 0.005)
+    steps = substeps(kin, q0, 1.0, kin.pose(q0)[0], q1, 0.0, 0.005)
     dist = np.linalg.norm(kin.pose(q1)[0] - kin.pose(q0)[0])
     assert len(steps) == math.ceil(dist / 0.005)
     np.testing.assert_allclose(steps[-1][0], q1)
