@@ -359,7 +359,7 @@ def main() -> None:
     from models.experiment.policy_experiment import policy_data
     from models.ravla.body_speed import SpeedModel, body_capability, moving_speed
     from models.ravla.configuration_ravla import RAVLAConfig
-    from models.ravla.features import FEATURES_FILE, load_features
+    from models.ravla.features import FEATURES_FILE, dataset_groups, load_features
     from models.ravla.windows import episode_tensors, window_set
 
     data = Path(args.data).resolve()
@@ -371,12 +371,10 @@ def main() -> None:
     eps = pdata.all_episodes
     enc = ColourKeypoints()
     cache = FeatureCache.for_encoder(data / "features", enc)
-    dirs = {robot: Path(d["path"]) for robot, d in prepared.report()["datasets"].items()}
     keypoints: dict[str, dict[int, np.ndarray]] = {}
-    for robot in sorted({e.robot for e in eps}):
-        mine = [e for e in eps if e.robot == robot]
+    for d, mine in dataset_groups(prepared, eps):
         req = {e.episode_index: np.arange(0, e.n_ticks, 2) for e in mine}
-        out = encode_episode_ticks(dirs[robot], req, enc, cache)
+        out = encode_episode_ticks(d, req, enc, cache)
         for e in mine:
             keypoints[e.uid] = {int(t): out[e.episode_index][j] for j, t in enumerate(req[e.episode_index])}
     print(f"colour keypoints of {sum(len(v) for v in keypoints.values())} frames in {time.perf_counter() - t0:.0f} s")

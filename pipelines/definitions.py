@@ -40,6 +40,8 @@ from pipelines.defs.ingest import (
     raw_recordings,
     recordings_match_manifest,
     robot_partitions,
+    source_conservation,
+    source_episodes,
     synced_conservation,
     synced_episodes,
 )
@@ -71,15 +73,15 @@ MAIN_JOB = "xembody_main"
 
 recordings_job = define_asset_job(
     RECORDINGS_JOB,
-    selection=AssetSelection.assets(raw_recordings),
-    description="Generate the built-in recordings for one robot partition.",
+    selection=AssetSelection.assets(raw_recordings, source_episodes),
+    description="Generate the built-in recordings of one robot partition and ingest them (source_episodes).",
 )
 main_job = define_asset_job(
     MAIN_JOB,
     # Not the partitioned assets: a job has one partitions definition (the inbox's are dynamic).
-    selection=AssetSelection.all() - AssetSelection.assets(raw_recordings, inbox_recordings),
+    selection=AssetSelection.all() - AssetSelection.assets(raw_recordings, source_episodes, inbox_recordings),
     tags={STAGE_TAG: "main"},
-    description="Everything downstream of the recordings (ingestion, preparation, ...), for all robots at once.",
+    description="Everything downstream of the ingested parts (their union, preparation, ...), for all robots at once.",
 )
 
 
@@ -176,6 +178,7 @@ defs = Definitions(
     assets=[
         raw_recordings,
         inbox_recordings,
+        source_episodes,
         synced_episodes,
         dataset_splits,
         *CURATION_ASSETS,
@@ -190,6 +193,7 @@ defs = Definitions(
     ],
     asset_checks=[
         recordings_match_manifest,
+        source_conservation,
         synced_conservation,
         splits_disjoint,
         *CURATION_CHECKS,
@@ -204,7 +208,7 @@ defs = Definitions(
     schedules=[weekly_rebuild],
     sensors=[watch_inbox],
     resources=default_resources(),
-    executor=executor_def(os.environ.get("XEMBODY_EXECUTOR", "")),
+    executor=executor_def(os.environ.get("XEMBODY_EXECUTOR", ""), os.environ.get("XEMBODY_DASK_SCHEDULER", "")),
 )
 
 __all__ = ["INBOX_JOB", "MAIN_JOB", "RECORDINGS_JOB", "defs", "resources_for", "robot_partitions"]

@@ -17,7 +17,7 @@ requested (never requested again), the inbox materializations already counted, a
 episodes counted since the last retraining. ``plan_tick``, ``count_outcomes`` and
 ``retrain_batch`` are the pure steps of one sensor tick; ``ingest_recording`` is what one
 partition's materialization does (the recording moves to ``quarantine/<key>/`` with its report
-when nothing was kept); ``accepted_recordings`` lists the accepted ones for ``synced_episodes``.
+when nothing was kept); ``accepted_recordings`` lists the accepted ones, which ``synced_episodes`` joins as they are.
 """
 
 from __future__ import annotations
@@ -498,26 +498,3 @@ def accepted_recordings(out_root: Path) -> list[AcceptedRecording]:
             latest[e["source"]] = e
     entries = sorted(latest.values(), key=lambda e: e["key"])
     return [AcceptedRecording(e["key"], Path(e["source"]), e.get("mapping"), e.get("control_rate_hz")) for e in entries]
-
-
-def with_inbox_settings(cfg: IngestConfig, accepted: list[AcceptedRecording]) -> IngestConfig:
-    """``cfg`` with the ROS 2 mapping and RLDS control rate the accepted inbox recordings were read
-    with, where ``cfg`` sets none (one ingest reads every source with one mapping and one rate).
-
-    Raises:
-        ValueError: the recordings were read with different settings, or with another setting
-            than ``cfg``'s.
-    """
-    for name in ("mapping", "control_rate_hz"):
-        used = sorted({getattr(a, name) for a in accepted if getattr(a, name) is not None})
-        if not used:
-            continue
-        mine = getattr(cfg, name)
-        if len(used) > 1 or (mine is not None and mine != used[0]):
-            have = used if mine is None else [*used, mine]
-            raise ValueError(
-                f"inbox recordings were read with different `{name}` values {have}; one ingest reads every "
-                f"source with one {name}: re-ingest them with one setting"
-            )
-        cfg = replace(cfg, **{name: used[0]})
-    return cfg

@@ -34,6 +34,7 @@ class EpisodeArrays:
     convention: str
     features: dict[str, np.ndarray]  # name -> (T, D)
     state_names: tuple[str, ...] = ()  # the names of the state columns where the dataset gives them
+    dataset_dir: Path | None = None  # the LeRobot dataset it was read from (episode_index is its index there)
 
     @property
     def n_ticks(self) -> int:
@@ -65,6 +66,7 @@ def load_episodes(dataset_dir: Path) -> list[EpisodeArrays]:
                 convention=m.get("action_convention") or "unknown",
                 features=feats,
                 state_names=state_names,
+                dataset_dir=dataset_dir,
             )
         )
     return out

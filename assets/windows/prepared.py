@@ -2,8 +2,12 @@
 
 Layout under ``<data>/prepared/<profile>/``::
 
-    synced/ingest_report.json     what ingestion kept and quarantined, and where the datasets are
-    synced/<robot>/               one LeRobot v3.0 dataset per robot
+    synced/ingest_report.json     the union of the ingested parts: what was kept and quarantined, and
+                                  where every dataset is (``assets.episodes.catalog``)
+    synced/parts/<robot>/         one robot's built-in recordings, ingested: its ingest_report.json and
+                                  lerobot/<robot>/, a LeRobot v3.0 dataset
+    synced/extra/                 the configured extra sources, ingested the same way
+    inbox/<key>/                  one accepted inbox recording, ingested the same way
     splits.json                   trajectory-level splits and platforms
     normalization_stats.json      train-split statistics per (robot, action convention, feature)
     curated_episodes.json         the curation mask (kept / filtered per episode, with provenance)
@@ -64,16 +68,40 @@ class PreparedData:
     def report(self) -> dict:
         return self.read_json(f"synced/{REPORT_FILE}", "synced_episodes")
 
-    def dataset_dirs(self) -> list[Path]:
-        """The synced LeRobot datasets, one per robot. The report records absolute paths; where the
-        prepared folder has moved (another machine's cache of an object store), the same dataset is
-        found under this folder's ``synced/lerobot/<robot>``."""
+    def datasets(self) -> list[tuple[str, Path]]:
+        """``(robot, folder)`` of every synced LeRobot dataset, in the report's order (a robot may have
+        several: its recordings, and inbox recordings of it). The union report records each folder
+        relative to this prepared folder (``rel``), so a copy of it on another machine (the cache of an
+        object-store root) reads its own; a report without ``rel`` (one ingest into ``synced/``) names
+        absolute paths, and a moved folder is looked up under ``synced/lerobot/<robot>``."""
         out = []
-        for robot, info in self.report()["datasets"].items():
+        for name, info in self.report()["datasets"].items():
+            robot = info.get("robot", name)
+            if "rel" in info:
+                out.append((robot, self.root / info["rel"]))
+                continue
             p = Path(info["path"])
             moved = self.synced_dir / "lerobot" / robot
-            out.append(p if p.is_dir() or not moved.is_dir() else moved)
+            out.append((robot, p if p.is_dir() or not moved.is_dir() else moved))
         return out
+
+    def dataset_dirs(self) -> list[Path]:
+        """The synced LeRobot dataset folders (``datasets`` without the robots)."""
+        return [d for _, d in self.datasets()]
+
+    def locate(self, uid: str) -> tuple[Path, int] | None:
+        """``(dataset folder, episode_index)`` of the kept episode ``uid`` (``<robot>/<episode_key>``); None
+        when none of its robot's datasets holds it."""
+        from assets.episodes.sidecars import read_episode_meta
+
+        robot = uid.split("/", 1)[0]
+        for r, d in self.datasets():
+            if r != robot:
+                continue
+            for m in read_episode_meta(d):
+                if f"{m['robot']}/{m['episode_key']}" == uid:
+                    return d, int(m["episode_index"])
+        return None
 
     def episodes(self) -> list[EpisodeArrays]:
         """Numeric columns of every kept episode, all robots."""

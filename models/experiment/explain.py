@@ -134,6 +134,12 @@ def _tick_list(ticks: Sequence[int]) -> str:
     return f"{t[0]}, {t[0] + stride}, ..., {t[-1]}" + (f" (every {stride})" if regular else f" ({len(t)} ticks)")
 
 
+def _episode_keys(prepared, robot: str) -> list[str]:
+    from assets.episodes.sidecars import read_episode_meta
+
+    return [m["episode_key"] for r, d in prepared.datasets() if r == robot for m in read_episode_meta(d)]
+
+
 def query_window(prepared, policy, uid: str, tick: int) -> tuple[WindowSet, dict[str, dict]]:
     """The policy input of episode ``uid``'s window starting at ``tick`` (a WindowSet of one row), normalized
     with the model's statistics, and the prepared data's episode info (instructions) of every robot."""
@@ -142,20 +148,21 @@ def query_window(prepared, policy, uid: str, tick: int) -> tuple[WindowSet, dict
     from models.ravla.features import FEATURES_FILE, load_features
     from models.ravla.windows import episode_tensors, window_set
 
-    datasets = prepared.report()["datasets"]
     robot = uid.split("/", 1)[0]
-    if robot not in datasets:
+    robots = sorted({r for r, _ in prepared.datasets()})
+    if robot not in robots:
         raise ValueError(
-            f"episode '{uid}': no robot '{robot}' in {prepared.root} (robots: {', '.join(sorted(datasets))}; "
+            f"episode '{uid}': no robot '{robot}' in {prepared.root} (robots: {', '.join(robots)}; "
             "an episode is named <robot>/<episode_key>)"
         )
-    ddir = Path(datasets[robot]["path"])
-    episodes = {e.uid: e for e in load_episodes(ddir)}
-    if uid not in episodes:
-        known = sorted(episodes)
+    found = prepared.locate(uid)
+    if found is None:
+        known = sorted(f"{robot}/{m}" for m in _episode_keys(prepared, robot))
         raise ValueError(
-            f"episode '{uid}': not in {ddir} ({len(known)} episodes of {robot}, e.g. {', '.join(known[:3])})"
+            f"episode '{uid}': not in {prepared.root} ({len(known)} episodes of {robot}, e.g. {', '.join(known[:3])})"
         )
+    ddir, _ = found
+    episodes = {e.uid: e for e in load_episodes(ddir)}
     ep = episodes[uid]
     if not 0 <= tick < ep.n_ticks:
         raise ValueError(f"step {tick} is out of range: episode '{uid}' has ticks 0..{ep.n_ticks - 1}")
@@ -290,30 +297,28 @@ def render_explanation(expl: Explanation, frames: Sequence[np.ndarray | None], o
     return out_png
 
 
-def _item_frames(datasets: Mapping[str, dict], expl: Explanation) -> tuple[list[np.ndarray | None], list[str]]:
-    """Each item's frame at its window's first tick from its robot's dataset, and what could not be read."""
+def _item_frames(prepared, expl: Explanation) -> tuple[list[np.ndarray | None], list[str]]:
+    """Each item's frame at its window's first tick from the dataset that holds its episode, and what could
+    not be read."""
     from assets.episodes.frame_reader import FrameReadError, camera_keys, read_tick_frames
-    from assets.episodes.sidecars import read_episode_meta
 
-    index: dict[str, dict[str, int]] = {}
+    robots = {r for r, _ in prepared.datasets()}
     frames, problems = [], []
     for it in expl.items:
-        d = datasets.get(it.robot)
-        if d is None:
+        if it.robot not in robots:
             frames.append(None)
             problems.append(f"item #{it.rank}: robot '{it.robot}' is not in the prepared data")
             continue
-        ddir = Path(d["path"])
-        if it.robot not in index:
-            index[it.robot] = {f"{m['robot']}/{m['episode_key']}": m["episode_index"] for m in read_episode_meta(ddir)}
-        ep = index[it.robot].get(it.uid)
-        if ep is None or not camera_keys(ddir):
+        found = prepared.locate(it.uid)
+        if found is None or not camera_keys(found[0]):
             frames.append(None)
-            if ep is None:
-                problems.append(f"item #{it.rank}: episode '{it.uid}' is not in {ddir} (data changed since training?)")
+            if found is None:
+                problems.append(
+                    f"item #{it.rank}: episode '{it.uid}' is not in {prepared.root} (data changed since training?)"
+                )
             continue
         try:
-            frames.append(read_tick_frames(ddir, ep, np.array([it.tick]))[0])
+            frames.append(read_tick_frames(found[0], found[1], np.array([it.tick]))[0])
         except FrameReadError as exc:
             frames.append(None)
             problems.append(f"item #{it.rank}: {exc}")
@@ -335,18 +340,17 @@ def explain(cl, run_id: str, prepared_root: Path, episode_uid: str, step: int, o
     ws, info = query_window(prepared, policy, episode_uid, int(step))
     expl = explain_window(policy, ws, 0, info)
     report = prepared.report()
-    datasets = report["datasets"]
     warnings = []
     version = run.data.tags.get("xembody.dataset_version")
     if version and version != report.get("fingerprint"):
         warnings.append(
             f"the run was trained on dataset version {version}, the prepared data is {report.get('fingerprint')}"
         )
-    qdir = Path(datasets[expl.robot]["path"])
+    qdir = ws.episodes[0].raw.dataset_dir
     q_frame = None
-    if camera_keys(qdir):
+    if qdir is not None and camera_keys(qdir):
         q_frame = read_tick_frames(qdir, ws.episodes[0].raw.episode_index, np.array([expl.tick]))[0]
-    frames, problems = _item_frames(datasets, expl)
+    frames, problems = _item_frames(prepared, expl)
     warnings += problems
     method = run.data.tags.get("xembody.method", "")
     title = f"run {run_id[:8]}" + (f" ({method})" if method else "")

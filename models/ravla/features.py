@@ -42,7 +42,6 @@ def compute_features(
     from models.encoders.frozen import image_encoder, text_encoder
     from models.encoders.scene import ColourKeypoints
 
-    dirs = {robot: Path(d["path"]) for robot, d in prepared.report()["datasets"].items()}
     img = image_encoder(image_px)
     img_cache = FeatureCache.for_encoder(cache_root, img)
     kp = ColourKeypoints()
@@ -51,13 +50,9 @@ def compute_features(
     ticks = needed_ticks(episodes, sampling)
     visual: dict[str, dict[int, np.ndarray]] = {}
     misses = frames = 0
-    by_robot: dict[str, list[EpisodeArrays]] = {}
-    for e in episodes:
-        by_robot.setdefault(e.robot, []).append(e)
     from assets.episodes.frame_reader import camera_keys
 
-    for robot, eps in sorted(by_robot.items()):
-        d = dirs.get(robot)
+    for d, eps in dataset_groups(prepared, episodes):
         if d is None or not camera_keys(d):
             continue  # no camera: the policy sees a zero image feature
         requests = {e.episode_index: ticks[e.uid] for e in eps}
@@ -75,6 +70,25 @@ def compute_features(
     tf = encode_cached(texts, txt, txt_cache)
     report = FeatureReport(frames, misses, len(texts), txt_cache.last_misses, img.name, txt.name)
     return Features(visual, {t: tf[i] for i, t in enumerate(texts)}, scene), report
+
+
+def dataset_groups(
+    prepared: PreparedData, episodes: Sequence[EpisodeArrays]
+) -> list[tuple[Path | None, list[EpisodeArrays]]]:
+    """The episodes grouped by the LeRobot dataset they were read from (an episode's ``episode_index`` is its
+    index there; a robot may have several datasets), in a stable order. An episode that does not know its
+    dataset is looked up in its robot's only dataset (None: the robot has none, or several)."""
+    by_robot: dict[str, list[Path]] = {}
+    for robot, d in prepared.datasets():
+        by_robot.setdefault(robot, []).append(d)
+    groups: dict[Path | None, list[EpisodeArrays]] = {}
+    for e in episodes:
+        d = e.dataset_dir
+        if d is None:
+            known = by_robot.get(e.robot, [])
+            d = known[0] if len(known) == 1 else None
+        groups.setdefault(d, []).append(e)
+    return sorted(groups.items(), key=lambda g: str(g[0]))
 
 
 FEATURES_FILE = "frame_features.npz"

@@ -1,4 +1,10 @@
-"""Ingestion: the built-in recordings (partitioned by robot) and every recording synced to LeRobot episodes."""
+"""Ingestion: the built-in recordings and their synced episodes (both partitioned by robot), and the union of
+every ingested part that the later stages read."""
+
+import json
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
 
 from dagster import (
     AllPartitionMapping,
@@ -16,9 +22,11 @@ from dagster import (
 )
 from pydantic import Field
 
-from assets.episodes.inbox import accepted_recordings, with_inbox_settings
-from assets.episodes.ingest import REPORT_FILE, IngestConfig, ingest
+from assets.episodes.catalog import EXTRA_PART, PARTS_DIR, Part, conservation_problems, union_report
+from assets.episodes.inbox import accepted_recordings
+from assets.episodes.ingest import REPORT_FILE, IngestConfig, IngestReport, ingest
 from assets.generator.build import generate_robot, robot_dir, verify_manifest
+from assets.windows.prepared import PreparedData
 from pipelines.defs.common import blocking_check, check_result
 from pipelines.defs.inbox import inbox_out_root, inbox_recordings
 from pipelines.defs.resources import ProjectResource
@@ -75,11 +83,23 @@ def recordings_match_manifest(context, project: ProjectResource) -> AssetCheckRe
 
 
 class SyncConfig(Config):
-    """Run config of ``synced_episodes``."""
+    """Run config of ``source_episodes``: how one robot's recordings are synced and written."""
 
     tolerance_s: float = Field(-1.0, description="sync tolerance [s]; < 0: half a period of each stream")
     use_videos: bool = Field(IngestConfig.use_videos, description="store cameras as AV1 video (False: PNG images)")
     writer: str = Field(IngestConfig.writer, description='"stream" (fast) or "lerobot" (LeRobotDataset.save_episode)')
+
+    def ingest_config(self) -> IngestConfig:
+        return IngestConfig(
+            tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s,
+            use_videos=self.use_videos,
+            writer=self.writer,
+        )
+
+
+class UnionConfig(SyncConfig):
+    """Run config of ``synced_episodes``: real logs ingested beside the parts (into ``synced/extra``)."""
+
     extra_sources: list[str] = Field(
         [], description="real logs (MCAP, rosbag2, LeRobot, RLDS files or folders) ingested with the recordings"
     )
@@ -87,64 +107,152 @@ class SyncConfig(Config):
     control_rate_hz: float = Field(-1.0, description="control rate of RLDS files that record none; < 0: none given")
 
     def ingest_config(self) -> IngestConfig:
-        return IngestConfig(
-            tolerance_s=None if self.tolerance_s < 0 else self.tolerance_s,
-            use_videos=self.use_videos,
-            writer=self.writer,
+        return replace(
+            super().ingest_config(),
             mapping=self.mapping or None,
             control_rate_hz=None if self.control_rate_hz < 0 else self.control_rate_hz,
         )
 
 
+def _ingest_metadata(rep: IngestReport, report_path: Path) -> dict:
+    d = rep.to_dict()
+    return {
+        "inputs": rep.episodes_in,
+        "kept": len(rep.kept),
+        "quarantined": len(rep.quarantined),
+        "frames": rep.frames,
+        "quarantine_reasons": MetadataValue.json(d["quarantine_reasons"]),
+        "kept_by_robot": MetadataValue.json({r: i["episodes"] for r, i in rep.datasets.items()}),
+        "fingerprint": rep.fingerprint,
+        "up_to_date": rep.skipped,
+        "seconds": round(rep.seconds, 2),
+        "report": MetadataValue.path(str(report_path)),
+    }
+
+
+def _part_rel(robot: str) -> str:
+    return f"synced/{PARTS_DIR}/{robot}"
+
+
+@asset(
+    partitions_def=robot_partitions,
+    deps=[raw_recordings],
+    group_name="ingest",
+    kinds={"lerobot"},
+    automation_condition=AutomationCondition.eager(),
+    description="One robot's built-in recordings time-synced to their control ticks and quality-gated, on their "
+    "own: kept episodes written as a LeRobot v3.0 dataset, quarantined ones listed with the reason "
+    "(prepared/<profile>/synced/parts/<robot>). Partitioned by robot, so new recordings of one robot are "
+    "ingested alone, and partitions can run in parallel.",
+)
+def source_episodes(context: AssetExecutionContext, config: SyncConfig, project: ProjectResource) -> MaterializeResult:
+    profile, storage, robot = project.profile(), project.storage, context.partition_key
+    rel = _part_rel(robot)
+    out = storage.path("prepared", profile.name, *rel.split("/"))
+    if robot not in profile.robots:
+        context.log.info(f"profile '{profile.name}' has no episodes for {robot}; nothing to ingest")
+        return MaterializeResult(metadata={"inputs": 0, "kept": 0, "quarantined": 0, "profile": profile.name})
+    src = storage.pull("recordings", profile.name, robot)  # an object-store root: into the local cache
+    storage.pull("prepared", profile.name, *rel.split("/"))  # the previous ingest: skipped when unchanged
+    rep = ingest([src], out, config.ingest_config(), progress=context.log.debug)
+    project.publish(rel)
+    return MaterializeResult(
+        metadata=_ingest_metadata(rep, out / REPORT_FILE), data_version=DataVersion(rep.fingerprint)
+    )
+
+
+@blocking_check(source_episodes, "Conservation in the partition: kept + quarantined = input episodes, every file.")
+def source_conservation(context, project: ProjectResource) -> AssetCheckResult:
+    profile, robot = project.profile(), context.partition_key
+    if robot not in profile.robots:
+        return check_result(True, inputs=0)
+    rep = Part(robot, project.storage.path("prepared", profile.name, *_part_rel(robot).split("/"))).report()
+    problems = conservation_problems(rep)
+    return check_result(
+        not problems,
+        inputs=rep["episodes_in"],
+        kept=len(rep["kept"]),
+        quarantined=len(rep["quarantined"]),
+        problems=problems[:20],
+    )
+
+
+def union_parts(project: ProjectResource, extra: bool) -> list[Part]:
+    """The parts ``synced_episodes`` joins: each robot of the profile that has recordings (a robot left out of a
+    run of ``xembody demo --robots`` has none, and no part), the accepted inbox recordings and (``extra``) the
+    extra sources. A robot with recordings but no part fails the union (``PartMissingError``)."""
+    profile, store = project.profile(), project.storage.store()
+    prepared = project.storage.path("prepared", profile.name)
+    robots = [r for r in profile.robots if store.upath("recordings", profile.name, r).exists()]
+    parts = [Part(r, prepared / "synced" / PARTS_DIR / r) for r in robots]
+    inbox = inbox_out_root(project)
+    parts += [Part(f"inbox/{a.key}", inbox / a.key, "inbox_recordings") for a in accepted_recordings(inbox)]
+    if extra:
+        parts.append(Part(EXTRA_PART, prepared / "synced" / EXTRA_PART, "synced_episodes"))
+    return parts
+
+
 @asset(
     deps=[
-        AssetDep(raw_recordings, partition_mapping=AllPartitionMapping()),
+        AssetDep(source_episodes, partition_mapping=AllPartitionMapping()),
         AssetDep(inbox_recordings, partition_mapping=AllPartitionMapping()),
     ],
     group_name="ingest",
     kinds={"lerobot"},
     # New inbox recordings retrain through the inbox sensor's threshold, not one by one.
     automation_condition=AutomationCondition.eager().ignore(AssetSelection.assets(inbox_recordings)),
-    description="Every recording (the built-in ones and the accepted inbox recordings) time-synced to its "
-    "control ticks and quality-gated; kept episodes written as LeRobot v3.0 datasets (one per robot), "
-    "quarantined ones listed with the reason.",
+    description="The union of the ingested parts: every robot's synced recordings (source_episodes), the accepted "
+    "inbox recordings (inbox_recordings) and the configured extra sources (ingested here), read in place, "
+    "never ingested again; writes prepared/<profile>/synced/ingest_report.json, which every later stage reads.",
 )
-def synced_episodes(context: AssetExecutionContext, config: SyncConfig, project: ProjectResource) -> MaterializeResult:
-    src = project.storage.pull("recordings", project.profile().name)  # an object-store root: into the local cache
-    out = project.prepared().synced_dir
-    accepted = accepted_recordings(inbox_out_root(project))
-    cfg = with_inbox_settings(config.ingest_config(), accepted)
-    sources = [src, *config.extra_sources, *(a.source for a in accepted)]
-    rep = ingest(sources, out, cfg, progress=context.log.debug)
-    project.publish("synced")
-    d = rep.to_dict()
-    inbox = {"inbox_recordings": len(accepted)} if accepted else {}  # unchanged metadata without an inbox
+def synced_episodes(context: AssetExecutionContext, config: UnionConfig, project: ProjectResource) -> MaterializeResult:
+    profile, storage = project.profile(), project.storage
+    storage.pull("prepared", profile.name)  # an object-store root: every part into the local cache
+    root = storage.path("prepared", profile.name)
+    if config.extra_sources:
+        out = root / "synced" / EXTRA_PART
+        rep = ingest(config.extra_sources, out, config.ingest_config(), progress=context.log.debug)
+        project.publish(f"synced/{EXTRA_PART}")
+        context.log.info(f"extra sources: {len(rep.kept)} kept, {len(rep.quarantined)} quarantined")
+    parts = union_parts(project, extra=bool(config.extra_sources))
+    union = union_report(parts, root)
+    prepared = PreparedData(root)
+    before = prepared.path(f"synced/{REPORT_FILE}")
+    up_to_date = before.is_file() and json.loads(before.read_text()).get("fingerprint") == union["fingerprint"]
+    prepared.write_json(f"synced/{REPORT_FILE}", union)
+    project.publish(f"synced/{REPORT_FILE}")
+    inbox = sum(p.name.startswith("inbox/") for p in parts)
     return MaterializeResult(
         metadata={
-            **inbox,
-            "inputs": rep.episodes_in,
-            "kept": len(rep.kept),
-            "quarantined": len(rep.quarantined),
-            "frames": rep.frames,
-            "quarantine_reasons": MetadataValue.json(d["quarantine_reasons"]),
-            "kept_by_robot": MetadataValue.json({r: i["episodes"] for r, i in rep.datasets.items()}),
-            "fingerprint": rep.fingerprint,
-            "up_to_date": rep.skipped,
-            "seconds": round(rep.seconds, 2),
-            "report": MetadataValue.path(str(out / REPORT_FILE)),
+            **({"inbox_recordings": inbox} if inbox else {}),  # unchanged metadata without an inbox
+            "parts": len(parts),
+            "inputs": union["episodes_in"],
+            "kept": len(union["kept"]),
+            "quarantined": len(union["quarantined"]),
+            "frames": union["frames"],
+            "quarantine_reasons": MetadataValue.json(union["quarantine_reasons"]),
+            "kept_by_robot": MetadataValue.json(dict(sorted(Counter(k["robot"] for k in union["kept"]).items()))),
+            "fingerprint": union["fingerprint"],
+            "up_to_date": up_to_date,  # no part changed since the last union
+            "report": MetadataValue.path(str(root / "synced" / REPORT_FILE)),
         },
-        data_version=DataVersion(rep.fingerprint),
+        data_version=DataVersion(union["fingerprint"]),
     )
 
 
 @blocking_check(
-    synced_episodes, "Conservation: kept + quarantined = input episodes, and every input file is accounted for."
+    synced_episodes,
+    "Conservation over the union: kept + quarantined = input episodes, every input file is accounted for, and no "
+    "episode is kept twice.",
 )
 def synced_conservation(project: ProjectResource) -> AssetCheckResult:
     rep = project.prepared().report()
-    kept, quar, n_in = len(rep["kept"]), len(rep["quarantined"]), rep["episodes_in"]
-    sources = {k["source"] for k in rep["kept"]} | {q["source"] for q in rep["quarantined"]}
-    missing = sorted(set(rep["inputs"]) - sources)
+    problems = conservation_problems(rep)
     return check_result(
-        (kept + quar == n_in) and not missing, inputs=n_in, kept=kept, quarantined=quar, unaccounted_files=missing[:20]
+        not problems,
+        inputs=rep["episodes_in"],
+        kept=len(rep["kept"]),
+        quarantined=len(rep["quarantined"]),
+        parts=len(rep.get("parts", {})),
+        problems=problems[:20],
     )

@@ -151,13 +151,16 @@ class MlflowResource(ConfigurableResource):
         return experiment_id(cl, self.experiment, self.config())
 
 
-EXECUTORS = ("multiprocess", "in_process", "k8s", "celery")
+EXECUTORS = ("multiprocess", "in_process", "dask", "k8s", "celery")
 
 
-def executor_def(kind: str):
+def executor_def(kind: str, dask_scheduler: str = ""):
     """The Dagster executor a deployment names (``XEMBODY_EXECUTOR`` in ``pipelines.definitions``):
-    ``k8s`` (dagster-k8s: each step a Kubernetes Job), ``celery`` (dagster-celery: each step a task on a
-    worker), ``multiprocess`` or ``in_process``; empty: None, Dagster's default (docs/scale-out.md)."""
+    ``dask`` (dagster-dask: each step a task on a ``dask.distributed`` cluster; ``dask_scheduler``, from
+    ``XEMBODY_DASK_SCHEDULER``, is the scheduler's address, e.g. ``tcp://10.0.0.5:8786``, else the run config's
+    ``execution.config.cluster`` applies, by default a local cluster per run), ``k8s`` (dagster-k8s: each step
+    a Kubernetes Job), ``celery`` (dagster-celery: each step a task on a worker), ``multiprocess`` or
+    ``in_process``; empty: None, Dagster's default (docs/scale-out.md)."""
     import dagster as dg
 
     if not kind:
@@ -166,6 +169,13 @@ def executor_def(kind: str):
         return dg.multiprocess_executor
     if kind == "in_process":
         return dg.in_process_executor
+    if kind == "dask":
+        from pipelines.defs.dask_executor import run_scoped_dask_executor
+
+        if dask_scheduler:
+            address = {"cluster": {"existing": {"address": dask_scheduler}}}
+            return run_scoped_dask_executor.configured(address, name="dask")
+        return run_scoped_dask_executor
     if kind == "k8s":
         from dagster_k8s import k8s_job_executor
 

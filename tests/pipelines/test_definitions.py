@@ -93,7 +93,7 @@ def test_cli_errors_are_clear(tmp_path):
 def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
     from pipelines.defs.closed_loop import closed_loop_eval, closed_loop_references
     from pipelines.defs.curate import CURATION_ASSETS, CURATION_CHECKS
-    from pipelines.defs.ingest import synced_conservation, synced_episodes
+    from pipelines.defs.ingest import source_conservation, source_episodes, synced_conservation, synced_episodes
     from pipelines.defs.policy import (
         ChampionGateResource,
         frame_features,
@@ -159,7 +159,8 @@ def test_main_job_on_tiny_profile_end_to_end(tmp_path, capsys):
     ]
     with DagsterInstance.ephemeral() as instance:
         for robot in ("pepper_arm", "xarm7", "ur5"):
-            assert materialize([raw_recordings], partition_key=robot, resources=resources, instance=instance).success
+            part = [raw_recordings, source_episodes, source_conservation]
+            assert materialize(part, partition_key=robot, resources=resources, instance=instance).success
         first = materialize(main, resources=resources, instance=instance, run_config=run_config)
         assert first.success
         checks = first.get_asset_check_evaluations()

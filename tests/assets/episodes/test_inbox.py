@@ -14,7 +14,6 @@ import pytest
 from assets.episodes.inbox import (
     QUARANTINE_DIR,
     QUARANTINE_REPORT,
-    AcceptedRecording,
     InboxCursor,
     InboxSpec,
     Observation,
@@ -294,24 +293,6 @@ def test_a_recording_changed_after_the_sensor_saw_it_is_not_found_under_its_old_
     _file(f, b"two")
     with pytest.raises(RecordingNotFoundError, match=f"no recording has partition key '{key}'"):
         ingest_recording(tmp_path, key, tmp_path / "out", IngestConfig())
-
-
-def test_inbox_settings_reach_the_ingest_of_synced_episodes(tmp_path):
-    from assets.episodes.inbox import with_inbox_settings
-
-    plain = AcceptedRecording("a-0", tmp_path / "a.mcap")
-    bag = AcceptedRecording("b-0", tmp_path / "b", mapping="m.yaml")
-    assert with_inbox_settings(IngestConfig(), [plain]) == IngestConfig()
-    assert with_inbox_settings(IngestConfig(), [plain, bag]).mapping == "m.yaml"
-    assert with_inbox_settings(IngestConfig(mapping="m.yaml"), [bag]).mapping == "m.yaml"
-    with pytest.raises(ValueError, match=r"different `mapping` values \['m.yaml', 'other.yaml'\]"):
-        with_inbox_settings(IngestConfig(mapping="other.yaml"), [bag])
-    rlds = [
-        AcceptedRecording("c-0", tmp_path / "c", control_rate_hz=5.0),
-        AcceptedRecording("d-0", tmp_path / "d", control_rate_hz=10.0),
-    ]
-    with pytest.raises(ValueError, match="different `control_rate_hz` values"):
-        with_inbox_settings(IngestConfig(), rlds)
 
 
 def _dir(p: Path) -> Path:

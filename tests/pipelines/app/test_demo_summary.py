@@ -9,7 +9,14 @@ from models.experiment.reports import comparison_table, format_table
 from pipelines.app.cli import build_parser
 from pipelines.app.demo import DemoReport, RunFacts, run_facts, summary_lines, table_1_cells
 from pipelines.definitions import resources_for
-from pipelines.defs.ingest import raw_recordings, recordings_match_manifest, synced_conservation, synced_episodes
+from pipelines.defs.ingest import (
+    raw_recordings,
+    recordings_match_manifest,
+    source_conservation,
+    source_episodes,
+    synced_conservation,
+    synced_episodes,
+)
 from pipelines.defs.validate import recorded_validation
 
 
@@ -44,7 +51,7 @@ def test_summary_from_real_runs(tmp_path):
     resources = resources_for(tmp_path / "data", "tiny")
     with DagsterInstance.ephemeral() as instance:
         rec = materialize(
-            [raw_recordings, recordings_match_manifest],
+            [raw_recordings, recordings_match_manifest, source_episodes, source_conservation],
             partition_key="pepper_arm",
             resources=resources,
             instance=instance,

@@ -25,7 +25,7 @@ from dagster import (
 from assets.episodes.inbox import QUARANTINE_DIR, InboxCursor, accepted_recordings
 from pipelines.definitions import INBOX_JOB, MAIN_JOB, defs, resources_for
 from pipelines.defs.inbox import ACCEPTED_CHECK, InboxResource, inbox_recordings
-from pipelines.defs.ingest import synced_episodes
+from pipelines.defs.ingest import source_episodes, synced_episodes
 
 pytestmark = pytest.mark.slow
 
@@ -137,15 +137,28 @@ def test_sensor_ingests_new_recordings_once_quarantines_the_bad_one_and_retrains
     current = accepted_recordings(tmp_path / "data/prepared/tiny/inbox")
     assert [a.key for a in current] == sorted([new.partition_key, names["xarm7-pull-0000.mcap"].partition_key])
 
-    # Accepted inbox recordings reach training: synced_episodes ingests them with the recordings.
-    shutil.copytree(tiny_dataset / "pepper_arm", tmp_path / "data" / "recordings" / "tiny" / "pepper_arm")
+    # Accepted inbox recordings reach training: synced_episodes joins their ingested partitions as they are,
+    # beside each robot's ingested recordings, and ingests nothing again.
+    for robot in ("pepper_arm", "ur5", "xarm7"):
+        shutil.copytree(tiny_dataset / robot, tmp_path / "data" / "recordings" / "tiny" / robot)
+    union = materialize([synced_episodes], resources=res, instance=instance, raise_on_error=False)
+    assert not union.success  # the robots' recordings are not ingested yet: the union says which part is missing
+    for robot in ("pepper_arm", "ur5", "xarm7"):
+        assert materialize([source_episodes], partition_key=robot, resources=res, instance=instance).success
+    entries = {
+        p: (p / "ingest_report.json").stat().st_mtime_ns for p in (tmp_path / "data/prepared/tiny/inbox").iterdir()
+    }
     result = materialize([synced_episodes], resources=res, instance=instance)
     sm = result.asset_materializations_for_node("synced_episodes")[0].metadata
-    assert sm["inbox_recordings"].value == 2 and sm["inputs"].value == 5 + 2
-    assert sm["kept_by_robot"].value["ur5"] == 1 and sm["kept_by_robot"].value["xarm7"] == 1
+    assert sm["inbox_recordings"].value == 2 and sm["inputs"].value == 15 + 2 and sm["parts"].value == 3 + 2
     report = json.loads((tmp_path / "data/prepared/tiny/synced/ingest_report.json").read_text())
+    for robot in ("ur5", "xarm7"):  # each robot's recordings and its one accepted inbox recording
+        assert sm["kept_by_robot"].value[robot] == report["parts"][robot]["kept"] + 1
     assert {str(inbox / Path(p).name) for p in GOOD} <= set(report["inputs"])
     assert not any(QUARANTINE_DIR in s for s in report["inputs"])  # the quarantined one never
+    assert {p: (p / "ingest_report.json").stat().st_mtime_ns for p in entries} == entries  # not ingested again
+    ur5 = sorted(d["part"].split("/")[0] for d in report["datasets"].values() if d["robot"] == "ur5")
+    assert ur5 == ["inbox", "ur5"]  # a robot with two datasets: its recordings and an inbox recording
 
 
 def test_sensor_without_an_inbox_folder_says_where_it_looks(tmp_path, instance):
@@ -230,19 +243,27 @@ def test_jobs_and_environment_settings(monkeypatch, tmp_path):
 
 def test_inbox_recordings_do_not_trigger_synced_episodes_through_automation(instance):
     """Retraining on inbox data follows the sensor's threshold; new recordings partitions still
-    trigger the eager graph as before."""
+    trigger the eager graph as before: their ingestion, then the union."""
     start = evaluate_automation_conditions(defs=defs, instance=instance)  # nothing there yet
-    for robot in ("pepper_arm", "xarm7", "ur5", "panda", "kinova", "so101", "z1"):
+    robots = ("pepper_arm", "xarm7", "ur5", "panda", "kinova", "so101", "z1")
+    for robot in robots:
         instance.report_runless_asset_event(AssetMaterialization("raw_recordings", partition=robot))
     first = evaluate_automation_conditions(defs=defs, instance=instance, cursor=start.cursor)
-    assert "synced_episodes" in _requested(first)
+    assert _requested(first) == {"source_episodes"}
+    for robot in robots:
+        instance.report_runless_asset_event(AssetMaterialization("source_episodes", partition=robot))
+    ingested = evaluate_automation_conditions(defs=defs, instance=instance, cursor=first.cursor)
+    assert "synced_episodes" in _requested(ingested)
     instance.add_dynamic_partitions("inbox", ["a-0123456789abcdef"])
     instance.report_runless_asset_event(AssetMaterialization("inbox_recordings", partition="a-0123456789abcdef"))
-    after_inbox = evaluate_automation_conditions(defs=defs, instance=instance, cursor=first.cursor)
+    after_inbox = evaluate_automation_conditions(defs=defs, instance=instance, cursor=ingested.cursor)
     assert after_inbox.total_requested == 0
     instance.report_runless_asset_event(AssetMaterialization("raw_recordings", partition="ur5"))
     after_raw = evaluate_automation_conditions(defs=defs, instance=instance, cursor=after_inbox.cursor)
-    assert "synced_episodes" in _requested(after_raw)
+    assert [r.true_subset.size for r in after_raw.results if r.key.to_user_string() == "source_episodes"] == [1]
+    instance.report_runless_asset_event(AssetMaterialization("source_episodes", partition="ur5"))
+    after_part = evaluate_automation_conditions(defs=defs, instance=instance, cursor=after_raw.cursor)
+    assert "synced_episodes" in _requested(after_part)
 
 
 def _requested(result) -> set[str]:

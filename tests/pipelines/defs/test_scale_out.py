@@ -143,7 +143,7 @@ def test_the_graph_runs_on_an_object_store_root_one_machine_per_stage(s3_options
     from dagster import DagsterInstance, materialize
 
     from pipelines.definitions import resources_for
-    from pipelines.defs.ingest import raw_recordings, synced_conservation, synced_episodes
+    from pipelines.defs.ingest import raw_recordings, source_episodes, synced_conservation, synced_episodes
     from pipelines.defs.prepare import dataset_splits, splits_disjoint
     from pipelines.defs.validate import recorded_validation
 
@@ -155,8 +155,11 @@ def test_the_graph_runs_on_an_object_store_root_one_machine_per_stage(s3_options
 
     with DagsterInstance.ephemeral() as instance:
         for robot in ("pepper_arm", "xarm7"):
-            run = materialize(
-                [raw_recordings], partition_key=robot, resources=machine(f"gen-{robot}"), instance=instance
+            run = materialize(  # one machine per robot: its recordings generated and ingested there
+                [raw_recordings, source_episodes],
+                partition_key=robot,
+                resources=machine(f"gen-{robot}"),
+                instance=instance,
             )
             assert run.success
         prep = materialize(
@@ -173,12 +176,12 @@ def test_the_graph_runs_on_an_object_store_root_one_machine_per_stage(s3_options
     for robot in ("pepper_arm", "xarm7"):  # each generator pushed its own partition
         assert any(p.endswith(".mcap") for p in fs.find(f"{base}/recordings/tiny/{robot}"))
     report = json.loads(fs.cat_file(f"{base}/prepared/tiny/synced/ingest_report.json"))
-    assert set(report["datasets"]) == {"pepper_arm", "xarm7"} and report["kept"]
+    assert {d["robot"] for d in report["datasets"].values()} == {"pepper_arm", "xarm7"} and report["kept"]
     splits = json.loads(fs.cat_file(f"{base}/prepared/tiny/splits.json"))
     validation = json.loads(fs.cat_file(f"{base}/prepared/tiny/recorded_validation.json"))
     # The validating machine started empty: it read the datasets the preparing machine pushed.
     assert set(validation["episodes"]) == {k["robot"] + "/" + k["episode"] for k in report["kept"]}
-    assert (tmp_path / "validate" / "prepared" / "tiny" / "synced" / "lerobot" / "xarm7").is_dir()
+    assert (tmp_path / "validate" / "prepared" / "tiny" / "synced" / "parts" / "xarm7" / "lerobot" / "xarm7").is_dir()
     assert len(splits["episodes"]) == len(report["kept"])
 
 
@@ -267,3 +270,21 @@ def test_executor_def_names_each_kind():
     assert executor_def("multiprocess") is dg.multiprocess_executor
     with pytest.raises(ValueError, match="XEMBODY_EXECUTOR 'slurm'"):
         executor_def("slurm")
+
+
+def test_the_dask_executor_names_each_task_by_its_run_and_takes_a_scheduler_address():
+    import dagster as dg
+
+    from pipelines.defs.dask_executor import run_scoped_dask_executor, task_key
+    from pipelines.defs.resources import executor_def
+
+    # Two runs of one job on one cluster: distinct dask keys (one key would be one task, run once).
+    assert task_key("xembody_recordings", "run-a", "source_episodes") != task_key(
+        "xembody_recordings", "run-b", "source_episodes"
+    )
+    assert executor_def("dask") is run_scoped_dask_executor
+    job = _job("xembody_recordings", executor_def("dask", "tcp://127.0.0.1:8786"))
+    assert job.executor_def.name == "dask"
+    dg.validate_run_config(job, {})  # the address is configured: a run needs no execution block
+    local = {"execution": {"config": {"cluster": {"local": {"n_workers": 2}}}}}
+    dg.validate_run_config(_job("xembody_recordings", executor_def("dask")), local)
