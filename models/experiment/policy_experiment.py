@@ -168,9 +168,10 @@ def build_memory_bank(
     episodes: Sequence[EpisodeTensors], stride: int, features: Features, cfg: RAVLAConfig
 ) -> MemoryBank:
     """The memory bank of ``episodes`` (the source train split): one item per window every ``stride`` ticks,
-    without the Drake Jacobian map (items do not need it), keyed as ``cfg.retrieval_keys`` says."""
+    without the Drake Jacobian map (items do not need it), keyed as ``cfg.retrieval_keys`` says, indexed as
+    ``cfg.index_type`` says."""
     items = window_set(list(episodes), stride, features, cfg, kinematic_map=False)
-    return MemoryBank.build(items, keys=cfg.retrieval_keys)
+    return MemoryBank.build(items, keys=cfg.retrieval_keys, index_type=cfg.index_type)
 
 
 def result_metrics(res) -> dict[str, float]:

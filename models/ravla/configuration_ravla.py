@@ -62,6 +62,10 @@ class RAVLAConfig:
     # (0: no limit). Chosen on the source robots (docs/policy.md).
     retrieval_keys: Literal["frozen", "shared"] = "shared"
     items_per_episode: int = 1
+    # The memory bank's nearest-neighbour index (models/retrieval/index.py): "flat" (exact), "hnsw" or
+    # "ivfpq" (approximate, candidates rescored exactly), or "auto": exact below AUTO_APPROX_ITEMS
+    # (100k) items, ivfpq from there on. Today's banks (10-50k items) stay exact under "auto".
+    index_type: Literal["flat", "hnsw", "ivfpq", "auto"] = "auto"
 
     # Architecture.
     d_model: int = 128  # width of each projected input block and of the hidden layers
@@ -103,6 +107,8 @@ class RAVLAConfig:
             raise ValueError(f"action_space must be 'joint' or 'tool'; got {self.action_space!r}")
         if self.retrieval_keys not in ("frozen", "shared"):
             raise ValueError(f"retrieval_keys must be 'frozen' or 'shared'; got {self.retrieval_keys!r}")
+        if self.index_type not in ("flat", "hnsw", "ivfpq", "auto"):
+            raise ValueError(f"index_type must be 'flat', 'hnsw', 'ivfpq' or 'auto'; got {self.index_type!r}")
         if self.items_per_episode < 0:
             raise ValueError(f"items_per_episode must be >= 0; got {self.items_per_episode}")
         if self.clock not in ("wall", "body"):

@@ -9,9 +9,14 @@ descriptors that share most entries would call everything similar) and unit-norm
 (``scene_key``) in the visual block's place; ``MemoryBank.search(per_episode=1)`` keeps at most one item
 of an episode in a top-k.
 
+The index is ``RAVLAConfig.index_type``'s (``MemoryBank.index_type``): ``"auto"``, the default, is
+exact (``"flat"``) below ``AUTO_APPROX_ITEMS`` (100k) items and IVF-PQ with exact rescoring above.
+A bank keeps the index of the last weights it searched with, and a loaded bank serves searches with
+those weights from the saved ``index/`` rather than rebuilding it.
+
 On disk (``<prepared>/memory_bank/``): ``items.parquet`` (one row per item: episode, robot,
 start, split, platform, and every array as a fixed-size list column), ``index/`` (the faiss
-index for the default weights) and ``manifest.json``.
+index for the default weights; for ivfpq with the float32 vectors it memory-maps) and ``manifest.json``.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ import pyarrow.parquet as pq
 from assets.core.files import atomic_write_bytes
 from models.ravla.configuration_ravla import RAVLAConfig
 from models.ravla.windows import EpisodeTensors, WindowSet
-from models.retrieval.index import RetrievalWeights, WeightedCosineIndex
+from models.retrieval.index import RetrievalWeights, WeightedCosineIndex, resolve_index_type
 
 ITEMS_FILE = "items.parquet"
 MANIFEST_FILE = "manifest.json"
@@ -67,25 +72,35 @@ class MemoryBank:
     center: dict[str, np.ndarray]  # block -> mean over the bank
     keys: str = "frozen"  # "frozen": image features as the visual block; "shared": the scene key
     scale: dict[str, np.ndarray] = field(default_factory=dict)  # block -> std over the bank (shared keys)
+    index_type: str = "flat"  # RAVLAConfig.index_type; "flat" for banks saved before it existed
+    _index: tuple | None = field(default=None, repr=False, compare=False)  # (weights, index) last used
+    _saved: Path | None = field(default=None, repr=False, compare=False)  # folder this bank was loaded from
 
     def __len__(self) -> int:
         return len(self.items)
 
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_index": None}  # a faiss index does not pickle; it is rebuilt or reloaded
+
     @classmethod
-    def build(cls, items: WindowSet, keys: str = RAVLAConfig.retrieval_keys) -> MemoryBank:
+    def build(
+        cls, items: WindowSet, keys: str = RAVLAConfig.retrieval_keys, index_type: str = RAVLAConfig.index_type
+    ) -> MemoryBank:
         if len(items) == 0:
             raise EmptyMemoryBankError(
                 "the memory bank is empty: no source-platform train windows (check the splits' target robots)"
             )
         if keys not in ("frozen", "shared"):
             raise ValueError(f"memory bank keys must be 'frozen' or 'shared'; got {keys!r}")
+        resolve_index_type(index_type, len(items))  # names the accepted types
         raw = cls._raw_blocks(items, keys)
         center = {b: x.mean(0) for b, x in raw.items()}
         scale = {}
         if keys == "shared":
             sd = raw["visual"].std(0)
             scale["visual"] = np.where(sd > 1e-6, sd, 1.0).astype(np.float32)  # a constant entry stays 0
-        return cls(items, [items.episodes[i].uid for i in items.episode], items.robots, center, keys, scale)
+        uids = [items.episodes[i].uid for i in items.episode]
+        return cls(items, uids, items.robots, center, keys, scale, index_type)
 
     @staticmethod
     def _raw_blocks(ws: WindowSet, keys: str) -> dict[str, np.ndarray]:
@@ -104,14 +119,39 @@ class MemoryBank:
         return out
 
     def index(self, weights: RetrievalWeights) -> WeightedCosineIndex:
-        uid_ids = {u: i for i, u in enumerate(sorted(set(self.uids)))}
-        robot_ids = {r: i for i, r in enumerate(sorted(set(self.robots)))}
-        return WeightedCosineIndex(
-            self.blocks(self.items),
-            weights,
-            groups=np.array([uid_ids[u] for u in self.uids], np.int64),
-            robots=np.array([robot_ids[r] for r in self.robots], np.int64),
-        )
+        """The bank's index for ``weights`` (of ``index_type``): the one used last if the weights are the
+        same, else the saved one of a loaded bank if it was saved for them, else built."""
+        if self._index is not None and self._index[0] == weights:
+            return self._index[1]
+        index = self._saved_index(weights)
+        if index is None:
+            uid_ids = {u: i for i, u in enumerate(sorted(set(self.uids)))}
+            robot_ids = {r: i for i, r in enumerate(sorted(set(self.robots)))}
+            index = WeightedCosineIndex(
+                self.blocks(self.items),
+                weights,
+                groups=np.array([uid_ids[u] for u in self.uids], np.int64),
+                robots=np.array([robot_ids[r] for r in self.robots], np.int64),
+                index_type=self.index_type,
+            )
+        self._index = (weights, index)
+        return index
+
+    def _saved_index(self, weights: RetrievalWeights) -> WeightedCosineIndex | None:
+        """The index saved beside a loaded bank, if it is this bank's for ``weights`` and ``index_type``."""
+        if self._saved is None or not (self._saved / INDEX_DIR).is_dir():
+            return None
+        try:
+            index = WeightedCosineIndex.load(self._saved / INDEX_DIR)
+        except (FileNotFoundError, ValueError):
+            return None  # unreadable or from an older layout: rebuilt from the items
+        if (
+            index.weights != weights
+            or len(index) != len(self)
+            or index.index_type != resolve_index_type(self.index_type, len(self))
+        ):
+            return None
+        return index
 
     def search(
         self, ws: WindowSet, weights: RetrievalWeights, k: int, exclude_own_robot: bool = True, per_episode: int = 0
@@ -176,6 +216,7 @@ class MemoryBank:
             "center": {b: c.tolist() for b, c in self.center.items()},
             "keys": self.keys,
             "scale": {b: c.tolist() for b, c in self.scale.items()},
+            "index_type": self.index_type,
         }
         atomic_write_bytes(folder / MANIFEST_FILE, json.dumps(manifest, sort_keys=True).encode())
         return manifest
@@ -208,7 +249,11 @@ class MemoryBank:
         )
         center = {b: np.asarray(c, np.float32) for b, c in manifest["center"].items()}
         scale = {b: np.asarray(c, np.float32) for b, c in manifest.get("scale", {}).items()}
-        return cls(items, uids, robots, center, manifest.get("keys", "frozen"), scale)
+        bank = cls(
+            items, uids, robots, center, manifest.get("keys", "frozen"), scale, manifest.get("index_type", "flat")
+        )
+        bank._saved = folder
+        return bank
 
 
 def diverse(res, item_groups: np.ndarray, k: int, per_episode: int):

@@ -15,12 +15,13 @@ from typing import Literal
 import numpy as np
 
 BLOCKS = ("visual", "language", "embodiment")  # order of the weights and of SearchResult.components
-IndexType = Literal["flat", "hnsw"]
+IndexType = Literal["flat", "hnsw", "ivfpq", "auto"]
 
 _ROUNDING = 2.0**-24  # unit roundoff of float32
 _RESCORE_CHUNK = 1 << 22  # float64 elements gathered per rescoring step (32 MiB)
 QUERY_CHUNK = 4096  # queries per search step, bounds the candidate and score buffers
 _BRUTE_CELLS = 1 << 26  # (queries x items) float32 scores per brute-force matmul (256 MiB)
+_SCAN_FLOATS = 1 << 24  # float32 item entries read per step of the row-chunked exact scan (64 MiB)
 
 
 @dataclass(frozen=True)
@@ -285,7 +286,13 @@ class ItemBank:
         k: int,
         q: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Exact top-k of queries ``q`` by one float32 matmul per query chunk and argpartition."""
+        """Exact top-k of queries ``q`` by one float32 matmul per query chunk and argpartition.
+
+        A bank whose vectors live on disk (a memory map) is scanned in row chunks read with plain file
+        reads instead (``brute_force_chunked``), so the scan holds one chunk in memory, not the bank.
+        """
+        if isinstance(self.X, np.memmap):
+            return self.brute_force_chunked(qw, qunit, ex, k, q)
         idx = np.empty((len(q), k), dtype=np.int64)
         sco = np.empty((len(q), k), dtype=np.float64)
         comp = np.empty((len(q), k, 3), dtype=np.float64)
@@ -319,6 +326,90 @@ class ItemBank:
                     raise AssertionError("brute force found fewer than k eligible items")
                 todo, depth = todo[~done], depth * 2
         return idx, sco, comp
+
+    def row_chunks(self, rows: int | None = None):
+        """(first row, (c, D) float32 rows) over the whole bank in storage order, ``rows`` per chunk.
+
+        A memory-mapped bank is read with ``readinto`` into one reused buffer (no mapping, so resident
+        memory stays one chunk whatever the bank's size); an in-memory one is sliced.
+        """
+        d = self.X.shape[1]
+        rows = rows or max(1, _SCAN_FLOATS // d)
+        if not isinstance(self.X, np.memmap):
+            for a in range(0, self.n, rows):
+                yield a, self.X[a : a + rows]
+            return
+        buf = np.empty((rows, d), dtype=np.float32)
+        with open(self.X.filename, "rb", buffering=0) as f:
+            f.seek(self.X.offset)
+            for a in range(0, self.n, rows):
+                c = min(rows, self.n - a)
+                view = memoryview(buf[:c]).cast("B")
+                got = 0
+                while got < view.nbytes:
+                    n = f.readinto(view[got:])
+                    if not n:
+                        raise OSError(f"{self.X.filename}: ends after {a + got // (4 * d)} of {self.n} rows")
+                    got += n
+                yield a, buf[:c]
+
+    def brute_force_chunked(
+        self, qw: np.ndarray, qunit: list[np.ndarray], ex: QueryExclusions, k: int, q: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``brute_force`` by one pass over row chunks of the bank per round: each chunk keeps its best
+        ``depth`` eligible rows per query and the score of its next one, the largest of which bounds
+        every row not kept; ``select`` finishes where that bound proves the top k complete, the rest
+        scan again with twice the depth. Exact, with the same tie order."""
+        idx = np.empty((len(q), k), dtype=np.int64)
+        sco = np.empty((len(q), k), dtype=np.float64)
+        comp = np.empty((len(q), k, 3), dtype=np.float64)
+        chunk = max(1, _SCAN_FLOATS // self.X.shape[1])
+        step = max(1, (_BRUTE_CELLS >> 2) // chunk)  # queries per scan: (step, chunk) scores of 64 MiB
+        for b in range(0, len(q), step):
+            todo = np.arange(b, min(len(q), b + step))
+            depth = int(next_pow2(2 * k)[()])
+            while todo.size:
+                qs = q[todo]
+                found_rows, found_scores = [], []
+                bound = np.full(todo.size, -np.inf, dtype=np.float32)
+                for a, x in self.row_chunks(chunk):
+                    c = len(x)
+                    s = qw[qs] @ x.T  # (A, c) float32
+                    if not ex.allowed[qs].all():
+                        s[~ex.allowed[qs][:, self.shard_of_row[a : a + c]]] = -np.inf
+                    if ex.groups is not None:
+                        s[self.groups[None, a : a + c] == ex.groups[qs][:, None]] = -np.inf
+                    kk = min(depth, c)
+                    if kk < c:
+                        part = np.argpartition(-s, kk, axis=1)[:, : kk + 1]
+                        nxt = np.take_along_axis(s, part[:, kk : kk + 1], 1)[:, 0]
+                        bound = np.maximum(bound, nxt)  # every row of the chunk not kept scores <= nxt
+                        part = part[:, :kk]
+                    else:
+                        part = np.broadcast_to(np.arange(c), s.shape)
+                    top = np.take_along_axis(s, part, 1)
+                    found_rows.append(np.where(np.isneginf(top), -1, part + a))
+                    found_scores.append(top)
+                rows, approx = np.concatenate(found_rows, 1), np.concatenate(found_scores, 1)
+                done, res = self.select(rows, approx, bound, k, qunit, qs)
+                if res is not None:
+                    idx[todo[done]], sco[todo[done]], comp[todo[done]] = res
+                if depth >= self.n and not done.all():  # cannot happen: eligibility was checked
+                    raise AssertionError("brute force found fewer than k eligible items")
+                todo, depth = todo[~done], depth * 2
+        return idx, sco, comp
+
+    def dot(self, rows: np.ndarray, qw: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """(A, W) float32 inner products of storage ``rows`` (A, W) (-1: none, scored -inf) with the
+        weighted queries ``q`` (A,), gathered from the stored vectors in steps."""
+        out = np.full(rows.shape, -np.inf, dtype=np.float32)
+        step = max(1, _RESCORE_CHUNK // max(1, rows.shape[1] * self.X.shape[1]))
+        for a in range(0, len(rows), step):
+            r = rows[a : a + step]
+            x = self.X[np.maximum(r, 0)]  # (a, W, D)
+            s = np.einsum("awd,ad->aw", x, qw[q[a : a + step]])
+            out[a : a + step] = np.where(r >= 0, s, -np.inf)
+        return out
 
 
 def search_result(idx: np.ndarray, sco: np.ndarray, comp: np.ndarray) -> SearchResult:

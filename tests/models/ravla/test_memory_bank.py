@@ -157,3 +157,36 @@ def test_one_item_per_episode(synthetic, bank):
     out, short = diverse(r0, g, 4, 1)  # only 3 episodes: completed with the best duplicate
     np.testing.assert_array_equal(out.indices, [[10, 12, 14, 11]])
     assert short.all()
+
+
+def test_an_approximate_index_serves_the_same_top_k_and_round_trips(tmp_path, synthetic, shared_bank):
+    """``index_type="ivfpq"`` (``RAVLAConfig.index_type``) on a small bank: the same top-k as the exact
+    index, with or without one item per episode; saved, the loaded bank serves from the saved index."""
+    from models.retrieval.index import WeightedCosineIndex
+
+    ivf = MemoryBank.build(shared_bank.items, keys="shared", index_type="ivfpq")
+    assert shared_bank.index_type == RAVLAConfig.index_type == "auto"
+    w = RetrievalWeights(1, 1, 1)
+    assert shared_bank.index(w).index_type == "flat"  # "auto" keeps small banks exact
+    assert ivf.index(w).index_type == "ivfpq" and ivf.index(w) is ivf.index(w)  # built once per weights
+    q = window_set(_tensors(synthetic, lambda s: s["split"] == "train"), 4, synthetic["features"], CFG)
+    for per_episode in (0, 1):
+        exact = shared_bank.search(q, w, k=3, per_episode=per_episode)
+        approx = ivf.search(q, w, k=3, per_episode=per_episode)
+        np.testing.assert_array_equal(approx.indices, exact.indices)
+        np.testing.assert_array_equal(approx.scores, exact.scores)
+
+    manifest = ivf.save(tmp_path / "mb", synthetic["splits"], w)
+    assert manifest["index_type"] == "ivfpq"
+    back = MemoryBank.load(tmp_path / "mb", None)
+    assert back.index_type == "ivfpq"
+    served = back.index(w)
+    assert served.index_type == "ivfpq" and isinstance(served._bank.X, np.memmap)  # the saved index, mapped
+    np.testing.assert_array_equal(back.retrieve(q, w, k=3)[0], shared_bank.retrieve(q, w, k=3)[0])
+    other = RetrievalWeights(1, 1, 0)  # weights it was not saved for: built from the items
+    assert not isinstance(back.index(other)._bank.X, np.memmap)
+    assert isinstance(WeightedCosineIndex.load(tmp_path / "mb" / "index"), WeightedCosineIndex)
+    with pytest.raises(ValueError, match=r"index_type must be one of \['flat', 'hnsw', 'ivfpq', 'auto'\]"):
+        MemoryBank.build(shared_bank.items, index_type="exact")
+    with pytest.raises(ValueError, match="index_type must be 'flat', 'hnsw', 'ivfpq' or 'auto'; got 'exact'"):
+        RAVLAConfig(index_type="exact")

@@ -312,7 +312,7 @@ def test_empty_bank_and_bad_inputs():
         WeightedCosineIndex(nan, groups=groups, robots=robots)
     with pytest.raises(ValueError, match=r"groups must be an integer array of shape \(30,\)"):
         WeightedCosineIndex(blocks, groups=groups.astype(float), robots=robots)
-    with pytest.raises(ValueError, match="index_type must be 'flat' or 'hnsw'"):
+    with pytest.raises(ValueError, match=r"index_type must be one of \['flat', 'hnsw', 'ivfpq', 'auto'\], got 'ivf'"):
         WeightedCosineIndex(blocks, groups=groups, robots=robots, index_type="ivf")
 
     index = WeightedCosineIndex(blocks, groups=groups, robots=robots)
