@@ -7,6 +7,14 @@ first) as a table and as JSON, and the total as a ratio of the 10-minute budget.
 
     uv run python benchmarks/demo_stages.py                 # small, the demo's default
     uv run python benchmarks/demo_stages.py --profile tiny  # a minute or two
+    uv run python benchmarks/demo_stages.py --compare small paper   # about an hour on 2 cores
+
+``--compare A B`` runs both demos one after the other in this one command and prints, stage by stage,
+the **per-episode ratio** (seconds per recorded episode of B) / (seconds per recorded episode of A):
+1.0 is linear in the number of episodes, below it better than linear. A stage is the generation, a
+step summed over the runs it appears in (the robot partitions' ``source_episodes`` steps add up), or
+the whole demo. Issue #22's goal: the whole demo <= 1.1 and every stage <= 1.2 (stages under
+``--min-seconds`` in both are listed but not judged: their ratio is noise).
 """
 
 from __future__ import annotations
@@ -25,12 +33,83 @@ from pipelines.app.demo import execute_demo
 BUDGET_S = 600.0  # the demo's budget: the whole graph within 10 minutes on 2 cores
 
 
+LINEAR_GOAL = {"whole demo": 1.1, "stage": 1.2}  # issue #22
+
+
+def stage_totals(report) -> tuple[dict[str, float], int]:
+    """(seconds by stage, recorded episodes) of a demo: ``whole demo``, ``generation`` and every step key summed
+    over the runs it ran in."""
+    totals = {"whole demo": report.total_seconds, "generation": report.generation_seconds}
+    for r in report.runs:
+        for key, sec in r.steps.items():
+            totals[key] = totals.get(key, 0.0) + sec
+    episodes = sum(r.assets.get("raw_recordings", {}).get("episodes", 0) for r in report.runs)
+    return totals, int(episodes)
+
+
+def per_episode_ratios(
+    a: dict[str, float], n_a: int, b: dict[str, float], n_b: int, min_seconds: float = 5.0
+) -> list[dict]:
+    """Per stage: seconds of each, their per-episode ratio (b / n_b) / (a / n_a), whether it is judged (at
+    least ``min_seconds`` in either) and whether it meets the goal. Stages of one demo only get no ratio."""
+    if n_a <= 0 or n_b <= 0:
+        raise ValueError(f"both demos need recorded episodes to compare per episode (got {n_a} and {n_b})")
+    rows = []
+    for stage in sorted(set(a) | set(b), key=lambda k: (k != "whole demo", -max(a.get(k, 0.0), b.get(k, 0.0)))):
+        sa, sb = a.get(stage), b.get(stage)
+        ratio = (sb / n_b) / (sa / n_a) if sa and sb else None
+        judged = ratio is not None and max(sa, sb) >= min_seconds
+        goal = LINEAR_GOAL["whole demo" if stage == "whole demo" else "stage"]
+        rows.append({"stage": stage, "a_s": sa, "b_s": sb, "ratio": ratio, "judged": judged,
+                     "ok": (ratio <= goal) if judged else None, "goal": goal})  # fmt: skip
+    return rows
+
+
+def compare(profiles: list[str], min_seconds: float, json_out: str | None) -> int:
+    setup_env()
+    load_before = os.getloadavg()
+    results = []
+    for prof in profiles:
+        tmp = Path(tempfile.mkdtemp(prefix=f"xembody_demo_bench_{prof}_"))
+        report = execute_demo(profile=prof, data_dir=str(tmp / "data"))
+        if not report.ok:
+            print(f"the {prof} demo failed: nothing to compare")
+            return 1
+        results.append(stage_totals(report))
+        totals, episodes = results[-1]
+        print(json.dumps({"profile": prof, "episodes": episodes, "seconds": totals}))  # kept if the next one dies
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+    (ta, na), (tb, nb) = results
+    rows = per_episode_ratios(ta, na, tb, nb, min_seconds)
+    a, b = profiles
+    print(f"\nper-episode ratio = ({b} s / {nb} episodes) / ({a} s / {na} episodes); 1.0 = linear")
+    print(f"{'stage':<56} {a + ' s':>10} {b + ' s':>10} {'ratio':>7}  verdict")
+    for r in rows:
+        cell = lambda v: f"{v:10.1f}" if v is not None else f"{'-':>10}"  # noqa: E731
+        ratio = f"{r['ratio']:7.2f}" if r["ratio"] is not None else f"{'-':>7}"
+        verdict = "" if not r["judged"] else ("ok" if r["ok"] else f"OVER {r['goal']}")
+        print(f"{r['stage']:<56} {cell(r['a_s'])} {cell(r['b_s'])} {ratio}  {verdict}")
+    bad = [r["stage"] for r in rows if r["judged"] and not r["ok"]]
+    print(f"load average before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f}")
+    print("every judged stage within its goal" if not bad else f"over the goal: {', '.join(bad)}")
+    doc = {"profiles": profiles, "episodes": [na, nb], "rows": rows, "load_avg_before": load_before}
+    if json_out:
+        Path(json_out).write_text(json.dumps(doc, indent=1) + "\n")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--profile", default="small", help="dataset profile (default small)")
+    ap.add_argument("--compare", nargs=2, metavar=("A", "B"), help="two profiles: per-episode ratio B / A by stage")
+    ap.add_argument("--min-seconds", type=float, default=5.0, help="stages shorter in both are not judged")
     ap.add_argument("--keep", action="store_true", help="keep the temporary data folder (its path is printed)")
     ap.add_argument("--json", default=None, help="also write the JSON here")
     args = ap.parse_args()
+    if args.compare:
+        return compare(list(args.compare), args.min_seconds, args.json)
     setup_env()
     tmp = Path(tempfile.mkdtemp(prefix="xembody_demo_bench_"))
     load_before = os.getloadavg()  # 2 cores: another job's load doubles every figure

@@ -1,6 +1,6 @@
 """Benchmark: the robot partitions of the recordings job (generation + ingestion) on a dask cluster vs one process.
 
-Run: ``uv run python benchmarks/distributed.py [--profile small] [--workers 2]``
+Run: ``uv run python benchmarks/distributed_run.py [--profile small] [--workers 2]``
 
 Three ways to materialize every robot partition of ``xembody_recordings`` (``raw_recordings`` then
 ``source_episodes``), each on its own fresh data folder, all in this one command:

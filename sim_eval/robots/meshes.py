@@ -14,10 +14,12 @@ import hashlib
 import os
 import tempfile
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-import trimesh
+
+if TYPE_CHECKING:  # imported where a mesh is converted: trimesh (scipy, networkx) costs ~2.7 s per process start
+    import trimesh
 
 Role = Literal["visual", "collision"]
 
@@ -44,6 +46,8 @@ def _sha256(path: Path) -> str:
 
 
 def _load_single_mesh(src: Path) -> trimesh.Trimesh:
+    import trimesh
+
     try:
         loaded = trimesh.load(str(src), force="mesh", process=True)
     except Exception as exc:  # trimesh raises many types; report the file
@@ -74,6 +78,8 @@ def convert_mesh(
     if role == "collision":
         mesh = mesh.convex_hull
     cache_dir.mkdir(parents=True, exist_ok=True)
+    import trimesh
+
     data = trimesh.exchange.obj.export_obj(mesh, include_normals=True, include_texture=False)
     fd, tmp = tempfile.mkstemp(dir=cache_dir, suffix=".tmp")
     with os.fdopen(fd, "w") as f:
