@@ -33,6 +33,10 @@ class PartMissingError(FileNotFoundError):
     """A part the union needs has no ingest report yet."""
 
 
+class PartStaleError(RuntimeError):
+    """A part was ingested from other files than its source folder holds now."""
+
+
 @dataclass(frozen=True)
 class Part:
     """One separately ingested part: ``name`` (``<robot>``, ``inbox/<key>`` or ``extra``), the folder that holds
@@ -112,6 +116,24 @@ def union_report(parts: Sequence[Part], root: Path) -> dict:
     out["episodes_kept"] = len(out["kept"])
     out["episodes_quarantined"] = len(out["quarantined"])
     return out
+
+
+def check_current(part: Part, current: Sequence[str | Path]) -> None:
+    """Raise ``PartStaleError`` when ``part`` was ingested from other files than ``current`` (the files its
+    source folder holds now, e.g. ``expand_sources([folder])``), compared by file name: a recording added to or
+    removed from a robot's folder after its ingestion. (A file rewritten under its name is Dagster's to see: the
+    part's upstream asset was materialized after it.)"""
+    had = {Path(i).name for i in part.report()["inputs"]}
+    now = {Path(c).name for c in current}
+    if had != now:
+        added, gone = sorted(now - had), sorted(had - now)
+        what = "; ".join(
+            f"{len(names)} {label}, e.g. {names[0]}" for names, label in ((added, "new"), (gone, "gone")) if names
+        )
+        raise PartStaleError(
+            f"part '{part.name}' ({part.folder}) was ingested from other files than its source holds now ({what}): "
+            f"materialize '{part.asset}' for it again"
+        )
 
 
 def conservation_problems(report: dict) -> list[str]:

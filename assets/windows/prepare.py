@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from assets.core.feature_keys import ACTION, EE_DELTA, EE_POSE, OBS_STATE
@@ -52,11 +51,15 @@ def load_episodes(dataset_dir: Path) -> list[EpisodeArrays]:
     cols = [c for c in LOADED_FEATURES if c in table.column_names]
     state_names = _column_names(dataset_dir, OBS_STATE)
     out = []
-    ep_col = table.column("episode_index")
+    # One sort of the rows by (episode, frame) and each column converted once, then a slice per episode: linear
+    # in the dataset's rows (a filter of the whole table per episode grew with episodes x rows; issue #22).
+    ep = table.column("episode_index").to_numpy()
+    order = np.lexsort((table.column("frame_index").to_numpy(), ep))
+    ep_sorted = ep[order]
+    full = {c: np.stack(table.column(c).to_numpy(zero_copy_only=False)).astype(float)[order] for c in cols}
     for idx in sorted(meta):
-        sub = table.filter(pc.equal(ep_col, idx))
-        order = np.argsort(sub.column("frame_index").to_numpy())
-        feats = {c: np.stack(sub.column(c).to_numpy(zero_copy_only=False))[order].astype(float) for c in cols}
+        lo, hi = np.searchsorted(ep_sorted, idx, "left"), np.searchsorted(ep_sorted, idx, "right")
+        feats = {c: full[c][lo:hi] for c in cols}
         m = meta[idx]
         out.append(
             EpisodeArrays(

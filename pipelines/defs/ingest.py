@@ -22,9 +22,9 @@ from dagster import (
 )
 from pydantic import Field
 
-from assets.episodes.catalog import EXTRA_PART, PARTS_DIR, Part, conservation_problems, union_report
+from assets.episodes.catalog import EXTRA_PART, PARTS_DIR, Part, check_current, conservation_problems, union_report
 from assets.episodes.inbox import accepted_recordings
-from assets.episodes.ingest import REPORT_FILE, IngestConfig, IngestReport, ingest
+from assets.episodes.ingest import REPORT_FILE, IngestConfig, IngestReport, expand_sources, ingest
 from assets.generator.build import generate_robot, robot_dir, verify_manifest
 from assets.windows.prepared import PreparedData
 from pipelines.defs.common import blocking_check, check_result
@@ -215,6 +215,9 @@ def synced_episodes(context: AssetExecutionContext, config: UnionConfig, project
         project.publish(f"synced/{EXTRA_PART}")
         context.log.info(f"extra sources: {len(rep.kept)} kept, {len(rep.quarantined)} quarantined")
     parts = union_parts(project, extra=bool(config.extra_sources))
+    for part in parts:
+        if part.asset == "source_episodes":  # a robot's recordings: ingested from what its folder holds now?
+            check_current(part, expand_sources([storage.pull("recordings", profile.name, part.name)]))
     union = union_report(parts, root)
     prepared = PreparedData(root)
     before = prepared.path(f"synced/{REPORT_FILE}")

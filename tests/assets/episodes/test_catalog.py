@@ -102,3 +102,14 @@ def test_parts_must_lie_under_the_root_and_have_distinct_names(tmp_path):
     b = _part(tmp_path, "b", "ur5", ["e1"])
     with pytest.raises(ValueError, match="parts named twice: b"):
         union_report([b, b], tmp_path)
+
+
+def test_a_part_ingested_from_other_files_than_its_folder_holds_is_stale(tmp_path):
+    from assets.episodes.catalog import PartStaleError, check_current
+
+    a = _part(tmp_path, "ur5", "ur5", ["e0", "e1"])
+    check_current(a, [tmp_path / "elsewhere" / "e1.mcap", "e0.mcap"])  # the same names: current, wherever they are
+    with pytest.raises(PartStaleError, match=r"1 new, e.g. e2.mcap\): materialize 'source_episodes' for it again"):
+        check_current(a, ["e0.mcap", "e1.mcap", "e2.mcap"])
+    with pytest.raises(PartStaleError, match=r"1 gone, e.g. e1.mcap"):
+        check_current(a, ["e0.mcap"])
