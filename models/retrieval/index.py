@@ -1,99 +1,8 @@
-"""Nearest-neighbour index behind the retrieval-VLA memory bank: weighted three-block cosine top-k.
-
-The retrieval score of memory item i for a query (issue #10) is
-
-    S_i = alpha cos(v, v_i) + beta cos(q, q_i) + gamma cos(b, b_i)
-
-over visual (v), language (q) and embodiment (b) features. Every block is unit-normalized on the way
-in, so S_i is one inner product: the item's concatenation ``[v^_i; q^_i; b^_i]`` against the query's
-``[alpha v^; beta q^; gamma b^]``. The weights sit on the query side (the symmetric split
-``sqrt(alpha) v^`` on both sides gives the same product), so the stored vectors do not depend on
-them; a zero weight zeroes its query block, which then adds exactly 0 to every score.
-
-How a search runs:
-
-* Items are stored sorted by robot, so each robot's items form one contiguous shard. Robot
-  exclusion is structural: a query only searches the shards of robots it may retrieve from (a
-  ``faiss.IDSelectorRange`` over the flat index, which faiss scans as a sub-range with BLAS; one
-  HNSW graph per shard for ``index_type="hnsw"``), so excluding the query's own robot, whose items
-  are usually the most similar ones, costs nothing extra.
-* Items of the query's own episode (group) are removed after the search, which therefore fetches
-  ``k`` + the size of that episode in the searched shards + a margin, rounded up to a power of two.
-* Candidates are rescored from the stored float32 vectors with the same operations for every
-  (query, item) pair, whichever search fetched it (float32 products, numpy's pairwise sum per
-  block), which gives the per-block cosines and makes ties deterministic: equal vectors get
-  bit-equal scores, and equal scores are ordered by the lower item index. The
-  search widens (doubling the fetch) until no item left unfetched can reach the k-th score within
-  the float32 rounding bound of the candidate scores, so ties across the fetch boundary are
-  resolved the same way as inside it, and ``index_type="flat"`` equals ``brute_force_search``
-  index for index and bit for bit.
-* Fewer than ``k`` eligible items for a query raise ``ValueError`` naming how many there are (no
-  padding); an empty bank raises ``ValueError("memory bank is empty ...")`` when it is built.
-
-``index_type="flat"`` (``faiss.IndexFlatIP``, exact) is the default. ``benchmarks/retrieval_index.py``
-(1280 + 384 + 64 dims, top-5, own episode excluded, 2 shared cores) measured it at 0.3 / 1.2-1.7 /
-6-10 ms per query in batches of 256 for 1k / 10k / 100k items: the same BLAS work as numpy brute
-force (0.7-1.8x of a bare numpy matmul + argpartition, within the machine's noise), exact, with no
-build cost. The banks here are 10-50k windows (the small profile has 12.8k windows, 8.9k in train),
-where that is a few ms per query and exact retrieval keeps policy runs reproducible.
-``"hnsw"`` (``faiss.IndexHNSWFlat``, M=16, efConstruction=40, efSearch=128, one graph per robot) is
-for larger banks: at 100k items 2.8 ms per query batched and 7 ms single (3.7x and 10x numpy),
-recall@5 0.998 on structured synthetic data, after a 25 s build. Filtering the own robot through a
-global graph (an IDSelector) would make the search walk the excluded neighbourhood; one graph per
-robot avoids that. For a single query faiss's flat scan (no BLAS below 20 queries) is no faster
-than numpy's matrix-vector product.
-
-``"ivfpq"`` (``faiss.IndexIVFPQ``) is for banks of 100k items and more; ``"auto"`` picks it from
-``AUTO_APPROX_ITEMS`` = 100k items on and ``"flat"`` below (``resolve_index_type``).
-
-* Build (``IVFPQParams``): one set of inverted lists over all robots, nlist = 2^round(log2 sqrt N)
-  (1,024 at 1M items), trained on ``train_items`` = 65,536 rows drawn uniformly (seeded). The
-  centroids are L2 k-means means: faiss's IVF trains unit centroids for inner product, far from
-  items of norm up to sqrt 3, which would leave PQ large residuals. Residual PQ, 8 bits per
-  sub-vector of 8 dims; each block is zero-padded to whole sub-vectors, and the visual block is
-  spread over at least ``visual_subs`` = 16 (1-2 dims each for the 28-d scene key): within one
-  instruction and robot it is what tells items apart, and with its 4 natural sub-vectors recall@5
-  at 1M items was 0.900 (rerank 256) instead of 1.000.
-* Search: the weighted query against the centroids scores each list; lists with no item of a robot
-  the query may retrieve from are closed (robot exclusion stays structural: no probe is spent on
-  the own robot's lists), the best ``nprobe`` = 32 open lists are scanned (``search_preassigned``),
-  the best ``rerank`` = 256 candidates by PQ score (plus the own episode's size, whose items come
-  first) are kept, ineligible ones (own episode, an excluded robot's item in a mixed list) dropped,
-  and the rest rescored from the stored float32 vectors as above. What it returns therefore has
-  exact scores and components, in exact order, ties by item index; only which items become
-  candidates is approximate. A query left with fewer than k eligible candidates searches again
-  with twice the lists and candidates, and by exact brute force once every open list is scanned.
-* Memory: the index holds the PQ codes (71 B per item with the shared keys, 71 MB at 1M), ids and
-  centroids. The float32 vectors live in a ``.npy`` beside it, memory-mapped (page cache, shared
-  and reclaimable, not the process's own memory), of which a search reads only its candidates'
-  rows; ``brute_force_search`` on such a bank scans it in 64 MiB row chunks read with plain file
-  reads.
-* ``WeightedCosineIndex.from_chunks`` builds any type from a stream of chunks in flat memory: it
-  appends each chunk to one file per robot, copies them sorted into the ``.npy`` (sampling the
-  training rows on the way), trains, and fills the index chunk by chunk; the result equals the
-  constructor's for the same items.
-
-``benchmarks/retrieval_index.py --streaming`` (the policy's shared keys, 28 + 384 + 54 dims; a
-structured synthetic bank of 7 robots x 30 instructions, episodes of 50 windows; top-5, own
-episode excluded; 2 cores shared with another job, load average 1.5-8) measured at 10k / 100k /
-1M items, ratios to the streamed exact scan in the same process: ``ivfpq`` with the defaults
-0.95 / 1.3 / 2.0 ms per single query (7.5 / 36 / 208x exact; 1.9-2.2 ms at 1M over four runs)
-and 0.28 / 0.57 / 1.3-1.5 ms per query in batches of 256 (the batch figure is the one the other
-job hits hardest: 5.4 ms at 100k and 14 ms at 1M in runs under load 7), recall@5 1.000 / 1.000 / 1.000, and
-1.000 / 1.000 / 0.998 with the own robot excluded too; build 10 / 17 / 51-100 s, peak resident
-memory +70 / +475 / +528-595 MiB over the process's 86-157 MiB: one 50k-item chunk and the
-65k-row training sample, the same at every size from 65k items on, plus what grows with N, the
-codes and ids (~100 MB at 1M). The exact scan at 1M: 27-30 ms per query batched, 386-428 ms
-single. ``nprobe`` 16 / ``rerank`` 128 gives 1.000 / 0.998 at 1.4 ms, 8 / 64 0.999 / 0.965 at
-1.0 ms. HNSW (per robot, M 16, efSearch 128) at 1M: recall@5 0.839 (0.787 cross-robot) at 3.1 ms
-single after a 167 s build at +3.8 GB (the vectors twice, graph storage and the rescoring copy);
-at 100k 2.3 ms and 0.998. So ivfpq is the large-bank type, and ``"auto"`` switches to it at 100k:
-exact flat search costs 4.2 / 8.4 / 14 / 26 ms per single query at 25k / 50k / 100k / 200k items
-of these dims, so every bank of today's profiles (10-50k items) stays exact and under 10 ms.
-With the 1280-d frozen image keys (``--keys frozen``, 1280 + 384 + 54 dims) at 100k: 215 B of
-codes per item, 2.3 ms single at recall@5 1.000 (1.000 cross-robot), but +2.0 GB peak build memory
-(chunk and sample are 3.7x wider) and a 6.9 GB vectors file at 1M, which needs to stay in the page
-cache for the rescoring reads to be fast.
+"""Nearest-neighbour index behind the retrieval-VLA memory bank: S_i = alpha cos(v) + beta cos(q) + gamma cos(b)
+top-k as one inner product, robots as contiguous shards (exclusion is structural), the own episode dropped after
+the search, every candidate rescored exactly (scores, per-block cosines, ties by lower index). ``index_type``
+"flat" (exact), "hnsw", "ivfpq" (PQ codes, candidates re-ranked from memory-mapped vectors) or "auto" (flat below
+``AUTO_APPROX_ITEMS``); ``from_chunks`` builds in flat memory. The design and measurements: docs/retrieval_index.md.
 """
 
 from __future__ import annotations
@@ -103,12 +12,25 @@ import secrets
 import shutil
 import zipfile
 from collections.abc import Iterable, Mapping, Set
-from dataclasses import astuple, dataclass, replace
+from dataclasses import astuple, replace
 from pathlib import Path
 
 import faiss
 import numpy as np
 
+from models.retrieval.build import (
+    ADD_ROWS,
+    AUTO_APPROX_ITEMS,
+    IVFPQParams,
+    append_by_robot,
+    auto_nlist,
+    flat_view,
+    pad_columns,
+    resolve_index_type,
+    sample_rows,
+    write_npy,
+    write_sorted,
+)
 from models.retrieval.scoring import (
     BLOCKS,
     QUERY_CHUNK,
@@ -117,8 +39,6 @@ from models.retrieval.scoring import (
     QueryExclusions,
     RetrievalWeights,
     SearchResult,
-    _read_blocks,
-    _read_ids,
     brute_force_search,
     check_k,
     next_pow2,
@@ -127,9 +47,7 @@ from models.retrieval.scoring import (
 
 _FORMAT_VERSION = 2  # 2: adds index_type "ivfpq" (ivfpq_params, a vectors file); version 1 files still load
 _META_FILE = "meta.npz"
-INDEX_TYPES = ("flat", "hnsw", "ivfpq", "auto")
-AUTO_APPROX_ITEMS = 100_000  # index_type="auto": "flat" below this many items, "ivfpq" from it on
-_ADD_ROWS = 1 << 16  # rows per step when a faiss index is filled
+
 
 __all__ = [
     "AUTO_APPROX_ITEMS",
@@ -142,48 +60,6 @@ __all__ = [
     "brute_force_search",
     "resolve_index_type",
 ]
-
-
-def resolve_index_type(index_type: str, n_items: int) -> str:
-    """The index type a bank of ``n_items`` gets: ``"auto"`` is ``"flat"`` (exact) below
-    ``AUTO_APPROX_ITEMS`` items and ``"ivfpq"`` from there on; the others are themselves."""
-    if index_type not in INDEX_TYPES:
-        raise ValueError(f"index_type must be one of {list(INDEX_TYPES)}, got {index_type!r}")
-    if index_type == "auto":
-        return "ivfpq" if n_items >= AUTO_APPROX_ITEMS else "flat"
-    return index_type
-
-
-@dataclass(frozen=True)
-class IVFPQParams:
-    """Build and search settings of ``index_type="ivfpq"``.
-
-    ``nlist``, ``dsub``, ``visual_subs``, ``nbits``, ``train_items``, ``niter`` and ``seed`` fix the
-    index when it is built (``nlist`` and ``nbits`` as resolved are what a built index reports);
-    ``nprobe`` and ``rerank`` only steer searches (``WeightedCosineIndex.set_search``).
-    """
-
-    nlist: int = 0  # inverted lists; 0: 2^round(log2 sqrt N), at most N / 39 (faiss's floor per centroid)
-    dsub: int = 8  # dimensions per PQ sub-vector; each block is zero-padded to a multiple of it
-    visual_subs: int = 16  # at least this many sub-vectors for the visual block, each of ceil(d_v / this) dims
-    nbits: int = 8  # bits per sub-vector code (fewer when the training sample is smaller than 2^nbits)
-    nprobe: int = 32  # inverted lists scanned per query (widened when a query runs short)
-    rerank: int = 256  # eligible candidates per query rescored exactly from the float32 vectors (at least 2k, 8 + k)
-    train_items: int = 65_536  # rows sampled (seeded, uniformly over the bank) to train k-means and PQ
-    niter: int = 10  # k-means iterations of the coarse quantizer
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name, low in (
-            ("nlist", 0), ("dsub", 1), ("visual_subs", 1), ("nbits", 1), ("nprobe", 1), ("rerank", 1), ("train_items", 1)
-        ):  # fmt: skip
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"IVFPQParams.{name} must be an integer >= {low}, got {value!r}")
-        if self.nbits > 8:
-            raise ValueError(f"IVFPQParams.nbits must be at most 8, got {self.nbits}")
-        if isinstance(self.niter, bool) or not isinstance(self.niter, (int, np.integer)) or self.niter < 1:
-            raise ValueError(f"IVFPQParams.niter must be an integer >= 1, got {self.niter!r}")
 
 
 class WeightedCosineIndex:
@@ -223,7 +99,7 @@ class WeightedCosineIndex:
         bank = ItemBank.build(blocks, weights or RetrievalWeights(), groups, robots)
         self._setup(resolve_index_type(index_type, bank.n), (hnsw_m, hnsw_ef_construction, hnsw_ef_search), ivfpq)
         self._bank = bank
-        self._fill(bank.X[_sample_rows(bank.n, self.ivfpq)] if self.index_type == "ivfpq" else None)
+        self._fill(bank.X[sample_rows(bank.n, self.ivfpq)] if self.index_type == "ivfpq" else None)
 
     def _setup(self, index_type: str, hnsw_params, ivfpq: IVFPQParams | None) -> None:
         if ivfpq is not None and not isinstance(ivfpq, IVFPQParams):
@@ -238,10 +114,10 @@ class WeightedCosineIndex:
         dim = bank.X.shape[1]
         if self.index_type == "flat":
             flat = faiss.IndexFlatIP(dim)
-            for _, x in bank.row_chunks(_ADD_ROWS):
+            for _, x in bank.row_chunks(ADD_ROWS):
                 flat.add(x)
             self._faiss = [flat]
-            bank.X = _flat_view(flat)  # the index's own storage: one copy of the bank in memory
+            bank.X = flat_view(flat)  # the index's own storage: one copy of the bank in memory
         elif self.index_type == "hnsw":
             self._faiss = []
             for _ in range(len(bank.shard_robots)):
@@ -249,7 +125,7 @@ class WeightedCosineIndex:
                 h.hnsw.efConstruction = self.hnsw_params[1]
                 self._faiss.append(h)
             if isinstance(bank.X, np.memmap):  # streamed: each chunk's rows go to their shards' graphs
-                for a, x in bank.row_chunks(_ADD_ROWS):
+                for a, x in bank.row_chunks(ADD_ROWS):
                     for r in range(len(bank.shard_robots)):
                         lo, hi = max(a, bank.offsets[r]), min(a + len(x), bank.offsets[r + 1])
                         if lo < hi:
@@ -259,7 +135,7 @@ class WeightedCosineIndex:
                     h.add(bank.X[bank.offsets[r] : bank.offsets[r + 1]])
         else:
             self._train_ivfpq(sample)
-            for _, x in bank.row_chunks(_ADD_ROWS):
+            for _, x in bank.row_chunks(ADD_ROWS):
                 self._faiss[0].add(self._pad(x))
             self._ivf_tables()
 
@@ -268,9 +144,9 @@ class WeightedCosineIndex:
     def _train_ivfpq(self, sample: np.ndarray) -> None:
         """k-means (L2, mean centroids) and residual PQ on the sample rows, zero-padded per block."""
         p = self.ivfpq
-        self._cols, self._dpad = _pad_columns(self._bank.dims, p.dsub, p.visual_subs)
+        self._cols, self._dpad = pad_columns(self._bank.dims, p.dsub, p.visual_subs)
         xs = self._pad(np.asarray(sample, dtype=np.float32))
-        nlist = p.nlist or _auto_nlist(self._bank.n)
+        nlist = p.nlist or auto_nlist(self._bank.n)
         nlist = max(1, min(nlist, len(xs)))
         nbits = max(1, min(p.nbits, int(np.log2(len(xs)))))
         # faiss's IVF trains spherical (unit) centroids for inner product; item vectors have norm up to
@@ -300,7 +176,7 @@ class WeightedCosineIndex:
         """Centroids (nlist, D') and which robot shards each inverted list holds items of (nlist, R)."""
         ivf = faiss.downcast_index(self._faiss[0])
         bank = self._bank
-        self._cols, self._dpad = _pad_columns(bank.dims, self.ivfpq.dsub, self.ivfpq.visual_subs)
+        self._cols, self._dpad = pad_columns(bank.dims, self.ivfpq.dsub, self.ivfpq.visual_subs)
         self._centroids = ivf.quantizer.reconstruct_n(0, ivf.nlist)
         lists = np.zeros((ivf.nlist, len(bank.shard_robots)), dtype=bool)
         inv = ivf.invlists
@@ -537,7 +413,7 @@ class WeightedCosineIndex:
             names = [f"shard-{token}-{r:04d}.faiss" for r in range(len(self._faiss))]
         else:
             names = [f"ivfpq-{token}.faiss", f"vectors-{token}.npy"]
-            _write_npy(path / names[1], (self._bank.n, self._bank.X.shape[1]), self._bank.row_chunks())
+            write_npy(path / names[1], (self._bank.n, self._bank.X.shape[1]), self._bank.row_chunks())
         for name, index in zip(names, self._faiss):
             tmp = path / f".{name}.tmp"
             faiss.write_index(index, str(tmp))
@@ -622,16 +498,16 @@ class WeightedCosineIndex:
         sizes = np.unique(robots, return_counts=True)[1]  # shard sizes, robots in ascending order
         expect = [int(s) for s in sizes] if index_type == "hnsw" else [n]
         got = [int(ix.ntotal) for ix in indexes]
-        dim = _pad_columns(dims, ivfpq.dsub, ivfpq.visual_subs)[1] if index_type == "ivfpq" else sum(dims)
+        dim = pad_columns(dims, ivfpq.dsub, ivfpq.visual_subs)[1] if index_type == "ivfpq" else sum(dims)
         if got != expect or any(ix.d != dim for ix in indexes):
             raise ValueError(
                 f"{path}: faiss files hold {got} items of dimension {[ix.d for ix in indexes]}, "
                 f"{meta_path} expects {expect} of dimension {dim}"
             )
         if index_type == "flat":
-            X = _flat_view(indexes[0])
+            X = flat_view(indexes[0])
         elif index_type == "hnsw":
-            X = np.concatenate([_flat_view(faiss.downcast_index(ix.storage)) for ix in indexes], axis=0)
+            X = np.concatenate([flat_view(faiss.downcast_index(ix.storage)) for ix in indexes], axis=0)
         else:
             vec = path / files[1]
             try:
@@ -690,14 +566,14 @@ class WeightedCosineIndex:
         work.mkdir()
         vec_name = f"vectors-{token}.npy"
         try:
-            dims, item_ids, item_groups = _append_by_robot(chunks, work)
+            dims, item_ids, item_groups = append_by_robot(chunks, work)
             n = sum(sum(len(a) for a in arrays) for arrays, _ in item_ids.values())
             if n == 0:
                 raise ValueError("memory bank is empty: the chunks hold 0 items")
             self = cls.__new__(cls)
             self._setup(resolve_index_type(index_type, n), (hnsw_m, hnsw_ef_construction, hnsw_ef_search), ivfpq)
-            ids, groups, robots, sample = _write_sorted(
-                work, path / vec_name, dims, item_ids, item_groups, _sample_rows(n, self.ivfpq)
+            ids, groups, robots, sample = write_sorted(
+                work, path / vec_name, dims, item_ids, item_groups, sample_rows(n, self.ivfpq)
             )
             X = np.load(path / vec_name, mmap_mode="r")
             self._bank = ItemBank(X, dims, weights, ids, groups, robots)
@@ -705,7 +581,7 @@ class WeightedCosineIndex:
             if self.index_type != "ivfpq":
                 self.save(path)  # the faiss storage holds the vectors; the file goes (save removes it)
                 if self.index_type == "hnsw":  # as load has it: the graphs' storage, concatenated
-                    storages = [_flat_view(faiss.downcast_index(ix.storage)) for ix in self._faiss]
+                    storages = [flat_view(faiss.downcast_index(ix.storage)) for ix in self._faiss]
                     self._bank.X = np.concatenate(storages, axis=0)
                 (path / vec_name).unlink(missing_ok=True)
                 return self
@@ -721,136 +597,3 @@ class WeightedCosineIndex:
         finally:
             shutil.rmtree(work, ignore_errors=True)
         return cls.load(path)
-
-
-def _auto_nlist(n: int) -> int:
-    """2^round(log2 sqrt n), at most n / 39 (faiss's minimum of training points per centroid), at least 1."""
-    nlist = 1 << int(round(0.5 * np.log2(max(n, 1))))
-    while nlist > 1 and n / nlist < 39:
-        nlist //= 2
-    return nlist
-
-
-def _sample_rows(n: int, p: IVFPQParams) -> np.ndarray:
-    """The storage rows ivfpq trains on: all of them, or ``train_items`` drawn uniformly (seeded), sorted."""
-    if n <= p.train_items:
-        return np.arange(n)
-    return np.sort(np.random.default_rng(p.seed).choice(n, size=p.train_items, replace=False))
-
-
-def _pad_columns(dims: tuple[int, ...], dsub: int, visual_subs: int) -> tuple[np.ndarray, int]:
-    """Columns of the zero-padded layout that the stored columns go to, and its width.
-
-    Each block fills whole sub-vectors of ``dsub`` columns (no PQ sub-vector mixes two blocks); the
-    visual block (within one instruction and robot, the one that tells items apart) is spread over at
-    least ``visual_subs`` of them, a few real columns each and zeros in the rest, so PQ spends
-    more of its code on it: with the shared keys' 28-d scene key, 16 sub-vectors of 1-2 dims instead of 4 of 8.
-    """
-    cols, at = [], 0
-    for b, d in enumerate(dims):
-        subs = -(-d // dsub)
-        if b == 0 and subs < visual_subs:
-            for piece in np.array_split(np.arange(d), min(d, visual_subs)):
-                cols.append(at + np.arange(len(piece)))
-                at += dsub
-        else:
-            cols.append(np.arange(at, at + d))
-            at += subs * dsub
-    return np.concatenate(cols), at
-
-
-def _write_npy(path: Path, shape: tuple[int, int], chunks: Iterable[tuple[int, np.ndarray]]) -> None:
-    """A float32 ``.npy`` of ``shape`` written from (first row, rows) chunks, through a temporary file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        np.lib.format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False, "shape": shape})
-        for _, x in chunks:
-            f.write(np.ascontiguousarray(x, dtype=np.float32).tobytes())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _append_by_robot(chunks, work: Path):
-    """Normalize each chunk and append its rows to one raw float32 file per robot under ``work``;
-    (dims, {robot: [item indices]}, {robot: [groups]})."""
-    files: dict[int, object] = {}
-    item_ids: dict[int, list[np.ndarray]] = {}
-    item_groups: dict[int, list[np.ndarray]] = {}
-    dims, n = None, 0
-    try:
-        for c, chunk in enumerate(chunks):
-            if not isinstance(chunk, tuple) or len(chunk) != 3:
-                raise ValueError(f"chunk {c} must be a (blocks, groups, robots) tuple, got {type(chunk).__name__}")
-            blocks, groups, robots = chunk
-            unit = _read_blocks(blocks, f"chunk {c} blocks", dims)
-            dims = tuple(int(u.shape[1]) for u in unit)
-            m = unit[0].shape[0]
-            groups = _read_ids(groups, f"chunk {c} groups", m)
-            robots = _read_ids(robots, f"chunk {c} robots", m)
-            x = np.concatenate(unit, axis=1)
-            for r in np.unique(robots).tolist():
-                sel = np.flatnonzero(robots == r)
-                if r not in files:
-                    files[r] = open(work / f"robot-{len(files)}.f32", "wb")
-                    item_ids[r], item_groups[r] = [], []
-                files[r].write(x[sel].tobytes())
-                item_ids[r].append(n + sel)
-                item_groups[r].append(groups[sel])
-            n += m
-    finally:
-        for f in files.values():
-            f.close()
-    if dims is None:
-        raise ValueError("memory bank is empty: the chunks hold 0 items")
-    order = {r: i for i, r in enumerate(files)}  # file of each robot
-    return dims, {r: (item_ids[r], order[r]) for r in item_ids}, item_groups
-
-
-def _write_sorted(work: Path, out: Path, dims, item_ids, item_groups, sample_rows: np.ndarray):
-    """Copy the robot files into ``out`` in storage order (robot, group, item index); returns storage
-    ids, groups, robots and the rows at ``sample_rows`` (storage positions)."""
-    d = sum(dims)
-    ids, groups, robots, perms = [], [], [], []
-    for r in sorted(item_ids):
-        rid = np.concatenate(item_ids[r][0])
-        rg = np.concatenate(item_groups[r])
-        perm = np.lexsort((rid, rg))  # within a robot: by group, then item index
-        ids.append(rid[perm])
-        groups.append(rg[perm])
-        robots.append(np.full(len(rid), r, dtype=np.int64))
-        perms.append((item_ids[r][1], perm))
-    n = sum(len(a) for a in ids)
-    sample = np.empty((len(sample_rows), d), dtype=np.float32)
-
-    def rows():
-        at = 0
-        buf = np.empty((_ADD_ROWS, d), dtype=np.float32)
-        for file_no, perm in perms:
-            fd = os.open(work / f"robot-{file_no}.f32", os.O_RDONLY)
-            try:
-                for a in range(0, len(perm), _ADD_ROWS):
-                    p = perm[a : a + _ADD_ROWS]
-                    cut = np.flatnonzero(np.diff(p) != 1) + 1  # runs of consecutive rows: one read each
-                    for s, e in zip(np.r_[0, cut], np.r_[cut, len(p)]):
-                        view = memoryview(buf[s:e]).cast("B")
-                        if os.preadv(fd, [view], int(p[s]) * d * 4) != view.nbytes:
-                            raise OSError(f"{work / f'robot-{file_no}.f32'} is shorter than expected")
-                    x = buf[: len(p)]
-                    hit = (sample_rows >= at) & (sample_rows < at + len(p))
-                    sample[hit] = x[sample_rows[hit] - at]
-                    yield at, x
-                    at += len(p)
-            finally:
-                os.close(fd)
-            os.unlink(work / f"robot-{file_no}.f32")
-
-    _write_npy(out, (n, d), rows())
-    return np.concatenate(ids), np.concatenate(groups), np.concatenate(robots), sample
-
-
-def _flat_view(index: faiss.IndexFlat) -> np.ndarray:
-    """Read-only (ntotal, d) numpy view of a flat index's vectors (no copy; valid while the index lives)."""
-    view = faiss.rev_swig_ptr(index.get_xb(), index.ntotal * index.d).reshape(index.ntotal, index.d)
-    view.flags.writeable = False
-    return view

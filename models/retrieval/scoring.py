@@ -63,7 +63,7 @@ def _unit_rows(a: np.ndarray) -> np.ndarray:
     return a / np.where(norms > 0, norms, np.float32(1.0))
 
 
-def _read_blocks(blocks: Mapping[str, np.ndarray], what: str, dims: tuple[int, ...] | None = None) -> list[np.ndarray]:
+def read_blocks(blocks: Mapping[str, np.ndarray], what: str, dims: tuple[int, ...] | None = None) -> list[np.ndarray]:
     """The three feature blocks of ``what`` as unit-row float32 arrays, checked for names and shapes."""
     if not isinstance(blocks, Mapping) or set(blocks) != set(BLOCKS):
         got = sorted(blocks) if isinstance(blocks, Mapping) else type(blocks).__name__
@@ -88,7 +88,7 @@ def _read_blocks(blocks: Mapping[str, np.ndarray], what: str, dims: tuple[int, .
     return out
 
 
-def _read_ids(a: np.ndarray, name: str, n: int) -> np.ndarray:
+def read_ids(a: np.ndarray, name: str, n: int) -> np.ndarray:
     """An (n,) integer array as int64."""
     a = np.asarray(a)
     if a.shape != (n,) or not np.issubdtype(a.dtype, np.integer):
@@ -148,12 +148,12 @@ class ItemBank:
         """Normalize and concatenate the blocks, store them sorted by (robot, group, index)."""
         if not isinstance(weights, RetrievalWeights):
             raise TypeError(f"weights must be a RetrievalWeights, got {type(weights).__name__}")
-        unit = _read_blocks(blocks, "blocks")
+        unit = read_blocks(blocks, "blocks")
         n = unit[0].shape[0]
         if n == 0:
             raise ValueError("memory bank is empty: blocks have 0 items")
-        groups = _read_ids(groups, "groups", n)
-        robots = _read_ids(robots, "robots", n)
+        groups = read_ids(groups, "groups", n)
+        robots = read_ids(robots, "robots", n)
         perm = np.lexsort((np.arange(n), groups, robots))
         X = np.concatenate([u[perm] for u in unit], axis=1)
         dims = tuple(int(u.shape[1]) for u in unit)
@@ -163,7 +163,7 @@ class ItemBank:
 
     def queries(self, queries: Mapping[str, np.ndarray]) -> tuple[np.ndarray, list[np.ndarray]]:
         """Weighted query concatenation (Q, D) and the unit query blocks (Q, d_b), float32."""
-        unit = _read_blocks(queries, "queries", self.dims)
+        unit = read_blocks(queries, "queries", self.dims)
         qw = np.concatenate([np.float32(w) * u for w, u in zip(self.w, unit)], axis=1)
         return np.ascontiguousarray(qw), unit
 
@@ -175,7 +175,7 @@ class ItemBank:
         if exclude_robots is None:
             allowed = np.ones((n_queries, n_shards), dtype=bool)
         elif isinstance(exclude_robots, np.ndarray):
-            per_query = _read_ids(exclude_robots, "exclude_robots", n_queries)
+            per_query = read_ids(exclude_robots, "exclude_robots", n_queries)
             allowed = self.shard_robots[None, :] != per_query[:, None]
         elif isinstance(exclude_robots, Set):
             banned = np.array(sorted(int(r) for r in exclude_robots), dtype=np.int64)
@@ -189,7 +189,7 @@ class ItemBank:
         own_by_shard = np.zeros((n_queries, n_shards), dtype=np.int64)
         groups = None
         if exclude_groups is not None:
-            groups = _read_ids(exclude_groups, "exclude_groups", n_queries)
+            groups = read_ids(exclude_groups, "exclude_groups", n_queries)
             for r in range(n_shards):  # rows of a shard are sorted by group
                 g = self.groups[self.offsets[r] : self.offsets[r + 1]]
                 own_by_shard[:, r] = np.searchsorted(g, groups, "right") - np.searchsorted(g, groups, "left")

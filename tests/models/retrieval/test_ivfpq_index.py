@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import models.retrieval.index as index_module
+import models.retrieval.build as build_module
 import models.retrieval.scoring as scoring
 from models.retrieval.index import (
     AUTO_APPROX_ITEMS,
@@ -188,7 +188,7 @@ def test_auto_switches_at_the_item_count(monkeypatch):
     assert resolve_index_type("auto", AUTO_APPROX_ITEMS) == "ivfpq"
     assert resolve_index_type("flat", 10**7) == "flat" and resolve_index_type("ivfpq", 1) == "ivfpq"
     blocks, groups, robots = structured_bank(400)
-    monkeypatch.setattr(index_module, "AUTO_APPROX_ITEMS", 400)
+    monkeypatch.setattr(build_module, "AUTO_APPROX_ITEMS", 400)
     assert (
         WeightedCosineIndex(blocks, groups=groups, robots=robots, index_type="auto", ivfpq=FAST).index_type == "ivfpq"
     )
