@@ -130,6 +130,19 @@ def _ingest_metadata(rep: IngestReport, report_path: Path) -> dict:
     }
 
 
+def _conservation_verdict(rep: dict, **extra) -> AssetCheckResult:
+    """The blocking verdict of a part's or the union's report: passes when ``conservation_problems`` finds none."""
+    problems = conservation_problems(rep)
+    return check_result(
+        not problems,
+        inputs=rep["episodes_in"],
+        kept=len(rep["kept"]),
+        quarantined=len(rep["quarantined"]),
+        **extra,
+        problems=problems[:20],
+    )
+
+
 def _part_rel(robot: str) -> str:
     return f"synced/{PARTS_DIR}/{robot}"
 
@@ -167,14 +180,7 @@ def source_conservation(context, project: ProjectResource) -> AssetCheckResult:
     if robot not in profile.robots:
         return check_result(True, inputs=0)
     rep = Part(robot, project.storage.path("prepared", profile.name, *_part_rel(robot).split("/"))).report()
-    problems = conservation_problems(rep)
-    return check_result(
-        not problems,
-        inputs=rep["episodes_in"],
-        kept=len(rep["kept"]),
-        quarantined=len(rep["quarantined"]),
-        problems=problems[:20],
-    )
+    return _conservation_verdict(rep)
 
 
 def union_parts(project: ProjectResource, extra: bool) -> list[Part]:
@@ -250,12 +256,4 @@ def synced_episodes(context: AssetExecutionContext, config: UnionConfig, project
 )
 def synced_conservation(project: ProjectResource) -> AssetCheckResult:
     rep = project.prepared().report()
-    problems = conservation_problems(rep)
-    return check_result(
-        not problems,
-        inputs=rep["episodes_in"],
-        kept=len(rep["kept"]),
-        quarantined=len(rep["quarantined"]),
-        parts=len(rep.get("parts", {})),
-        problems=problems[:20],
-    )
+    return _conservation_verdict(rep, parts=len(rep.get("parts", {})))
