@@ -28,6 +28,7 @@ INPUT_SETS = {
     "scene-only": ("ee", "motion_in", "scene"),  # without the sentence embedding
     "scene-static": ("ee", "grip_in", "scene"),  # without the tool's last velocity
     "scene+pace": ("ee", "motion_in", "scene", "pace"),  # + the body's pace (log reach/s, ``body_speed``)
+    "scene+phase": ("ee", "motion_in", "scene", "phase"),  # + the last rest (``keypose``): where, how long ago
 }
 
 
@@ -35,7 +36,8 @@ INPUT_SETS = {
 class Design:
     inputs: str  # key of INPUT_SETS
     space: str  # "joint": the unified normalized tensor (change from hold); "tool": tool motion + IK;
-    # "tool_time": tool motion at fixed times after the start, sampled at the body's ticks, + IK
+    # "tool_time": tool motion at fixed times after the start, sampled at the body's ticks, + IK;
+    # "keypose": the next rests' tool positions and gripper, through the body's IK and timing law
     orientation: bool = True  # IK on position and orientation (False: position only)
     clock: str = "wall"  # tool_time only: "wall" seconds, or the body's own clock ("body", "body-clamped":
     # the pace predicted from the body's speed capability, kept inside the sources' range)
@@ -62,7 +64,48 @@ DESIGNS = {
     "body_time/scene-only/position-ik/clamped": Design("scene-only", "tool_time", False, clock="body-clamped"),
     "body_time/scene-only/position-ik/scaled-0.6": Design("scene-only", "tool_time", False, "body", 0.6),
     "knn/body_time/scene-only/position-ik": Design("scene-only", "tool_time", False, "body", learner="knn"),
+    "keypose/scene-only": Design("scene-only", "keypose"),
+    "keypose/scene+phase": Design("scene+phase", "keypose"),
+    "knn/keypose/scene+phase": Design("scene+phase", "keypose", learner="knn"),
 }
+
+
+def add_keyposes(ws) -> None:
+    """ws.arrays['keypose'] (each window's next ``KEYPOSES`` rests, ``models.ravla.keypose``), ['rest_tick']
+    (the last rest its joint log confirms) and ['phase'] (that rest's tool offset [reach], seconds since,
+    its gripper command)."""
+    from assets.core.feature_keys import EE_POSE
+    from models.ravla.keypose import (
+        KEYPOSE_DIM,
+        KEYPOSES,
+        episode_events,
+        gripper_commands,
+        keypose_targets,
+        rest_inputs,
+    )
+
+    n = len(ws)
+    kp = np.zeros((n, KEYPOSES, KEYPOSE_DIM), np.float32)
+    tick, phase = np.zeros(n, np.int64), np.zeros((n, 5), np.float32)
+    cache: dict[str, list] = {}
+    for r in range(n):
+        e = ws.episodes[ws.episode[r]]
+        if e.uid not in cache:
+            cache[e.uid] = episode_events(e)
+        ev, s = cache[e.uid], int(ws.start[r])
+        tool, grip = e.raw.features[EE_POSE][:, :3], gripper_commands(e.actions, int(e.action_cols[-1]))
+        kp[r] = keypose_targets(ev, s, tool, grip, e.reach)
+        phase[r], tick[r] = rest_inputs(ev, s, tool, grip, e.reach, e.rate_hz)
+    ws.arrays["keypose"], ws.arrays["rest_tick"], ws.arrays["phase"] = kp, tick, phase
+
+
+def decode_keypose_flat(ws, pred: np.ndarray, stats) -> np.ndarray:
+    """``models.ravla.keypose.decode_keypose_windows`` of (N, K * 4) keypose predictions."""
+    from models.ravla.keypose import KEYPOSE_DIM, decode_keypose_windows, pack
+
+    C = ws.arrays["actions"].shape[1]
+    packed = np.stack([pack(p.reshape(-1, KEYPOSE_DIM), C)[0] for p in pred]) if len(pred) else pred
+    return decode_keypose_windows(ws, packed, stats)
 
 
 def fit_knn(X, Y, groups: np.ndarray, k: int = 5):
@@ -168,6 +211,9 @@ def targets_of(ws, design: Design, stats):
     from models.ravla.tool_space import tool_chunks
 
     C, W = ws.arrays["actions"].shape[1:]
+    if design.space == "keypose":
+        kp = ws.arrays["keypose"].reshape(len(ws), -1)
+        return kp, np.ones_like(kp)
     if design.space == "joint":
         hold = hold_chunks(ws, stats)
         m = ws.arrays["action_mask"]
@@ -191,6 +237,8 @@ def decode(ws, design: Design, pred: np.ndarray, stats) -> np.ndarray:
     from models.ravla.tool_space import TOOL_DIM, decode_tool_chunks
 
     C, W = ws.arrays["actions"].shape[1:]
+    if design.space == "keypose":
+        return decode_keypose_flat(ws, pred, stats)
     if design.space == "joint":
         return (hold_chunks(ws, stats) + pred.reshape(len(ws), C, W)) * ws.arrays["action_mask"]
     if design.space == "tool_time":
@@ -225,6 +273,11 @@ def references(fit_ws, eval_ws, stats) -> dict[str, float]:
         "few_shot_ridge": float(window_ape(few_shot_ridge(fit_ws, eval_ws, stats)[0], eval_ws).mean()),
         "bound/mean_action": float(window_ape(mean_action_chunks(eval_ws), eval_ws).mean()),
         "bound/tool_ik": float(window_ape(tool_ik_chunks(eval_ws, stats), eval_ws).mean()),
+        "bound/keypose": float(
+            window_ape(
+                decode_keypose_flat(eval_ws, eval_ws.arrays["keypose"].reshape(len(eval_ws), -1), stats), eval_ws
+            ).mean()  # fmt: skip
+        ),
     }
 
 
@@ -277,12 +330,13 @@ def pseudo_target_data(pdata, held: str):
     from dataclasses import replace
 
     from models.ravla.body_speed import BODY_CLOCK_KEY, with_body_clock
+    from models.ravla.keypose import LAW_KEY, with_timing_law
 
     keep = lambda eps: [e for e in eps if e.robot != held]  # noqa: E731
-    stats = {k: v for k, v in pdata.stats.items() if k != BODY_CLOCK_KEY}
+    stats = {k: v for k, v in pdata.stats.items() if k not in (BODY_CLOCK_KEY, LAW_KEY)}
     return replace(
         pdata,
-        stats=with_body_clock(stats, keep(pdata.memory)),
+        stats=with_timing_law(with_body_clock(stats, keep(pdata.memory)), keep(pdata.memory)),
         memory=keep(pdata.memory),
         val=keep(pdata.val),
         few_shot=[e for e in pdata.memory if e.robot == held],
@@ -292,7 +346,18 @@ def pseudo_target_data(pdata, held: str):
 
 
 def ravla_on_pseudo_targets(
-    pdata, feats, held_out, methods, lrs, epochs, seeds, stride, data_dir, clocks=("body",), keys=("frozen",)
+    pdata,
+    feats,
+    held_out,
+    methods,
+    lrs,
+    epochs,
+    seeds,
+    stride,
+    data_dir,
+    clocks=("body",),
+    keys=("frozen",),
+    spaces=("tool",),
 ) -> dict:
     """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target, per learning rate
     and body clock (``RAVLAConfig.clock``)."""
@@ -308,23 +373,25 @@ def ravla_on_pseudo_targets(
     sampling = WindowSampling(feature_stride=2, train_stride=stride, memory_stride=max(stride, 4), eval_stride=8)
     for held in held_out:
         d = pseudo_target_data(pdata, held)
-        for lr, clock, key in [(lr, c, k) for lr in lrs for c in clocks for k in keys]:
+        for lr, clock, key, space in [(lr, c, k, a) for lr in lrs for c in clocks for k in keys for a in spaces]:
             per = 1 if key == "shared" else 0  # the shared keys come with one item per episode
-            base = replace(RAVLAConfig(), epochs=epochs, lr=lr, clock=clock, retrieval_keys=key, items_per_episode=per)
+            base = replace(RAVLAConfig(), epochs=epochs, lr=lr, clock=clock, retrieval_keys=key, items_per_episode=per,
+                           action_space=space)  # fmt: skip
             tensors = {e.uid: episode_tensors(e, d.info, d.stats, base) for e in d.memory}
             items = window_set(
                 [tensors[e.uid] for e in d.memory], sampling.memory_stride, feats, base, kinematic_map=False
             )
             oracle = CompatibilityOracle(base.chunk_size, data_dir / f"compat-pseudo-{held}.json")
-            p = prepare_experiment(d, feats, MemoryBank.build(items, keys=base.retrieval_keys), base, sampling, oracle)
+            bank = MemoryBank.build(items, keys=base.retrieval_keys, action_space=base.action_space)
+            p = prepare_experiment(d, feats, bank, base, sampling, oracle)
             for m in methods:
                 spec = METHODS[m]
                 apes = [
                     run_learned(p, replace(base, **spec.overrides), s, Budgets(60, 3, 4), spec.fine_tune).ape_target
                     for s in range(seeds)
                 ]
-                out.setdefault(held, {})[f"{m} @ lr {lr:g}, {clock} clock, {key} keys"] = float(np.mean(apes))
-                print(held, m, f"lr {lr:g}", clock, key, round(float(np.mean(apes)), 3), flush=True)
+                out.setdefault(held, {})[f"{m} @ lr {lr:g}, {clock} clock, {key} keys, {space}"] = float(np.mean(apes))
+                print(held, m, f"lr {lr:g}", clock, key, space, round(float(np.mean(apes)), 3), flush=True)
     return out
 
 
@@ -351,6 +418,7 @@ def main() -> None:
     ap.add_argument("--ravla-clock", nargs="*", default=["body"], choices=["wall", "body"])
     ap.add_argument("--ravla-keys", nargs="*", default=["frozen"], choices=["frozen", "shared"])
     ap.add_argument("--ravla-methods", nargs="*", default=["BC-VLA", "Proposed Method"])
+    ap.add_argument("--ravla-space", nargs="*", default=["tool"], choices=["tool", "keypose"])
     args = ap.parse_args()
 
     from assets.windows.prepared import PreparedData
@@ -360,6 +428,7 @@ def main() -> None:
     from models.ravla.body_speed import SpeedModel, body_capability, moving_speed
     from models.ravla.configuration_ravla import RAVLAConfig
     from models.ravla.features import FEATURES_FILE, dataset_groups, load_features
+    from models.ravla.keypose import LAW_KEY, with_timing_law
     from models.ravla.windows import episode_tensors, window_set
 
     data = Path(args.data).resolve()
@@ -384,6 +453,7 @@ def main() -> None:
     def ws_of(episodes, stride):
         ws = window_set([tensors[e.uid] for e in episodes], stride, feats, cfg, kinematic_map=False)
         add_shared_inputs(ws, keypoints, pdata.info)
+        add_keyposes(ws)
         return ws
 
     sources = sorted({e.robot for e in pdata.memory})
@@ -401,6 +471,7 @@ def main() -> None:
             data,
             args.ravla_clock,
             args.ravla_keys,
+            args.ravla_space,
         )
         if args.out:
             Path(args.out).write_text(json.dumps(res, indent=1))
@@ -423,12 +494,14 @@ def main() -> None:
         fit = ws_of([e for e in pdata.memory if e.robot == held], args.train_stride)
         test = ws_of([e for e in pdata.source_test if e.robot == held], args.eval_stride)
         with_clock([train, fit, test], [r for r in sources if r != held])
+        stats = with_timing_law(pdata.stats, [e.raw for e in train.episodes])
+        print(held, "timing law", stats[LAW_KEY])
         print(
             held,
             "pace measured",
             round(moving_speed([tensors[e.uid] for e in pdata.memory if e.robot == held])[held], 3),
         )
-        row = score_designs(train, fit, test, pdata.stats, args.designs, args.seeds, args.epochs)
+        row = score_designs(train, fit, test, stats, args.designs, args.seeds, args.epochs)
         results["pseudo_targets"][held] = row
         print(held, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
     mean = {k: float(np.mean([r[k] for r in results["pseudo_targets"].values()])) for k in row}
@@ -439,7 +512,8 @@ def main() -> None:
         few = ws_of(pdata.few_shot, args.train_stride)
         test = ws_of(pdata.targets, args.eval_stride)
         with_clock([train, few, test], sources)
-        row = score_designs(train, few, test, pdata.stats, args.designs, args.seeds, args.epochs)
+        stats = with_timing_law(pdata.stats, [e.raw for e in train.episodes])
+        row = score_designs(train, few, test, stats, args.designs, args.seeds, args.epochs)
         results["targets"] = row
         print("targets", json.dumps({k: round(v, 3) for k, v in row.items()}))
     if args.out:

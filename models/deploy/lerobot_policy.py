@@ -23,6 +23,7 @@ import torch
 
 from models.deploy.observation import tool_pose
 from models.deploy.robot_model import RobotPolicy
+from models.ravla.keypose import JOINT_LOG_TICKS
 from models.ravla.windows import PolicyInputError
 
 IMAGE_PREFIX = "observation.images."
@@ -118,6 +119,7 @@ class XembodyPolicy(torch.nn.Module):
         self._queue: deque[np.ndarray] = deque()
         self._previous_pose: np.ndarray | None = None
         self._gripper: float | None = None
+        self._joint_log: deque[np.ndarray] = deque(maxlen=JOINT_LOG_TICKS)  # earlier ticks' arm joints
 
     @classmethod
     def from_pretrained(
@@ -141,6 +143,7 @@ class XembodyPolicy(torch.nn.Module):
         self._queue.clear()
         self._previous_pose = None
         self._gripper = None
+        self._joint_log.clear()
 
     def _image_key(self, observation: dict) -> str:
         if self.config.camera is not None:
@@ -168,7 +171,15 @@ class XembodyPolicy(torch.nn.Module):
             "previous_ee_pose": self._previous_pose,
             "gripper_command": self._gripper,
             "calibration": None,
+            "joint_log": self._log_with(state),
         }
+
+    def _log_with(self, state: np.ndarray) -> np.ndarray:
+        """(n, dof) the earlier ticks' arm joints and this one's (a keypose policy finds its last rest there)."""
+        from sim_eval.robots.descriptor import descriptor_for
+
+        now = np.asarray(state, float)[: descriptor_for(self.robot).dof]
+        return np.vstack([*self._joint_log, now])
 
     def predict_action_chunk(self, observation: dict) -> torch.Tensor:
         """(1, C, action_dim) the clipped chunk for this observation (the queue is left alone)."""
@@ -203,6 +214,7 @@ class XembodyPolicy(torch.nn.Module):
             self._queue.extend(chunk[: self.config.n_action_steps])
         action = self._queue.popleft()
         self._previous_pose = pose
+        self._joint_log.append(self._log_with(state)[-1])
         self._gripper = float(action[-1])
         device = observation[STATE].device if isinstance(observation[STATE], torch.Tensor) else "cpu"
         return torch.as_tensor(action, device=device)[None]

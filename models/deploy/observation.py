@@ -12,7 +12,10 @@ poses (``models.ravla.windows.window_set``):
   calibration, positions divided by the robot's reach (``scene_inputs``);
 * ``motion_features``: the tool's velocity over the last control tick (reach / s) and angular velocity
   (rad / s) and the gripper command normalized as the action's gripper column (``motion_inputs``); no
-  previous pose: zero velocity, as at a recording's first tick.
+  previous pose: zero velocity, as at a recording's first tick;
+* ``rest_features`` and ``rest_state``: the last rest of the arm that the optional ``joint_log`` (its last
+  joint states at the control rate) confirms, as a keypose policy reads it (``rest_features``); no log:
+  the arm rests now.
 
 The frame and instruction features come from the encoders (``models.deploy.encoders``), run by the caller
 in batches. A bad row raises ``PolicyInputError`` naming its row, its column and the problem.
@@ -55,6 +58,7 @@ class Observation:
     calibration: dict  # width, height, K, X_BC
     reach: float  # the robot's p95 reach [m]
     rate_hz: float  # its control rate
+    joint_log: np.ndarray | None = None  # (n, dof) its last arm joint states, oldest first, ending with this one
 
 
 # -- frames ------------------------------------------------------------------------------------------
@@ -175,7 +179,27 @@ def feature_row(
         "ee_pose": obs.ee_pose,
         "scene_features": scene_features(keypoints, obs.calibration, obs.instruction, obs.ee_pose, obs.reach),
         "motion_features": motion_features(obs.ee_pose, obs.previous_ee_pose, obs.reach, obs.rate_hz, g),
+        **rest_features(obs, g),
     }
+
+
+def rest_features(obs: Observation, gripper: float) -> dict:
+    """``rest_features`` (the last rest the joint log confirms: its tool offset from the tool [reach], the
+    seconds since; and the gripper command in force) and ``rest_state`` (the arm's joints there), as a keypose policy
+    reads them in training (``models.ravla.keypose.rest_inputs``); without a log the arm rests now."""
+    from models.ravla.keypose import find_events, last_known
+    from sim_eval.robots.descriptor import descriptor_for
+
+    d = descriptor_for(obs.robot)
+    now = np.asarray(obs.state, float)[: d.dof]
+    if obs.joint_log is None or len(obs.joint_log) < 2:
+        return {"rest_features": np.array([0.0, 0.0, 0.0, 0.0, gripper], np.float32), "rest_state": now}
+    log = np.asarray(obs.joint_log, float)
+    events = find_events(log, obs.rate_hz, np.asarray(d.joint_velocity))
+    t = events[last_known(events, len(log) - 1)].tick
+    offset = (tool_pose(obs.robot, log[t])[:3] - np.asarray(obs.ee_pose[:3], float)) / obs.reach
+    elapsed = (len(log) - 1 - t) / obs.rate_hz
+    return {"rest_features": np.array([*offset, elapsed, gripper], np.float32), "rest_state": log[t]}
 
 
 # -- checking raw rows -------------------------------------------------------------------------------
@@ -290,6 +314,20 @@ def _observation(i: int, row: Mapping, stats: dict, robots: Collection[str]) -> 
         raise PolicyInputError(f"{where('gripper_command')}: expected a finite number, got {g!r}")
     cal = row.get("calibration")
     cal = default_calibration(robot) if _absent(cal) else _calibration(cal, where("calibration"))
+    log = row.get("joint_log")
+    if not _absent(log):
+        try:
+            log = np.asarray(log, float)
+        except (TypeError, ValueError):
+            raise PolicyInputError(f"{where('joint_log')}: expected rows of {d.dof} joint positions") from None
+        if log.ndim != 2 or log.shape[1] != d.dof or not np.isfinite(log).all():
+            raise PolicyInputError(
+                f"{where('joint_log')}: expected finite rows of {d.dof} arm joint positions, got shape {log.shape}"
+            )
+        if not np.allclose(log[-1], state[: d.dof], atol=1e-6):
+            raise PolicyInputError(f"{where('joint_log')}: its last row is not the row's joint state")
+    else:
+        log = None
     return Observation(
         robot=robot,
         convention=conv,
@@ -302,4 +340,5 @@ def _observation(i: int, row: Mapping, stats: dict, robots: Collection[str]) -> 
         calibration=cal,
         reach=float(d.workspace["p95_reach"]),
         rate_hz=float(d.control_rate_hz),
+        joint_log=log,
     )

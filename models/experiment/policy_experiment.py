@@ -31,6 +31,7 @@ from models.experiment import tracking as T
 from models.ravla.body_speed import with_body_clock
 from models.ravla.compatibility import CompatibilityOracle
 from models.ravla.configuration_ravla import RAVLAConfig
+from models.ravla.keypose import JOINT_LOG_TICKS, with_timing_law
 from models.ravla.memory_bank import MemoryBank
 from models.ravla.windows import (
     EpisodeTensors,
@@ -146,7 +147,7 @@ def policy_roles(
     source_train = pick("source", "train")
     data = PolicyData(
         version=version,
-        stats=with_body_clock(stats, source_train) if source_train else stats,
+        stats=with_timing_law(with_body_clock(stats, source_train), source_train) if source_train else stats,
         info=info,
         splits=splits,
         memory=source_train,
@@ -171,7 +172,7 @@ def build_memory_bank(
     without the Drake Jacobian map (items do not need it), keyed as ``cfg.retrieval_keys`` says, indexed as
     ``cfg.index_type`` says."""
     items = window_set(list(episodes), stride, features, cfg, kinematic_map=False)
-    return MemoryBank.build(items, keys=cfg.retrieval_keys, index_type=cfg.index_type)
+    return MemoryBank.build(items, keys=cfg.retrieval_keys, index_type=cfg.index_type, action_space=cfg.action_space)
 
 
 def result_metrics(res) -> dict[str, float]:
@@ -488,6 +489,11 @@ def experiment_inputs(
     feats = load_features(features_path)
     tensors = {e.uid: episode_tensors(e, data.info, data.stats, base) for e in data.memory}
     bank = MemoryBank.load(pdata.path(memory_dir), tensors)
+    if base.tool_like and bank.action_space != base.action_space:
+        raise ValueError(
+            f"{pdata.path(memory_dir)}: the memory bank's items hold '{bank.action_space}' targets, the policies "
+            f"predict '{base.action_space}': materialize memory_bank again with the same action_space"
+        )
     oracle = CompatibilityOracle(base.chunk_size, pdata.path(memory_dir) / "compat.json")
     p = prepare_experiment(data, feats, bank, base, sampling, oracle)
     prompts = embodiment_prompts(feats)
@@ -522,11 +528,13 @@ def policy_input_example(ws: WindowSet, n: int = 2):
     """A few raw rows of the MLflow model's input (``models.ravla.pyfunc.RAW_COLUMNS`` and
     ``OPTIONAL_COLUMNS``) from real windows: the robot's camera frame rendered at the window's joint
     state (the instruction's cube and plate on the table, as a base64 PNG), the instruction, the state,
-    the tool pose of this and of the previous tick, the gripper command in force and the recorded
-    calibration (None where the window has no previous tick or the episode no calibration)."""
+    the tool pose of this and of the previous tick, the gripper command in force, the recorded
+    calibration (None where the window has no previous tick or the episode no calibration) and the arm's
+    joint states up to this tick (``joint_log``)."""
     import pandas as pd
 
     from assets.core.feature_keys import ACTION, EE_POSE
+    from sim_eval.robots.descriptor import descriptor_for
 
     rows = []
     for r in range(min(n, len(ws))):
@@ -544,6 +552,9 @@ def policy_input_example(ws: WindowSet, n: int = 2):
                 "previous_ee_pose": f[EE_POSE][s - 1].tolist() if s > 0 else None,
                 "gripper_command": g,
                 "calibration": json.dumps(e.calibration) if e.calibration else None,
+                "joint_log": f[OBS_STATE][
+                    max(0, s + 1 - JOINT_LOG_TICKS) : s + 1, : descriptor_for(e.robot).dof
+                ].tolist(),
             }
         )
     return pd.DataFrame(rows)

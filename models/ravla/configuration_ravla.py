@@ -20,6 +20,7 @@ EE_DELTA_DIM = 7  # canonical end-effector delta: dp (3), rotation vector (3), g
 TOOL_DIM = 7  # a tool-space action tick: displacement / reach (3), rotation vector (3), gripper (1)
 SCENE_DIM = 18  # object and plate positions, offsets and found flags, direction, kind (scene_inputs)
 MOTION_DIM = 7  # the tool's last velocity (3) and angular velocity (3), gripper opening (scene_inputs)
+PHASE_DIM = 5  # the last rest: its tool offset from the tool [reach] (3), seconds since; the gripper command (keypose)
 
 
 @dataclass(frozen=True)
@@ -32,8 +33,11 @@ class RAVLAConfig:
     # "joint": the unified tensor of normalized joint actions (each body's own joint space);
     # "tool": the tool's motion in the base frame in units of reach at fixed times after the window's
     # start (models/ravla/tool_space.py), sampled at the body's ticks and decoded into its commands
-    # through its own kinematics (Drake IK). Chosen on the source robots (docs/policy.md).
-    action_space: Literal["joint", "tool"] = "tool"
+    # through its own kinematics (Drake IK). Chosen on the source robots (docs/policy.md);
+    # "keypose": where the tool comes to rest next (models/ravla/keypose.py), solved by the body's own IK
+    # and joined by joint-space motions timed by a law fitted on the sources' demonstrations; the policy
+    # also reads its last rest (where, how long ago).
+    action_space: Literal["joint", "tool", "keypose"] = "keypose"
     # "vla": frozen image and sentence features, the embodiment block, joint state and tool pose;
     # "shared": what means the same on every body: tool pose and last motion, the instructed object's
     # and plate's positions from the camera (models/ravla/scene_inputs.py). The embodiment block then
@@ -89,6 +93,11 @@ class RAVLAConfig:
     grad_clip: float = 1.0
     fine_tune_epochs: int = 0  # > 0: after training, fine-tune on the target robots' few-shot share
 
+    @property
+    def tool_like(self) -> bool:
+        """The model's output is a (C, 7) tool-space tensor: tool motion, or keyposes packed in it."""
+        return self.action_space in ("tool", "keypose")
+
     def __post_init__(self) -> None:
         if self.chunk_size < 1 or self.action_width < 1 or self.state_width < 1:
             raise ValueError(
@@ -103,8 +112,10 @@ class RAVLAConfig:
                 )
             if self.top_k < 1:
                 raise ValueError(f"top_k must be >= 1 when use_retrieval is set; got {self.top_k}")
-        if self.action_space not in ("joint", "tool"):
-            raise ValueError(f"action_space must be 'joint' or 'tool'; got {self.action_space!r}")
+        if self.action_space not in ("joint", "tool", "keypose"):
+            raise ValueError(f"action_space must be 'joint', 'tool' or 'keypose'; got {self.action_space!r}")
+        if self.action_space == "keypose" and self.inputs != "shared":
+            raise ValueError("action_space 'keypose' reads the shared inputs (inputs='shared')")
         if self.retrieval_keys not in ("frozen", "shared"):
             raise ValueError(f"retrieval_keys must be 'frozen' or 'shared'; got {self.retrieval_keys!r}")
         if self.index_type not in ("flat", "hnsw", "ivfpq", "auto"):

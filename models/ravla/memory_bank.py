@@ -73,6 +73,7 @@ class MemoryBank:
     keys: str = "frozen"  # "frozen": image features as the visual block; "shared": the scene key
     scale: dict[str, np.ndarray] = field(default_factory=dict)  # block -> std over the bank (shared keys)
     index_type: str = "flat"  # RAVLAConfig.index_type; "flat" for banks saved before it existed
+    action_space: str = "tool"  # RAVLAConfig.action_space its items' "tool" array holds (a policy must match)
     _index: tuple | None = field(default=None, repr=False, compare=False)  # (weights, index) last used
     _saved: Path | None = field(default=None, repr=False, compare=False)  # folder this bank was loaded from
 
@@ -84,7 +85,11 @@ class MemoryBank:
 
     @classmethod
     def build(
-        cls, items: WindowSet, keys: str = RAVLAConfig.retrieval_keys, index_type: str = RAVLAConfig.index_type
+        cls,
+        items: WindowSet,
+        keys: str = RAVLAConfig.retrieval_keys,
+        index_type: str = RAVLAConfig.index_type,
+        action_space: str = RAVLAConfig.action_space,
     ) -> MemoryBank:
         if len(items) == 0:
             raise EmptyMemoryBankError(
@@ -100,7 +105,7 @@ class MemoryBank:
             sd = raw["visual"].std(0)
             scale["visual"] = np.where(sd > 1e-6, sd, 1.0).astype(np.float32)  # a constant entry stays 0
         uids = [items.episodes[i].uid for i in items.episode]
-        return cls(items, uids, items.robots, center, keys, scale, index_type)
+        return cls(items, uids, items.robots, center, keys, scale, index_type, action_space)
 
     @staticmethod
     def _raw_blocks(ws: WindowSet, keys: str) -> dict[str, np.ndarray]:
@@ -217,6 +222,7 @@ class MemoryBank:
             "keys": self.keys,
             "scale": {b: c.tolist() for b, c in self.scale.items()},
             "index_type": self.index_type,
+            "action_space": self.action_space,
         }
         atomic_write_bytes(folder / MANIFEST_FILE, json.dumps(manifest, sort_keys=True).encode())
         return manifest
@@ -250,7 +256,14 @@ class MemoryBank:
         center = {b: np.asarray(c, np.float32) for b, c in manifest["center"].items()}
         scale = {b: np.asarray(c, np.float32) for b, c in manifest.get("scale", {}).items()}
         bank = cls(
-            items, uids, robots, center, manifest.get("keys", "frozen"), scale, manifest.get("index_type", "flat")
+            items,
+            uids,
+            robots,
+            center,
+            manifest.get("keys", "frozen"),
+            scale,
+            manifest.get("index_type", "flat"),
+            manifest.get("action_space", "tool"),
         )
         bank._saved = folder
         return bank

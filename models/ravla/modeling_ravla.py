@@ -31,6 +31,7 @@ from models.ravla.configuration_ravla import (
     EE_DIM,
     IMAGE_DIM,
     MOTION_DIM,
+    PHASE_DIM,
     SCENE_DIM,
     TEXT_DIM,
     TOOL_DIM,
@@ -51,12 +52,14 @@ SHARED_KEYS = ("scene", "motion_in")  # with ``RAVLAConfig.inputs == "shared"``,
 
 
 def state_keys(cfg: RAVLAConfig) -> tuple[str, ...]:
-    return STATE_KEYS + SHARED_KEYS if cfg.inputs == "shared" else STATE_KEYS
+    if cfg.inputs != "shared":
+        return STATE_KEYS
+    return STATE_KEYS + SHARED_KEYS + (("phase",) if cfg.action_space == "keypose" else ())
 
 
 def out_width(cfg: RAVLAConfig) -> int:
     """Width of one decoded tick: the unified action tensor, or a tool-space tick."""
-    return TOOL_DIM if cfg.action_space == "tool" else cfg.action_width
+    return TOOL_DIM if cfg.tool_like else cfg.action_width
 
 
 def _mlp(d_in: int, d_hidden: int, d_out: int, dropout: float) -> nn.Sequential:
@@ -98,7 +101,8 @@ class StateEncoder(nn.Module):
         self.shared = cfg.inputs == "shared"
         self.embodiment = _mlp(cfg.descriptor_dim + TEXT_DIM, d, d, 0.0)  # descriptor vector + embodiment prompt
         if self.shared:
-            self.proprio = _mlp(EE_DIM + SCENE_DIM + MOTION_DIM, 2 * d, 2 * d, 0.0)
+            phase = PHASE_DIM if cfg.action_space == "keypose" else 0  # the last rest (models/ravla/keypose.py)
+            self.proprio = _mlp(EE_DIM + SCENE_DIM + MOTION_DIM + phase, 2 * d, 2 * d, 0.0)
             self.out_dim = 2 * d
         else:
             self.visual = nn.Sequential(nn.Linear(IMAGE_DIM, d), nn.LayerNorm(d), nn.GELU())
@@ -156,7 +160,7 @@ class RAVLAPolicy(nn.Module):
         self.state_encoder = StateEncoder(cfg)
         ds = self.state_encoder.out_dim
         C, W = cfg.chunk_size, cfg.action_width
-        item_tool = C * TOOL_DIM if cfg.action_space == "tool" else 0  # the item's tool motion, as it is
+        item_tool = C * TOOL_DIM if cfg.tool_like else 0  # the item's tool motion (or keyposes), as it is
         self.item_encoder = _mlp(ds + C * EE_DELTA_DIM + 3 * C * W + item_tool, d, cfg.d_item, cfg.dropout)
         self.gate = nn.Linear(2 * ds + 2 * d, 1)  # W_g, c_g
         self.generator = _mlp(ds + cfg.d_item, d, d, cfg.dropout)
@@ -203,7 +207,7 @@ class RAVLAPolicy(nn.Module):
                     acts.reshape(B * k, C * W),
                     flat["action_mask"].reshape(B * k, C * W).to(acts.dtype),
                     flat["dq"].reshape(B * k, C * W),
-                    *([flat["tool"].reshape(B * k, C * TOOL_DIM)] if self.cfg.action_space == "tool" else []),
+                    *([flat["tool"].reshape(B * k, C * TOOL_DIM)] if self.cfg.tool_like else []),
                 ],
                 -1,
             )
@@ -238,7 +242,7 @@ class RAVLAPolicy(nn.Module):
     def base(self, batch: dict[str, Tensor]) -> Tensor:
         """What the decoder's output is added to: the current joint state for joint-position robots
         (B, 1, W); nothing in tool space, whose chunk is already relative to the current tool pose."""
-        if self.cfg.action_space == "tool":
+        if self.cfg.tool_like:
             return batch["tool"].new_zeros(1, 1, TOOL_DIM)
         return batch["residual"][:, None, :]
 
@@ -246,6 +250,8 @@ class RAVLAPolicy(nn.Module):
         """(what is predicted, its validity mask) in the policy's action space."""
         if self.cfg.action_space == "tool":  # every time of the grid is a target (past the end: at rest)
             return batch["tool"], torch.ones_like(batch["tool"], dtype=torch.bool)
+        if self.cfg.action_space == "keypose":  # the keyposes packed in the tool layout (keypose.pack)
+            return batch["tool"], batch["tool_mask"]
         return batch["actions"], batch["action_mask"]
 
     def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
@@ -287,7 +293,7 @@ class RAVLAPolicy(nn.Module):
         # L_emb: stay inside the embodiment's normalized range on its valid dims, and at 0 on padding
         # (in tool space only the gripper column is a normalized command).
         pred = pred + base
-        if cfg.action_space == "tool":
+        if cfg.tool_like:
             emb = masked_mean(F.relu(pred[..., -1:].abs() - 1.0) ** 2, mask[..., -1:])
         else:
             over = F.relu(pred.abs() - 1.0) ** 2

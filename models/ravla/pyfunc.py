@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from models.encoders.frozen import DEFAULT_IMAGE_PX
-from models.ravla.configuration_ravla import EE_DELTA_DIM, MOTION_DIM, SCENE_DIM, TOOL_DIM, RAVLAConfig
+from models.ravla.configuration_ravla import EE_DELTA_DIM, MOTION_DIM, PHASE_DIM, SCENE_DIM, TOOL_DIM, RAVLAConfig
 
 WEIGHTS = "weights.pt"
 CONFIG = "config.json"
@@ -44,7 +44,8 @@ MODEL_URI_TAG = "xembody.model_uri"  # run tag: the URI of the policy model logg
 
 # The logged model: raw robot rows in, chunks out (models.deploy.robot_model reads the rows).
 RAW_COLUMNS = ("robot", "image", "instruction", "state")
-OPTIONAL_COLUMNS = ("ee_pose", "previous_ee_pose", "gripper_command", "calibration")
+OPTIONAL_COLUMNS = ("ee_pose", "previous_ee_pose", "gripper_command", "calibration", "joint_log")
+REST_COLUMNS = ("rest_features", "rest_state")  # a keypose policy's last rest (optional: the arm rests now)
 ROBOT_MODEL_LOADER = "models.deploy.robot_model"  # the pyfunc loader module of the logged model
 MODEL_DATA = "robot_policy"  # the model's data folder: the policy folder and the encoders' copies
 POLICY = "policy"  # the policy folder inside MODEL_DATA (models.experiment.explain finds it by its files)
@@ -87,7 +88,7 @@ class PolicyFolder:
         folder.mkdir(parents=True, exist_ok=True)
         torch.save(self.model.state_dict(), folder / WEIGHTS)
         (folder / CONFIG).write_text(json.dumps(self.cfg.to_dict(), sort_keys=True))
-        (folder / STATS).write_text(json.dumps({"groups": self.stats["groups"], "version": self.stats.get("version")}))
+        (folder / STATS).write_text(json.dumps(saved_stats(self.stats)))
         np.savez(folder / PROMPTS, **self.prompts)
         if self.bank is not None:
             from models.retrieval.index import RetrievalWeights
@@ -146,6 +147,8 @@ def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndar
         "disp": np.zeros((n, C, 3), np.float32),
         "jmap": np.zeros((n, W, 3), np.float32),
         "tool": np.zeros((n, C, TOOL_DIM), np.float32),
+        "tool_mask": np.ones((n, C, TOOL_DIM), bool),
+        "phase": np.zeros((n, PHASE_DIM), np.float32),
         "scene": np.zeros((n, SCENE_DIM), np.float32),
         "motion_in": np.zeros((n, MOTION_DIM), np.float32),
     }
@@ -155,6 +158,14 @@ def _policy_inputs(df, cfg: RAVLAConfig, stats: dict, prompts: dict[str, np.ndar
             if x.shape[1] != dim:
                 raise PolicyInputError(f"policy input: '{col}' has {x.shape[1]} values per row, expected {dim}")
             a[key] = x
+    if cfg.action_space == "keypose":
+        a["phase"] = np.zeros((n, PHASE_DIM), np.float32)
+        a["phase"][:, -1] = a["motion_in"][:, -1]  # at rest now, with the gripper command in force
+        if "rest_features" in df.columns:
+            x = np.stack([np.asarray(v, np.float32) for v in df["rest_features"]])
+            if x.shape[1] != PHASE_DIM:
+                raise PolicyInputError(f"policy input: 'rest_features' has {x.shape[1]} values, expected {PHASE_DIM}")
+            a["phase"] = x
     widths = []
     for row, (robot, state, pose) in enumerate(zip(df["robot"], df["state"], df["ee_pose"])):
         d = descriptor_for(robot)
@@ -210,6 +221,10 @@ def predict_frame(model, cfg: RAVLAConfig, stats: dict, prompts: dict, bank, df)
         cols = action_columns(width, cfg.action_width)
         if cfg.action_space == "tool":
             chunk = decode_tool_row(cfg, stats, robot, conv, cols, df["state"].iloc[i], df["ee_pose"].iloc[i], chunk)
+        elif cfg.action_space == "keypose":
+            rest = df["rest_state"].iloc[i] if "rest_state" in df.columns else None
+            chunk = decode_keypose_row(cfg, stats, robot, conv, cols, df["state"].iloc[i], df["ee_pose"].iloc[i],
+                                       arrays["phase"][i], rest, chunk)  # fmt: skip
         out = normalizer(stats, robot, conv, ACTION).unnormalize(chunk[:, cols].astype(float), clip=False)
         raw.append(out.tolist())
         d = descriptor_for(robot)
@@ -241,6 +256,34 @@ def decode_tool_row(cfg: RAVLAConfig, stats: dict, robot: str, conv: str, cols, 
         cfg.ik_orientation,
         clock_factor(stats, robot) if cfg.clock == "body" else 1.0,
     )
+
+
+def decode_keypose_row(cfg: RAVLAConfig, stats: dict, robot: str, conv: str, cols, state, pose, phase, rest_state,
+                       packed) -> np.ndarray:  # fmt: skip
+    """(C, W) normalized actions of one robot for a keypose policy's packed output, decoded as the experiment
+    decodes it (``models.ravla.keypose.decode_keyposes``) from the last rest ``phase`` and ``rest_state``
+    describe (None: the arm rests now)."""
+    from models.ravla.keypose import History, decode_keyposes, law_of, unpack
+    from sim_eval.robots.descriptor import descriptor_for
+
+    d = descriptor_for(robot)
+    reach = float(d.workspace["p95_reach"])
+    state, pose, phase = np.asarray(state, float), np.asarray(pose, float), np.asarray(phase, float)
+    q_rest = state[: d.dof] if rest_state is None else np.asarray(rest_state, float)[: d.dof]
+    hist = History(q_rest, pose[:3] + phase[:3] * reach, float(phase[4]), float(phase[3]))
+    return decode_keyposes(robot, conv, state, pose, reach, float(d.control_rate_hz), cols, hist, unpack(packed),
+                           law_of(stats), stats, cfg.action_width, cfg.chunk_size)  # fmt: skip
+
+
+def saved_stats(stats: dict) -> dict:
+    """What of the normalization statistics a policy folder keeps: the groups' sketches, the version, and
+    what decoding reads besides them (the body clock's speed model, the keypose timing law)."""
+    from models.ravla.body_speed import BODY_CLOCK_KEY
+    from models.ravla.keypose import LAW_KEY
+
+    out = {"groups": stats["groups"], "version": stats.get("version")}
+    out.update({k: stats[k] for k in (BODY_CLOCK_KEY, LAW_KEY) if k in stats})
+    return out
 
 
 def save_policy_folder(
@@ -297,6 +340,7 @@ def robot_signature():
             ColSpec(AnyType(), "previous_ee_pose", required=False),
             ColSpec("double", "gripper_command", required=False),
             ColSpec("string", "calibration", required=False),
+            ColSpec(AnyType(), "joint_log", required=False),  # (n, dof) rows, checked by models.deploy.observation
         ]
     )
     outputs = Schema([ColSpec(Array(Array("double")), "actions"), ColSpec(Array(Array("double")), "actions_clipped")])

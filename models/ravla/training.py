@@ -281,7 +281,13 @@ def predict(
     """(normalized chunks (N, C, W) of each window's own robot as decoded, fusion weights (N, k) or (N, 0)).
     A tool-space policy's chunks are decoded through each robot's kinematics (``stats`` required)."""
     acts, weights = predict_raw(model, ws, ret, bank, batch)
-    if model.cfg.action_space == "tool":
+    if model.cfg.action_space == "keypose":
+        from models.ravla.keypose import decode_keypose_windows
+
+        if stats is None:
+            raise ValueError("decoding a keypose policy's chunks needs the normalization statistics")
+        acts = decode_keypose_windows(ws, acts, stats) if len(ws) else np.zeros((0, *ws.arrays["actions"].shape[1:]))
+    elif model.cfg.action_space == "tool":
         from models.ravla.tool_space import decode_policy_chunks
 
         if stats is None:
@@ -306,9 +312,8 @@ def validation_loss(model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBan
     if len(ws) == 0:
         return float("nan")
     pred, _ = predict_raw(model, ws, ret, bank)
-    if model.cfg.action_space == "tool":
-        goal = ws.arrays["tool"]
-        m = np.ones_like(goal, bool)
+    if model.cfg.tool_like:
+        goal, m = ws.arrays["tool"], ws.arrays["tool_mask"]
     else:
         goal, m = ws.arrays["actions"], ws.arrays["action_mask"]
     model.train()

@@ -23,6 +23,7 @@ from models.ravla.configuration_ravla import (
     EE_DIM,
     IMAGE_DIM,
     MOTION_DIM,
+    PHASE_DIM,
     SCENE_DIM,
     TEXT_DIM,
     TOOL_DIM,
@@ -256,6 +257,7 @@ def window_set(
 ) -> WindowSet:
     """Every window starting at ``offset + stride * n`` of each episode (``kinematic_map``: compute each
     window's Drake Jacobian map, which query windows need and memory items do not)."""
+    from models.ravla.keypose import episode_events, gripper_commands, keypose_targets, pack, rest_inputs
     from models.ravla.scene_inputs import motion_inputs, scene_inputs
     from models.ravla.tool_space import time_grid, tool_trajectory
 
@@ -287,7 +289,12 @@ def window_set(
         "tool": np.zeros((n, C, TOOL_DIM), np.float32),  # tool motion on the time grid (models.ravla.tool_space)
         "scene": np.zeros((n, SCENE_DIM), np.float32),  # object and plate positions (models.ravla.scene_inputs)
         "motion_in": np.zeros((n, MOTION_DIM), np.float32),  # the tool's last motion, gripper, control period
+        "tool_mask": np.ones((n, C, TOOL_DIM), bool),  # what of "tool" is a target (keyposes: their entries)
+        "phase": np.zeros((n, PHASE_DIM), np.float32),  # keypose policies: the last rest (models.ravla.keypose)
+        "rest_tick": np.zeros(n, np.int64),  # keypose policies: that rest's tick
     }
+    keyposes = cfg.action_space == "keypose"
+    events: dict[str, list] = {}
     desc: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for row, (i, s) in enumerate(zip(episode, start)):
         e = episodes[i]
@@ -312,7 +319,15 @@ def window_set(
         ]
         if kinematic_map:
             a["jmap"][row] = kinematic_map_of(e, int(s), W)
-        a["tool"][row] = tool_trajectory(e, int(s), grid / e.clock)  # the grid on the body's clock
+        if keyposes:
+            if e.uid not in events:
+                events[e.uid] = episode_events(e)
+            tool, grip = e.raw.features[EE_POSE][:, :3], gripper_commands(e.actions, int(e.action_cols[-1]))
+            kp = keypose_targets(events[e.uid], int(s), tool, grip, e.reach)
+            a["tool"][row], a["tool_mask"][row] = pack(kp, C)
+            a["phase"][row], a["rest_tick"][row] = rest_inputs(events[e.uid], int(s), tool, grip, e.reach, e.rate_hz)
+        else:
+            a["tool"][row] = tool_trajectory(e, int(s), grid / e.clock)  # the grid on the body's clock
         a["scene"][row] = scene_inputs(e, int(s), features.keypoints(e.uid, int(s)), e.calibration)
         a["motion_in"][row] = motion_inputs(e, int(s), e.rate_hz)
     return WindowSet(episode, start, a, list(episodes))

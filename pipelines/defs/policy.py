@@ -38,6 +38,11 @@ class TrainingResource(ConfigurableResource):
     alpha: float = Field(RAVLAConfig.alpha, description="retrieval weight of the visual block")
     beta: float = Field(RAVLAConfig.beta, description="retrieval weight of the language block")
     gamma: float = Field(RAVLAConfig.gamma, description="retrieval weight of the embodiment block")
+    action_space: str = Field(
+        RAVLAConfig.action_space,
+        description='what the policy predicts: "keypose" (where the tool rests next, through the body\'s IK and '
+        'timing law), "tool" (tool motion on a time grid) or "joint" (normalized joint actions); docs/policy.md',
+    )
     cache: str = Field("features", description="feature cache under the storage root (content-hash keyed)")
     curation_payoff: bool | None = Field(
         None,
@@ -55,7 +60,11 @@ class TrainingResource(ConfigurableResource):
 
     def base_config(self, prepare: PrepareResource, **overrides) -> RAVLAConfig:
         return RAVLAConfig(
-            chunk_size=prepare.chunk_size, alpha=self.alpha, beta=self.beta, gamma=self.gamma, **overrides
+            chunk_size=prepare.chunk_size,
+            alpha=self.alpha,
+            beta=self.beta,
+            gamma=self.gamma,
+            **{"action_space": self.action_space, **overrides},
         )
 
 

@@ -7,6 +7,7 @@ import pytest
 
 from assets.core.feature_keys import ACTION, EE_DELTA, EE_POSE, OBS_STATE
 from assets.windows.prepare import EpisodeArrays, build_stats
+from models.ravla.keypose import LAW_KEY
 from models.ravla.windows import Features, texts_needed
 
 ROBOTS = {"panda": ("joint_position", 7, 8), "ur5": ("ee_delta", 6, 7), "so101": ("joint_position", 5, 6)}
@@ -49,7 +50,9 @@ def synthetic():
                 "instruction": f"{'push' if n % 2 else 'pick'} the red cube",
                 "task": "push" if n % 2 else "pick_place",
             }
-    stats = build_stats(eps, splits, "v0")
+    # the timing law a keypose policy decodes with (fitted on real demonstrations by policy_data; these random
+    # paths have no rests to fit one on): the generator's experts' own
+    stats = {**build_stats(eps, splits, "v0"), LAW_KEY: {"scale": 3.1, "floor_s": 0.4, "dwell_s": 0.3}}
     rng = np.random.default_rng(1)
     visual = {e.uid: {t: rng.normal(size=1280).astype(np.float32) for t in range(0, e.n_ticks, 2)} for e in eps}
     text = {t: rng.normal(size=384).astype(np.float32) for t in texts_needed(eps, info)}
@@ -191,3 +194,24 @@ def logged_policy(synthetic, tiny_policy, tmp_path_factory, request):
         )
     local = mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(root / "model"))
     return {**p, "cl": cl, "uri": uri, "dir": local}
+
+
+@pytest.fixture(scope="session")
+def featurized():
+    """featurized(raw rows, stats) -> the engine's feature rows, computed with the installed encoders (not a
+    logged model's copies)."""
+    import pandas as pd
+
+    from models.deploy.observation import feature_row, parse_observations
+    from models.encoders.frozen import image_encoder, text_encoder
+    from models.encoders.scene import ColourKeypoints
+    from sim_eval.robots.descriptor import descriptor_for
+
+    def run(example, stats):
+        obs = parse_observations(example, stats, {r: descriptor_for(r).to_prompt() for r in ROBOTS})
+        frames = [o.frame for o in obs]
+        img, txt = image_encoder().encode(frames), text_encoder().encode([o.instruction for o in obs])
+        kp = ColourKeypoints().encode(frames)
+        return pd.DataFrame([feature_row(o, img[i], txt[i], kp[i], stats) for i, o in enumerate(obs)])
+
+    return run

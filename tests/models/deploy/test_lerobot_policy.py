@@ -67,7 +67,8 @@ def test_an_episode_predicts_once_per_n_action_steps_within_the_limits(policy):
         q, g = a[:5], float(np.clip(a[5], 0.0, 1.0))
     assert policy.predictions - start == TICKS // 3
     assert set(policy.last_timing) >= {"encoders", "policy", "total"}
-    # the chunk predicted at tick 3 read the tool pose of tick 2 and the gripper command emitted then
+    # the chunk predicted at tick 3 read the tool pose of tick 2, the gripper command emitted then and the
+    # joint states of ticks 0 to 3
     (q2, _, a2), (q3, g3, a3) = seen[2], seen[3]
     row = {
         "robot": "so101",
@@ -76,6 +77,7 @@ def test_an_episode_predicts_once_per_n_action_steps_within_the_limits(policy):
         "state": np.asarray(q3, np.float32).astype(float).tolist(),
         "previous_ee_pose": tool_pose("so101", np.asarray(q2, np.float32).astype(float)).tolist(),
         "gripper_command": float(np.float32(a2[5])),
+        "joint_log": [np.asarray(x[0], np.float32).astype(float).tolist() for x in seen[:4]],  # ticks 0..3
     }
     chunk = policy.model.predict_chunks([row])["actions_clipped"][0]
     assert np.allclose(chunk[0], a3, atol=1e-6)

@@ -137,6 +137,39 @@ def test_bad_rows_are_named(episode):
     fails(r"column 'gripper_command': expected a finite number", gripper_command="open")
     fails(r"column 'calibration': not JSON", calibration="{nope")
     fails(r"column 'calibration': lacks \['K'\]", calibration=json.dumps({"width": 1, "height": 1, "X_BC": [0] * 7}))
+    fails(
+        r"column 'joint_log': expected finite rows of 5 arm joint positions, got shape \(2, 4\)",
+        joint_log=[[0.0] * 4] * 2,
+    )
+    fails(r"column 'joint_log': its last row is not the row's joint state", joint_log=[[0.0] * 5, [9.0] * 5])
+
+
+def test_the_rest_features_are_what_training_reads(episode):
+    """The last rest a joint log confirms, as a keypose policy's windows read it (``rest_inputs`` of the
+    recording's events): the same tick, seconds since and joints; the offset from the FK of those joints."""
+    import pandas as pd
+
+    from models.ravla.keypose import episode_events, gripper_commands, rest_inputs
+
+    from models.encoders.scene import ColourKeypoints
+
+    e, stats, frames = episode
+    kp = ColourKeypoints().encode(frames[:1])[0]
+    ev = episode_events(e)
+    grip = gripper_commands(e.actions, int(e.action_cols[-1]))
+    q = e.raw.features[OBS_STATE]
+    for t in (0, 3, len(q) - 1):
+        row = {**_row(e, frames, t, with_pose=True), "joint_log": q[: t + 1].tolist()}
+        (obs,) = parse_observations(pd.DataFrame([row]), stats, ("so101",))
+        got = feature_row(obs, np.zeros(1280), np.zeros(384), kp, stats)
+        phase, tick = rest_inputs(ev, t, e.raw.features[EE_POSE][:, :3], grip, e.reach, e.rate_hz)
+        assert got["rest_features"][3] == pytest.approx(phase[3])  # seconds since the rest
+        np.testing.assert_allclose(got["rest_state"], q[tick])
+        np.testing.assert_allclose(got["rest_features"][:3], phase[:3], atol=1e-6)  # the poses are the FK here
+    no_log = feature_row(parse_observations(pd.DataFrame([_row(e, frames, 3, True)]), stats, ("so101",))[0],
+                         np.zeros(1280), np.zeros(384), kp, stats)  # fmt: skip
+    np.testing.assert_allclose(no_log["rest_features"][:4], 0.0)  # no log: the arm rests now
+    np.testing.assert_allclose(no_log["rest_state"], q[3])
 
 
 _DROP = object()

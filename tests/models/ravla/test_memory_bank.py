@@ -63,6 +63,10 @@ def test_save_load_round_trip(tmp_path, synthetic, bank):
     for k, v in bank.items.arrays.items():
         assert np.array_equal(back.items.arrays[k], v), k
     assert leakage(tmp_path / "mb", synthetic["splits"]) == []
+    assert back.action_space == bank.action_space == RAVLAConfig.action_space
+    kp = MemoryBank.build(bank.items, keys="frozen", action_space="keypose")
+    kp.save(tmp_path / "kp", synthetic["splits"], RetrievalWeights(1, 1, 1))
+    assert MemoryBank.load(tmp_path / "kp", None).action_space == "keypose"  # what its items' targets are
     with pytest.raises(FileNotFoundError, match="materialize 'memory_bank' first"):
         MemoryBank.load(tmp_path / "nothing", None)
 

@@ -13,7 +13,7 @@ from models.ravla.pyfunc import log_policy_model, predict_frame
 from models.ravla.training import predict, retrieve
 from models.ravla.windows import denormalize_actions
 
-CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0)
+CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0, action_space="tool")
 
 
 @pytest.fixture(scope="module")
@@ -59,22 +59,7 @@ def feature_example(ws, n: int):
     return pd.DataFrame(rows)
 
 
-def featurized(example, stats):
-    """The engine's feature rows of raw rows, computed with the installed encoders (not the model's copies)."""
-    import pandas as pd
-
-    from models.deploy.observation import feature_row, parse_observations
-    from models.encoders.frozen import image_encoder, text_encoder
-    from models.encoders.scene import ColourKeypoints
-
-    obs = parse_observations(example, stats, _prompts())
-    frames = [o.frame for o in obs]
-    img, txt = image_encoder().encode(frames), text_encoder().encode([o.instruction for o in obs])
-    kp = ColourKeypoints().encode(frames)
-    return pd.DataFrame([feature_row(o, img[i], txt[i], kp[i], stats) for i, o in enumerate(obs)])
-
-
-def test_mlflow_model_reloads_and_predicts_the_same_actions(tmp_path, synthetic, trained):
+def test_mlflow_model_reloads_and_predicts_the_same_actions(tmp_path, synthetic, trained, featurized):
     import mlflow
 
     from models.ravla.pyfunc import RAW_COLUMNS
@@ -131,3 +116,22 @@ def test_model_input_errors_are_named(synthetic, trained):
     narrow = replace(CFG, action_width=5)
     with pytest.raises(PolicyInputError, match="acts in 6 dims > action_width 5"):
         predict_frame(model, narrow, synthetic["stats"], prompts, bank, example)
+
+
+def test_a_policy_folder_keeps_what_decoding_reads_of_the_statistics(tmp_path, synthetic, trained):
+    """The body clock's speed model and the keypose timing law travel with the weights: a served tool-space
+    policy runs on the clock it was trained and scored on (before, the folder kept the groups only)."""
+    from models.ravla.body_speed import BODY_CLOCK_KEY, clock_factor
+    from models.ravla.keypose import LAW_KEY, law_of
+    from models.ravla.pyfunc import PolicyFolder
+
+    model, bank, _, prompts, _ = trained
+    clock = {"slope": 0.5, "intercept": -1.0, "reference": 0.3, "clamp": False, "measured": {"panda": 0.2}}
+    stats = {**synthetic["stats"], BODY_CLOCK_KEY: clock, LAW_KEY: {"scale": 3.1, "floor_s": 0.4, "dwell_s": 0.3}}
+    before = clock_factor(stats, "so101")
+    assert before != 1.0
+    PolicyFolder(model, CFG, stats, prompts, bank).save(tmp_path / "p")
+    back = PolicyFolder.load(tmp_path / "p").stats
+    assert clock_factor(back, "so101") == pytest.approx(before)
+    assert law_of(back).scale == 3.1 and law_of(back).floor_s == 0.4
+    assert back["groups"] == synthetic["stats"]["groups"]

@@ -28,7 +28,7 @@ from models.ravla.windows import Features, episode_tensors, texts_needed, window
 from sim_eval.kinematics import kinematics_for, matrix_to_rotvec, rotvec_to_matrix, solve_ik_chain
 from sim_eval.rotations import quat_to_matrix
 
-CFG = RAVLAConfig()
+CFG = RAVLAConfig(action_space="tool")
 C, W = CFG.chunk_size, CFG.action_width
 INFO_NONE = {"instruction": "push the red cube to the left", "calibration": None}
 

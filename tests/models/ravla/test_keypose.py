@@ -1,0 +1,159 @@
+"""Keyposes: the rests of a demonstration found from its joint states alone (and only from the states a
+robot has at each moment), the timing law recovered from demonstrations that follow one, the joint path
+that continues a motion under way and reproduces the demonstration from its true keyposes, and decoding
+through a real Drake model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from assets.generator.expert import MIN_SEGMENT_S, Plan, Segment, Waypoint, evaluate_plan, segment_duration
+from models.ravla.keypose import (
+    DIP_SHARE,
+    REST_SHARE,
+    History,
+    TimingLaw,
+    decode_keyposes,
+    find_events,
+    joint_path,
+    keypose_targets,
+    last_known,
+    timing_samples,
+)
+
+V_MAX = np.array([1.0, 2.0, 1.5])
+RATE = 20.0
+
+
+def _plan() -> Plan:
+    """Start -> A (move), a pause closing the gripper, A -> B (move), B -> C (move, no stop between)."""
+    q0, qa, qb, qc = np.zeros(3), np.array([0.8, -0.4, 0.3]), np.array([0.2, 0.6, -0.5]), np.array([0.9, 0.9, 0.0])
+    wp = Waypoint(np.zeros(3), 1.0, "w")
+    segs = [
+        Segment(q0, qa, 1.0, 1.0, segment_duration(q0, qa, V_MAX), wp),
+        Segment(qa, qa, 1.0, 0.0, 0.3, wp),
+        Segment(qa, qb, 0.0, 0.0, segment_duration(qa, qb, V_MAX), wp),
+        Segment(qb, qc, 0.0, 0.0, segment_duration(qb, qc, V_MAX), wp),
+    ]
+    return Plan(segs, q0)
+
+
+def _rollout(plan: Plan):
+    n = int(np.floor((plan.duration + 0.3) * RATE)) + 1
+    return evaluate_plan(plan, np.arange(n) / RATE)
+
+
+def test_events_lie_on_the_plans_rests():
+    plan = _plan()
+    r = _rollout(plan)
+    ev = find_events(r.q, RATE, V_MAX)
+    bounds = np.cumsum([0.0] + [s.duration for s in plan.segments]) * RATE  # segment ends, in ticks
+    assert [e.kind for e in ev] == ["start", "arrive", "leave", "dip", "arrive"]
+    for e, b in zip(ev[1:], bounds[1:]):
+        assert abs(e.tick - b) <= 1.0  # the sampled rest lies within a tick of the plan's
+    assert all(e.known > e.tick for e in ev[1:])
+
+
+def test_an_event_is_found_from_the_states_up_to_the_tick_that_confirms_it():
+    r = _rollout(_plan())
+    full = find_events(r.q, RATE, V_MAX)
+    for e in full[1:]:
+        seen = find_events(r.q[: e.known + 1], RATE, V_MAX)
+        assert e.tick in [x.tick for x in seen]
+        assert e.tick not in [x.tick for x in find_events(r.q[: e.known], RATE, V_MAX)]
+
+
+def test_rest_and_dip_thresholds_on_their_boundaries():
+    rate, v = 10.0, np.ones(1)
+
+    def q_of(speeds):  # one joint moving at these shares of its limit, tick to tick
+        return np.concatenate([[0.0], np.cumsum(np.asarray(speeds) / rate)])[:, None]
+
+    at_rest = [0.5, 0.5, REST_SHARE * 0.999, REST_SHARE * 0.999, 0.5, 0.5]
+    assert [e.kind for e in find_events(q_of(at_rest), rate, v)] == ["start", "arrive", "leave"]
+    moving = [0.5, 0.5, REST_SHARE, REST_SHARE * 1.001, 0.5, 0.5]  # exactly the share: still moving
+    assert "arrive" not in [e.kind for e in find_events(q_of(moving), rate, v)]
+    under = [0.5, 1.0, DIP_SHARE * 0.99, 1.0, 0.5]
+    assert [e.kind for e in find_events(q_of(under), rate, v)] == ["start", "dip"]
+    at = [0.5, 1.0, DIP_SHARE * 1.0, 1.0, 0.5]  # a minimum at exactly the share of the peak is no dip
+    assert [e.kind for e in find_events(q_of(at), rate, v)] == ["start"]
+
+
+def test_the_timing_law_is_recovered_and_a_stall_does_not_pull_it():
+    rng = np.random.default_rng(0)
+    segs = []
+    for _ in range(60):
+        dq = rng.uniform(-0.4, 0.4, 3)  # a third of them shorter than the floor
+        need = float((np.abs(dq) / V_MAX).max())
+        segs.append((need, segment_duration(np.zeros(3), dq, V_MAX)))
+    segs += [(1.2, 0.1), (0.9, 0.15)]  # stalled: stopped long before the law says
+    law = TimingLaw.fit(segs, [0.3, 0.3, 0.35])
+    assert law.scale == pytest.approx(1.875 / 0.6, rel=0.03)  # QUINTIC_PEAK / VELOCITY_MARGIN
+    assert law.floor_s == pytest.approx(MIN_SEGMENT_S, abs=0.02)
+    assert law.dwell_s == 0.3
+    with pytest.raises(ValueError, match="no motion"):
+        TimingLaw.fit([], [])
+
+
+def test_timing_samples_of_a_recording():
+    r = _rollout(_plan())
+    tool = r.q.copy()  # a stand-in tool position: still exactly where the joints are
+    moves, pauses = timing_samples(r.q, tool, 1.0, RATE, V_MAX)
+    assert len(moves) == 3 and len(pauses) == 1
+    assert pauses[0] == pytest.approx(0.3, abs=2.5 / RATE)  # a slowing arm rests up to a tick early
+
+
+def test_the_true_keyposes_reproduce_the_demonstration():
+    plan = _plan()
+    r = _rollout(plan)
+    tool, grip = r.q.copy(), r.gripper.copy()
+    ev = find_events(r.q, RATE, V_MAX)
+    law = TimingLaw(1.875 / 0.6, MIN_SEGMENT_S, 0.3)
+    C, worst = 16, 0.0
+    for s in range(2, len(r.q) - C):
+        a = last_known(ev, s)
+        nxt = [ev[min(a + 1 + i, len(ev) - 1)].tick for i in range(3)]
+        t = ev[a].tick
+        hist = History(r.q[t], tool[t], float(grip[t]), (s - t) / RATE)
+        q, g = joint_path(r.q[s], hist, [r.q[k] for k in nxt], [tool[k] for k in nxt], [grip[k] for k in nxt],
+                          law, V_MAX, RATE, C, 1.0)  # fmt: skip
+        worst = max(worst, float(np.abs(q - r.q[s + 1 : s + C + 1]).max()))
+    assert worst < 0.12  # radians: the sampled rests are a tick off at most
+
+
+def test_keypose_targets_are_the_next_rests_after_the_known_one():
+    r = _rollout(_plan())
+    ev = find_events(r.q, RATE, V_MAX)
+    tool, grip = r.q.copy(), r.gripper.copy()
+    s = ev[1].known  # the first arrival just confirmed
+    kp = keypose_targets(ev, s, tool, grip, 2.0, k=3)
+    np.testing.assert_allclose(kp[0, :3], (tool[ev[2].tick] - tool[s]) / 2.0, atol=1e-6)
+    last = keypose_targets(ev, len(r.q) - 1, tool, grip, 2.0, k=3)  # past the last rest it repeats
+    np.testing.assert_allclose(last[0], last[2])
+
+
+@pytest.mark.parametrize("robot", ["panda", "ur5"])
+def test_decoding_the_current_pose_holds_a_real_arm_still(robot, kinematic_data):
+    """Every keypose where the tool is now: a joint-position arm is commanded its joint state at every tick,
+    an end-effector-delta arm no motion (through the real Drake model and the real statistics)."""
+    from assets.core.feature_keys import ACTION, EE_POSE, OBS_STATE
+    from assets.windows.prepare import normalizer
+    from sim_eval.robots.descriptor import descriptor_for
+
+    e = next(x for x in kinematic_data["episodes"] if x.robot == robot)
+    stats, d = kinematic_data["stats"], descriptor_for(robot)
+    q, pose = e.features[OBS_STATE][5, : d.dof], e.features[EE_POSE][5]
+    hist = History(q, pose[:3], 1.0, 0.0)
+    dims = d.dof + 1
+    conv = "joint_position" if robot == "panda" else "ee_delta"
+    out = decode_keyposes(robot, conv, q, pose, 1.0, d.control_rate_hz, np.arange(dims), hist,
+                          np.array([[0.0, 0.0, 0.0, 1.0]] * 3), TimingLaw(3.0, 0.4, 0.3), stats, 12, 8)  # fmt: skip
+    back = normalizer(stats, robot, conv, ACTION).unnormalize(out[:, :dims], clip=False)[:, : d.dof]
+    if robot == "panda":  # the body's IK may turn the wrist to its approach axis; the tool point stays put
+        from sim_eval.kinematics import kinematics_for
+
+        np.testing.assert_allclose(kinematics_for(robot).pose(back[-1])[0], pose[:3], atol=5e-3)
+    else:
+        np.testing.assert_allclose(back.sum(0)[:3], 0.0, atol=5e-3)
+    np.testing.assert_allclose(out[:, dims - 1], 1.0)
