@@ -149,9 +149,8 @@ def test_the_rest_features_are_what_training_reads(episode):
     recording's events): the same tick, seconds since and joints; the offset from the FK of those joints."""
     import pandas as pd
 
-    from models.ravla.keypose import episode_events, gripper_commands, rest_inputs
-
     from models.encoders.scene import ColourKeypoints
+    from models.ravla.keypose import episode_events, gripper_commands, rest_inputs
 
     e, stats, frames = episode
     kp = ColourKeypoints().encode(frames[:1])[0]
