@@ -217,12 +217,26 @@ class FeatureSketch:
 
 
 def merge_all(sketches: list[FeatureSketch]) -> FeatureSketch:
+    """The merge of every sketch, equal to merging them one after the other, built in one accumulator: a
+    chain of ``merge`` copies the growing bucket tables at every step (issue #22: the statistics stage grew
+    faster than the episodes)."""
     if not sketches:
         raise ValueError("no sketches to merge")
-    out = sketches[0]
+    if len(sketches) == 1:
+        return sketches[0]
+    width = len(sketches[0].dims)
+    out = [a.merge(DimSketch()) for a in sketches[0].dims]  # a copy: the inputs stay as they are
     for s in sketches[1:]:
-        out = out.merge(s)
-    return out
+        if len(s.dims) != width:
+            raise ValueError(f"cannot merge sketches of width {width} and {len(s.dims)}")
+        for acc, d in zip(out, s.dims):
+            acc.count, acc.mean_value, acc.m2 = merge_moments((acc.count, acc.mean_value, acc.m2),
+                                                              (d.count, d.mean_value, d.m2))  # fmt: skip
+            acc.min, acc.max, acc.zeros = min(acc.min, d.min), max(acc.max, d.max), acc.zeros + d.zeros
+            for mine, theirs in ((acc.pos, d.pos), (acc.neg, d.neg)):
+                for k, c in theirs.items():
+                    mine[k] = mine.get(k, 0) + c
+    return FeatureSketch(out)
 
 
 @dataclass(frozen=True)

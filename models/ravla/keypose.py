@@ -230,9 +230,11 @@ def decode_keyposes(
     state is ``state`` and tool pose ``pose`` (p_WG, wxyz): each keypose solved by the body's own IK
     (``Robot.ik``, its approach constraint; damped least squares on the position where that fails),
     warm-started from the one before, joined by ``joint_path``; a joint-position robot is commanded the
-    joint positions, an end-effector-delta robot the tool's per-tick deltas along them."""
+    joint positions, an end-effector-delta robot the tool's per-tick deltas along them; no joint moves faster
+    than ``VELOCITY_HEADROOM`` of its limit (the path is sampled slower where it would)."""
     from assets.core.feature_keys import ACTION
     from assets.windows.prepare import normalizer
+    from models.ravla.tool_space import TIME_SCALING_ROUNDS, VELOCITY_HEADROOM
     from sim_eval.kinematics import ee_deltas_from_poses, kinematics_for
     from sim_eval.rotations import quat_to_matrix
 
@@ -248,8 +250,28 @@ def decode_keyposes(
         qs.append(np.asarray(q, float))
         tools.append(target)
         seed = q
-    path, grip = joint_path(q_now, history, qs, tools, [float(k[3]) for k in keyposes], law, kin.velocity, rate_hz,
-                            chunk_size, reach)  # fmt: skip
+    grips = [float(k[3]) for k in keyposes]
+    path, grip = joint_path(q_now, history, qs, tools, grips, law, kin.velocity, rate_hz, chunk_size, reach)
+
+    # The motion under way ends where its keypose is predicted, in the time the law left it: a keypose far
+    # from where the arm is heading would be reached at any speed. Where a joint would move faster than
+    # VELOCITY_HEADROOM of its limit, the motion is planned again from rest at the current state (the law's
+    # own pace), and if that is still too fast, sampled slower (as the tool-space decoder does).
+    def speed(p: np.ndarray) -> float:
+        steps = np.abs(np.diff(np.vstack([q_now, p]), axis=0)) * rate_hz / np.asarray(kin.velocity, float)
+        return float(steps.max(initial=0.0)) / VELOCITY_HEADROOM
+
+    if speed(path) > 1.0:
+        history = History(q_now, p0, history.grip, 0.0)
+        path, grip = joint_path(q_now, history, qs, tools, grips, law, kin.velocity, rate_hz, chunk_size, reach)
+    slow = 1.0
+    for _ in range(TIME_SCALING_ROUNDS):
+        ratio = speed(path)
+        if ratio <= 1.0:
+            break
+        slow *= ratio
+        path, grip = joint_path(q_now, history, qs, tools, grips, law, kin.velocity, rate_hz * slow, chunk_size,
+                                reach)  # fmt: skip
     dims = len(action_cols)
     native = np.zeros((chunk_size, dims))
     if convention == "joint_position":

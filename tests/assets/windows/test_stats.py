@@ -270,3 +270,16 @@ def test_legacy_sums_with_a_small_spread():
         {"count": 2, "sum": 3.0, "sum_sq": 5.0, "min": 1.0, "max": 2.0, "zeros": 0, "pos": {}, "neg": {}}
     )
     assert (old.mean, old.m2) == (1.5, 0.5)
+
+
+def test_merge_all_equals_merging_one_after_the_other_and_leaves_its_inputs():
+    rng = np.random.default_rng(4)
+    parts = [FeatureSketch.of(rng.normal(size=(50, 2)) * (i + 1)) for i in range(6)]
+    before = [p.to_dict() for p in parts]
+    chained = parts[0]
+    for p in parts[1:]:
+        chained = chained.merge(p)
+    assert merge_all(parts).to_dict() == chained.to_dict()
+    assert [p.to_dict() for p in parts] == before
+    with pytest.raises(ValueError, match="width 2 and 1"):
+        merge_all([parts[0], FeatureSketch.of(np.zeros((3, 1)))])

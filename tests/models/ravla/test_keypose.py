@@ -157,3 +157,46 @@ def test_decoding_the_current_pose_holds_a_real_arm_still(robot, kinematic_data)
     else:
         np.testing.assert_allclose(back.sum(0)[:3], 0.0, atol=5e-3)
     np.testing.assert_allclose(out[:, dims - 1], 1.0)
+
+
+def test_a_motion_takes_the_floor_until_the_law_asks_for_more():
+    law = TimingLaw(scale=3.0, floor_s=0.4, dwell_s=0.3)
+    v = np.array([1.0, 2.0])
+    assert law.motion_s(np.array([0.0, 0.0]), v) == 0.4
+    assert law.motion_s(np.array([0.4 / 3.0, 0.0]), v) == pytest.approx(0.4)  # exactly on the floor
+    assert law.motion_s(np.array([0.0, 1.0]), v) == pytest.approx(1.5)  # the slowest joint decides: 3 * 1 / 2
+    assert law.motion_s(np.array([-0.5, 0.2]), v) == pytest.approx(1.5)  # either direction
+
+
+def test_the_gripper_path_starts_from_the_command_in_force():
+    hist = History(np.zeros(2), np.zeros(3), 0.2, 0.0)
+    law = TimingLaw(3.0, 0.4, 0.3)
+    q, g = joint_path(np.zeros(2), hist, [np.zeros(2)], [np.zeros(3)], [1.0], law, np.ones(2), 10.0, 6, 1.0)
+    assert 0.2 < g[0] < g[1] < 1.0 and g[2] == pytest.approx(1.0)  # a pause of 0.3 s opens it in 3 ticks
+    assert np.allclose(q, 0.0)
+
+
+def test_a_far_keypose_late_in_a_motion_is_reached_within_the_velocity_limits(kinematic_data):
+    """The motion under way has almost used its time when the keypose is predicted far away: the path is
+    sampled slower until no joint moves faster than VELOCITY_HEADROOM of its limit."""
+    from assets.core.feature_keys import ACTION, EE_POSE, OBS_STATE
+    from assets.windows.prepare import normalizer
+    from models.ravla.tool_space import VELOCITY_HEADROOM
+    from sim_eval.robots.descriptor import descriptor_for
+
+    e = next(x for x in kinematic_data["episodes"] if x.robot == "panda")
+    stats, d = kinematic_data["stats"], descriptor_for("panda")
+    q, pose = e.features[OBS_STATE][5, : d.dof], e.features[EE_POSE][5]
+    q_rest, tool_rest = e.features[OBS_STATE][20, : d.dof], e.features[EE_POSE][20, :3]
+    # the last rest was at tick 20's pose 0.39 s ago, and the keypose is predicted right there: the law gives
+    # that motion its floor, 0.4 s, so 0.01 s would be left to cover the way from where the arm is now
+    hist = History(q_rest, tool_rest, 1.0, elapsed_s=0.39)
+    far = np.array([[*(tool_rest - pose[:3]), 1.0]] * 3)
+    assert np.abs(q_rest - q).max() > 0.3
+    rate = d.control_rate_hz
+    out = decode_keyposes("panda", "joint_position", q, pose, 1.0, rate, np.arange(d.dof + 1), hist, far,
+                          TimingLaw(3.0, 0.4, 0.3), stats, 12, 16)  # fmt: skip
+    path = normalizer(stats, "panda", "joint_position", ACTION).unnormalize(out[:, : d.dof + 1], clip=False)
+    steps = np.abs(np.diff(np.vstack([q, path[:, : d.dof]]), axis=0)) * rate / np.asarray(d.joint_velocity)
+    assert steps.max() <= VELOCITY_HEADROOM * 1.05  # three rounds of re-timing: within 5 % of the headroom
+    assert np.abs(path[-1, : d.dof] - q).max() > 0.05  # and it still moves toward the keypose
