@@ -36,8 +36,9 @@ class RAVLAConfig:
     # through its own kinematics (Drake IK). Chosen on the source robots (docs/policy.md);
     # "keypose": where the tool comes to rest next (models/ravla/keypose.py), solved by the body's own IK
     # and joined by joint-space motions timed by a law fitted on the sources' demonstrations; the policy
-    # also reads its last rest (where, how long ago).
-    action_space: Literal["joint", "tool", "keypose"] = "keypose"
+    # also reads its last rest (where, how long ago). Not the default: the pseudo-targets did not prefer it
+    # once its decoding kept to the velocity limits (docs/policy.md).
+    action_space: Literal["joint", "tool", "keypose"] = "tool"
     # "vla": frozen image and sentence features, the embodiment block, joint state and tool pose;
     # "shared": what means the same on every body: tool pose and last motion, the instructed object's
     # and plate's positions from the camera (models/ravla/scene_inputs.py). The embodiment block then
