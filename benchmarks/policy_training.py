@@ -96,6 +96,7 @@ def synthetic_windows(cfg: RAVLAConfig, seed: int = 0) -> tuple[WindowSet, Windo
         "tool": rng.normal(0, 0.05, (N, C, TOOL_DIM)).astype(np.float32),  # tool motion on the time grid
         "scene": rng.normal(0, 0.3, (N, SCENE_DIM)).astype(np.float32),
         "motion_in": rng.normal(0, 0.3, (N, MOTION_DIM)).astype(np.float32),
+        "tool_mask": np.ones((N, C, TOOL_DIM), bool),  # every time of the grid is a target
     }
     arrays["actions"] = (rng.uniform(-1, 1, (N, C, W)) * arrays["action_mask"]).astype(np.float32)
     ws = WindowSet(ep, start, arrays, episodes)

@@ -312,8 +312,9 @@ def validation_loss(model, ws: WindowSet, ret: Retrieved | None, bank: MemoryBan
     if len(ws) == 0:
         return float("nan")
     pred, _ = predict_raw(model, ws, ret, bank)
-    if model.cfg.tool_like:
-        goal, m = ws.arrays["tool"], ws.arrays["tool_mask"]
+    if model.cfg.tool_like:  # a window set without a mask (built by hand) targets every entry
+        goal = ws.arrays["tool"]
+        m = ws.arrays["tool_mask"] if "tool_mask" in ws.arrays else np.ones_like(goal, bool)
     else:
         goal, m = ws.arrays["actions"], ws.arrays["action_mask"]
     model.train()
