@@ -75,6 +75,7 @@ def add_keyposes(ws) -> None:
     (the last rest its joint log confirms) and ['phase'] (that rest's tool offset [reach], seconds since,
     its gripper command)."""
     from assets.core.feature_keys import EE_POSE
+    from models.ravla.configuration_ravla import PHASE_DIM
     from models.ravla.keypose import (
         KEYPOSE_DIM,
         KEYPOSES,
@@ -86,7 +87,7 @@ def add_keyposes(ws) -> None:
 
     n = len(ws)
     kp = np.zeros((n, KEYPOSES, KEYPOSE_DIM), np.float32)
-    tick, phase = np.zeros(n, np.int64), np.zeros((n, 5), np.float32)
+    tick, phase = np.zeros(n, np.int64), np.zeros((n, PHASE_DIM), np.float32)
     cache: dict[str, list] = {}
     for r in range(n):
         e = ws.episodes[ws.episode[r]]
