@@ -27,7 +27,7 @@ COLOR_HUES: dict[str, tuple[tuple[float, float], ...]] = {
     "red": ((0.0, 15.0), (345.0, 360.0)),
     "yellow": ((40.0, 70.0),),
     "green": ((90.0, 160.0),),
-    "blue": ((200.0, 250.0),),
+    "blue": ((200.0, 270.0),),  # AV1 and the scene light shift the cubes' blue to 250-270
 }
 MIN_SATURATION = 0.55
 MIN_VALUE = 0.25

@@ -49,18 +49,25 @@ EVIDENCE_NAMES = (
 def blob_center(
     image: np.ndarray, color: str | None, exclude: np.ndarray | None = None
 ) -> tuple[np.ndarray | None, int]:
-    """(u, v) centroid of the colour's pixels outside ``exclude`` (e.g. the robot) and their count;
-    (None, 0) when absent."""
+    """(u, v) centroid of the largest connected region of the colour's pixels outside ``exclude``
+    (e.g. the robot) and its pixel count; (None, 0) when absent. Only the largest region counts: a few
+    stray pixels of the same hue elsewhere (shading on the robot, compression) would pull a centroid
+    of all of them off the object."""
     if color is None:
         return None, 0
     m = color_mask(image, color)
     if exclude is not None:
         m &= ~exclude
-    n = int(m.sum())
-    if n == 0:
+    if not m.any():
         return None, 0
+    from scipy import ndimage
+
+    regions, count = ndimage.label(m, structure=np.ones((3, 3), bool))
+    if count > 1:
+        sizes = np.bincount(regions.ravel())[1:]
+        m = regions == int(np.argmax(sizes)) + 1
     v, u = np.nonzero(m)
-    return np.array([u.mean() + 0.5, v.mean() + 0.5]), n
+    return np.array([u.mean() + 0.5, v.mean() + 0.5]), int(m.sum())
 
 
 def split_tiles(request: JudgeRequest) -> list[np.ndarray]:
@@ -81,25 +88,47 @@ def _change(a: np.ndarray, b: np.ndarray) -> float:
 
 
 ROBOT_MARGIN_PX = 2  # the rendered robot is grown by this much before its pixels are left out
+# A robot counts as painted a colour when, in the median sampled frame, at least this share of its
+# rendered silhouette has that colour in the recording. Measured on `small` (per episode, median over
+# 6 frames): so101 is 14-84 % yellow, ur5 1.4-5 % blue; no other robot and colour exceeds 0.6 %.
+PAINTED_SHARE = 0.01
 
 
-def robot_mask(request: JudgeRequest, i: int) -> np.ndarray | None:
+def robot_pixels(request: JudgeRequest, i: int) -> np.ndarray | None:
     """Where the robot is in frame ``i``: Drake renders it at the recorded joint state from the
-    recorded camera pose (grown by ``ROBOT_MARGIN_PX``); None without joints or calibration in the
-    context. A robot painted the instructed object's colour is then not taken for the object."""
+    recorded camera pose; None without joints or calibration in the context."""
     ctx = request.context
     calib, joints, robot = ctx.get("calibration"), ctx.get("joints"), ctx.get("robot")
     if not calib or not joints or not robot:
         return None
-    from scipy import ndimage
-
     from sim_eval.render import robot_silhouette
 
     grip = (ctx.get("gripper") or [0.0] * len(joints))[i]
-    m = robot_silhouette(
+    return robot_silhouette(
         robot, np.asarray(joints[i]), float(grip), calib["X_BC"], calib["width"], calib["height"], calib["K"]
     )
+
+
+def robot_mask(request: JudgeRequest, i: int) -> np.ndarray | None:
+    """``robot_pixels`` grown by ``ROBOT_MARGIN_PX`` (video compression smears the robot's edge)."""
+    m = robot_pixels(request, i)
+    if m is None:
+        return None
+    from scipy import ndimage
+
     return ndimage.binary_dilation(m, iterations=ROBOT_MARGIN_PX)
+
+
+def painted(frames: list[np.ndarray], robots: list[np.ndarray | None], color: str | None) -> bool:
+    """Whether the robot itself shows ``color``: the median over the frames with a rendered robot of
+    the share of its pixels that have the colour is at least ``PAINTED_SHARE``. Only then are the
+    robot's pixels left out of the colour search; otherwise a gripper just above the cube would hide it."""
+    if color is None:
+        return False
+    shares = [
+        float((color_mask(f, color) & m).sum()) / max(int(m.sum()), 1) for f, m in zip(frames, robots) if m is not None
+    ]
+    return bool(shares) and float(np.median(shares)) >= PAINTED_SHARE
 
 
 def _before_end(request: JudgeRequest, n: int, fraction: float) -> int:
@@ -118,8 +147,18 @@ def evidence(request: JudgeRequest) -> np.ndarray:
     g = ground_instruction(request.instruction)
     calib = request.context.get("calibration")
     first, last = frames[0], frames[-1]
-    c0, a0 = blob_center(first, g.object_color, robot_mask(request, 0))
-    c1, a1 = blob_center(last, g.object_color, robot_mask(request, len(frames) - 1))
+    from scipy import ndimage
+
+    robots = [robot_pixels(request, i) for i in range(len(frames))]
+
+    def exclude(color: str | None, i: int) -> np.ndarray | None:
+        m = robots[i]
+        if m is None or not painted(frames, robots, color):
+            return None
+        return ndimage.binary_dilation(m, iterations=ROBOT_MARGIN_PX)
+
+    c0, a0 = blob_center(first, g.object_color, exclude(g.object_color, 0))
+    c1, a1 = blob_center(last, g.object_color, exclude(g.object_color, -1))
     moved = along = sideways = plate = MISSING
     p0 = table_point(c0, calib, OBJECT_HEIGHT_M) if c0 is not None and calib else None
     p1 = table_point(c1, calib, OBJECT_HEIGHT_M) if c1 is not None and calib else None
@@ -127,11 +166,11 @@ def evidence(request: JudgeRequest) -> np.ndarray:
         d = p1 - p0
         moved = float(np.linalg.norm(d))
         want = g.direction
-        plate_uv, _ = blob_center(first, g.plate_color)
+        plate_uv, _ = blob_center(first, g.plate_color, exclude(g.plate_color, 0))
         plate_xy = table_point(plate_uv, calib, PLATE_HEIGHT_M) if plate_uv is not None else None
         if plate_xy is not None:
             want = plate_xy - p0
-            end_plate_uv, _ = blob_center(last, g.plate_color)
+            end_plate_uv, _ = blob_center(last, g.plate_color, exclude(g.plate_color, -1))
             end_plate = table_point(end_plate_uv, calib, PLATE_HEIGHT_M) if end_plate_uv is not None else plate_xy
             plate = float(np.linalg.norm(p1 - (end_plate if end_plate is not None else plate_xy)))
         elif g.toward_base:

@@ -5,9 +5,10 @@ from what it sees in the request (``models/judge/evidence.py``: the instructed o
 colour, its motion on the table against the instruction, the last frames compared) and decides
 with heads trained on a labelled share of episodes:
 
-* ``task_success``: a logistic head over the evidence, trained on the labelled share (class
-  weights balanced; evidence distances divided by the robot's reach so arms of all sizes share
-  one head);
+* ``task_success``: the task's success criteria applied to what was measured (``Criteria``: a
+  stall, an object hardly moved or moved the wrong way, an object off its plate), with each task
+  kind's typical distance (per robot reach, so arms of all sizes share one decision) and the plate
+  tolerance learned from the labelled share;
 * graded conditions (clarity, occlusion, target visibility, scene complexity): measured image
   statistics mapped to 0..1 (no labels exist for them); task relevance is the success head;
 * the calibration condition is decided by the engine's deterministic residual; the judge gives
@@ -34,102 +35,108 @@ from models.encoders.scene import TASK_KINDS, color_mask, ground_instruction, ta
 from models.judge.evidence import EVIDENCE_NAMES, blob_center, evidence, split_tiles
 
 ROUTE_MIN_COS = 0.6
-JUDGE_VERSION = "4"
-BASE_FEATURES = (
-    "object_seen",
-    "log_moved_per_reach",
-    "direction_error_rad",
-    "log_plate_per_reach",
-    "has_plate",
-    "log_tail_change",
-    "log_half_to_end_change",
-)
-SUCCESS_FEATURES = (*BASE_FEATURES, "moved_atypical", "direction_atypical")
-TYPICAL_OF = {"moved_atypical": 1, "direction_atypical": 2}  # column of the base feature each one measures
-MIN_GROUP = 3  # successes of a task kind needed for its own typical motion (else: all successes)
-LOG_FLOOR = 0.01  # of distances per reach: below this an object has not moved (or sits on its plate)
+JUDGE_VERSION = "5"
+# What "completed" means, as a careful observer decides it from the frames and the instruction
+# (the same definition the data set's labels follow, assets/generator/outcome.py):
+WRONG_WAY_DEG = 60.0  # a directional task fails when the object moved at least this far off the instructed way
+HARDLY_MOVED = 1.0 / 3.0  # ... or less than this share of how far the task's successes move it
+STALL_CHANGE = 0.002  # share of clearly changed pixels between the late and the last frame: below it, a stall
+PLATE_SLACK = 1.5  # on the plate: within this many times the largest distance measured on a placed success
+DEFAULT_PLATE_TOL_M = 0.1  # the plate tolerance when the labelled share holds no placed success
+MIN_GROUP = 3  # successes of a task kind needed for its own typical distance (else: all successes)
+TEMPERATURE = 0.25  # margin -> probability: a margin of 1 (e.g. the full typical distance) gives p = 0.98
+CRITERIA = ("stall", "progress", "direction", "plate")  # the margins, in the order ``margins`` returns them
 
 
 @dataclass
-class Typicality:
-    """How far and how straight successful episodes of each task kind move the object, learned
-    from the labelled share's successes: mean and spread of the log distance per reach and of the
-    direction error per task kind (``judge_evidence.task_kind``)."""
+class Measured:
+    """What the judge measured in one request, in the units the criteria use."""
 
-    mean: dict[str, list[float]]  # kind -> [moved, direction]
-    sd: dict[str, list[float]]
+    kind: str  # task kind of the instruction (``models.encoders.scene.task_kind``)
+    seen: bool  # the object was found in the first and in the last frame, and cast onto the table
+    moved_per_reach: float | None
+    angle_deg: float | None  # between the object's motion and the instructed one (None: not measured)
+    plate_m: float | None  # object to plate at the end (place tasks; None: not measured)
+    tail_change: float
 
     @classmethod
-    def fit(cls, base: np.ndarray, kinds: list[str], success: np.ndarray) -> Typicality:
-        cols = list(TYPICAL_OF.values())
-        ok = np.asarray(success, bool) & (base[:, 0] > 0)  # successes whose object was seen
-        mean, sd = {}, {}
+    def of(cls, ev: np.ndarray, reach_m: float | None, instruction: str) -> Measured:
+        e = dict(zip(EVIDENCE_NAMES, ev))
+        seen = bool(e["object_seen_first"] and e["object_seen_last"] and e["object_moved_m"] >= 0)
+        r = float(reach_m) if reach_m else 1.0
+        has_plate = e["has_plate"] > 0
+        return cls(
+            kind=task_kind(instruction),
+            seen=seen,
+            moved_per_reach=float(e["object_moved_m"]) / r if seen else None,
+            angle_deg=float(np.degrees(np.arctan2(e["moved_sideways_m"], e["moved_along_m"])))
+            if seen and not has_plate
+            else None,
+            plate_m=float(e["plate_distance_m"]) if seen and has_plate and e["plate_distance_m"] >= 0 else None,
+            tail_change=float(e["tail_change"]),
+        )
+
+
+@dataclass
+class Criteria:
+    """The success decision: a task is completed unless what was measured shows otherwise.
+
+    * a stall: the late and the last frame are the same (``STALL_CHANGE``);
+    * a directional task (push, pull, move, tool): the object moved less than ``HARDLY_MOVED`` of how
+      far this kind of task's successes move it (per robot reach), or ``WRONG_WAY_DEG`` or more off
+      the instructed direction;
+    * a place task: the object ends farther from the plate than ``plate_tol_m``.
+
+    Learned from the labelled share: each task kind's typical distance (the median of its successes)
+    and the plate tolerance (``PLATE_SLACK`` times the largest distance measured on a placed success,
+    which bounds the measurement's own error). A criterion whose quantity was not measured (the object
+    not found) does not vote. Each criterion gives a margin (positive: passed; 1: comfortably); the
+    probability of success is ``sigmoid(min margin / TEMPERATURE)``, so p < 0.5 exactly when one fails.
+
+    A logistic head over the same evidence (judge v4) learned spurious cues from the share's five to
+    seven failures (an object hidden by the gripper at the end read as a failure); docs/curation.md."""
+
+    typical: dict[str, float]  # task kind -> median distance per reach of the share's successes
+    plate_tol_m: float
+
+    @classmethod
+    def fit(cls, measured: list[Measured], success: list[bool]) -> Criteria:
+        ok = [m for m, s in zip(measured, success) if s and m.seen]
+        moved_all = [m.moved_per_reach for m in ok if m.kind != "place"]
+        if not moved_all:
+            raise ValueError("the labelled share holds no directional success whose object was seen")
+        typical = {}
         for kind in TASK_KINDS:
-            rows = ok & (np.asarray(kinds) == kind)
-            rows = rows if rows.sum() >= MIN_GROUP else ok
-            if not rows.any():
-                rows = np.ones(len(base), bool)
-            mean[kind] = base[rows][:, cols].mean(0).tolist()
-            sd[kind] = (base[rows][:, cols].std(0) + 0.1).tolist()
-        return cls(mean, sd)
+            own = [m.moved_per_reach for m in ok if m.kind == kind]
+            typical[kind] = float(np.median(own if len(own) >= MIN_GROUP else moved_all))
+        placed = [m.plate_m for m in ok if m.plate_m is not None]
+        tol = PLATE_SLACK * max(placed) if placed else DEFAULT_PLATE_TOL_M
+        return cls(typical, float(tol))
 
-    def __call__(self, base: np.ndarray, kind: str) -> np.ndarray:
-        cols = list(TYPICAL_OF.values())
-        return np.abs(base[cols] - np.array(self.mean[kind])) / np.array(self.sd[kind])
+    def margins(self, m: Measured) -> np.ndarray:
+        """Margin per criterion (``CRITERIA`` order); NaN where it does not apply or was not measured.
+        A margin of 0 passes (exactly ``STALL_CHANGE``, exactly a third of the way, exactly the plate
+        tolerance), except the direction: exactly ``WRONG_WAY_DEG`` off fails, as in the labels."""
+        out = np.full(len(CRITERIA), np.nan)
+        out[0] = np.log10(max(m.tail_change, 1e-6) / STALL_CHANGE)
+        if m.moved_per_reach is not None and m.kind != "place":
+            progress = m.moved_per_reach / self.typical[m.kind]
+            out[1] = np.log(max(progress, 1e-6) / HARDLY_MOVED) / np.log(1.0 / HARDLY_MOVED)
+        if m.angle_deg is not None:  # exactly WRONG_WAY_DEG off is the wrong way: a margin just below 0
+            out[2] = min(
+                (WRONG_WAY_DEG - abs(m.angle_deg)) / WRONG_WAY_DEG,
+                -1e-12 if abs(m.angle_deg) >= WRONG_WAY_DEG else np.inf,
+            )
+        if m.plate_m is not None:
+            out[3] = np.log2(self.plate_tol_m / max(m.plate_m, 1e-6))
+        return out
 
-
-def success_features(ev: np.ndarray, reach_m: float | None) -> np.ndarray:
-    """The success head's inputs from an evidence vector (``EVIDENCE_NAMES`` order).
-
-    Distances are divided by the robot's reach and taken in log scale (a missed grasp moves the
-    object by millimetres, a task by decimetres); the direction error is the angle between the
-    object's motion and the instructed one (0: straight as asked, pi: backwards)."""
-    e = dict(zip(EVIDENCE_NAMES, ev))
-    r = float(reach_m) if reach_m else 1.0
-    measured = e["object_moved_m"] >= 0
-    moved = np.log(max(float(e["object_moved_m"]), 0.0) / r + LOG_FLOOR) if measured else np.log(LOG_FLOOR)
-    angle = float(np.arctan2(e["moved_sideways_m"], e["moved_along_m"])) if measured else 0.0
-    has_plate = e["has_plate"] > 0 and e["plate_distance_m"] >= 0
-    plate = np.log(float(e["plate_distance_m"]) / r + LOG_FLOOR) if has_plate else np.log(LOG_FLOOR)
-    return np.array(
-        [
-            e["object_seen_first"] * e["object_seen_last"],
-            moved,
-            angle,
-            plate,
-            e["has_plate"],
-            np.log(e["tail_change"] + 1e-3),
-            np.log(e["half_to_end_change"] + 1e-3),
-        ]
-    )
-
-
-@dataclass
-class LogisticHead:
-    """P(y = 1 | x) = sigmoid(w . (x - mu) / sd + b)."""
-
-    w: np.ndarray
-    b: float
-    mu: np.ndarray
-    sd: np.ndarray
-
-    def prob(self, x: np.ndarray) -> np.ndarray:
-        z = ((np.atleast_2d(x) - self.mu) / self.sd) @ self.w + self.b
-        return 1.0 / (1.0 + np.exp(-z))
-
-    @classmethod
-    def fit(cls, X: np.ndarray, y: np.ndarray, l2: float = 1.0) -> LogisticHead:
-        """Class-balanced L2 logistic regression (sklearn's lbfgs)."""
-        from sklearn.linear_model import LogisticRegression
-
-        y = np.asarray(y, int)
-        if len(set(y.tolist())) < 2:
-            raise ValueError(f"the labelled share needs both classes to train a head (got {len(y)} of one class)")
-        mu, sd = X.mean(0), X.std(0) + 1e-6
-        kw = {} if l2 == 1.0 else {"alpha": l2}  # sklearn >= 1.10 names the L2 strength alpha (= 1 / C)
-        clf = LogisticRegression(class_weight="balanced", max_iter=5000, **kw)
-        clf.fit((X - mu) / sd, y)
-        return cls(clf.coef_[0].astype(float), float(clf.intercept_[0]), mu, sd)
+    def prob(self, m: Measured) -> float:
+        """P(success): 0.5 at a margin of 0 (a pass), below 0.5 for any negative margin."""
+        z = float(np.nanmin(self.margins(m))) / TEMPERATURE
+        if z < 0:
+            return float(min(1.0 / (1.0 + np.exp(-max(z, -50.0))), np.nextafter(0.5, 0.0)))
+        return float(1.0 / (1.0 + np.exp(-min(z, 50.0))))
 
 
 def _clarity(frames: list[np.ndarray]) -> float:
@@ -162,8 +169,7 @@ def _complexity(frame: np.ndarray) -> float:
 class EmbeddedJudge:
     """The offline judge. ``name``/``model`` go into cache keys and mask provenance."""
 
-    success: LogisticHead | None = None
-    typical: Typicality | None = None
+    success: Criteria | None = None
     trained_on: list[str] = field(default_factory=list)  # uids of the labelled share
     name: str = "embedded"
     model: str = f"xembody-judge-v{JUDGE_VERSION}"
@@ -197,17 +203,14 @@ class EmbeddedJudge:
         return self._question_vecs["names"][i]
 
     # -- answering ----------------------------------------------------------------------------------
-    def features(self, request: JudgeRequest) -> np.ndarray:
-        """The success head's input: the evidence features and how typical the motion is."""
-        base = success_features(evidence(request), request.context.get("reach_m"))
-        if self.typical is None:
-            raise BackendError("embedded judge: the success head is not trained (run fit first)", "untrained")
-        return np.concatenate([base, self.typical(base, task_kind(request.instruction))])
+    def measure(self, request: JudgeRequest) -> Measured:
+        """What the success criteria read from a request (the evidence, per robot reach)."""
+        return Measured.of(evidence(request), request.context.get("reach_m"), request.instruction)
 
     def success_prob(self, request: JudgeRequest) -> float:
         if self.success is None:
             raise BackendError("embedded judge: the success head is not trained (run fit first)", "untrained")
-        return float(self.success.prob(self.features(request))[0])
+        return self.success.prob(self.measure(request))
 
     def answer(self, request: JudgeRequest) -> JudgeAnswer:
         head = self.route(request.question)
@@ -234,25 +237,20 @@ class EmbeddedJudge:
 
     # -- training and storage -----------------------------------------------------------------------
     def fit(self, requests: list[JudgeRequest], success: list[bool], uids: list[str]) -> EmbeddedJudge:
-        """Train the success head on a labelled share (requests of the ``task_success`` question)."""
-        base = np.stack([success_features(evidence(r), r.context.get("reach_m")) for r in requests])
-        self.typical = Typicality.fit(base, [task_kind(r.instruction) for r in requests], np.asarray(success, bool))
-        X = np.stack([self.features(r) for r in requests])
-        self.success = LogisticHead.fit(X, np.asarray(success, int))
+        """Learn the success criteria's typical distances and plate tolerance on a labelled share
+        (requests of the ``task_success`` question)."""
+        self.success = Criteria.fit([self.measure(r) for r in requests], list(map(bool, success)))
         self.trained_on = sorted(uids)
         return self
 
     def save(self, folder: Path) -> Path:
         folder = Path(folder)
-        head = self.success
+        c = self.success
         doc = {
             "version": JUDGE_VERSION,
             "model": self.model,
-            "features": list(SUCCESS_FEATURES),
-            "success": None
-            if head is None
-            else {"w": head.w.tolist(), "b": head.b, "mu": head.mu.tolist(), "sd": head.sd.tolist()},
-            "typical": None if self.typical is None else {"mean": self.typical.mean, "sd": self.typical.sd},
+            "criteria": list(CRITERIA),
+            "success": None if c is None else {"typical": c.typical, "plate_tol_m": c.plate_tol_m},
             "trained_on": self.trained_on,
         }
         path = folder / "judge.json"
@@ -268,9 +266,5 @@ class EmbeddedJudge:
         if doc.get("version") != JUDGE_VERSION:
             raise ValueError(f"{path}: judge checkpoint version {doc.get('version')} != {JUDGE_VERSION}; retrain")
         s = doc["success"]
-        head = (
-            None if s is None else LogisticHead(np.array(s["w"]), float(s["b"]), np.array(s["mu"]), np.array(s["sd"]))
-        )
-        t = doc.get("typical")
-        typical = None if t is None else Typicality(t["mean"], t["sd"])
-        return cls(head, typical, list(doc.get("trained_on", [])), model=doc.get("model", cls.model))
+        head = None if s is None else Criteria({k: float(v) for k, v in s["typical"].items()}, float(s["plate_tol_m"]))
+        return cls(head, list(doc.get("trained_on", [])), model=doc.get("model", cls.model))

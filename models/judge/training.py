@@ -2,9 +2,10 @@
 
 * **The labelled share** is ``share`` (default 20 %) of the kept episodes, drawn (seeded hash
   order) only from episodes no evaluation uses as test data: source-robot train and val, and the
-  target robots' few-shot share. Its ground truth (``meta/xembody_labels.jsonl``) trains the
-  success head and chooses the calibration residual's threshold (the midpoint of the widest gap
-  between the two classes' residuals on the share). Nothing else of the labels is read here.
+  target robots' few-shot share. Its ground truth (``meta/xembody_labels.jsonl``) gives the
+  success criteria their typical distances and plate tolerance, and chooses the calibration
+  residual's threshold (the midpoint of the widest gap between the two classes' residuals on the
+  share). Nothing else of the labels is read here.
 * **The evaluation** runs on every other episode: failure detection (positive = the task failed)
   and calibration-error detection (positive = miscalibrated), for the judge at each frame count
   and layout, against seed 002's baselines: embedding-similarity top-k (frozen EfficientNet-Lite0
@@ -96,10 +97,10 @@ def train_judge(refs: list[EpisodeRef], labels: dict[str, dict], share: list[str
             miscal.append("miscalibration" in labels[uid].get("defects", []))
     judge = EmbeddedJudge(trained_on=sorted(share))
     notes = []
-    if len(set(success)) == 2:
+    try:
         judge.fit(reqs, success, share)
-    else:
-        notes.append(f"success head not trained: the share's {len(share)} episodes hold one class only")
+    except ValueError as e:
+        notes.append(f"success criteria not learned from the share's {len(share)} episodes: {e}")
     if len(set(miscal)) == 2:
         threshold = residual_threshold(np.array(residuals), np.array(miscal))
     else:

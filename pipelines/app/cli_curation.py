@@ -10,18 +10,16 @@ from pathlib import Path
 
 
 def dataset_dirs(path: Path) -> list[Path]:
-    """A LeRobot dataset folder, or every dataset below a folder (two levels deep), sorted."""
+    """A LeRobot dataset folder, or every dataset below a folder (up to four levels deep: a robot's
+    partition of ``synced_episodes`` lies at ``parts/<robot>/lerobot/<robot>``), sorted."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such dataset folder")
     if (path / "meta" / "info.json").is_file():
         return [path]
-    found = sorted(
-        {p.parent.parent for p in path.glob("*/meta/info.json")}
-        | {p.parent.parent for p in path.glob("*/*/meta/info.json")}
-    )
+    found = sorted({p.parent.parent for depth in range(1, 5) for p in path.glob("*/" * depth + "meta/info.json")})
     if not found:
-        raise FileNotFoundError(f"{path}: no LeRobot dataset (meta/info.json) in it or one or two levels below")
+        raise FileNotFoundError(f"{path}: no LeRobot dataset (meta/info.json) in it or up to four levels below")
     return found
 
 

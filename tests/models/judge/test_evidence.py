@@ -18,13 +18,18 @@ from models.encoders.scene import (
 )
 from models.judge.evidence import EVIDENCE_NAMES, MISSING, blob_center, evidence, split_tiles
 from models.judge.model import (
-    BASE_FEATURES,
+    CRITERIA,
+    DEFAULT_PLATE_TOL_M,
+    HARDLY_MOVED,
     JUDGE_VERSION,
-    LOG_FLOOR,
-    SUCCESS_FEATURES,
+    MIN_GROUP,
+    PLATE_SLACK,
+    STALL_CHANGE,
+    TEMPERATURE,
+    WRONG_WAY_DEG,
+    Criteria,
     EmbeddedJudge,
-    LogisticHead,
-    success_features,
+    Measured,
 )
 
 TABLE = (158, 128, 97)  # the brown table
@@ -183,6 +188,10 @@ def test_color_mask_boundaries():
     assert not any(color_mask(_px((255, 68, 0)), c)[0, 0] for c in COLOR_HUES)
     # the red range wraps: 357 deg (b slightly above g) is red
     assert color_mask(_px((255, 0, 12)), "red")[0, 0]
+    # blue reaches 270 deg (half-open): a recorded blue cube's pixel (55, 42, 110) lies at 251 deg
+    assert color_mask(_px((55, 42, 110)), "blue")[0, 0]
+    assert color_mask(_px((119, 0, 255)), "blue")[0, 0]  # 268 deg
+    assert not any(color_mask(_px((100, 0, 200)), c)[0, 0] for c in COLOR_HUES)  # exactly 270 deg
 
 
 def test_color_mask_shape_and_blob_center():
@@ -356,41 +365,76 @@ def test_evidence_no_direction_measures_motion_only():
     assert e["moved_along_m"] == MISSING and e["moved_sideways_m"] == MISSING
 
 
-# -- judge: success features and the logistic head ------------------------------------------------
+# -- judge: what it measures and the success criteria ---------------------------------------------
 
 
-def test_success_features_divide_by_reach_in_log_scale():
+def test_measured_divides_by_reach_and_keeps_the_angle_signless():
     frames = [_scene((20, 30)), _scene((30, 30))]
     ev = evidence(_request(frames, "push the red cube forward"))
-    x1 = dict(zip(BASE_FEATURES, success_features(ev, None)))
-    x2 = dict(zip(BASE_FEATURES, success_features(ev, 0.5)))
-    assert len(x1) == len(BASE_FEATURES) == 7
-    assert x1["object_seen"] == 1.0
-    assert x1["log_moved_per_reach"] == pytest.approx(np.log(MOVED_M + LOG_FLOOR))  # no reach: divided by 1
-    assert x2["log_moved_per_reach"] == pytest.approx(np.log(MOVED_M / 0.5 + LOG_FLOOR))
-    assert x1["direction_error_rad"] == pytest.approx(0.0, abs=0.05)  # moved forward, as instructed
-    assert x2["log_plate_per_reach"] == pytest.approx(np.log(LOG_FLOOR))  # no plate: the floor, not MISSING
-    backward = evidence(_request(frames[::-1], "push the red cube forward"))
-    assert dict(zip(BASE_FEATURES, success_features(backward, None)))["direction_error_rad"] == pytest.approx(
-        np.pi, abs=0.05
-    )
+    m1 = Measured.of(ev, None, "push the red cube forward")
+    m2 = Measured.of(ev, 0.5, "push the red cube forward")
+    assert m1.kind == "push" and m1.seen and m1.plate_m is None
+    assert m1.moved_per_reach == pytest.approx(MOVED_M)  # no reach: divided by 1
+    assert m2.moved_per_reach == pytest.approx(MOVED_M / 0.5)
+    assert m1.angle_deg == pytest.approx(0.0, abs=3.0)  # moved forward, as instructed
+    backward = Measured.of(evidence(_request(frames[::-1], "push the red cube forward")), None, "push it forward")
+    assert abs(backward.angle_deg) == pytest.approx(180.0, abs=3.0)
+    gone = Measured.of(evidence(_request([frames[0], _scene(None)], "push the red cube forward")), 0.5, "push")
+    assert not gone.seen and gone.moved_per_reach is None and gone.angle_deg is None
 
 
-def test_logistic_head_separable_1d():
-    X = np.array([[-3.0], [-2.0], [-1.0], [1.0], [2.0], [3.0]])
-    y = np.array([0, 0, 0, 1, 1, 1])
-    head = LogisticHead.fit(X, y)
-    p = head.prob(np.array([[-2.5], [-0.5], [0.5], [2.5]]))
-    assert p.shape == (4,)
-    assert p[2] > 0.5 and p[3] > 0.5
-    assert p[0] < 0.5 and p[1] < 0.5
-    assert np.all(np.diff(p) > 0)  # monotone in x
-    assert float(head.prob(np.array([2.5]))[0]) == pytest.approx(p[3])  # a single row is accepted
+def test_measured_place_task_reads_the_plate_not_the_direction():
+    start, end = _scene((10, 30), plate_uv=(40, 30)), _scene((41, 31), plate_uv=(40, 30))
+    text = "put the red cube on the yellow plate"
+    m = Measured.of(evidence(_request([start, end], text)), 0.8, text)
+    assert m.kind == "place" and m.angle_deg is None
+    assert m.plate_m == pytest.approx(0.0, abs=0.002)  # the cube's centre on the plate's centre
 
 
-def test_logistic_head_single_class_raises():
-    with pytest.raises(ValueError, match="both classes"):
-        LogisticHead.fit(np.array([[0.0], [1.0], [2.0]]), np.array([1, 1, 1]))
+def _m(kind="push", moved=0.15, angle=0.0, plate=None, tail=0.05, seen=True):
+    return Measured(kind, seen, moved if seen else None, angle if seen else None, plate, tail)
+
+
+def test_criteria_fit_learns_typical_distances_from_successes_only():
+    share = [_m(moved=0.14), _m(moved=0.16), _m(moved=0.15), _m(moved=0.01)]  # three pushes and a failed one
+    share += [_m("pull", moved=0.30), _m("pull", moved=0.50)]  # 2 < MIN_GROUP pulls: all successes' median
+    share += [_m("place", moved=0.9, angle=None, plate=0.04), _m("place", moved=0.9, angle=None, plate=0.06)]
+    share += [_m("move", moved=5.0, seen=False)]  # an object not found never shapes what is typical
+    success = [True, True, True, False, True, True, True, True, True]
+    c = Criteria.fit(share, success)
+    assert MIN_GROUP == 3
+    assert c.typical["push"] == pytest.approx(0.15)
+    assert c.typical["pull"] == pytest.approx(np.median([0.14, 0.16, 0.15, 0.30, 0.50]))  # places left out
+    assert c.typical["tool"] == c.typical["pull"] == c.typical["move"]
+    assert c.plate_tol_m == pytest.approx(PLATE_SLACK * 0.06)
+    no_place = Criteria.fit(share[:3], [True] * 3)
+    assert no_place.plate_tol_m == DEFAULT_PLATE_TOL_M
+    with pytest.raises(ValueError, match="no directional success"):
+        Criteria.fit([_m("place", plate=0.01, angle=None), _m(moved=0.2)], [True, False])
+
+
+def test_criteria_boundaries():
+    c = Criteria({k: 0.15 for k in ("tool", "place", "pull", "push", "move")}, plate_tol_m=0.1)
+    assert c.prob(_m()) > 0.98  # the typical distance, straight: every margin 1 or more
+    # a third of the typical distance: a margin of exactly 0, which passes; just below it fails
+    assert c.margins(_m(moved=0.15 * HARDLY_MOVED))[1] == pytest.approx(0.0, abs=1e-12)
+    assert c.prob(_m(moved=0.15 * HARDLY_MOVED * 1.0000001)) >= 0.5
+    assert c.prob(_m(moved=0.15 * HARDLY_MOVED * 0.999)) < 0.5
+    # exactly 60 degrees off is the wrong way (the labels' rule), either side; 59.9 is not
+    assert c.prob(_m(angle=WRONG_WAY_DEG)) < 0.5 and c.prob(_m(angle=-WRONG_WAY_DEG)) < 0.5
+    assert c.prob(_m(angle=WRONG_WAY_DEG - 0.1)) >= 0.5
+    # a stall: exactly STALL_CHANGE passes, below it fails, whatever the object did
+    assert c.prob(_m(tail=STALL_CHANGE)) == pytest.approx(0.5) and c.prob(_m(tail=STALL_CHANGE)) >= 0.5
+    assert c.prob(_m(tail=STALL_CHANGE * 0.99)) < 0.5
+    # the plate: exactly the tolerance passes; the direction and distance do not vote for a place task
+    place = dict(kind="place", moved=0.001, angle=None)
+    assert c.prob(_m(**place, plate=0.1)) >= 0.5 and c.prob(_m(**place, plate=0.1001)) < 0.5
+    # an object not found: only the stall criterion votes
+    assert np.isnan(c.margins(_m(seen=False))[1:]).all() and c.prob(_m(seen=False)) > 0.5
+    assert c.prob(_m(seen=False, tail=0.0)) < 0.5
+    assert CRITERIA == ("stall", "progress", "direction", "plate")
+    z = np.log(0.15 / 0.15 / HARDLY_MOVED) / np.log(1 / HARDLY_MOVED)
+    assert c.prob(_m(angle=0.0, tail=1.0)) == pytest.approx(1 / (1 + np.exp(-z / TEMPERATURE)))  # the least margin
 
 
 def _training_requests():
@@ -417,16 +461,13 @@ def test_embedded_judge_fit_save_load_round_trip(tmp_path):
     assert loaded.trained_on == judge.trained_on
     assert (loaded.name, loaded.model) == (judge.name, judge.model)
     assert [loaded.success_prob(r) for r in reqs] == probs
-    X = np.random.default_rng(0).normal(size=(20, len(SUCCESS_FEATURES)))
-    np.testing.assert_array_equal(loaded.success.prob(X), judge.success.prob(X))
+    assert loaded.success == judge.success
 
 
 def test_embedded_judge_storage_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         EmbeddedJudge.load(tmp_path / "nothing")
-    k = len(SUCCESS_FEATURES)
-    head = LogisticHead(np.ones(k), 0.0, np.zeros(k), np.ones(k))
-    path = EmbeddedJudge(head).save(tmp_path)
+    path = EmbeddedJudge(Criteria({"push": 0.1}, 0.1)).save(tmp_path)
     path.write_text(path.read_text().replace(f'"version": "{JUDGE_VERSION}"', '"version": "0"'))
     with pytest.raises(ValueError, match="version"):
         EmbeddedJudge.load(tmp_path)
@@ -497,7 +538,7 @@ def test_judge_refuses_calibration_question(no_text_encoder):
     req = _request(frames, "push the red cube forward")
     req.question = LIBRARY["calibration_correct"].question
     with pytest.raises(BackendError) as e:
-        EmbeddedJudge(LogisticHead(np.ones(8), 0.0, np.zeros(8), np.ones(8))).answer(req)
+        EmbeddedJudge(Criteria({"push": 0.1}, 0.1)).answer(req)
     assert e.value.kind == "unsupported"
 
 
@@ -525,24 +566,6 @@ def test_task_kind_from_the_instruction_verbs():
     assert task_kind("drag the green cube closer") == "pull"
     assert task_kind("nudge the blue block backward") == "push"
     assert task_kind("shift the yellow cube toward the front") == "move"
-
-
-def test_typicality_per_task_kind_and_its_fallback_below_min_group():
-    from models.judge.model import MIN_GROUP, Typicality
-
-    # base features: [seen, log moved, direction error, ...]; 3 successful pushes, 2 successful pulls.
-    base = np.array(
-        [[1, -2.0, 0.1], [1, -2.2, 0.1], [1, -1.8, 0.1], [1, -1.0, 0.3], [1, -1.2, 0.3], [1, -4.5, 2.0]], float
-    )
-    kinds = ["push", "push", "push", "pull", "pull", "push"]
-    success = np.array([1, 1, 1, 1, 1, 0], bool)  # the failure never shapes what is typical
-    t = Typicality.fit(base, kinds, success)
-    assert MIN_GROUP == 3
-    assert t.mean["push"] == pytest.approx([-2.0, 0.1])  # its own 3 successes
-    assert t.mean["pull"] == pytest.approx([base[:5, 1].mean(), base[:5, 2].mean()])  # 2 < 3: all successes
-    z = t(base[5], "push")
-    assert z[0] == pytest.approx(2.5 / (np.std([-2.0, -2.2, -1.8]) + 0.1))
-    assert z[0] > 5 and z[1] > 5  # the failed push is far from a typical one on both counts
 
 
 def test_motion_cues_compare_the_same_stretch_of_time_at_any_frame_count():
@@ -580,8 +603,18 @@ def test_blob_center_leaves_the_excluded_pixels_out():
     c, n = blob_center(f, "red", exclude)
     assert n == 9
     np.testing.assert_allclose(c, [11.5, 21.5])
-    c_all, n_all = blob_center(f, "red")
-    assert n_all == 18 and np.allclose(c_all, [(11.5 + 51.5) / 2, (21.5 + 41.5) / 2])
+    c_all, n_all = blob_center(f, "red")  # two regions of 9: the largest counts (a tie: the first in raster order)
+    assert n_all == 9 and np.allclose(c_all, [11.5, 21.5])
+
+
+def test_blob_center_takes_the_largest_region_not_every_pixel_of_the_hue():
+    f = _scene((10, 20))
+    f[50, 60] = f[51, 61] = RED  # two stray pixels, diagonal neighbours: one region of 2
+    c, n = blob_center(f, "red")
+    assert n == 9 and np.allclose(c, [11.5, 21.5])
+    f[40:44, 40:44] = RED  # a larger red region (16 px) wins
+    c, n = blob_center(f, "red")
+    assert n == 16 and np.allclose(c, [42.0, 42.0])
 
 
 def test_table_point_of_an_oblique_camera():
@@ -664,25 +697,54 @@ def test_robot_mask_renders_the_recorded_state_from_the_recorded_camera(monkeypa
     assert len(calls) == 2
 
 
-def test_evidence_leaves_the_robot_out_of_the_first_and_last_frame(monkeypatch):
+def test_evidence_leaves_a_robot_painted_the_objects_colour_out(monkeypatch):
     from models.judge import evidence as ev_mod
 
     seen = []
     robot = np.zeros((H, W), bool)
-    robot[0:8, 0:8] = True  # a red robot link in the corner of every frame
+    robot[0:8, 0:8] = True  # a robot link in the corner of every frame, a quarter of it red
 
-    def robot_mask(request, i):
+    def robot_pixels(request, i):
         seen.append(i)
         return robot
 
-    monkeypatch.setattr(ev_mod, "robot_mask", robot_mask)
+    monkeypatch.setattr(ev_mod, "robot_pixels", robot_pixels)
     frames = [_scene((20, 30)), _scene((25, 30)), _scene((30, 30))]
     for f in frames:
-        f[0:4, 0:4] = RED
+        f[0:4, 0:5] = RED  # 20 px: larger than the cube, so only leaving the robot out finds the cube
     e = _ev(_request(frames, "push the red cube forward", "stream"))
-    assert seen == [0, 2]
+    assert seen == [0, 1, 2]  # every frame's robot decides whether it is painted red
     assert e["object_moved_m"] == pytest.approx(10 / FX * (CAM_Z - OBJECT_HEIGHT_M))  # the cube, not the link
     assert e["moved_along_m"] == pytest.approx(e["object_moved_m"]) and e["object_area_ratio"] == 1.0
+
+
+def test_painted_needs_the_colour_on_a_share_of_the_robot_in_the_median_frame():
+    from models.judge.evidence import PAINTED_SHARE, painted
+
+    robot = np.zeros((H, W), bool)
+    robot[0:10, 0:10] = True  # 100 px
+    frames = [_scene(None) for _ in range(3)]
+    frames[0][0, 0] = RED  # 1 % of the robot in one frame only: the median frame shows none
+    assert PAINTED_SHARE == 0.01 and not painted(frames, [robot] * 3, "red")
+    frames[1][0, 0] = RED  # 1 % in two of three frames: exactly the share, painted
+    assert painted(frames, [robot] * 3, "red")
+    assert painted(frames, [robot, None, None], "red")  # frames without a robot are skipped: 1 % of one frame
+    assert painted(frames, [robot, robot, None], "red")  # median of 1 %, 1 %
+    assert not painted(frames, [None] * 3, "red") and not painted(frames, [robot] * 3, None)
+
+
+def test_evidence_finds_the_cube_under_a_robot_of_another_colour(monkeypatch):
+    from models.judge import evidence as ev_mod
+
+    robot = np.zeros((H, W), bool)
+    robot[28:36, 28:36] = True  # the gripper right over where the cube ends (a grown mask would hide it)
+    monkeypatch.setattr(ev_mod, "robot_pixels", lambda request, i: robot)
+    # the cube under the gripper is 14 % of the robot's pixels in the last frame, none in the others:
+    # the median frame decides, so the robot is not taken for painted red
+    frames = [_scene((20, 30)), _scene((25, 40)), _scene((30, 30))]
+    e = _ev(_request(frames, "push the red cube forward", "stream"))
+    assert e["object_seen_last"] == 1.0
+    assert e["object_moved_m"] == pytest.approx(10 / FX * (CAM_Z - OBJECT_HEIGHT_M))
 
 
 def test_evidence_plate_distance_is_to_where_the_plate_ends():

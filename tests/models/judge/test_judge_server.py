@@ -368,11 +368,9 @@ def test_served_embedded_judge_model_id_is_the_one_the_docs_name(tmp_path):
     """`xembody serve-judge` loads the trained judge from its folder; its /v1/models id is what
     docs/curation.md (and the README) tell users to pass as --model, and a plain question gets a verdict."""
     from models.encoders.scene import TASK_KINDS
-    from models.judge.model import SUCCESS_FEATURES, EmbeddedJudge, LogisticHead, Typicality
+    from models.judge.model import Criteria, EmbeddedJudge
 
-    k = len(SUCCESS_FEATURES)
-    typical = Typicality({t: [0.0, 0.0] for t in TASK_KINDS}, {t: [1.0, 1.0] for t in TASK_KINDS})
-    EmbeddedJudge(LogisticHead(np.full(k, 0.1), 0.0, np.zeros(k), np.ones(k)), typical).save(tmp_path)
+    EmbeddedJudge(Criteria({t: 0.15 for t in TASK_KINDS}, 0.1)).save(tmp_path)
     judge = EmbeddedJudge.load(tmp_path)  # as cmd_serve_judge does
     with JudgeServer(judge) as server:
         c = openai.OpenAI(base_url=server.base_url, api_key="x", max_retries=0)

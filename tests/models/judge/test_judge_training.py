@@ -295,6 +295,8 @@ class _FakeJudge:
         self.trained_on, self.fitted = trained_on, None
 
     def fit(self, reqs, success, share):
+        if not any(success):
+            raise ValueError("the labelled share holds no directional success whose object was seen")
         self.fitted = (list(reqs), list(success), list(share))
 
 
@@ -369,15 +371,26 @@ def test_train_judge_fits_the_head_and_picks_the_threshold_on_the_share(train_st
     assert train_stages["residual"] == [("so101", f"frames-{u[1]}", f"q-{u}", f"g-{u}", u) for u in share[:4]]
 
 
-def test_train_judge_with_one_class_says_what_it_could_not_learn(train_stages):
+def test_train_judge_with_successes_only_learns_the_criteria(train_stages):
     from assets.curation.engine import EngineConfig
     from models.judge.training import train_judge
 
     labels = {u: {"success": True} for u in ("s0", "s1", "s4")}
     t = train_judge(_share_refs(), labels, ["s0", "s1", "s4"], EngineConfig())
-    assert t.judge.fitted is None and t.positives == 0
+    assert t.judge.fitted == (["req-s0", "req-s1", "req-s4"], [True] * 3, ["s0", "s1", "s4"]) and t.positives == 0
     assert t.residual_threshold == EngineConfig().residual_threshold == 0.05
+    assert t.notes == ["residual threshold 0.05 is the default: the share holds one calibration class only"]
+
+
+def test_train_judge_says_what_it_could_not_learn(train_stages):
+    from assets.curation.engine import EngineConfig
+    from models.judge.training import train_judge
+
+    labels = {u: {"success": False} for u in ("s0", "s1", "s4")}
+    t = train_judge(_share_refs(), labels, ["s0", "s1", "s4"], EngineConfig())
+    assert t.judge.fitted is None and t.positives == 3
     assert t.notes == [
-        "success head not trained: the share's 3 episodes hold one class only",
+        "success criteria not learned from the share's 3 episodes: the labelled share holds no directional "
+        "success whose object was seen",
         "residual threshold 0.05 is the default: the share holds one calibration class only",
     ]
