@@ -59,12 +59,13 @@ def alias_verdict(
     """Whether the `champion` alias moves to ``run_id``: its actions pass the gate, its ``metric``
     (``mine``) is finite, and it strictly beats the current champion's (``theirs``; a tie keeps the
     champion). No current champion (``champion_version`` None), or one that has not logged the metric
-    (``theirs`` None), is replaced by any candidate that passes the rest."""
+    (``theirs`` None) or logged a non-finite one (NaN beats nothing and is beaten by nothing, so it
+    would hold the alias for ever), is replaced by any candidate that passes the rest."""
     if not gate_passes(executable_rate, min_executable_rate):
         return AliasVerdict(False, f"{rate_name} {executable_rate:.3f} < required {min_executable_rate:.3f}")
     if mine is None or not math.isfinite(mine):
         return AliasVerdict(False, f"run {run_id} has no finite '{metric}' metric")
-    if champion_version is not None and theirs is not None:
+    if champion_version is not None and theirs is not None and math.isfinite(theirs):
         better = mine < theirs if lower_is_better else mine > theirs
         if not better:
             return AliasVerdict(False, f"{metric} {mine:.4f} does not beat champion v{champion_version} ({theirs:.4f})")

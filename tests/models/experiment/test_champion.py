@@ -109,3 +109,11 @@ def test_higher_is_better_flips_the_comparison_and_a_tie_still_keeps_the_champio
 
 def test_a_champion_without_the_metric_is_replaced():
     assert alias_verdict("r", 1.0, 0.5, 9.0, champion_version="1", theirs=None).move
+
+
+def test_a_champion_with_a_non_finite_metric_is_replaced():
+    """NaN compares false both ways: a NaN champion would never be beaten."""
+    for theirs in (float("nan"), float("inf"), float("-inf")):
+        v = alias_verdict("r", 1.0, 0.5, 0.3, champion_version="1", theirs=theirs)
+        assert v == AliasVerdict(True, "target/ape 0.3000, executable rate 1.000"), theirs
+    assert not alias_verdict("r", 1.0, 0.5, float("nan"), champion_version="1", theirs=float("nan")).move
