@@ -423,12 +423,11 @@ def main() -> None:
     args = ap.parse_args()
 
     from assets.windows.prepared import PreparedData
-    from models.encoders.cache import FeatureCache, encode_episode_ticks
     from models.encoders.scene import ColourKeypoints
     from models.experiment.policy_experiment import policy_data
     from models.ravla.body_speed import SpeedModel, body_capability, moving_speed
     from models.ravla.configuration_ravla import RAVLAConfig
-    from models.ravla.features import FEATURES_FILE, dataset_groups, load_features
+    from models.ravla.features import FEATURES_FILE, dataset_groups, episode_keypoints, load_features
     from models.ravla.keypose import LAW_KEY, with_timing_law
     from models.ravla.windows import episode_tensors, window_set
 
@@ -440,13 +439,12 @@ def main() -> None:
     t0 = time.perf_counter()
     eps = pdata.all_episodes
     enc = ColourKeypoints()
-    cache = FeatureCache.for_encoder(data / "features", enc)
     keypoints: dict[str, dict[int, np.ndarray]] = {}
     for d, mine in dataset_groups(prepared, eps):
-        req = {e.episode_index: np.arange(0, e.n_ticks, 2) for e in mine}
-        out = encode_episode_ticks(d, req, enc, cache)
-        for e in mine:
-            keypoints[e.uid] = {int(t): out[e.episode_index][j] for j, t in enumerate(req[e.episode_index])}
+        for e in mine:  # as the policy's features compute them: the robot's own pixels left out
+            ticks = np.arange(0, e.n_ticks, 2)
+            out = episode_keypoints(d, e, ticks, pdata.info.get(e.uid, {}).get("calibration"), enc)
+            keypoints[e.uid] = {int(t): out[j] for j, t in enumerate(ticks)}
     print(f"colour keypoints of {sum(len(v) for v in keypoints.values())} frames in {time.perf_counter() - t0:.0f} s")
 
     tensors = {e.uid: episode_tensors(e, pdata.info, pdata.stats, cfg) for e in eps}

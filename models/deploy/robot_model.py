@@ -105,7 +105,11 @@ class RobotPolicy:
         frames = [o.frame for o in obs]
         image = self.encoders.image.encode(frames)
         text = self.text_features([o.instruction for o in obs])
-        kp = self.encoders.keypoints.encode(frames)
+        from models.encoders.scene import without_robot
+
+        kp = self.encoders.keypoints.encode(
+            [without_robot([o.frame], o.robot, o.state[None], None, o.calibration)[0] for o in obs]
+        )
         t1 = time.perf_counter()
         rows = [feature_row(o, image[i], text[i], kp[i], self.policy.stats) for i, o in enumerate(obs)]
         self.last_timing = {"encoders": t1 - t0, "features": time.perf_counter() - t1}

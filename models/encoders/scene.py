@@ -134,7 +134,7 @@ class ColourKeypoints:
 
     @property
     def name(self) -> str:
-        return "colour-keypoints-v1"
+        return "colour-keypoints-v2"  # v2: the largest region of a hue, on frames without the robot
 
     @property
     def dim(self) -> int:
@@ -148,7 +148,7 @@ class ColourKeypoints:
                 raise ValueError(f"{self.name}: frame {i} must be HxWx3 uint8 RGB, got shape {f.shape} dtype {f.dtype}")
             h, w = f.shape[:2]
             for j, c in enumerate(self.colours):
-                m = color_mask(f, c)
+                m = largest_region(color_mask(f, c))
                 share = float(m.mean())
                 if share < MIN_SHARE:
                     out[i, 3 * j : 3 * j + 2] = 0.5
@@ -156,6 +156,61 @@ class ColourKeypoints:
                 v, u = np.nonzero(m)
                 out[i, 3 * j : 3 * j + 3] = ((u.mean() + 0.5) / w, (v.mean() + 0.5) / h, share)
         return out
+
+
+def largest_region(mask: np.ndarray) -> np.ndarray:
+    """The largest 8-connected region of a bool mask (a tie: the first in raster order); the mask
+    itself when it holds one region or none. A few stray pixels of a hue elsewhere (shading,
+    compression) would pull a centroid of every pixel off the object."""
+    if not mask.any():
+        return mask
+    from scipy import ndimage
+
+    regions, count = ndimage.label(mask, structure=np.ones((3, 3), bool))
+    if count < 2:
+        return mask
+    return regions == int(np.argmax(np.bincount(regions.ravel())[1:])) + 1
+
+
+def without_robot(
+    frames: list[np.ndarray], robot: str, q: np.ndarray, gripper: np.ndarray | None, calibration: dict | None
+) -> list[np.ndarray]:
+    """The frames with the robot's own pixels blacked out (black has no hue), where Drake renders the
+    robot at joint state ``q[i]`` (and gripper opening ``gripper[i]``, 0..1; None: open) from the
+    recorded camera. A robot painted an object's colour (so101 is yellow, ur5 blue) is then not taken
+    for the object. Without a calibration, for a robot the registry does not know, or for a frame whose
+    state cannot be rendered (not the arm's joints, or not finite), the frames as given. The policy's
+    training features and the deployed model both pass ``gripper`` None: the served row's gripper
+    command is not the recorded opening.
+
+    Measured on `small` (the last frame of every correctly calibrated episode against the recorded final
+    object position): the object's table position is off by more than 5 cm, or missing, in 20.6 % of
+    the episodes from every pixel of the hue, 7.9 % from the largest region without the robot."""
+    if not calibration or not frames:
+        return list(frames)
+    from sim_eval.render import RenderError, robot_silhouette
+    from sim_eval.robots.registry import UnknownRobotError, get_spec
+
+    try:
+        get_spec(robot)
+    except UnknownRobotError:
+        return list(frames)
+    out = []
+    for i, f in enumerate(frames):
+        g = 1.0 if gripper is None or not np.isfinite(gripper[i]) else float(gripper[i])
+        h, w = np.asarray(f).shape[:2]
+        if (int(calibration["width"]), int(calibration["height"])) != (w, h):
+            out.append(f)  # a frame of another size than the calibration's: nothing to align the render with
+            continue
+        try:
+            m = robot_silhouette(robot, np.asarray(q[i], float), g, calibration["X_BC"], w, h, calibration["K"])
+        except RenderError:  # a state that is not the robot's arm joints (or not finite): nothing to render
+            out.append(f)
+            continue
+        f = np.array(f, copy=True)
+        f[m] = 0
+        out.append(f)
+    return out
 
 
 def keypoint_uv(keypoints: np.ndarray, colour: str | None, width: int, height: int) -> np.ndarray | None:

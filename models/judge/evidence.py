@@ -27,6 +27,7 @@ from models.encoders.scene import (
     PLATE_HEIGHT_M,
     color_mask,
     ground_instruction,
+    largest_region,
     table_point,
 )
 
@@ -60,12 +61,7 @@ def blob_center(
         m &= ~exclude
     if not m.any():
         return None, 0
-    from scipy import ndimage
-
-    regions, count = ndimage.label(m, structure=np.ones((3, 3), bool))
-    if count > 1:
-        sizes = np.bincount(regions.ravel())[1:]
-        m = regions == int(np.argmax(sizes)) + 1
+    m = largest_region(m)
     v, u = np.nonzero(m)
     return np.array([u.mean() + 0.5, v.mean() + 0.5]), int(m.sum())
 

@@ -1,9 +1,10 @@
 """Frozen-encoder features of the prepared dataset: the frames the policy stages read, once, cached.
 
 Only the ticks the windows use are decoded and encoded (``WindowSampling.feature_stride``), at
-the image encoder's resolution; features are cached by content hash (``models.encoders.cache``),
+the image encoder's resolution; image features are cached by content hash (``models.encoders.cache``),
 so a re-materialization of unchanged data encodes nothing and repeated frames (a camera slower
-than the control rate) are encoded once.
+than the control rate) are encoded once. The colour keypoints are computed on the frames with the
+robot's own pixels left out (``episode_keypoints``), as the deployed model computes them.
 """
 
 from __future__ import annotations
@@ -45,7 +46,6 @@ def compute_features(
     img = image_encoder(image_px)
     img_cache = FeatureCache.for_encoder(cache_root, img)
     kp = ColourKeypoints()
-    kp_cache = FeatureCache.for_encoder(cache_root, kp)
     scene: dict[str, dict[int, np.ndarray]] = {}
     ticks = needed_ticks(episodes, sampling)
     visual: dict[str, dict[int, np.ndarray]] = {}
@@ -58,9 +58,9 @@ def compute_features(
         requests = {e.episode_index: ticks[e.uid] for e in eps}
         out = encode_episode_ticks(d, requests, img, img_cache, progress=progress)
         misses += img_cache.last_misses
-        kps = encode_episode_ticks(d, requests, kp, kp_cache)
         for e in eps:
-            feats, kpe = out[e.episode_index], kps[e.episode_index]
+            feats = out[e.episode_index]
+            kpe = episode_keypoints(d, e, ticks[e.uid], info.get(e.uid, {}).get("calibration"), kp)
             visual[e.uid] = {int(t): feats[j] for j, t in enumerate(ticks[e.uid])}
             scene[e.uid] = {int(t): kpe[j] for j, t in enumerate(ticks[e.uid])}
             frames += len(ticks[e.uid])
@@ -70,6 +70,24 @@ def compute_features(
     tf = encode_cached(texts, txt, txt_cache)
     report = FeatureReport(frames, misses, len(texts), txt_cache.last_misses, img.name, txt.name)
     return Features(visual, {t: tf[i] for i, t in enumerate(texts)}, scene), report
+
+
+def episode_keypoints(
+    dataset_dir: Path, e: EpisodeArrays, ticks: np.ndarray, calibration: dict | None, kp
+) -> np.ndarray:
+    """``(len(ticks), kp.dim)`` colour keypoints of an episode's frames at ``ticks`` with the robot's own
+    pixels left out (``models.encoders.scene.without_robot`` at the recorded joint state), as the deployed
+    model computes them from a served frame. Not cached: the frames are decoded again (the keypoints
+    depend on the recorded state as well as on the frame)."""
+    from assets.core.feature_keys import OBS_STATE
+    from assets.episodes.frame_reader import read_tick_frames
+    from models.encoders.scene import without_robot
+
+    ticks = np.asarray(ticks, int)
+    if ticks.size == 0:
+        return np.zeros((0, kp.dim), np.float32)
+    frames = read_tick_frames(dataset_dir, e.episode_index, ticks)
+    return kp.encode(without_robot(frames, e.robot, e.features[OBS_STATE][ticks], None, calibration))
 
 
 def dataset_groups(

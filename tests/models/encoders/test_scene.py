@@ -16,8 +16,10 @@ from models.encoders.scene import (
     ColourKeypoints,
     color_mask,
     keypoint_uv,
+    largest_region,
     table_point,
     table_xy,
+    without_robot,
 )
 
 RED, BLUE, GREEN, GREY = (230, 20, 20), (20, 40, 230), (20, 200, 40), (128, 128, 128)
@@ -38,7 +40,7 @@ def _kp(out: np.ndarray, colour: str) -> np.ndarray:
 def test_name_dim_and_colours():
     enc = ColourKeypoints()
     assert COLOURS == ("red", "yellow", "green", "blue") == tuple(COLOR_HUES)
-    assert enc.name == "colour-keypoints-v1" and enc.dim == 12 and KEYPOINT_DIM == 3
+    assert enc.name == "colour-keypoints-v2" and enc.dim == 12 and KEYPOINT_DIM == 3
     assert ColourKeypoints(("blue",)).dim == 3
     assert enc.encode([]).shape == (0, 12)
 
@@ -70,6 +72,75 @@ def test_min_share_boundary_in_whole_pixels():
     np.testing.assert_allclose(out[2], [(5 + 0.5) / w, 0.5 / h, 11 / 50000], rtol=1e-6)
 
 
+def test_largest_region_ties_go_to_the_first_in_raster_order():
+    m = np.zeros((10, 10), bool)
+    assert not largest_region(m).any()
+    m[1:3, 1:3] = True  # 4 px
+    np.testing.assert_array_equal(largest_region(m), m)  # one region: itself
+    m[6:8, 6:8] = True  # another 4 px: a tie, the first (top-left) one wins
+    assert largest_region(m).sum() == 4 and largest_region(m)[1, 1] and not largest_region(m)[6, 6]
+    m[6:9, 6:8] = True  # now 6 px
+    assert largest_region(m).sum() == 6 and largest_region(m)[8, 7]
+    d = np.zeros((4, 4), bool)
+    d[0, 0] = d[1, 1] = True  # diagonal neighbours are one region (8-connected)
+    np.testing.assert_array_equal(largest_region(d), d)
+
+
+def test_stray_pixels_of_a_hue_do_not_move_its_keypoint():
+    f = _frame(100, 200)
+    f[20:30, 40:50] = RED
+    f[90, 190] = f[5, 5] = RED  # two stray pixels, far apart
+    out = ColourKeypoints().encode([f])
+    np.testing.assert_allclose(_kp(out[0], "red"), [(44.5 + 0.5) / 200, (24.5 + 0.5) / 100, 100 / 20000], rtol=1e-6)
+
+
+def _frame_calibration(w: int, h: int) -> dict:
+    return {
+        "width": w,
+        "height": h,
+        "K": [[50.0, 0, w / 2], [0, 50.0, h / 2], [0, 0, 1]],
+        "X_BC": [0, 0, 1, 1, 0, 0, 0],
+    }
+
+
+def test_without_robot_blacks_out_the_rendered_robot(monkeypatch):
+    from sim_eval import render
+
+    calls = []
+
+    def robot_silhouette(robot, q, grip, X_BC, width, height, K):
+        calls.append((robot, np.asarray(q).tolist(), grip, width, height))
+        m = np.zeros((height, width), bool)
+        m[:, :4] = True  # the robot: the four left columns
+        return m
+
+    monkeypatch.setattr(render, "robot_silhouette", robot_silhouette)
+    f = _frame(8, 10, RED)
+    q = np.array([[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], [0.0] * 6])
+    out = without_robot([f, f], "ur5", q, None, _frame_calibration(10, 8))
+    assert calls == [("ur5", q[0].tolist(), 1.0, 10, 8), ("ur5", q[1].tolist(), 1.0, 10, 8)]  # no gripper: open
+    assert (out[0][:, :4] == 0).all() and (out[0][:, 4:] == RED).all() and (f == RED).all()  # a copy
+    assert without_robot([f], "ur5", q, np.array([0.25]), _frame_calibration(10, 8)) and calls[-1][2] == 0.25
+    # a red robot link no longer reads as the red object
+    kp = ColourKeypoints().encode(out)[0]
+    assert _kp(kp, "red")[0] == pytest.approx((4 + 9) / 2 / 10 + 0.05)
+    n = len(calls)
+    for args in (
+        ([f], "ur5", q, None, None),  # no calibration
+        ([f], "no-such-robot", q, None, _frame_calibration(10, 8)),  # not in the registry
+        ([f], "ur5", q, None, _frame_calibration(20, 16)),  # the frame is not the calibration's size
+    ):
+        back = without_robot(*args)
+        assert len(back) == 1 and back[0] is f
+    assert len(calls) == n  # none of them rendered
+
+
+def test_without_robot_keeps_a_frame_whose_state_cannot_be_rendered():
+    f = _frame(8, 10, RED)
+    back = without_robot([f], "ur5", np.zeros((1, 3)), None, _frame_calibration(10, 8))  # 3 values for a 6-DoF arm
+    assert back[0] is f
+
+
 @pytest.mark.parametrize(
     "frame, what",
     [
@@ -80,7 +151,7 @@ def test_min_share_boundary_in_whole_pixels():
     ],
 )
 def test_a_bad_frame_is_named(frame, what):
-    with pytest.raises(ValueError, match=r"colour-keypoints-v1: frame 1 must be HxWx3 uint8 RGB") as exc:
+    with pytest.raises(ValueError, match=r"colour-keypoints-v2: frame 1 must be HxWx3 uint8 RGB") as exc:
         ColourKeypoints().encode([_frame(8, 8), frame])
     assert what in str(exc.value)
 

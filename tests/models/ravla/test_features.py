@@ -153,3 +153,27 @@ def test_saved_rows_are_sorted_float32_and_an_empty_camera_set_loads_empty(tmp_p
 def test_a_missing_features_file_names_the_asset(tmp_path):
     with pytest.raises(NotMaterializedError, match=r"frame_features\.npz: missing; materialize 'frame_features' first"):
         load_features(Path(tmp_path) / FEATURES_FILE)
+
+
+def test_keypoints_leave_the_robot_out_as_a_served_frame_does(prepared, encoders, tmp_path):
+    """The training features' colour keypoints are those of the frames without the robot's own pixels
+    (Drake renders the ur5, which is blue, at the recorded state), tick by tick equal to what the deployed
+    model computes from one served frame and its state."""
+    from assets.episodes.frame_reader import read_tick_frames
+    from models.encoders.scene import ColourKeypoints, without_robot
+
+    (ds,) = prepared.dataset_dirs()
+    eps = load_episodes(ds)[:2]
+    info = load_episode_info(ds)
+    feats, _ = compute_features(prepared, eps, info, SAMPLING, tmp_path, 64)
+    kp, blanked = ColourKeypoints(), 0
+    for e in eps:
+        cal = info[e.uid]["calibration"]
+        assert cal is not None
+        ticks = np.array(sorted(feats.scene[e.uid]))
+        frames = read_tick_frames(ds, e.episode_index, ticks)
+        for j, t in enumerate(ticks):
+            served = without_robot([frames[j]], "ur5", e.features[OBS_STATE][t][None], None, cal)[0]
+            np.testing.assert_array_equal(feats.scene[e.uid][int(t)], kp.encode([served])[0])
+            blanked += int((served != frames[j]).any())
+    assert blanked == sum(len(feats.scene[e.uid]) for e in eps)  # the robot is in every frame, and left out
