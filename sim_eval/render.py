@@ -12,9 +12,10 @@ is ``sim_eval.scene.build_robot_scene``'s, the one the dataset generator's table
 
 from __future__ import annotations
 
+import atexit
 import collections
 import concurrent.futures
-import functools
+import gc
 import threading
 
 import numpy as np
@@ -117,15 +118,24 @@ class RobotRenderer:
         return np.array(image.data[:, :, 0], dtype=np.float32, copy=True)
 
 
-@functools.cache
-def _renderer(spec: RobotSpec, thread_id: int) -> RobotRenderer:
-    return RobotRenderer(spec.name)
+_renderers: dict[tuple[RobotSpec, int], RobotRenderer] = {}
 
 
 def robot_renderer(robot_name: str) -> RobotRenderer:
     """The renderer of a registry robot, built once per thread (VTK's EGL context works only on the
     thread that made it; the curation stages render through ``on_render_thread``, one thread)."""
-    return _renderer(get_spec(robot_name), threading.get_ident())
+    key = (get_spec(robot_name), threading.get_ident())
+    if key not in _renderers:
+        _renderers[key] = RobotRenderer(robot_name)
+    return _renderers[key]
+
+
+def _drop_own_renderers() -> None:
+    """Destroys the renderers the calling thread made, where their EGL context can be made current."""
+    me = threading.get_ident()
+    for key in [k for k in _renderers if k[1] == me]:
+        del _renderers[key]
+    gc.collect()
 
 
 # Every render of the process runs on this one thread: a renderer is not thread-safe, and VTK's EGL
@@ -139,6 +149,22 @@ def on_render_thread(fn, *args, **kwargs):
     if threading.current_thread().name.startswith("drake-render"):
         return fn(*args, **kwargs)
     return _RENDER_THREAD.submit(fn, *args, **kwargs).result()
+
+
+def release_renderers() -> None:
+    """Destroys the cached renderers, each on the thread that made it: the render thread's there, the
+    calling thread's here. Run at interpreter shutdown: a renderer destroyed later, on another thread than
+    its own, cannot make its EGL context current, and VTK prints two hundred warnings as the process exits."""
+    try:
+        on_render_thread(_drop_own_renderers)
+    except RuntimeError:  # the executor is already shut down: nothing more can run on its thread
+        pass
+    _drop_own_renderers()
+
+
+# Before the executor's own shutdown hook (threading runs these in reverse order of registration, and
+# concurrent.futures registered its hook when it was imported above): the render thread still takes work.
+getattr(threading, "_register_atexit", atexit.register)(release_renderers)
 
 
 SILHOUETTE_CACHE = 256  # renders kept: the residual and the judge ask for the same frames' robot

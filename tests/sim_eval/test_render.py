@@ -117,3 +117,28 @@ def test_robot_silhouette_renders_on_one_thread_and_reuses_a_render(monkeypatch)
     assert len(threads) == 1 and threads[0].startswith("drake-render")
     moved = render.robot_silhouette(ROBOT, q + 1e-3, 1.0, X, w, h, K)  # another joint state: a new render
     assert len(threads) == 2 and moved.shape == first.shape
+
+
+def test_a_process_that_rendered_exits_without_vtk_warnings():
+    """The cached renderers are released at shutdown each on the thread that made it (the render thread's
+    and the main thread's): destroyed on another thread, each printed 'Unable to eglMakeCurrent' two
+    hundred times as the process exited."""
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np\n"
+        "from sim_eval.render import robot_renderer, robot_silhouette\n"
+        "from sim_eval.robots.descriptor import intrinsic_matrix, look_at\n"
+        "from sim_eval.robots.registry import get_spec\n"
+        "s = get_spec('so101'); c = s.camera\n"
+        "m = robot_silhouette('so101', np.zeros(s.dof), 1.0, look_at(np.array(c.eye), np.array(c.target)),"
+        " c.width, c.height, intrinsic_matrix(c))\n"
+        "r = robot_renderer('panda')\n"  # one made on the main thread as well
+        "m2 = r.silhouette(r.robot.home, 1.0, look_at(np.array(c.eye), np.array(c.target)), 64, 48, intrinsic_matrix(c))\n"
+        "print('robot pixels', int(m.sum()))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout.split()[-1]) > 0  # it did render the robot
+    assert "eglMakeCurrent" not in done.stderr and "vtkEGLRenderWindow" not in done.stderr
