@@ -15,6 +15,7 @@ and cached by content hash exactly as the image features are.
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -31,6 +32,15 @@ COLOR_HUES: dict[str, tuple[tuple[float, float], ...]] = {
 }
 MIN_SATURATION = 0.55
 MIN_VALUE = 0.25
+# A robot is painted a task colour when its own model, rendered alone at its home configuration from its
+# registry camera, shows that hue at half the saturation a task colour needs over at least this share of
+# its silhouette: the model's colours are paler than the scene's lit and compressed frames (ur5's steel
+# blue has saturation 0.44 in its model; 1.4-5 % of its recorded pixels cross 0.55). Measured at home:
+# so101 yellow 0.95, ur5 blue 0.91, every other built-in robot and colour 0.000 (kinova blue 0.076 only
+# at 0.35 of the saturation).
+PAINTED_SATURATION = MIN_SATURATION / 2
+PAINTED_MODEL_SHARE = 0.1
+ROBOT_MARGIN_PX = 2  # the rendered robot is grown by this much (video compression smears its edge)
 # Unit directions in the robot base frame (x forward, y left) of the direction words.
 DIRECTION_WORDS: dict[str, tuple[float, float]] = {
     "left": (0.0, 1.0),
@@ -89,7 +99,7 @@ def ground_instruction(text: str) -> Grounding:
     )
 
 
-def color_mask(image: np.ndarray, color: str) -> np.ndarray:
+def color_mask(image: np.ndarray, color: str, min_saturation: float = MIN_SATURATION) -> np.ndarray:
     """Pixels of a saturated colour (bool HxW)."""
     rgb = np.asarray(image, np.float32) / 255.0
     mx, mn = rgb.max(-1), rgb.min(-1)
@@ -98,7 +108,7 @@ def color_mask(image: np.ndarray, color: str) -> np.ndarray:
     r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
     d = np.maximum(delta, 1e-6)
     hue = np.where(mx == r, ((g - b) / d) % 6.0, np.where(mx == g, (b - r) / d + 2.0, (r - g) / d + 4.0)) * 60.0
-    ok = (sat >= MIN_SATURATION) & (mx >= MIN_VALUE)
+    ok = (sat >= min_saturation) & (mx >= MIN_VALUE)
     in_hue = np.zeros_like(ok)
     for lo, hi in COLOR_HUES[color]:
         in_hue |= (hue >= lo) & (hue < hi)
@@ -134,7 +144,7 @@ class ColourKeypoints:
 
     @property
     def name(self) -> str:
-        return "colour-keypoints-v2"  # v2: the largest region of a hue, on frames without the robot
+        return "colour-keypoints-v3"  # v3: the largest region of a hue, the robot's own paint left out
 
     @property
     def dim(self) -> int:
@@ -172,29 +182,58 @@ def largest_region(mask: np.ndarray) -> np.ndarray:
     return regions == int(np.argmax(np.bincount(regions.ravel())[1:])) + 1
 
 
-def without_robot(
-    frames: list[np.ndarray], robot: str, q: np.ndarray, gripper: np.ndarray | None, calibration: dict | None
-) -> list[np.ndarray]:
-    """The frames with the robot's own pixels blacked out (black has no hue), where Drake renders the
-    robot at joint state ``q[i]`` (and gripper opening ``gripper[i]``, 0..1; None: open) from the
-    recorded camera. A robot painted an object's colour (so101 is yellow, ur5 blue) is then not taken
-    for the object. Without a calibration, for a robot the registry does not know, or for a frame whose
-    state cannot be rendered (not the arm's joints, or not finite), the frames as given. The policy's
-    training features and the deployed model both pass ``gripper`` None: the served row's gripper
-    command is not the recorded opening.
-
-    Measured on `small` (the last frame of every correctly calibrated episode against the recorded final
-    object position): the object's table position is off by more than 5 cm, or missing, in 20.6 % of
-    the episodes from every pixel of the hue, 7.9 % from the largest region without the robot."""
-    if not calibration or not frames:
-        return list(frames)
-    from sim_eval.render import RenderError, robot_silhouette
+@functools.cache
+def painted_colours(robot: str) -> tuple[str, ...]:
+    """The task colours a registry robot's own model shows (``PAINTED_MODEL_SHARE`` of its silhouette at
+    ``PAINTED_SATURATION``, rendered alone by Drake at home from its registry camera); () for a robot the
+    registry does not know. A property of the body, known without any of its recordings."""
+    from sim_eval.render import on_render_thread, robot_renderer
+    from sim_eval.robots.descriptor import intrinsic_matrix, look_at
     from sim_eval.robots.registry import UnknownRobotError, get_spec
 
     try:
-        get_spec(robot)
+        cam = get_spec(robot).camera
     except UnknownRobotError:
+        return ()
+    X, K = look_at(np.array(cam.eye), np.array(cam.target)), intrinsic_matrix(cam)
+
+    def draw() -> tuple[np.ndarray, np.ndarray]:
+        r = robot_renderer(robot)
+        rgb = r.color(r.robot.home, 1.0, X, cam.width, cam.height, K)
+        return rgb, r.silhouette(r.robot.home, 1.0, X, cam.width, cam.height, K)
+
+    rgb, m = on_render_thread(draw)
+    n = int(m.sum())
+    return tuple(
+        c for c in COLOURS if n and (color_mask(rgb, c, PAINTED_SATURATION) & m).sum() >= PAINTED_MODEL_SHARE * n
+    )
+
+
+def without_robot(
+    frames: list[np.ndarray], robot: str, q: np.ndarray, gripper: np.ndarray | None, calibration: dict | None
+) -> list[np.ndarray]:
+    """The frames with the robot's own paint left out: where Drake renders the robot at joint state
+    ``q[i]`` (and gripper opening ``gripper[i]``, 0..1; None: open) from the recorded camera, grown by
+    ``ROBOT_MARGIN_PX``, the pixels of a colour the robot is painted (``painted_colours``) are blacked out
+    (black has no hue). A yellow so101 or a blue ur5 is then not taken for a yellow or blue object, and an
+    object of another colour under the gripper stays in sight (v2 blacked out every robot pixel, and with
+    it the object a gripper was about to take). For a robot painted no task colour, without a calibration,
+    for a robot the registry does not know, or for a frame whose state cannot be rendered (not the arm's
+    joints, or not finite): the frames as given, and nothing is rendered. The policy's training features
+    and the deployed model both pass ``gripper`` None: the served row's gripper command is not the
+    recorded opening.
+
+    Measured on `small` by ``benchmarks/scene_keypoints.py`` (the object's table position against where
+    it was, in the last frame and in the frame where the gripper closes on it): see docs/benchmarks.md."""
+    if not calibration or not frames:
         return list(frames)
+    paint = painted_colours(robot)
+    if not paint:
+        return list(frames)
+    from scipy import ndimage
+
+    from sim_eval.render import RenderError, robot_silhouette
+
     out = []
     for i, f in enumerate(frames):
         g = 1.0 if gripper is None or not np.isfinite(gripper[i]) else float(gripper[i])
@@ -207,8 +246,10 @@ def without_robot(
         except RenderError:  # a state that is not the robot's arm joints (or not finite): nothing to render
             out.append(f)
             continue
+        m = ndimage.binary_dilation(m, iterations=ROBOT_MARGIN_PX)
         f = np.array(f, copy=True)
-        f[m] = 0
+        for c in paint:
+            f[m & color_mask(f, c)] = 0
         out.append(f)
     return out
 

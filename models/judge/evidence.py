@@ -25,6 +25,7 @@ from assets.curation.backend import JudgeRequest
 from models.encoders.scene import (
     OBJECT_HEIGHT_M,
     PLATE_HEIGHT_M,
+    ROBOT_MARGIN_PX,
     color_mask,
     ground_instruction,
     largest_region,
@@ -83,7 +84,6 @@ def _change(a: np.ndarray, b: np.ndarray) -> float:
     return float((d > 24).mean())
 
 
-ROBOT_MARGIN_PX = 2  # the rendered robot is grown by this much before its pixels are left out
 # A robot counts as painted a colour when, in the median sampled frame, at least this share of its
 # rendered silhouette has that colour in the recording. Measured on `small` (per episode, median over
 # 6 frames): so101 is 14-84 % yellow, ur5 1.4-5 % blue; no other robot and colour exceeds 0.6 %.

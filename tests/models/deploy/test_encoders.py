@@ -27,7 +27,7 @@ def test_the_bundle_holds_the_weights_and_says_what_they_are(bundle):
     folder, desc = bundle
     assert json.loads((folder / ENCODERS_FILE).read_text()) == desc
     assert desc["image"] == {"name": "efficientnet-lite0@64px", "file": IMAGE_WEIGHTS, "image_px": 64, "dim": 1280}
-    assert desc["text"]["name"] == "all-minilm-l6-v2" and desc["keypoints"]["name"] == "colour-keypoints-v2"
+    assert desc["text"]["name"] == "all-minilm-l6-v2" and desc["keypoints"]["name"] == "colour-keypoints-v3"
     files = sorted(str(p.relative_to(folder / TEXT_MODEL)) for p in (folder / TEXT_MODEL).rglob("*") if p.is_file())
     assert files == sorted(MINILM_FILES)  # no README, no training-data list
     with pytest.raises(ValueError, match="multiple of 32"):

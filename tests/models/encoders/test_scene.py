@@ -40,7 +40,7 @@ def _kp(out: np.ndarray, colour: str) -> np.ndarray:
 def test_name_dim_and_colours():
     enc = ColourKeypoints()
     assert COLOURS == ("red", "yellow", "green", "blue") == tuple(COLOR_HUES)
-    assert enc.name == "colour-keypoints-v2" and enc.dim == 12 and KEYPOINT_DIM == 3
+    assert enc.name == "colour-keypoints-v3" and enc.dim == 12 and KEYPOINT_DIM == 3
     assert ColourKeypoints(("blue",)).dim == 3
     assert enc.encode([]).shape == (0, 12)
 
@@ -103,7 +103,8 @@ def _frame_calibration(w: int, h: int) -> dict:
     }
 
 
-def test_without_robot_blacks_out_the_rendered_robot(monkeypatch):
+def test_without_robot_blacks_out_the_robots_own_paint_only(monkeypatch):
+    from models.encoders import scene
     from sim_eval import render
 
     calls = []
@@ -111,28 +112,71 @@ def test_without_robot_blacks_out_the_rendered_robot(monkeypatch):
     def robot_silhouette(robot, q, grip, X_BC, width, height, K):
         calls.append((robot, np.asarray(q).tolist(), grip, width, height))
         m = np.zeros((height, width), bool)
-        m[:, :4] = True  # the robot: the four left columns
+        m[:, :2] = True  # the robot: the two left columns, grown by ROBOT_MARGIN_PX to four
         return m
 
     monkeypatch.setattr(render, "robot_silhouette", robot_silhouette)
-    f = _frame(8, 10, RED)
+    assert scene.painted_colours("ur5") == ("blue",) and scene.ROBOT_MARGIN_PX == 2
+    f = _frame(8, 10, BLUE)  # ur5's steel blue where the robot is, a blue cube elsewhere
+    f[3, 1] = RED  # a red cube in front of the robot
     q = np.array([[0.1, 0.2, 0.3, 0.4, 0.5, 0.6], [0.0] * 6])
     out = without_robot([f, f], "ur5", q, None, _frame_calibration(10, 8))
     assert calls == [("ur5", q[0].tolist(), 1.0, 10, 8), ("ur5", q[1].tolist(), 1.0, 10, 8)]  # no gripper: open
-    assert (out[0][:, :4] == 0).all() and (out[0][:, 4:] == RED).all() and (f == RED).all()  # a copy
+    assert (out[0][:, :4][~color_mask(out[0], "red")[:, :4]] == 0).all()  # the grown robot's blue: gone
+    assert (out[0][3, 1] == RED).all()  # another colour under the robot stays in sight
+    assert (out[0][:, 4:] == BLUE).all() and (f[:, 4:] == BLUE).all() and (f[0, 0] == BLUE).all()  # a copy
     assert without_robot([f], "ur5", q, np.array([0.25]), _frame_calibration(10, 8)) and calls[-1][2] == 0.25
-    # a red robot link no longer reads as the red object
-    kp = ColourKeypoints().encode(out)[0]
-    assert _kp(kp, "red")[0] == pytest.approx((4 + 9) / 2 / 10 + 0.05)
+    kp = ColourKeypoints().encode(out)[0]  # the blue robot no longer reads as the blue object
+    assert _kp(kp, "blue")[0] == pytest.approx((4 + 9) / 2 / 10 + 0.05)
     n = len(calls)
     for args in (
         ([f], "ur5", q, None, None),  # no calibration
         ([f], "no-such-robot", q, None, _frame_calibration(10, 8)),  # not in the registry
         ([f], "ur5", q, None, _frame_calibration(20, 16)),  # the frame is not the calibration's size
+        ([f], "panda", np.zeros((1, 7)), None, _frame_calibration(10, 8)),  # painted no task colour
     ):
         back = without_robot(*args)
         assert len(back) == 1 and back[0] is f
     assert len(calls) == n  # none of them rendered
+
+
+def test_painted_colours_of_the_built_in_robots():
+    from models.encoders.scene import painted_colours
+
+    assert painted_colours("so101") == ("yellow",) and painted_colours("ur5") == ("blue",)
+    for robot in ("panda", "xarm7", "kinova", "z1", "pepper_arm"):
+        assert painted_colours(robot) == (), robot
+    assert painted_colours("no-such-robot") == ()
+
+
+@pytest.mark.parametrize(
+    "n_blue, saturation, painted",
+    [(10, 0.30, True), (9, 0.30, False), (10, 0.26, False), (10, 0.60, True)],
+)
+def test_painted_colours_boundaries(monkeypatch, n_blue, saturation, painted):
+    """PAINTED_MODEL_SHARE (10 of 100 silhouette pixels) and PAINTED_SATURATION (0.275) on their boundaries."""
+    import types
+
+    from models.encoders import scene
+    from sim_eval import render
+
+    assert scene.PAINTED_MODEL_SHARE == 0.1 and scene.PAINTED_SATURATION == pytest.approx(0.275)
+    rgb = _frame(10, 20, GREY)
+    value = 200
+    rgb[0, :n_blue] = (round(value * (1 - saturation)), round(value * (1 - saturation)), value)  # hue 240
+    sil = np.zeros((10, 20), bool)
+    sil[:, :10] = True  # 100 pixels
+    fake = types.SimpleNamespace(
+        robot=types.SimpleNamespace(home=np.zeros(6)),
+        color=lambda *a: rgb,
+        silhouette=lambda *a: sil,
+    )
+    monkeypatch.setattr(render, "robot_renderer", lambda name: fake)
+    scene.painted_colours.cache_clear()
+    try:
+        assert scene.painted_colours("ur5") == (("blue",) if painted else ())
+    finally:
+        scene.painted_colours.cache_clear()
 
 
 def test_without_robot_keeps_a_frame_whose_state_cannot_be_rendered():
@@ -151,7 +195,7 @@ def test_without_robot_keeps_a_frame_whose_state_cannot_be_rendered():
     ],
 )
 def test_a_bad_frame_is_named(frame, what):
-    with pytest.raises(ValueError, match=r"colour-keypoints-v2: frame 1 must be HxWx3 uint8 RGB") as exc:
+    with pytest.raises(ValueError, match=r"colour-keypoints-v3: frame 1 must be HxWx3 uint8 RGB") as exc:
         ColourKeypoints().encode([_frame(8, 8), frame])
     assert what in str(exc.value)
 
