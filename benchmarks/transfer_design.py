@@ -441,10 +441,11 @@ def main() -> None:
     enc = ColourKeypoints()
     keypoints: dict[str, dict[int, np.ndarray]] = {}
     for d, mine in dataset_groups(prepared, eps):
-        for e in mine:  # as the policy's features compute them: the robot's own pixels left out
-            ticks = np.arange(0, e.n_ticks, 2)
+        for e in mine:  # as the policy's features compute them now (not as the materialized ones were)
+            ticks = np.array(sorted(set(range(0, e.n_ticks, 2)) | set(feats.scene.get(e.uid, {}))), int)
             out = episode_keypoints(d, e, ticks, pdata.info.get(e.uid, {}).get("calibration"), enc)
             keypoints[e.uid] = {int(t): out[j] for j, t in enumerate(ticks)}
+    feats.scene.update(keypoints)  # the full model's runs (--ravla-lr) read these too
     print(f"colour keypoints of {sum(len(v) for v in keypoints.values())} frames in {time.perf_counter() - t0:.0f} s")
 
     tensors = {e.uid: episode_tensors(e, pdata.info, pdata.stats, cfg) for e in eps}
