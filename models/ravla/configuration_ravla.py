@@ -36,8 +36,9 @@ class RAVLAConfig:
     # through its own kinematics (Drake IK). Chosen on the source robots (docs/policy.md);
     # "keypose": where the tool comes to rest next (models/ravla/keypose.py), solved by the body's own IK
     # and joined by joint-space motions timed by a law fitted on the sources' demonstrations; the policy
-    # also reads its last rest (where, how long ago). Not the default: the pseudo-targets did not prefer it
-    # once its decoding kept to the velocity limits (docs/policy.md).
+    # also reads its last rest (where, how long ago). Not the default: the pseudo-targets preferred it once
+    # the colour keypoints left the robot's paint out (v3), and on its one reading of the targets since, so101's
+    # decoded chunks broke the champion gate (docs/policy.md, *Perception on the pseudo-targets*).
     action_space: Literal["joint", "tool", "keypose"] = "tool"
     # "vla": frozen image and sentence features, the embodiment block, joint state and tool pose;
     # "shared": what means the same on every body: tool pose and last motion, the instructed object's
