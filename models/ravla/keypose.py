@@ -382,7 +382,8 @@ def decode_keypose_windows(ws, pred: np.ndarray, stats: dict) -> np.ndarray:
         hist = History(raw_q[t, :dof], e.raw.features[EE_POSE][t, :3], float(grip[s]), (s - t) / e.rate_hz)
         out[r] = decode_keyposes(robot, conv, state, pose, reach, e.rate_hz, e.action_cols, hist,
                                  unpack(pred[r]), law, stats, W, C)  # fmt: skip
-    return out * ws.arrays["action_mask"]
+    # not masked: a zero past the episode's end would be a jump to the middle of every joint range (APE masks it)
+    return out
 
 
 __all__ = [

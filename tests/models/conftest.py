@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import pytest
 
@@ -41,7 +43,7 @@ def synthetic():
     eps, splits, info = [], {}, {}
     for robot in ROBOTS:
         for n in range(4):
-            e = make_episode(robot, n, seed=hash((robot, n)) % 1000)
+            e = make_episode(robot, n, seed=zlib.crc32(f"{robot}/{n}".encode()) % 1000)  # hash() differs per process
             eps.append(e)
             target = robot == "so101"
             split = ("train" if n == 0 else "test") if target else ("train" if n < 2 else "val" if n == 2 else "test")

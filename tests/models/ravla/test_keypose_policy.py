@@ -74,3 +74,29 @@ def test_the_logged_model_answers_what_the_experiment_decodes(tmp_path, tiny_pol
         np.testing.assert_allclose(
             np.asarray(out["actions"][r], float), denormalize_actions(e, pred[r], law_stats), atol=1e-4
         )
+
+
+def test_rows_past_the_episodes_end_keep_to_the_velocity_limits(tiny_policy, law_stats, synthetic):
+    """A window near its episode's end has rows past it (masked out of APE). They are decoded as the path goes
+    on, not zeroed: a zero normalized action is the middle of every joint range, a jump the validator (and a
+    robot) would see; that made every learned keypose method's chunks fail Drake at the same rate."""
+    from assets.core.feature_keys import OBS_STATE
+    from models.ravla.tool_space import VELOCITY_HEADROOM
+    from models.ravla.training import predict, retrieve
+    from models.ravla.windows import denormalize_actions, episode_tensors, window_set
+    from sim_eval.kinematics import kinematics_for
+
+    model, bank = tiny_policy["model"], tiny_policy["bank"]
+    eps = [e for e in synthetic["episodes"] if e.robot == "so101"]
+    ws = window_set([episode_tensors(e, synthetic["info"], law_stats, CFG) for e in eps], 2, synthetic["features"], CFG)
+    past = np.flatnonzero(~ws.arrays["action_mask"][:, :, 0].all(1))
+    assert len(past) >= len(eps)  # every episode's last windows run past its end
+    ws = ws.subset(past)
+    pred, _ = predict(model, ws, retrieve(ws, bank, CFG), bank, law_stats)
+    for r in range(len(ws)):
+        e = ws.episodes[ws.episode[r]]
+        kin = kinematics_for(e.robot)
+        q = denormalize_actions(e, pred[r], law_stats)[:, : kin.dof]
+        q0 = e.raw.features[OBS_STATE][int(ws.start[r]), : kin.dof]
+        speed = np.abs(np.diff(np.vstack([q0, q]), axis=0)) * e.rate_hz / kin.velocity
+        assert speed.max() <= VELOCITY_HEADROOM + 1e-6, (e.uid, int(ws.start[r]), speed.max())
