@@ -407,6 +407,13 @@ def main() -> None:
     ap.add_argument("--train-stride", type=int, default=2)
     ap.add_argument("--eval-stride", type=int, default=8)
     ap.add_argument("--read-targets", action="store_true", help="also score on the real targets' test split")
+    ap.add_argument(
+        "--few-shot",
+        action="store_true",
+        help="also score each target robot's few-shot share (its training windows, never its test split) with "
+        "designs trained on every source; the ridge is fitted on those same windows (in-sample)",
+    )
+    ap.add_argument("--no-pseudo-targets", action="store_true", help="skip the leave-one-source-out rows")
     ap.add_argument("--out", default="", help="write the results as JSON here")
     ap.add_argument(
         "--ravla-lr",
@@ -420,6 +427,7 @@ def main() -> None:
     ap.add_argument("--ravla-keys", nargs="*", default=["frozen"], choices=["frozen", "shared"])
     ap.add_argument("--ravla-methods", nargs="*", default=["BC-VLA", "Proposed Method"])
     ap.add_argument("--ravla-space", nargs="*", default=["tool"], choices=["tool", "keypose"])
+    ap.add_argument("--ravla-epochs", type=int, default=10, help="the full model's epochs (10: the demo's budget)")
     args = ap.parse_args()
 
     from assets.windows.prepared import PreparedData
@@ -457,7 +465,7 @@ def main() -> None:
         return ws
 
     sources = sorted({e.robot for e in pdata.memory})
-    pseudo = args.pseudo_targets or sources
+    pseudo = [] if args.no_pseudo_targets else args.pseudo_targets or sources
     if args.ravla_lr:
         res = ravla_on_pseudo_targets(
             pdata,
@@ -465,7 +473,7 @@ def main() -> None:
             pseudo,
             args.ravla_methods,
             args.ravla_lr,
-            10,
+            args.ravla_epochs,
             args.seeds,
             8,
             data,
@@ -504,9 +512,20 @@ def main() -> None:
         row = score_designs(train, fit, test, stats, args.designs, args.seeds, args.epochs)
         results["pseudo_targets"][held] = row
         print(held, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
-    mean = {k: float(np.mean([r[k] for r in results["pseudo_targets"].values()])) for k in row}
-    results["pseudo_targets"]["mean"] = mean
-    print("mean", json.dumps({k: round(v, 3) for k, v in mean.items()}))
+    if results["pseudo_targets"]:
+        mean = {k: float(np.mean([r[k] for r in results["pseudo_targets"].values()])) for k in row}
+        results["pseudo_targets"]["mean"] = mean
+        print("mean", json.dumps({k: round(v, 3) for k, v in mean.items()}))
+    if args.few_shot:
+        train = ws_of(pdata.memory, args.train_stride)
+        stats = with_timing_law(pdata.stats, [e.raw for e in train.episodes])
+        results["few_shot"] = {}
+        for robot in sorted({e.robot for e in pdata.few_shot}):
+            few = ws_of([e for e in pdata.few_shot if e.robot == robot], args.eval_stride)
+            with_clock([train, few], sources)
+            row = score_designs(train, few, few, stats, args.designs, args.seeds, args.epochs)
+            results["few_shot"][robot] = row
+            print("few-shot", robot, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)
     if args.read_targets:
         train = ws_of(pdata.memory, args.train_stride)
         few = ws_of(pdata.few_shot, args.train_stride)

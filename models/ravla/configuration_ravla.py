@@ -37,8 +37,9 @@ class RAVLAConfig:
     # "keypose": where the tool comes to rest next (models/ravla/keypose.py), solved by the body's own IK
     # and joined by joint-space motions timed by a law fitted on the sources' demonstrations; the policy
     # also reads its last rest (where, how long ago). Not the default: the pseudo-targets preferred it once
-    # the colour keypoints left the robot's paint out (v3), and on its one reading of the targets since, so101's
-    # decoded chunks broke the champion gate (docs/policy.md, *Perception on the pseudo-targets*).
+    # the colour keypoints left the robot's paint out (v3), but it needs more epochs than the demo's budget, and
+    # its top-down IK can turn a joint a body's demonstrations hold still (so101's wrist roll), which one
+    # window's APE then magnifies (docs/policy.md, *Keyposes on the targets' few-shot share*).
     action_space: Literal["joint", "tool", "keypose"] = "tool"
     # "vla": frozen image and sentence features, the embodiment block, joint state and tool pose;
     # "shared": what means the same on every body: tool pose and last motion, the instructed object's
