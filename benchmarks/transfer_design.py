@@ -346,6 +346,17 @@ def pseudo_target_data(pdata, held: str):
     )
 
 
+FEW_SHOT = "few-shot"  # in ravla_on_pseudo_targets: the real targets' few-shot share is what is scored
+
+
+def few_shot_data(pdata):
+    """The experiment's data roles with the targets' few-shot share (their training windows) as the scored
+    windows and nothing to fine-tune on: what a policy that never saw the target body does there."""
+    from dataclasses import replace
+
+    return replace(pdata, targets=pdata.few_shot, few_shot=[])
+
+
 def ravla_on_pseudo_targets(
     pdata,
     feats,
@@ -360,8 +371,9 @@ def ravla_on_pseudo_targets(
     keys=("frozen",),
     spaces=("tool",),
 ) -> dict:
-    """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target, per learning rate
-    and body clock (``RAVLAConfig.clock``)."""
+    """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target (``FEW_SHOT``: on the
+    targets' few-shot share, also per robot), per learning rate, epochs, body clock (``RAVLAConfig.clock``),
+    retrieval keys and action space."""
     from dataclasses import replace
 
     from models.experiment.policy_experiment import METHODS, Budgets, prepare_experiment, run_learned
@@ -372,11 +384,12 @@ def ravla_on_pseudo_targets(
 
     out: dict = {}
     sampling = WindowSampling(feature_stride=2, train_stride=stride, memory_stride=max(stride, 4), eval_stride=8)
+    grid = [(lr, ep, c, k, a) for lr in lrs for ep in epochs for c in clocks for k in keys for a in spaces]
     for held in held_out:
-        d = pseudo_target_data(pdata, held)
-        for lr, clock, key, space in [(lr, c, k, a) for lr in lrs for c in clocks for k in keys for a in spaces]:
+        d = few_shot_data(pdata) if held == FEW_SHOT else pseudo_target_data(pdata, held)
+        for lr, ep, clock, key, space in grid:
             per = 1 if key == "shared" else 0  # the shared keys come with one item per episode
-            base = replace(RAVLAConfig(), epochs=epochs, lr=lr, clock=clock, retrieval_keys=key, items_per_episode=per,
+            base = replace(RAVLAConfig(), epochs=ep, lr=lr, clock=clock, retrieval_keys=key, items_per_episode=per,
                            action_space=space)  # fmt: skip
             tensors = {e.uid: episode_tensors(e, d.info, d.stats, base) for e in d.memory}
             items = window_set(
@@ -387,12 +400,19 @@ def ravla_on_pseudo_targets(
             p = prepare_experiment(d, feats, bank, base, sampling, oracle)
             for m in methods:
                 spec = METHODS[m]
-                apes = [
-                    run_learned(p, replace(base, **spec.overrides), s, Budgets(60, 3, 4), spec.fine_tune).ape_target
+                if spec.fine_tune and held == FEW_SHOT:
+                    raise SystemExit(f"{m} fine-tunes on the few-shot share, the windows it would be scored on")
+                runs = [
+                    run_learned(p, replace(base, **spec.overrides), s, Budgets(60, 3, 4), spec.fine_tune)
                     for s in range(seeds)
                 ]
-                out.setdefault(held, {})[f"{m} @ lr {lr:g}, {clock} clock, {key} keys, {space}"] = float(np.mean(apes))
-                print(held, m, f"lr {lr:g}", clock, key, space, round(float(np.mean(apes)), 3), flush=True)
+                name = f"{m} @ lr {lr:g}, {ep} epochs, {clock} clock, {key} keys, {space}"
+                row = out.setdefault(held, {})
+                row[name] = float(np.mean([r.ape_target for r in runs]))
+                if held == FEW_SHOT:
+                    for rb in runs[0].ape_by_robot:
+                        row[f"{name} [{rb}]"] = float(np.mean([r.ape_by_robot[rb] for r in runs]))
+                print(held, json.dumps({k: round(v, 3) for k, v in row.items() if k.startswith(name)}), flush=True)
     return out
 
 
@@ -427,7 +447,18 @@ def main() -> None:
     ap.add_argument("--ravla-keys", nargs="*", default=["frozen"], choices=["frozen", "shared"])
     ap.add_argument("--ravla-methods", nargs="*", default=["BC-VLA", "Proposed Method"])
     ap.add_argument("--ravla-space", nargs="*", default=["tool"], choices=["tool", "keypose"])
-    ap.add_argument("--ravla-epochs", type=int, default=10, help="the full model's epochs (10: the demo's budget)")
+    ap.add_argument(
+        "--ravla-epochs",
+        nargs="*",
+        type=int,
+        default=[10],
+        help="the full model's epochs (default 10; the demo preset trains 8)",
+    )
+    ap.add_argument(
+        "--ravla-few-shot",
+        action="store_true",
+        help="the full model's methods also scored on the targets' few-shot share (trained on every source)",
+    )
     args = ap.parse_args()
 
     from assets.windows.prepared import PreparedData
@@ -470,7 +501,7 @@ def main() -> None:
         res = ravla_on_pseudo_targets(
             pdata,
             feats,
-            pseudo,
+            pseudo + ([FEW_SHOT] if args.ravla_few_shot else []),
             args.ravla_methods,
             args.ravla_lr,
             args.ravla_epochs,
