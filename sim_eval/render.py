@@ -133,9 +133,11 @@ def robot_renderer(robot_name: str) -> RobotRenderer:
 def _drop_own_renderers() -> None:
     """Destroys the renderers the calling thread made, where their EGL context can be made current."""
     me = threading.get_ident()
-    for key in [k for k in _renderers if k[1] == me]:
+    mine = [k for k in _renderers if k[1] == me]
+    for key in mine:
         del _renderers[key]
-    gc.collect()
+    if mine:
+        gc.collect()
 
 
 # Every render of the process runs on this one thread: a renderer is not thread-safe, and VTK's EGL
@@ -144,21 +146,36 @@ def _drop_own_renderers() -> None:
 _RENDER_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="drake-render")
 
 
+_RENDER_THREAD_IDENT = [None]  # the render thread's ident, once it has run something
+RELEASE_TIMEOUT_S = 10.0  # the longest ``release_renderers`` waits for the render thread at shutdown
+
+
+def _on_it(fn, args, kwargs):
+    _RENDER_THREAD_IDENT[0] = threading.get_ident()
+    return fn(*args, **kwargs)
+
+
 def on_render_thread(fn, *args, **kwargs):
     """``fn(*args, **kwargs)`` run on the process's render thread; returns its result."""
     if threading.current_thread().name.startswith("drake-render"):
         return fn(*args, **kwargs)
-    return _RENDER_THREAD.submit(fn, *args, **kwargs).result()
+    return _RENDER_THREAD.submit(_on_it, fn, args, kwargs).result()
 
 
 def release_renderers() -> None:
     """Destroys the cached renderers, each on the thread that made it: the render thread's there, the
     calling thread's here. Run at interpreter shutdown: a renderer destroyed later, on another thread than
-    its own, cannot make its EGL context current, and VTK prints two hundred warnings as the process exits."""
-    try:
-        on_render_thread(_drop_own_renderers)
-    except RuntimeError:  # the executor is already shut down: nothing more can run on its thread
-        pass
+    its own, cannot make its EGL context current, and VTK prints two hundred warnings as the process exits.
+    A process that never rendered (a Dagster code server importing the definitions) does nothing here: no
+    thread is started and nothing collected while its other threads shut down. It never waits more than
+    ``RELEASE_TIMEOUT_S`` for the render thread."""
+    if not _renderers:
+        return
+    if any(k[1] == _RENDER_THREAD_IDENT[0] for k in _renderers):
+        try:
+            _RENDER_THREAD.submit(_drop_own_renderers).result(timeout=RELEASE_TIMEOUT_S)
+        except (RuntimeError, concurrent.futures.TimeoutError):  # shut down already, or busy: let it go
+            pass
     _drop_own_renderers()
 
 

@@ -44,6 +44,18 @@ def _gql(port: int, query: str, variables: dict | None = None) -> dict:
     return body["data"]
 
 
+def _cmdlines(procs) -> list[str]:
+    out = []
+    for p in procs:
+        try:
+            cmd = Path(f"/proc/{p.pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:300]
+            threads = sorted({t.read_text().strip() for t in Path(f"/proc/{p.pid}/task").glob("*/comm")})
+            out.append(f"{p.pid}: {cmd} (threads: {', '.join(threads)})")
+        except OSError:
+            out.append(f"{p.pid}: gone")
+    return out
+
+
 def _default_signals() -> None:
     # A shell's `&` starts pytest with SIGINT ignored, and `dagster dev` maps SIGTERM to SIGINT's handler:
     # give the child the default dispositions so SIGTERM stops it.
@@ -96,12 +108,13 @@ def dagster_dev(tmp_path_factory):
         deadline = time.time() + 30
         while (left := processes_with_env(MARK, mark)) and time.time() < deadline:
             time.sleep(0.5)
+        described = _cmdlines(left)  # before they are killed
         kill_now(processes_with_env(MARK, mark))  # whatever the outcome: none may outlive the module
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=30)
         log.close()
-        assert not left, f"{len(left)} process(es) of dagster dev outlived SIGTERM by 30 s"
+        assert not left, f"{len(left)} process(es) of dagster dev outlived SIGTERM by 30 s: {described}"
 
 
 def test_webserver_lists_assets(dagster_dev):
