@@ -551,9 +551,10 @@ def main() -> None:
         train = ws_of(pdata.memory, args.train_stride)
         stats = with_timing_law(pdata.stats, [e.raw for e in train.episodes])
         results["few_shot"] = {}
-        for robot in sorted({e.robot for e in pdata.few_shot}):
-            few = ws_of([e for e in pdata.few_shot if e.robot == robot], args.eval_stride)
-            with_clock([train, few], sources)
+        robots = sorted({e.robot for e in pdata.few_shot})
+        fews = [ws_of([e for e in pdata.few_shot if e.robot == r], args.eval_stride) for r in robots]
+        with_clock([train, *fews], sources)
+        for robot, few in zip(robots, fews):
             row = score_designs(train, few, few, stats, args.designs, args.seeds, args.epochs)
             results["few_shot"][robot] = row
             print("few-shot", robot, json.dumps({k: round(v, 3) for k, v in row.items()}), flush=True)

@@ -146,20 +146,14 @@ def _drop_own_renderers() -> None:
 _RENDER_THREAD = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="drake-render")
 
 
-_RENDER_THREAD_IDENT = [None]  # the render thread's ident, once it has run something
 RELEASE_TIMEOUT_S = 10.0  # the longest ``release_renderers`` waits for the render thread at shutdown
-
-
-def _on_it(fn, args, kwargs):
-    _RENDER_THREAD_IDENT[0] = threading.get_ident()
-    return fn(*args, **kwargs)
 
 
 def on_render_thread(fn, *args, **kwargs):
     """``fn(*args, **kwargs)`` run on the process's render thread; returns its result."""
     if threading.current_thread().name.startswith("drake-render"):
         return fn(*args, **kwargs)
-    return _RENDER_THREAD.submit(_on_it, fn, args, kwargs).result()
+    return _RENDER_THREAD.submit(fn, *args, **kwargs).result()
 
 
 def release_renderers() -> None:
@@ -171,7 +165,7 @@ def release_renderers() -> None:
     ``RELEASE_TIMEOUT_S`` for the render thread."""
     if not _renderers:
         return
-    if any(k[1] == _RENDER_THREAD_IDENT[0] for k in _renderers):
+    if any(k[1] != threading.get_ident() for k in _renderers):  # some made on another thread, the render thread's
         try:
             _RENDER_THREAD.submit(_drop_own_renderers).result(timeout=RELEASE_TIMEOUT_S)
         except (RuntimeError, concurrent.futures.TimeoutError):  # shut down already, or busy: let it go
