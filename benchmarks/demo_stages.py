@@ -8,6 +8,7 @@ first) as a table and as JSON, and the total as a ratio of the 10-minute budget.
     uv run python benchmarks/demo_stages.py                 # small, the demo's default
     uv run python benchmarks/demo_stages.py --profile tiny  # a minute or two
     uv run python benchmarks/demo_stages.py --compare small paper   # about an hour on 2 cores
+    uv run python benchmarks/demo_stages.py --compare small paper --repeat 2  # two hours: A B A B
 
 ``--compare A B`` runs both demos one after the other in this one command and prints, stage by stage,
 the **per-episode ratio** (seconds per recorded episode of B) / (seconds per recorded episode of A):
@@ -15,6 +16,11 @@ the **per-episode ratio** (seconds per recorded episode of B) / (seconds per rec
 step summed over the runs it appears in (the robot partitions' ``source_episodes`` steps add up), or
 the whole demo. Issue #22's goal: the whole demo <= 1.1 and every stage <= 1.2 (stages under
 ``--min-seconds`` in both are listed but not judged: their ratio is noise).
+
+``--repeat N`` runs the pair N times, alternating (A B A B ...), and judges each stage on its
+**fastest** run per profile (``fastest_by_stage``): on an idle machine other work only adds time,
+so the minimum of N is the estimate least moved by it (as ``timeit`` advises); every run's
+seconds are printed and kept in the JSON.
 """
 
 from __future__ import annotations
@@ -47,6 +53,21 @@ def stage_totals(report) -> tuple[dict[str, float], int]:
     return totals, int(episodes)
 
 
+def fastest_by_stage(runs: list[tuple[dict[str, float], int]]) -> tuple[dict[str, float], int]:
+    """Each stage's fewest seconds over repeated demos of one profile, and their episode count (which must agree:
+    a profile's generation is seeded). A stage missing from some run takes the fastest run that has it."""
+    if not runs:
+        raise ValueError("no demo runs to combine")
+    counts = {n for _, n in runs}
+    if len(counts) != 1:
+        raise ValueError(f"repeated demos of one profile recorded different episode counts {sorted(counts)}")
+    fastest: dict[str, float] = {}
+    for totals, _ in runs:
+        for stage, sec in totals.items():
+            fastest[stage] = min(sec, fastest.get(stage, sec))
+    return fastest, counts.pop()
+
+
 def per_episode_ratios(
     a: dict[str, float], n_a: int, b: dict[str, float], n_b: int, min_seconds: float = 5.0
 ) -> list[dict]:
@@ -65,25 +86,31 @@ def per_episode_ratios(
     return rows
 
 
-def compare(profiles: list[str], min_seconds: float, json_out: str | None) -> int:
+def compare(profiles: list[str], min_seconds: float, json_out: str | None, repeat: int = 1) -> int:
+    import shutil
+
+    if repeat < 1:
+        raise SystemExit(f"--repeat must be at least 1, got {repeat}")
     setup_env()
     load_before = os.getloadavg()
-    results = []
-    for prof in profiles:
-        tmp = Path(tempfile.mkdtemp(prefix=f"xembody_demo_bench_{prof}_"))
-        report = execute_demo(profile=prof, data_dir=str(tmp / "data"))
-        if not report.ok:
-            print(f"the {prof} demo failed: nothing to compare")
-            return 1
-        results.append(stage_totals(report))
-        totals, episodes = results[-1]
-        print(json.dumps({"profile": prof, "episodes": episodes, "seconds": totals}))  # kept if the next one dies
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)
-    (ta, na), (tb, nb) = results
+    results: dict[str, list[tuple[dict[str, float], int]]] = {p: [] for p in profiles}
+    for i in range(repeat):
+        for prof in profiles:
+            tmp = Path(tempfile.mkdtemp(prefix=f"xembody_demo_bench_{prof}_"))
+            report = execute_demo(profile=prof, data_dir=str(tmp / "data"))
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not report.ok:
+                print(f"the {prof} demo failed: nothing to compare")
+                return 1
+            results[prof].append(stage_totals(report))
+            totals, episodes = results[prof][-1]
+            line = {"profile": prof, "repeat": i, "episodes": episodes, "seconds": totals, "load": os.getloadavg()}
+            print(json.dumps(line), flush=True)  # kept if a later one dies
+    (ta, na), (tb, nb) = (fastest_by_stage(results[p]) for p in profiles)
     rows = per_episode_ratios(ta, na, tb, nb, min_seconds)
     a, b = profiles
+    if repeat > 1:
+        print(f"\neach stage's fastest of {repeat} runs per profile")
     print(f"\nper-episode ratio = ({b} s / {nb} episodes) / ({a} s / {na} episodes); 1.0 = linear")
     print(f"{'stage':<56} {a + ' s':>10} {b + ' s':>10} {'ratio':>7}  verdict")
     for r in rows:
@@ -94,7 +121,8 @@ def compare(profiles: list[str], min_seconds: float, json_out: str | None) -> in
     bad = [r["stage"] for r in rows if r["judged"] and not r["ok"]]
     print(f"load average before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f}")
     print("every judged stage within its goal" if not bad else f"over the goal: {', '.join(bad)}")
-    doc = {"profiles": profiles, "episodes": [na, nb], "rows": rows, "load_avg_before": load_before}
+    doc = {"profiles": profiles, "episodes": [na, nb], "repeat": repeat, "rows": rows, "load_avg_before": load_before,
+           "runs": {p: [t for t, _ in results[p]] for p in profiles}}  # fmt: skip
     if json_out:
         Path(json_out).write_text(json.dumps(doc, indent=1) + "\n")
     return 0
@@ -104,12 +132,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--profile", default="small", help="dataset profile (default small)")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"), help="two profiles: per-episode ratio B / A by stage")
+    ap.add_argument("--repeat", type=int, default=1, help="with --compare: run the pair N times, fastest per stage")
     ap.add_argument("--min-seconds", type=float, default=5.0, help="stages shorter in both are not judged")
     ap.add_argument("--keep", action="store_true", help="keep the temporary data folder (its path is printed)")
     ap.add_argument("--json", default=None, help="also write the JSON here")
     args = ap.parse_args()
     if args.compare:
-        return compare(list(args.compare), args.min_seconds, args.json)
+        return compare(list(args.compare), args.min_seconds, args.json, args.repeat)
     setup_env()
     tmp = Path(tempfile.mkdtemp(prefix="xembody_demo_bench_"))
     load_before = os.getloadavg()  # 2 cores: another job's load doubles every figure

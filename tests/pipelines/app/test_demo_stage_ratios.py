@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks.demo_stages import per_episode_ratios
+from benchmarks.demo_stages import fastest_by_stage, per_episode_ratios
 
 
 def test_per_episode_ratio_is_linear_at_one_and_judged_on_its_boundary():
@@ -25,3 +25,19 @@ def test_per_episode_ratio_is_linear_at_one_and_judged_on_its_boundary():
 def test_comparing_needs_episodes_in_both():
     with pytest.raises(ValueError, match="need recorded episodes"):
         per_episode_ratios({"whole demo": 1.0}, 0, {"whole demo": 1.0}, 10)
+
+
+def test_repeated_demos_are_judged_on_each_stages_fastest_run():
+    runs = [({"whole demo": 100.0, "policies": 30.0}, 210), ({"whole demo": 90.0, "policies": 33.0, "extra": 2.0}, 210)]
+    fastest, n = fastest_by_stage(runs)
+    assert n == 210
+    assert fastest == {"whole demo": 90.0, "policies": 30.0, "extra": 2.0}  # per stage, not the fastest run's stages
+    one, _ = fastest_by_stage(runs[:1])
+    assert one == runs[0][0]
+
+
+def test_repeated_demos_of_one_profile_must_record_the_same_episodes():
+    with pytest.raises(ValueError, match=r"different episode counts \[209, 210\]"):
+        fastest_by_stage([({"whole demo": 1.0}, 210), ({"whole demo": 1.0}, 209)])
+    with pytest.raises(ValueError, match="no demo runs"):
+        fastest_by_stage([])
