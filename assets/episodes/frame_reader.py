@@ -186,11 +186,10 @@ def _image_frames(dataset_dir: Path, info: dict, row: dict, key: str, t: np.ndar
 
 
 def read_episode_columns(dataset_dir: Path, episode_index: int, columns: list[str]) -> dict[str, np.ndarray]:
-    """Numeric columns of one episode (rows in tick order), read from its own data file with a row
-    filter, so the cost does not grow with the dataset. A missing column raises FrameReadError."""
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
+    """Numeric columns of one episode (rows in tick order, float64, one row per tick) from its data file. A
+    v3.0 data file holds many episodes: the file's columns are read and sorted once per process while the file
+    is unchanged (``_file_columns``), so reading every episode of a file costs one read of it, not one each. A
+    missing column raises FrameReadError."""
     dataset_dir = Path(dataset_dir)
     info = dataset_info(dataset_dir)
     row = episode_row(dataset_dir, episode_index)
@@ -199,11 +198,34 @@ def read_episode_columns(dataset_dir: Path, episode_index: int, columns: list[st
     if missing:
         raise FrameReadError(f"{where}: no column {missing[0]} (meta/info.json)")
     path = _data_file(dataset_dir, info, row, where)
-    table = pq.read_table(path, columns=[*columns, "episode_index", "frame_index"])
-    table = table.filter(pc.equal(table["episode_index"], int(episode_index)))
-    order = np.argsort(table["frame_index"].to_numpy())
-    out = {}
+    st = path.stat()
+    episodes, values = _file_columns(str(path), st.st_size, st.st_mtime_ns, tuple(columns))
+    lo, hi = np.searchsorted(episodes, [int(episode_index), int(episode_index) + 1])
+    return {c: v[lo:hi].copy() for c, v in zip(columns, values)}
+
+
+@lru_cache(maxsize=16)
+def _file_columns(path: str, _size: int, _mtime: int, columns: tuple[str, ...]) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(episode index of every row, each column as float64 (rows, width)) of one data file, rows sorted by
+    (episode_index, frame_index). Keyed on the file's size and mtime: a rewritten file reads afresh."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path, columns=list(dict.fromkeys([*columns, "episode_index", "frame_index"])))
+    episodes = table["episode_index"].to_numpy()
+    order = np.lexsort((table["frame_index"].to_numpy(), episodes))
+    values = []
     for c in columns:
-        values = table[c].to_pylist()
-        out[c] = np.asarray([values[i] for i in order], dtype=float).reshape(len(order), -1)
-    return out
+        col = table[c].combine_chunks()
+        if pa.types.is_fixed_size_list(col.type):
+            arr = col.flatten().to_numpy(zero_copy_only=False).astype(float).reshape(len(col), col.type.list_size)
+        elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+            widths = set(col.value_lengths().to_numpy(zero_copy_only=False).tolist())
+            if len(widths) > 1:
+                raise FrameReadError(f"{path}: column {c} holds lists of different lengths {sorted(widths)[:3]}")
+            width = widths.pop() if widths else 0
+            arr = col.flatten().to_numpy(zero_copy_only=False).astype(float).reshape(len(col), width)
+        else:
+            arr = col.to_numpy(zero_copy_only=False).astype(float).reshape(len(col), 1)
+        values.append(arr[order])
+    return episodes[order], values

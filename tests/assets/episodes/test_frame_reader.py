@@ -7,7 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from assets.episodes.frame_reader import FrameReadError, camera_keys, episode_row, frame_ids, read_tick_frames
+from assets.episodes.frame_reader import (
+    FrameReadError,
+    camera_keys,
+    episode_row,
+    frame_ids,
+    read_episode_columns,
+    read_tick_frames,
+)
 from assets.episodes.frames import decode_video_frames
 from assets.episodes.ingest import IngestConfig, ingest
 
@@ -164,3 +171,63 @@ def test_image_datasets_read_the_same_frames_from_the_frame_table(tiny_dataset, 
     assert _mad(png, read_tick_frames(synced, 1, ticks)) < 6  # lossless PNG vs AV1 at crf 30
     with pytest.raises(FrameReadError, match="tick 999"):
         read_tick_frames(images, 1, np.array([999]))
+
+
+def _columns_by_filter(ds: Path, ep: int, cols: list[str]) -> dict[str, np.ndarray]:
+    """One episode's columns as a row filter on its data file gives them (what the reader did before its cache)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    info = json.loads((ds / "meta/info.json").read_text())
+    row = episode_row(ds, ep)
+    path = ds / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+    t = pq.read_table(path).filter(pc.equal(pq.read_table(path)["episode_index"], ep))
+    order = np.argsort(t["frame_index"].to_numpy())
+    return {c: np.asarray([t[c].to_pylist()[i] for i in order], float).reshape(len(order), -1) for c in cols}
+
+
+def test_episode_columns_are_each_episodes_own_rows_in_tick_order_read_once_per_file(synced, monkeypatch):
+    import pyarrow.parquet as pq
+
+    from assets.episodes import frame_reader
+
+    frame_reader._file_columns.cache_clear()
+    reads = []
+    real = pq.read_table
+    monkeypatch.setattr(pq, "read_table", lambda *a, **k: reads.append(str(a[0])) or real(*a, **k))
+    n = json.loads((synced / "meta/info.json").read_text())["total_episodes"]
+    cols = ["observation.state", "frame_index"]
+    got = {ep: read_episode_columns(synced, ep, cols) for ep in reversed(range(n))}
+    assert len([r for r in reads if "/data/" in r]) == 1  # every episode of the shared data file: one read
+    monkeypatch.setattr(pq, "read_table", real)
+    for ep in range(n):
+        want = _columns_by_filter(synced, ep, cols)
+        assert got[ep]["observation.state"].dtype == np.float64
+        assert got[ep]["observation.state"].shape == (
+            int(episode_row(synced, ep)["length"]),
+            want["observation.state"].shape[1],
+        )
+        assert np.array_equal(got[ep]["observation.state"], want["observation.state"])
+        assert np.array_equal(got[ep]["frame_index"][:, 0], np.arange(len(want["frame_index"])))  # tick order
+    got[0]["observation.state"][:] = np.nan  # a caller's copy: the cache is not touched
+    assert np.isfinite(read_episode_columns(synced, 0, cols)["observation.state"]).all()
+
+
+def test_episode_columns_of_a_rewritten_file_read_afresh_and_a_missing_column_is_named(synced, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    ds = tmp_path / "ds"
+    shutil.copytree(synced, ds)
+    before = read_episode_columns(ds, 1, ["observation.state"])["observation.state"]
+    info = json.loads((ds / "meta/info.json").read_text())
+    row = episode_row(ds, 1)
+    path = ds / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
+    t = pq.read_table(path)
+    state = t["observation.state"].to_pylist()
+    col = pa.array([[v + 1.0 for v in s] for s in state], t.schema.field("observation.state").type)
+    pq.write_table(t.set_column(t.schema.get_field_index("observation.state"), "observation.state", col), path)
+    after = read_episode_columns(ds, 1, ["observation.state"])["observation.state"]
+    assert np.allclose(after, before + 1.0)
+    with pytest.raises(FrameReadError, match=r"episode 1: no column nope \(meta/info.json\)"):
+        read_episode_columns(ds, 1, ["nope"])
