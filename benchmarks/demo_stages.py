@@ -8,7 +8,7 @@ first) as a table and as JSON, and the total as a ratio of the 10-minute budget.
     uv run python benchmarks/demo_stages.py                 # small, the demo's default
     uv run python benchmarks/demo_stages.py --profile tiny  # a minute or two
     uv run python benchmarks/demo_stages.py --compare small paper   # about an hour on 2 cores
-    uv run python benchmarks/demo_stages.py --compare small paper --repeat 2  # two hours: A B A B
+    uv run python benchmarks/demo_stages.py --compare small paper --repeat 2  # A B A B, 75 min here
 
 ``--compare A B`` runs both demos one after the other in this one command and prints, stage by stage,
 the **per-episode ratio** (seconds per recorded episode of B) / (seconds per recorded episode of A):
