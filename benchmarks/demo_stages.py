@@ -29,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -87,8 +88,6 @@ def per_episode_ratios(
 
 
 def compare(profiles: list[str], min_seconds: float, json_out: str | None, repeat: int = 1) -> int:
-    import shutil
-
     if repeat < 1:
         raise SystemExit(f"--repeat must be at least 1, got {repeat}")
     setup_env()
@@ -175,8 +174,6 @@ def main() -> int:
     if args.keep:
         print(f"data kept in {tmp}")
     else:
-        import shutil
-
         shutil.rmtree(tmp, ignore_errors=True)
     return 0 if report.ok else 1
 

@@ -218,14 +218,13 @@ def _file_columns(path: str, _size: int, _mtime: int, columns: tuple[str, ...]) 
     for c in columns:
         col = table[c].combine_chunks()
         if pa.types.is_fixed_size_list(col.type):
-            arr = col.flatten().to_numpy(zero_copy_only=False).astype(float).reshape(len(col), col.type.list_size)
+            width, col = col.type.list_size, col.flatten()
         elif pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
             widths = set(col.value_lengths().to_numpy(zero_copy_only=False).tolist())
             if len(widths) > 1:
                 raise FrameReadError(f"{path}: column {c} holds lists of different lengths {sorted(widths)[:3]}")
-            width = widths.pop() if widths else 0
-            arr = col.flatten().to_numpy(zero_copy_only=False).astype(float).reshape(len(col), width)
+            width, col = (widths.pop() if widths else 0), col.flatten()
         else:
-            arr = col.to_numpy(zero_copy_only=False).astype(float).reshape(len(col), 1)
-        values.append(arr[order])
+            width = 1
+        values.append(col.to_numpy(zero_copy_only=False).astype(float).reshape(len(order), width)[order])
     return episodes[order], values
