@@ -14,7 +14,9 @@ retrieval is the real top-5 ``MemoryBank.retrieve``.
 It prints, all measured in this process:
 
 * a check that the step computes what the step before the speed work computed (``Stepper`` with
-  ``reference=True``: two state-encoder passes, per-parameter AdamW and clipping, the einsum gather),
+  ``reference=True``: the model's plain formulas (``RAVLAPolicy.fast = False``: two state-encoder passes,
+  the embodiment encoder on every row, the gate and item encoder on concatenated inputs), per-parameter AdamW
+  and clipping, the einsum gather),
   from the same initialization on the same batches and dropout masks (``check_equal``);
 * per device setting (CPU at torch's default thread count, CPU on one thread, CUDA when available:
   batch gathered on the CPU and copied over), ms per step and windows/s of the full method
@@ -124,15 +126,15 @@ def reference_batch(ws: WindowSet, rows: np.ndarray, bank: MemoryBank | None, re
 
 
 class Stepper:
-    """One method's model, optimizer and batch stream; ``reference``: the pre-speed-work step (two
-    state-encoder passes, per-parameter AdamW and clipping, the einsum gather)."""
+    """One method's model, optimizer and batch stream; ``reference``: the pre-speed-work step (the model's
+    plain formulas, per-parameter AdamW and clipping, the einsum gather)."""
 
     def __init__(self, cfg: RAVLAConfig, data, reference: bool, device: str = "cpu", seed: int = 0):
         self.cfg, self.reference, self.device = cfg, reference, torch.device(device)
         self.ws, self.bank, self.ret = data
         torch.manual_seed(seed)
         self.model = RAVLAPolicy(cfg).to(self.device).train()
-        self.model.one_pass_items = not reference
+        self.model.fast = not reference
         if reference:
             self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         else:
@@ -196,7 +198,9 @@ def check_equal(data, device: str = "cpu", steps: int = 4) -> dict[str, float]:
             assert d <= 1e-4 * (1e-3 + float(pb.grad.abs().max())), f"step {i}: gradient of {n} differs by {d}"
             diff["grad"] = max(diff["grad"], d)
             d = float((pa - pb).abs().max())
-            assert d <= 1e-5, f"step {i}: parameter {n} differs by {d}"
+            # AdamW's first steps divide a gradient by its own size: an element whose gradient is near 0
+            # moves by a visible share of lr on rounding alone (1e-5 measured, lr 1e-3)
+            assert d <= 0.05 * FULL.lr, f"step {i}: parameter {n} differs by {d}"
             diff["param"] = max(diff["param"], d)
         a.model.requires_grad_(True), b.model.requires_grad_(True)
     a.model.eval(), b.model.eval()

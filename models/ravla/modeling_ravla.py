@@ -39,22 +39,15 @@ from models.ravla.configuration_ravla import (
 )
 
 GATE_FLOOR = 1e-6  # keeps the fusion's denominator positive when every gate closes
-STATE_KEYS = (
-    "image",
-    "instruction",
-    "e_vec",
-    "e_prompt",
-    "state",
-    "state_mask",
-    "ee",
-)  # StateEncoder.forward's inputs, in order
-SHARED_KEYS = ("scene", "motion_in")  # with ``RAVLAConfig.inputs == "shared"``, after STATE_KEYS
+STATE_KEYS = ("image", "instruction", "e_vec", "e_prompt", "state", "state_mask", "ee")  # inputs = "vla"
+SHARED_KEYS = ("e_vec", "e_prompt", "ee", "scene", "motion_in")  # inputs = "shared" (+ "phase" for keyposes)
 
 
 def state_keys(cfg: RAVLAConfig) -> tuple[str, ...]:
+    """The batch keys the state encoder reads (of a window, or with ``item_`` of its retrieved items)."""
     if cfg.inputs != "shared":
         return STATE_KEYS
-    return STATE_KEYS + SHARED_KEYS + (("phase",) if cfg.action_space == "keypose" else ())
+    return SHARED_KEYS + (("phase",) if cfg.action_space == "keypose" else ())
 
 
 def out_width(cfg: RAVLAConfig) -> int:
@@ -73,11 +66,19 @@ def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
-def compatibility_gate(gate: nn.Linear, s_t: Tensor, s_i: Tensor, b: Tensor, b_i: Tensor) -> Tensor:
-    """g_i = sigmoid(W_g [s_t; s_i; b; b_i] + c_g): s_t (B, ds), s_i (B, k, ds), b (B, d), b_i (B, k, d) -> (B, k)."""
+def compatibility_gate(gate: nn.Linear, s_t: Tensor, s_i: Tensor, b: Tensor, b_i: Tensor, split: bool = True) -> Tensor:
+    """g_i = sigmoid(W_g [s_t; s_i; b; b_i] + c_g): s_t (B, ds), s_i (B, k, ds), b (B, d), b_i (B, k, d) -> (B, k).
+
+    ``split`` (speed only): W_g's four column blocks applied to each part, the query's once per window rather
+    than once per item (the same sum, without the (B, k, 2 ds + 2 d) concatenation)."""
     k = s_i.shape[1]
-    x = torch.cat([s_t[:, None].expand(-1, k, -1), s_i, b[:, None].expand(-1, k, -1), b_i], -1)
-    return torch.sigmoid(gate(x)).squeeze(-1)
+    if not split:
+        x = torch.cat([s_t[:, None].expand(-1, k, -1), s_i, b[:, None].expand(-1, k, -1), b_i], -1)
+        return torch.sigmoid(gate(x)).squeeze(-1)
+    ds, d = s_t.shape[-1], b.shape[-1]
+    w_t, w_i, w_b, w_bi = gate.weight[0].split([ds, ds, d, d])
+    query = s_t @ w_t + b @ w_b + gate.bias  # (B,)
+    return torch.sigmoid(query[:, None] + s_i @ w_i + b_i @ w_bi)
 
 
 def fuse(g: Tensor, S: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
@@ -86,6 +87,34 @@ def fuse(g: Tensor, S: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
     Computed as a softmax of log g_i + S_i (the same weights, without overflow for large S)."""
     w = torch.softmax(torch.log(g.clamp_min(GATE_FLOOR)) + S, -1)
     return (w[..., None] * h).sum(1), w
+
+
+def per_distinct_row(f: nn.Module, x: Tensor) -> Tensor:
+    """``f(x)`` for a row-wise ``f``, computed once per distinct row of ``x`` (2-d). A batch's embodiment
+    inputs repeat one row per robot, for every window and every retrieved item: a handful of distinct rows.
+    ``x`` is data: its gradient is not computed (``f``'s parameters get theirs)."""
+    if x.requires_grad:
+        raise ValueError("per_distinct_row: x must not require a gradient (it is the batch's data)")
+    # Rows are told apart by one random projection each (a 1-d unique is a sort; ``torch.unique(dim=0)``
+    # compares row by row), and the grouping is checked: rows a projection confused go the plain way.
+    probe = torch.randn(x.shape[-1], 1, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    keys, inverse = torch.unique((x.double() @ probe.to(x.device))[:, 0], return_inverse=True)
+    first = torch.full((len(keys),), len(x), dtype=torch.long, device=x.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(len(x), device=x.device), "amin")
+    rows = x[first]
+    if not torch.equal(rows[inverse], x):
+        return f(x)
+    return f(rows)[inverse]
+
+
+def encode_item(encoder: nn.Sequential, s_i: Tensor, recorded: Tensor, split: bool = True) -> Tensor:
+    """``encoder(cat([s_i, recorded], -1))``; ``split`` (speed only): its first layer applied as two column
+    blocks of its weight, so the recorded block gets no input gradient, which the concatenation computes."""
+    if not split:
+        return encoder(torch.cat([s_i, recorded], -1))
+    first = encoder[0]
+    w_s, w_r = first.weight.split([s_i.shape[-1], recorded.shape[-1]], 1)
+    return encoder[1:](F.linear(s_i, w_s) + F.linear(recorded, w_r, first.bias))
 
 
 class StateEncoder(nn.Module):
@@ -99,6 +128,8 @@ class StateEncoder(nn.Module):
         super().__init__()
         d = cfg.d_model
         self.shared = cfg.inputs == "shared"
+        self.distinct_rows = True  # speed only: the embodiment encoder runs once per distinct input row
+        self.keys = state_keys(cfg)
         self.embodiment = _mlp(cfg.descriptor_dim + TEXT_DIM, d, d, 0.0)  # descriptor vector + embodiment prompt
         if self.shared:
             phase = PHASE_DIM if cfg.action_space == "keypose" else 0  # the last rest (models/ravla/keypose.py)
@@ -110,22 +141,16 @@ class StateEncoder(nn.Module):
             self.proprio = _mlp(2 * cfg.state_width + EE_DIM, d, d, 0.0)
             self.out_dim = 4 * d
 
-    def forward(
-        self,
-        v: Tensor,
-        lang: Tensor,
-        e_vec: Tensor,
-        e_prompt: Tensor,
-        state: Tensor,
-        state_mask: Tensor,
-        ee: Tensor,
-        *shared: Tensor,
-    ):
-        b = self.embodiment(torch.cat([e_vec, e_prompt], -1))
+    def forward(self, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(s, b) from the inputs ``state_keys`` names (other keys of ``x`` are not read)."""
+        e = torch.cat([x["e_vec"], x["e_prompt"]], -1)
+        b = per_distinct_row(self.embodiment, e) if self.distinct_rows else self.embodiment(e)
         if self.shared:
-            return self.proprio(torch.cat([ee, *shared], -1)), b
-        q = self.proprio(torch.cat([state * state_mask, state_mask.to(state.dtype), ee], -1))
-        return torch.cat([self.visual(v), self.language(lang), b, q], -1), b
+            extra = [x["phase"]] if "phase" in self.keys else []
+            return self.proprio(torch.cat([x["ee"], x["scene"], x["motion_in"], *extra], -1)), b
+        state, mask = x["state"], x["state_mask"]
+        q = self.proprio(torch.cat([state * mask, mask.to(state.dtype), x["ee"]], -1))
+        return torch.cat([self.visual(x["image"]), self.language(x["instruction"]), b, q], -1), b
 
 
 class ChunkDecoder(nn.Module):
@@ -169,21 +194,33 @@ class RAVLAPolicy(nn.Module):
             self.decoder = ChunkDecoder(cfg, d)
         else:  # velocity field v(x_tau, tau | z, b) of a conditional flow from noise to the chunk
             self.decoder = ChunkDecoder(cfg, d + flat + 1)
-        # Speed only: the query windows and their retrieved items go through the state encoder in one
-        # pass (B + B k rows), which halves its per-op overhead. False: one pass each, the same values
-        # (to float rounding in the weights' gradients); benchmarks/policy_training.py checks the two agree.
-        self.one_pass_items = True
+        # Speed only (``fast = False``: the plain formulas, the same values to float rounding;
+        # benchmarks/policy_training.py and the tests check the two agree): the query windows and their
+        # retrieved items go through the state encoder in one pass (B + B k rows), which halves its per-op
+        # overhead; the embodiment encoder runs once per distinct robot; the gate and the item encoder's
+        # first layer apply their weights' column blocks part by part (``compatibility_gate``, ``encode_item``).
+        self.fast = True
+
+    @property
+    def fast(self) -> bool:
+        return self._fast
+
+    @fast.setter
+    def fast(self, on: bool) -> None:
+        self._fast = self.state_encoder.distinct_rows = bool(on)
 
     # -- pieces ---------------------------------------------------------------------------
     def encode_state(self, batch: dict[str, Tensor], prefix: str = "") -> tuple[Tensor, Tensor]:
-        return self.state_encoder(*(batch[prefix + n] for n in state_keys(self.cfg)))
+        return self.state_encoder({n: batch[prefix + n] for n in self.state_encoder.keys})
 
     def encode_with_items(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
         """(s_t, b) of the query windows and (s_i, b_i) (B k rows) of their items, in one state-encoder pass."""
         B, k = batch["item_score"].shape
-        keys = state_keys(self.cfg)
-        x = [torch.cat([batch[n], batch["item_" + n].reshape(B * k, *batch[n].shape[1:])]) for n in keys]
-        s, b = self.state_encoder(*x)
+        x = {
+            n: torch.cat([batch[n], batch["item_" + n].reshape(B * k, *batch[n].shape[1:])])
+            for n in self.state_encoder.keys
+        }
+        s, b = self.state_encoder(x)
         return s[:B], b[:B], (s[B:], b[B:])
 
     def retrieve(
@@ -195,26 +232,24 @@ class RAVLAPolicy(nn.Module):
         C, W = self.cfg.chunk_size, self.cfg.action_width
         flat = {n[5:]: t.reshape(B * k, *t.shape[2:]) for n, t in batch.items() if n.startswith("item_")}
         if items is None:
-            s_i, b_i = self.state_encoder(*(flat[n] for n in state_keys(self.cfg)))
+            s_i, b_i = self.state_encoder(flat)
         else:
             s_i, b_i = items
         acts = flat["actions"] * flat["action_mask"]
-        h = self.item_encoder(
-            torch.cat(
-                [
-                    s_i,
-                    flat["motion"].reshape(B * k, -1),
-                    acts.reshape(B * k, C * W),
-                    flat["action_mask"].reshape(B * k, C * W).to(acts.dtype),
-                    flat["dq"].reshape(B * k, C * W),
-                    *([flat["tool"].reshape(B * k, C * TOOL_DIM)] if self.cfg.tool_like else []),
-                ],
-                -1,
-            )
-        ).view(B, k, -1)  # (B, k, d_item)
+        recorded = torch.cat(  # what the item recorded: data, no gradient to compute
+            [
+                flat["motion"].reshape(B * k, -1),
+                acts.reshape(B * k, C * W),
+                flat["action_mask"].reshape(B * k, C * W).to(acts.dtype),
+                flat["dq"].reshape(B * k, C * W),
+                *([flat["tool"].reshape(B * k, C * TOOL_DIM)] if self.cfg.tool_like else []),
+            ],
+            -1,
+        )
+        h = encode_item(self.item_encoder, s_i, recorded, self.fast).view(B, k, -1)  # (B, k, d_item)
         s_i, b_i = s_i.view(B, k, -1), b_i.view(B, k, -1)
         if self.cfg.use_gate:
-            g = compatibility_gate(self.gate, s_t, s_i, b, b_i)  # (B, k)
+            g = compatibility_gate(self.gate, s_t, s_i, b, b_i, self.fast)  # (B, k)
         else:
             g = torch.ones(B, k, dtype=s_t.dtype, device=s_t.device)
         r_t, w = fuse(g, batch["item_score"], h)
@@ -222,7 +257,7 @@ class RAVLAPolicy(nn.Module):
 
     def condition(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         if self.cfg.use_retrieval:
-            if self.one_pass_items:
+            if self.fast:
                 s_t, b, items = self.encode_with_items(batch)
             else:
                 (s_t, b), items = self.encode_state(batch), None

@@ -100,11 +100,12 @@ class History:
 
 
 def make_optimizer(model, cfg: RAVLAConfig):
-    """AdamW of the training preset. ``foreach``: the same update, bit for bit, as the per-parameter loop
-    that is torch's default on CPU, in far fewer ops."""
+    """AdamW of the training preset. ``fused``: the update of every parameter in one kernel (CPU and CUDA),
+    the same update as torch's per-parameter loop to float rounding (benchmarks/policy_training.py checks it)
+    and 12-18 % off a training step on 2 CPU cores against the ``foreach`` form."""
     import torch
 
-    return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
+    return torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=True)
 
 
 def training_step(model, opt, cfg: RAVLAConfig, batch: dict) -> float:

@@ -17,7 +17,14 @@ from models.ravla.configuration_ravla import (
     TOOL_DIM,
     RAVLAConfig,
 )
-from models.ravla.modeling_ravla import RAVLAPolicy, compatibility_gate, fuse, masked_mean
+from models.ravla.modeling_ravla import (
+    RAVLAPolicy,
+    compatibility_gate,
+    encode_item,
+    fuse,
+    masked_mean,
+    per_distinct_row,
+)
 
 # The equations are checked on the joint-space variant with today's VLA inputs; the tool-space policy
 # on the shared inputs (the default) has its own tests at the end.
@@ -238,3 +245,77 @@ def test_tool_space_loss_is_the_mse_to_the_time_grid_and_learns():
         loss.backward()
         opt.step()
     assert loss.item() < 0.2 * first
+
+
+# -- the speed-only forms compute the plain formulas -------------------------------------------------
+def test_split_gate_and_item_encoder_equal_their_concatenated_forms_with_gradients():
+    torch.manual_seed(0)
+    ds, d, B, k = 6, 4, 5, 3
+    gate = torch.nn.Linear(2 * ds + 2 * d, 1)
+    parts = [torch.randn(B, ds), torch.randn(B, k, ds), torch.randn(B, d), torch.randn(B, k, d)]
+    parts = [p.requires_grad_() for p in parts]
+    plain = compatibility_gate(gate, *parts, split=False)
+    grads_plain = torch.autograd.grad(plain.square().sum(), [*parts, gate.weight, gate.bias])
+    split = compatibility_gate(gate, *parts, split=True)
+    grads_split = torch.autograd.grad(split.square().sum(), [*parts, gate.weight, gate.bias])
+    assert split.shape == (B, k) and torch.allclose(split, plain, atol=1e-6)
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(grads_split, grads_plain))
+
+    enc = torch.nn.Sequential(torch.nn.Linear(ds + 9, 8), torch.nn.LayerNorm(8), torch.nn.GELU(), torch.nn.Linear(8, 3))
+    s_i, recorded = torch.randn(B * k, ds, requires_grad=True), torch.randn(B * k, 9)
+    outs = [encode_item(enc, s_i, recorded, split=flag) for flag in (False, True)]
+    assert torch.allclose(outs[0], outs[1], atol=1e-6)
+    grads = [torch.autograd.grad(o.sum(), [s_i, *enc.parameters()]) for o in outs]
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(*grads))
+
+
+def test_per_distinct_row_runs_once_per_distinct_row_and_gives_every_rows_value():
+    torch.manual_seed(0)
+    f = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.LayerNorm(4))
+    seen = []
+    f.register_forward_hook(lambda _m, inp, _out: seen.append(inp[0].shape[0]))
+    robots = torch.randn(3, 3)
+    x = robots[torch.tensor([2, 0, 0, 1, 2, 2, 0])]
+    y = per_distinct_row(f, x)
+    assert seen == [3]  # three robots among seven rows
+    assert torch.allclose(y, f(x), atol=1e-6)
+    weights = torch.randn(7, 4)  # each row's output weighted differently: its gradient must reach f as its own
+    grads = [torch.autograd.grad((out * weights).sum(), list(f.parameters())) for out in (y, f(x))]
+    assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(*grads))
+    with pytest.raises(ValueError, match="must not require a gradient"):
+        per_distinct_row(f, x.clone().requires_grad_())
+
+
+@pytest.mark.parametrize("cfg", [SMALL, TOOL, replace(TOOL, use_gate=False)], ids=["vla", "tool", "tool-no-gate"])
+def test_the_fast_model_computes_what_the_plain_formulas_compute(cfg):
+    torch.manual_seed(0)
+    model = RAVLAPolicy(cfg).train()
+    batch = _batch(cfg)
+    batch["e_vec"], batch["e_prompt"] = batch["e_vec"][[0, 1, 0, 1, 0, 1]], batch["e_prompt"][[0, 1, 0, 1, 0, 1]]
+    for n in ("e_vec", "e_prompt"):  # two robots, so the distinct rows are fewer than the rows
+        batch["item_" + n] = torch.stack([batch[n].roll(j + 1, 0) for j in range(cfg.top_k)], 1)
+    runs = []
+    for fast in (False, True):
+        model.fast = fast
+        assert model.state_encoder.distinct_rows is fast
+        model.zero_grad()
+        loss = model.loss(batch)
+        loss["loss"].backward()
+        with torch.no_grad():
+            out = model(batch)
+        runs.append((loss, out, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    (l0, o0, g0), (l1, o1, g1) = runs
+    assert all(torch.allclose(l0[n], l1[n], atol=1e-6) for n in l0)
+    assert all(torch.allclose(o0[n], o1[n], atol=1e-5) for n in o0)
+    assert g0.keys() == g1.keys() and all(torch.allclose(g0[n], g1[n], atol=1e-5) for n in g0)
+
+
+def test_per_distinct_row_goes_the_plain_way_when_the_grouping_does_not_hold():
+    f = torch.nn.Linear(3, 2)
+    seen = []
+    f.register_forward_hook(lambda _m, inp, _out: seen.append(inp[0].shape[0]))
+    x = torch.ones(4, 3)
+    x[1, 0] = math.nan  # a row that equals no row, itself included: the grouping cannot be verified
+    y = per_distinct_row(f, x)
+    assert seen == [4]
+    assert torch.equal(y[[0, 2, 3]], f(torch.ones(3, 3)).detach()) and torch.isnan(y[1]).all()
