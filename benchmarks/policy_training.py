@@ -1,6 +1,6 @@
 """Benchmark: one training step of the full retrieval-augmented VLA against one BC step.
 
-Run: ``uv run python benchmarks/policy_training.py [--rounds 15] [--steps 6] [--skip-single-thread]``
+Run: ``uv run python benchmarks/policy_training.py [--rounds 15] [--steps 6] [--skip-single-thread] [--decompose]``
 
 A step is what ``models/ravla/training.py:train`` does per batch: gather the batch (``batch_arrays`` +
 ``as_torch``: the query windows and, for the full method, their retrieved memory items) from a
@@ -21,7 +21,9 @@ It prints, all measured in this process:
 * per device setting (CPU at torch's default thread count, CPU on one thread, CUDA when available:
   batch gathered on the CPU and copied over), ms per step and windows/s of the full method
   (``RAVLAConfig()``) and BC (``RAVLAConfig(use_retrieval=False, embodiment_decoder=False)``), before
-  and after, and ``full/BC``: the median over interleaved rounds of (full step) / (BC step), goal <= 1.3.
+  and after, and ``full/BC``: the median over interleaved rounds of (full step) / (BC step), goal <= 1.3;
+* with ``--decompose``, what each part of the full method adds: BC, BC with the FiLM decoder, retrieval
+  without gate and FiLM (the retrieved items' encoding and the fusion), retrieval with the gate, the full method.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -261,6 +264,36 @@ def summarize(label: str, t: dict[str, list[float]], batch: int) -> list[str]:
     return rows
 
 
+# What each part of the full method adds to a BC step (``--decompose``): each variant is the full method with
+# the parts named after it taken out, BC first.
+PARTS = {
+    "BC": BC,
+    "BC + FiLM decoder": replace(BC, embodiment_decoder=True),
+    "retrieval: items, fusion": replace(FULL, use_gate=False, embodiment_decoder=False),
+    "retrieval + gate": replace(FULL, embodiment_decoder=False),
+    "full (retrieval + gate + FiLM)": FULL,
+}
+
+
+def decompose(data, rounds: int, steps: int) -> list[str]:
+    """ms per step (gather included) of each of ``PARTS``, interleaved, and its median per-round ratio to BC."""
+    runs = {name: Stepper(cfg, data, False) for name, cfg in PARTS.items()}
+    for s in runs.values():
+        for _ in range(3):
+            s.step()
+
+    def steps_of(s: Stepper):
+        return lambda: [s.step() for _ in range(steps)]
+
+    t = time_rounds({n: steps_of(s) for n, s in runs.items()}, rounds, rotate=True)
+    bc = t["BC"].times_s
+    return [
+        f"{name:<32} {1e3 * statistics.median(t[name].times_s) / steps:>8.2f} ms "
+        f"{statistics.median(a / b for a, b in zip(t[name].times_s, bc)):>8.2f} x BC"
+        for name in runs
+    ]
+
+
 def _fmt(diff: dict[str, float]) -> str:
     bits = "yes" if diff.pop("first-step loss bit-equal") else "no"
     return (
@@ -275,6 +308,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=15)
     ap.add_argument("--steps", type=int, default=6, help="steps per method per round")
     ap.add_argument("--skip-single-thread", action="store_true")
+    ap.add_argument("--decompose", action="store_true", help="also time the full method's parts one by one (CPU)")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -306,6 +340,9 @@ def main() -> None:
         lines.append("no GPU")
     print("\n".join(lines))
     print("full/BC: median over rounds of (full-method step) / (BC step), gather included; goal <= 1.3")
+    if args.decompose:
+        print(f"each part added to BC (cpu, {default_threads} threads, {args.rounds} rounds of {args.steps} steps):")
+        print("\n".join(decompose(data, args.rounds, args.steps)))
 
 
 if __name__ == "__main__":
