@@ -455,6 +455,12 @@ def main() -> None:
         help="the full model's epochs (default 10; the demo preset trains 8)",
     )
     ap.add_argument(
+        "--ravla-stride",
+        type=int,
+        default=8,
+        help="the full model's training windows every N ticks (default 8, the demo's; the full preset trains on 2)",
+    )
+    ap.add_argument(
         "--ravla-few-shot",
         action="store_true",
         help="the full model's methods also scored on the targets' few-shot share (trained on every source)",
@@ -506,7 +512,7 @@ def main() -> None:
             args.ravla_lr,
             args.ravla_epochs,
             args.seeds,
-            8,
+            args.ravla_stride,
             data,
             args.ravla_clock,
             args.ravla_keys,
