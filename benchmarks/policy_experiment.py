@@ -30,6 +30,8 @@ def main() -> None:
     ap.add_argument("--methods", nargs="*", default=[])
     ap.add_argument("--gate-label-pairs", type=int, default=-1, help="< 0: the preset's")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--action-space", default="", help="tool, keypose or joint (empty: RAVLAConfig's default)")
+    ap.add_argument("--no-curation-payoff", action="store_true", help="skip the curated-vs-mixed comparison")
     args = ap.parse_args()
 
     import numpy as np
@@ -52,7 +54,12 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     data = Path(args.data).resolve()
-    resources = resources_for(data, args.profile, training=TrainingResource(preset=args.preset))
+    training = TrainingResource(
+        preset=args.preset,
+        **({"action_space": args.action_space} if args.action_space else {}),
+        **({"curation_payoff": False} if args.no_curation_payoff else {}),
+    )
+    resources = resources_for(data, args.profile, training=training)
     cfg = {"seeds": list(range(args.seeds)), "epochs": args.epochs, "gate_label_pairs": args.gate_label_pairs}
     if args.methods:
         cfg["methods"] = args.methods
