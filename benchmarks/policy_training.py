@@ -222,13 +222,9 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def time_steps(data, device: str, rounds: int, steps: int, warmup: int = 3) -> dict[str, list[float]]:
-    """Seconds per step of (method, reference?) in interleaved rounds (the order rotates every round)."""
-    runs = {
-        (name, ref): Stepper(cfg, data, ref, device)
-        for name, cfg in (("full", FULL), ("bc", BC))
-        for ref in (False, True)
-    }
+def interleaved(runs: dict, device: str, rounds: int, steps: int, warmup: int = 3) -> dict:
+    """Seconds per step of each ``Stepper`` of ``runs`` (by key), ``steps`` steps a round, in interleaved rounds
+    (the order rotates every round), after ``warmup`` untimed steps each."""
     for s in runs.values():
         for _ in range(warmup):
             s.step()
@@ -245,6 +241,16 @@ def time_steps(data, device: str, rounds: int, steps: int, warmup: int = 3) -> d
         {key: steps_of(s) for key, s in runs.items()}, rounds, rotate=True, before=lambda: _sync(device)
     )
     return {key: [t / steps for t in timing.times_s] for key, timing in timings.items()}
+
+
+def time_steps(data, device: str, rounds: int, steps: int) -> dict[tuple[str, bool], list[float]]:
+    """Seconds per step of (method, reference?) in interleaved rounds."""
+    runs = {
+        (name, ref): Stepper(cfg, data, ref, device)
+        for name, cfg in (("full", FULL), ("bc", BC))
+        for ref in (False, True)
+    }
+    return interleaved(runs, device, rounds, steps)
 
 
 def summarize(label: str, t: dict[str, list[float]], batch: int) -> list[str]:
@@ -277,20 +283,11 @@ PARTS = {
 
 def decompose(data, rounds: int, steps: int) -> list[str]:
     """ms per step (gather included) of each of ``PARTS``, interleaved, and its median per-round ratio to BC."""
-    runs = {name: Stepper(cfg, data, False) for name, cfg in PARTS.items()}
-    for s in runs.values():
-        for _ in range(3):
-            s.step()
-
-    def steps_of(s: Stepper):
-        return lambda: [s.step() for _ in range(steps)]
-
-    t = time_rounds({n: steps_of(s) for n, s in runs.items()}, rounds, rotate=True)
-    bc = t["BC"].times_s
+    t = interleaved({name: Stepper(cfg, data, False) for name, cfg in PARTS.items()}, "cpu", rounds, steps)
     return [
-        f"{name:<32} {1e3 * statistics.median(t[name].times_s) / steps:>8.2f} ms "
-        f"{statistics.median(a / b for a, b in zip(t[name].times_s, bc)):>8.2f} x BC"
-        for name in runs
+        f"{name:<32} {1e3 * statistics.median(v):>8.2f} ms "
+        f"{statistics.median(a / b for a, b in zip(v, t['BC'])):>8.2f} x BC"
+        for name, v in t.items()
     ]
 
 

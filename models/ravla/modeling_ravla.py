@@ -71,8 +71,8 @@ def compatibility_gate(gate: nn.Linear, s_t: Tensor, s_i: Tensor, b: Tensor, b_i
 
     ``split`` (speed only): W_g's four column blocks applied to each part, the query's once per window rather
     than once per item (the same sum, without the (B, k, 2 ds + 2 d) concatenation)."""
-    k = s_i.shape[1]
     if not split:
+        k = s_i.shape[1]
         x = torch.cat([s_t[:, None].expand(-1, k, -1), s_i, b[:, None].expand(-1, k, -1), b_i], -1)
         return torch.sigmoid(gate(x)).squeeze(-1)
     ds, d = s_t.shape[-1], b.shape[-1]
