@@ -132,11 +132,13 @@ def keypose_targets(
     events: list[Event], start: int, tool: np.ndarray, grip: np.ndarray, reach: float, k: int = KEYPOSES
 ) -> np.ndarray:
     """(k, 4) the next ``k`` events after the last one known at ``start``: tool displacement from the
-    tool at ``start`` [reach] and the gripper command there (past the last event, the last repeats)."""
+    tool at ``start`` [reach] and the gripper command there. Past the last event, the recording's last tick
+    repeats: where a recording ends at rest, the gripper may still close or open after the arm stopped (a
+    stalled grasp), and that command, not the one at the arrival, is where the demonstration ends."""
     a = last_known(events, start)
     out = np.zeros((k, KEYPOSE_DIM), np.float32)
     for i in range(k):
-        t = events[min(a + 1 + i, len(events) - 1)].tick
+        t = events[a + 1 + i].tick if a + 1 + i < len(events) else len(tool) - 1
         out[i, :3] = (tool[t] - tool[start]) / reach
         out[i, 3] = grip[t]
     return out

@@ -131,6 +131,16 @@ def test_keypose_targets_are_the_next_rests_after_the_known_one():
     np.testing.assert_allclose(kp[0, :3], (tool[ev[2].tick] - tool[s]) / 2.0, atol=1e-6)
     last = keypose_targets(ev, len(r.q) - 1, tool, grip, 2.0, k=3)  # past the last rest it repeats
     np.testing.assert_allclose(last[0], last[2])
+    # past the last event the recording's last tick is the target: a gripper that closes after the arm came to
+    # rest for good (a stalled grasp) closes in the targets, where the arrival's command would reopen it
+    assert ev[-1].kind == "arrive" and grip[ev[-1].tick] == grip[-1]
+    stalled = grip.copy()
+    stalled[ev[-1].tick + 2 :] = 0.2
+    kp = keypose_targets(ev, ev[-1].known, tool, stalled, 2.0, k=3)
+    np.testing.assert_allclose(kp[:, 3], 0.2)
+    np.testing.assert_allclose(kp[:, :3], np.tile((tool[-1] - tool[ev[-1].known]) / 2.0, (3, 1)), atol=1e-6)
+    before = keypose_targets(ev, ev[-2].known, tool, stalled, 2.0, k=3)  # the arrival first, then the end
+    np.testing.assert_allclose(before[:, 3], [stalled[ev[-1].tick], 0.2, 0.2])
 
 
 @pytest.mark.parametrize("robot", ["panda", "ur5"])
