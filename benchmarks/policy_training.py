@@ -1,6 +1,7 @@
 """Benchmark: one training step of the full retrieval-augmented VLA against one BC step.
 
-Run: ``uv run python benchmarks/policy_training.py [--rounds 15] [--steps 6] [--skip-single-thread] [--decompose]``
+Run: ``uv run python benchmarks/policy_training.py [--rounds 15] [--steps 6] [--skip-single-thread] [--decompose]
+[--items]``
 
 A step is what ``models/ravla/training.py:train`` does per batch: gather the batch (``batch_arrays`` +
 ``as_torch``: the query windows and, for the full method, their retrieved memory items) from a
@@ -23,7 +24,10 @@ It prints, all measured in this process:
   (``RAVLAConfig()``) and BC (``RAVLAConfig(use_retrieval=False, embodiment_decoder=False)``), before
   and after, and ``full/BC``: the median over interleaved rounds of (full step) / (BC step), goal <= 1.3;
 * with ``--decompose``, what each part of the full method adds: BC, BC with the FiLM decoder, retrieval
-  without gate and FiLM (the retrieved items' encoding and the fusion), retrieval with the gate, the full method.
+  without gate and FiLM (the retrieved items' encoding and the fusion), retrieval with the gate, the full method;
+* with ``--items``, the full method with each item encoding (``RAVLAConfig.item_encoding``) against BC, the lagged
+  one's once-an-epoch rebuild of its ``ItemCache`` (the whole bank through the state encoder) timed apart and
+  spread over an epoch's steps (``train_fraction`` of the training windows over the batch size).
 """
 
 from __future__ import annotations
@@ -49,13 +53,24 @@ from models.ravla.configuration_ravla import (
 )
 from models.ravla.memory_bank import EpisodeStub, MemoryBank
 from models.ravla.modeling_ravla import RAVLAPolicy
-from models.ravla.training import Retrieved, batch_arrays, make_optimizer, retrieve, training_step
+from models.ravla.training import (
+    ItemCache,
+    Retrieved,
+    batch_arrays,
+    lagged_items,
+    make_optimizer,
+    retrieve,
+    training_step,
+)
 from models.ravla.windows import WindowSet, as_torch
 
 N_ROBOTS, N_TARGET, N_TASKS, EPISODES_PER_TASK, TICKS = 7, 2, 5, 6, 44
 TRAIN_STRIDE, MEMORY_STRIDE = 2, 4
 FULL = RAVLAConfig()
 BC = RAVLAConfig(use_retrieval=False, embodiment_decoder=False)
+ITEMS = {  # the full method with each item encoding (``--items``)
+    f"full, {mode} items": replace(FULL, item_encoding=mode) for mode in ("per_window", "lagged")
+}
 
 
 def _unit(a: np.ndarray) -> np.ndarray:
@@ -130,7 +145,9 @@ def reference_batch(ws: WindowSet, rows: np.ndarray, bank: MemoryBank | None, re
 
 class Stepper:
     """One method's model, optimizer and batch stream; ``reference``: the pre-speed-work step (the model's
-    plain formulas, per-parameter AdamW and clipping, the einsum gather)."""
+    plain formulas, per-parameter AdamW and clipping, the einsum gather). With lagged item encodings the
+    items' encodings come from an ``ItemCache`` as in ``train``, which rebuilds it once an epoch
+    (``steps_per_epoch`` steps); ``refresh`` rebuilds it here."""
 
     def __init__(self, cfg: RAVLAConfig, data, reference: bool, device: str = "cpu", seed: int = 0):
         self.cfg, self.reference, self.device = cfg, reference, torch.device(device)
@@ -143,13 +160,23 @@ class Stepper:
         else:
             self.opt = make_optimizer(self.model, cfg)
         self.rng = np.random.default_rng(seed)
+        self.lagged = lagged_items(cfg, self.bank, self.ret)
+        self.steps_per_epoch = max(1, int(np.ceil(cfg.train_fraction * len(self.ws) / cfg.batch_size)))
+        self.cache = ItemCache(self.model, self.bank) if self.lagged else None
+
+    def refresh(self) -> None:
+        self.cache = ItemCache(self.model, self.bank)
 
     def batch(self, rows: np.ndarray | None = None) -> dict:
         rows = self.rng.choice(len(self.ws), self.cfg.batch_size, replace=False) if rows is None else rows
         bank, ret = (self.bank, self.ret) if self.cfg.use_retrieval else (None, None)
-        arrays = (reference_batch if self.reference else batch_arrays)(self.ws, rows, bank, ret)
+        if self.lagged:
+            arrays = batch_arrays(self.ws, rows, bank, ret, lagged=True)
+        else:
+            arrays = (reference_batch if self.reference else batch_arrays)(self.ws, rows, bank, ret)
         batch = as_torch(arrays)
-        return batch if self.device.type == "cpu" else {k: v.to(self.device) for k, v in batch.items()}
+        batch = batch if self.device.type == "cpu" else {k: v.to(self.device) for k, v in batch.items()}
+        return self.cache.add(batch) if self.cache is not None else batch
 
     def step(self, rows: np.ndarray | None = None) -> float:
         batch = self.batch(rows)
@@ -240,7 +267,24 @@ def interleaved(runs: dict, device: str, rounds: int, steps: int, warmup: int = 
     timings = time_rounds(
         {key: steps_of(s) for key, s in runs.items()}, rounds, rotate=True, before=lambda: _sync(device)
     )
-    return {key: [t / steps for t in timing.times_s] for key, timing in timings.items()}
+    out = {key: [t / steps for t in timing.times_s] for key, timing in timings.items()}
+    for key, s in runs.items():  # an epoch's cache rebuild, spread over its steps
+        if s.lagged:
+            per_step = refresh_seconds(s, device) / s.steps_per_epoch
+            out[key] = [t + per_step for t in out[key]]
+    return out
+
+
+def refresh_seconds(s: Stepper, device: str, repeats: int = 5) -> float:
+    """Median seconds of one ``ItemCache`` rebuild (the whole bank through the state encoder)."""
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        t0 = time.perf_counter()
+        s.refresh()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
 
 
 def time_steps(data, device: str, rounds: int, steps: int) -> dict[tuple[str, bool], list[float]]:
@@ -281,6 +325,23 @@ PARTS = {
 }
 
 
+def compare_items(data, rounds: int, steps: int) -> list[str]:
+    """ms per step of BC and of the full method with each item encoding (``ITEMS``), interleaved, the lagged one's
+    cache rebuild spread over an epoch's steps, and each one's median per-round ratio to BC."""
+    runs = {"BC": Stepper(BC, data, False), **{name: Stepper(cfg, data, False) for name, cfg in ITEMS.items()}}
+    t = interleaved(runs, "cpu", rounds, steps)
+    lines = [
+        f"{name:<32} {1e3 * statistics.median(v):>8.2f} ms "
+        f"{statistics.median(a / b for a, b in zip(v, t['BC'])):>8.2f} x BC"
+        for name, v in t.items()
+    ]
+    lag = runs["full, lagged items"]
+    lines.append(
+        f"(the lagged cache: {len(data[1])} items rebuilt once an epoch of {lag.steps_per_epoch} steps, included above)"
+    )
+    return lines
+
+
 def decompose(data, rounds: int, steps: int) -> list[str]:
     """ms per step (gather included) of each of ``PARTS``, interleaved, and its median per-round ratio to BC."""
     t = interleaved({name: Stepper(cfg, data, False) for name, cfg in PARTS.items()}, "cpu", rounds, steps)
@@ -306,6 +367,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=6, help="steps per method per round")
     ap.add_argument("--skip-single-thread", action="store_true")
     ap.add_argument("--decompose", action="store_true", help="also time the full method's parts one by one (CPU)")
+    ap.add_argument(
+        "--items", action="store_true", help="also time the full method with each item encoding against BC (CPU)"
+    )
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -337,6 +401,9 @@ def main() -> None:
         lines.append("no GPU")
     print("\n".join(lines))
     print("full/BC: median over rounds of (full-method step) / (BC step), gather included; goal <= 1.3")
+    if args.items:
+        print(f"item encodings (cpu, {default_threads} threads, {args.rounds} rounds of {args.steps} steps):")
+        print("\n".join(compare_items(data, args.rounds, args.steps)))
     if args.decompose:
         print(f"each part added to BC (cpu, {default_threads} threads, {args.rounds} rounds of {args.steps} steps):")
         print("\n".join(decompose(data, args.rounds, args.steps)))

@@ -370,10 +370,11 @@ def ravla_on_pseudo_targets(
     clocks=("body",),
     keys=("frozen",),
     spaces=("tool",),
+    items=("per_window",),
 ) -> dict:
     """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target (``FEW_SHOT``: on the
     targets' few-shot share, also per robot), per learning rate, epochs, body clock (``RAVLAConfig.clock``),
-    retrieval keys and action space."""
+    retrieval keys, action space and item encoding (``RAVLAConfig.item_encoding``)."""
     from dataclasses import replace
 
     from models.experiment.policy_experiment import METHODS, Budgets, prepare_experiment, run_learned
@@ -384,13 +385,15 @@ def ravla_on_pseudo_targets(
 
     out: dict = {}
     sampling = WindowSampling(feature_stride=2, train_stride=stride, memory_stride=max(stride, 4), eval_stride=8)
-    grid = [(lr, ep, c, k, a) for lr in lrs for ep in epochs for c in clocks for k in keys for a in spaces]
+    grid = [
+        (lr, ep, c, k, a, i) for lr in lrs for ep in epochs for c in clocks for k in keys for a in spaces for i in items
+    ]
     for held in held_out:
         d = few_shot_data(pdata) if held == FEW_SHOT else pseudo_target_data(pdata, held)
-        for lr, ep, clock, key, space in grid:
+        for lr, ep, clock, key, space, item in grid:
             per = 1 if key == "shared" else 0  # the shared keys come with one item per episode
             base = replace(RAVLAConfig(), epochs=ep, lr=lr, clock=clock, retrieval_keys=key, items_per_episode=per,
-                           action_space=space)  # fmt: skip
+                           action_space=space, item_encoding=item)  # fmt: skip
             tensors = {e.uid: episode_tensors(e, d.info, d.stats, base) for e in d.memory}
             items = window_set(
                 [tensors[e.uid] for e in d.memory], sampling.memory_stride, feats, base, kinematic_map=False
@@ -406,7 +409,7 @@ def ravla_on_pseudo_targets(
                     run_learned(p, replace(base, **spec.overrides), s, Budgets(60, 3, 4), spec.fine_tune)
                     for s in range(seeds)
                 ]
-                name = f"{m} @ lr {lr:g}, {ep} epochs, {clock} clock, {key} keys, {space}"
+                name = f"{m} @ lr {lr:g}, {ep} epochs, {clock} clock, {key} keys, {space}, {item} items"
                 row = out.setdefault(held, {})
                 row[name] = float(np.mean([r.ape_target for r in runs]))
                 if held == FEW_SHOT:
@@ -447,6 +450,13 @@ def main() -> None:
     ap.add_argument("--ravla-keys", nargs="*", default=["frozen"], choices=["frozen", "shared"])
     ap.add_argument("--ravla-methods", nargs="*", default=["BC-VLA", "Proposed Method"])
     ap.add_argument("--ravla-space", nargs="*", default=["tool"], choices=["tool", "keypose"])
+    ap.add_argument(
+        "--ravla-items",
+        nargs="*",
+        default=["per_window"],
+        choices=["per_window", "lagged"],
+        help="the full model's item encodings (RAVLAConfig.item_encoding)",
+    )
     ap.add_argument(
         "--ravla-epochs",
         nargs="*",
@@ -517,6 +527,7 @@ def main() -> None:
             args.ravla_clock,
             args.ravla_keys,
             args.ravla_space,
+            args.ravla_items,
         )
         if args.out:
             Path(args.out).write_text(json.dumps(res, indent=1))

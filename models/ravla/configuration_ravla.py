@@ -73,6 +73,14 @@ class RAVLAConfig:
     # "ivfpq" (approximate, candidates rescored exactly), or "auto": exact below AUTO_APPROX_ITEMS
     # (100k) items, ivfpq from there on. Today's banks (10-50k items) stay exact under "auto".
     index_type: Literal["flat", "hnsw", "ivfpq", "auto"] = "auto"
+    # How a retrieved item is encoded. "per_window" (seed 000): h_i = MLP([s_i; what it recorded]) for every
+    # (window, item) pair, s_i by the state encoder with its gradient, the item's joint actions and their
+    # retargeting onto the query's body (dq) among what it recorded. "lagged": s_i and b_i come from the state
+    # encoder as it was at the epoch's start (the whole bank encoded once an epoch, ``ItemCache``; no gradient
+    # through the items), what an item recorded is only what means the same on every body (its tool motion:
+    # the canonical end-effector delta and, in tool or keypose space, its tool targets), and h_i is linear,
+    # applied after the fusion (r_t = W sum_i w_i x_i, the same as sum_i w_i W x_i).
+    item_encoding: Literal["per_window", "lagged"] = "lagged"
 
     # Architecture.
     d_model: int = 128  # width of each projected input block and of the hidden layers
@@ -123,6 +131,8 @@ class RAVLAConfig:
             raise ValueError(f"retrieval_keys must be 'frozen' or 'shared'; got {self.retrieval_keys!r}")
         if self.index_type not in ("flat", "hnsw", "ivfpq", "auto"):
             raise ValueError(f"index_type must be 'flat', 'hnsw', 'ivfpq' or 'auto'; got {self.index_type!r}")
+        if self.item_encoding not in ("per_window", "lagged"):
+            raise ValueError(f"item_encoding must be 'per_window' or 'lagged'; got {self.item_encoding!r}")
         if self.items_per_episode < 0:
             raise ValueError(f"items_per_episode must be >= 0; got {self.items_per_episode}")
         if self.clock not in ("wall", "body"):

@@ -186,7 +186,11 @@ class RAVLAPolicy(nn.Module):
         ds = self.state_encoder.out_dim
         C, W = cfg.chunk_size, cfg.action_width
         item_tool = C * TOOL_DIM if cfg.tool_like else 0  # the item's tool motion (or keyposes), as it is
-        self.item_encoder = _mlp(ds + C * EE_DELTA_DIM + 3 * C * W + item_tool, d, cfg.d_item, cfg.dropout)
+        self.lagged = cfg.use_retrieval and cfg.item_encoding == "lagged"
+        if self.lagged:  # h_i = W [s_i; tool motion], applied after the fusion (``retrieve_lagged``)
+            self.item_encoder = nn.Linear(ds + C * EE_DELTA_DIM + item_tool, cfg.d_item)
+        else:
+            self.item_encoder = _mlp(ds + C * EE_DELTA_DIM + 3 * C * W + item_tool, d, cfg.d_item, cfg.dropout)
         self.gate = nn.Linear(2 * ds + 2 * d, 1)  # W_g, c_g
         self.generator = _mlp(ds + cfg.d_item, d, d, cfg.dropout)
         flat = C * out_width(cfg)
@@ -228,6 +232,8 @@ class RAVLAPolicy(nn.Module):
     ) -> tuple[Tensor, Tensor, Tensor]:
         """(r_t (B, d_item), gate g (B, k), fusion weights (B, k)) from the retrieved items; ``items``: their
         (s_i, b_i) as ``encode_with_items`` returns them (None: encoded here)."""
+        if self.lagged:
+            return self.retrieve_lagged(batch, s_t, b)
         B, k = batch["item_score"].shape
         C, W = self.cfg.chunk_size, self.cfg.action_width
         flat = {n[5:]: t.reshape(B * k, *t.shape[2:]) for n, t in batch.items() if n.startswith("item_")}
@@ -255,9 +261,35 @@ class RAVLAPolicy(nn.Module):
         r_t, w = fuse(g, batch["item_score"], h)
         return r_t, g, w
 
+    def retrieve_lagged(self, batch: dict[str, Tensor], s_t: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``retrieve`` with ``item_encoding == "lagged"``: the items' (s_i, b_i) from the batch's ``item_s`` and
+        ``item_b`` (the epoch's ``models.ravla.training.ItemCache``) or, without them, from the state encoder now,
+        without a gradient either way; x_i = [s_i; the item's tool motion]; r_t = W sum_i w_i x_i."""
+        B, k = batch["item_score"].shape
+        if "item_s" in batch:
+            s_i, b_i = batch["item_s"], batch["item_b"]
+        else:
+            with torch.no_grad():
+                s_i, b_i = self.state_encoder(
+                    {
+                        n: batch["item_" + n].reshape(B * k, *batch["item_" + n].shape[2:])
+                        for n in self.state_encoder.keys
+                    }
+                )
+            s_i, b_i = s_i.view(B, k, -1), b_i.view(B, k, -1)
+        recorded = [batch["item_motion"].reshape(B, k, -1)]
+        if self.cfg.tool_like:
+            recorded.append(batch["item_tool"].reshape(B, k, -1))
+        if self.cfg.use_gate:
+            g = compatibility_gate(self.gate, s_t, s_i, b, b_i, self.fast)  # (B, k)
+        else:
+            g = torch.ones(B, k, dtype=s_t.dtype, device=s_t.device)
+        x_bar, w = fuse(g, batch["item_score"], torch.cat([s_i, *recorded], -1))
+        return self.item_encoder(x_bar), g, w
+
     def condition(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         if self.cfg.use_retrieval:
-            if self.fast:
+            if self.fast and not self.lagged:
                 s_t, b, items = self.encode_with_items(batch)
             else:
                 (s_t, b), items = self.encode_state(batch), None

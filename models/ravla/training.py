@@ -67,17 +67,59 @@ def label_gate(
     return Retrieved(ret.idx, ret.score, label)
 
 
-def batch_arrays(ws: WindowSet, rows: np.ndarray, bank: MemoryBank | None, ret: Retrieved | None) -> dict:
+LAGGED_ITEM_KEYS = ("motion", "tool")  # what a lagged item contributes besides its cached encoding
+
+
+def batch_arrays(
+    ws: WindowSet, rows: np.ndarray, bank: MemoryBank | None, ret: Retrieved | None, lagged: bool = False
+) -> dict:
+    """The arrays of windows ``rows`` and, with retrieval, of their top-k items (``item_*``, (B, k, ...)), their
+    scores, gate labels and bank indices (``item_idx``). ``lagged``: of the items only ``LAGGED_ITEM_KEYS``
+    (their state encodings come from an ``ItemCache``)."""
     out = {k: v[rows] for k, v in ws.arrays.items()}
     if ret is not None and bank is not None:
         idx = ret.idx[rows]  # (B, k)
         for k, v in bank.items.arrays.items():
-            out["item_" + k] = v[idx]
+            if not lagged or k in LAGGED_ITEM_KEYS:
+                out["item_" + k] = v[idx]
         out["item_score"] = ret.score[rows]
         out["item_label"] = ret.label[rows]
-        # each item's tool motion expressed on the query's body: (B, W, 3) x (B, k, C, 3) -> (B, k, C, W)
-        out["item_dq"] = map_displacements(out["jmap"], out["item_disp"])
+        out["item_idx"] = idx.astype(np.int64)
+        if not lagged:
+            # each item's tool motion expressed on the query's body: (B, W, 3) x (B, k, C, 3) -> (B, k, C, W)
+            out["item_dq"] = map_displacements(out["jmap"], out["item_disp"])
     return out
+
+
+class ItemCache:
+    """Every memory item's state encoding s_i and embodiment embedding b_i by ``model`` as it is now, without a
+    gradient (``RAVLAConfig.item_encoding == "lagged"``: built at each epoch's start; ``add`` puts a batch's
+    items' rows into it as ``item_s``, ``item_b``)."""
+
+    def __init__(self, model, bank: MemoryBank, chunk: int = 8192):
+        import torch
+
+        device = next(model.parameters()).device
+        keys = model.state_encoder.keys
+        s, b = [], []
+        with torch.no_grad():
+            for a in range(0, len(bank.items), chunk):
+                x = {n: torch.from_numpy(np.ascontiguousarray(bank.items.arrays[n][a : a + chunk])).to(device)
+                     for n in keys}  # fmt: skip
+                s_i, b_i = model.state_encoder(x)
+                s.append(s_i)
+                b.append(b_i)
+        self.s, self.b = torch.cat(s), torch.cat(b)
+
+    def add(self, batch: dict) -> dict:
+        idx = batch["item_idx"].to(self.s.device)
+        batch["item_s"], batch["item_b"] = self.s[idx], self.b[idx]
+        return batch
+
+
+def lagged_items(cfg: RAVLAConfig, bank: MemoryBank | None, ret: Retrieved | None) -> bool:
+    """Whether training batches take their items' encodings from an ``ItemCache``."""
+    return cfg.use_retrieval and cfg.item_encoding == "lagged" and bank is not None and ret is not None
 
 
 def map_displacements(jmap: np.ndarray, disp: np.ndarray) -> np.ndarray:
@@ -181,14 +223,18 @@ def _epochs(
     model, opt, cfg: RAVLAConfig, ws, ret, bank, rows: np.ndarray, epochs: int, rng, val, hist, log, step0, dp=None
 ):
     net = model if dp is None else dp
+    lagged = lagged_items(cfg, bank, ret)
     for ep in range(epochs):
         net.train()
         order = rng.permutation(rows)
         if dp is not None:
             order = dp.shard(order)
         losses = []
+        cache = ItemCache(model, bank) if lagged else None
         for b in range(0, len(order), cfg.batch_size):
-            batch = as_torch(batch_arrays(ws, order[b : b + cfg.batch_size], bank, ret))
+            batch = as_torch(batch_arrays(ws, order[b : b + cfg.batch_size], bank, ret, lagged))
+            if cache is not None:
+                cache.add(batch)
             losses.append(training_step(net, opt, cfg, batch))
             hist.steps += 1
         hist.train_loss.append(float(np.mean(losses)) if losses else float("nan"))

@@ -28,8 +28,18 @@ from models.ravla.modeling_ravla import (
 
 # The equations are checked on the joint-space variant with today's VLA inputs; the tool-space policy
 # on the shared inputs (the default) has its own tests at the end.
+# The item path of seed 000 (every (window, item) pair through the item encoder); the lagged one, the default,
+# has its own tests (test_lagged_items.py) and joins the fast-against-plain check below.
 SMALL = RAVLAConfig(
-    chunk_size=4, d_model=16, d_item=16, top_k=3, dropout=0.0, epochs=1, action_space="joint", inputs="vla"
+    chunk_size=4,
+    d_model=16,
+    d_item=16,
+    top_k=3,
+    dropout=0.0,
+    epochs=1,
+    action_space="joint",
+    inputs="vla",
+    item_encoding="per_window",
 )
 TOOL = replace(SMALL, action_space="tool", inputs="shared")
 
@@ -286,7 +296,17 @@ def test_per_distinct_row_runs_once_per_distinct_row_and_gives_every_rows_value(
         per_distinct_row(f, x.clone().requires_grad_())
 
 
-@pytest.mark.parametrize("cfg", [SMALL, TOOL, replace(TOOL, use_gate=False)], ids=["vla", "tool", "tool-no-gate"])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        SMALL,
+        TOOL,
+        replace(TOOL, use_gate=False),
+        replace(SMALL, item_encoding="lagged"),
+        replace(TOOL, item_encoding="lagged"),
+    ],
+    ids=["vla", "tool", "tool-no-gate", "vla-lagged", "tool-lagged"],
+)
 def test_the_fast_model_computes_what_the_plain_formulas_compute(cfg):
     torch.manual_seed(0)
     model = RAVLAPolicy(cfg).train()
