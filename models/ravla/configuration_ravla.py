@@ -79,8 +79,10 @@ class RAVLAConfig:
     # encoder as it was at the epoch's start (the whole bank encoded once an epoch, ``ItemCache``; no gradient
     # through the items), what an item recorded is only what means the same on every body (its tool motion:
     # the canonical end-effector delta and, in tool or keypose space, its tool targets), and h_i is linear,
-    # applied after the fusion (r_t = W sum_i w_i x_i, the same as sum_i w_i W x_i).
-    item_encoding: Literal["per_window", "lagged"] = "lagged"
+    # applied after the fusion (r_t = W sum_i w_i x_i, the same as sum_i w_i W x_i). Not the default: on the
+    # pseudo-targets it trained 1.5x faster per step and scored within 0.01 of "per_window", behind it on both means
+    # (docs/policy.md, *Lagged item encodings*).
+    item_encoding: Literal["per_window", "lagged"] = "per_window"
 
     # Architecture.
     d_model: int = 128  # width of each projected input block and of the hidden layers

@@ -28,8 +28,8 @@ from models.ravla.modeling_ravla import (
 
 # The equations are checked on the joint-space variant with today's VLA inputs; the tool-space policy
 # on the shared inputs (the default) has its own tests at the end.
-# The item path of seed 000 (every (window, item) pair through the item encoder); the lagged one, the default,
-# has its own tests (test_lagged_items.py) and joins the fast-against-plain check below.
+# The item path of seed 000 (every (window, item) pair through the item encoder, the default); the lagged one has
+# its own tests (test_lagged_items.py) and joins the fast-against-plain check below.
 SMALL = RAVLAConfig(
     chunk_size=4,
     d_model=16,
