@@ -7,7 +7,14 @@ RCS +40 %). Usage::
 
     uv run python benchmarks/policy_experiment.py --data data --profile small --preset full
 
-Needs the recordings and the preparation stage materialized for that profile under ``--data``.
+Needs the recordings and the preparation stage materialized for that profile under ``--data``; ``--prepare``
+materializes them first, as the main job would, without its policy stage at the demo's budget: the profile's
+recordings generated and ingested (the recordings job, one run per robot partition) and every asset of the main job
+upstream of ``policies`` (ingest union, preparation, curation), in the Dagster instance the demo uses, so the runs
+show in the UI. For ``paper``::
+
+    uv run python benchmarks/policy_experiment.py --data data --profile paper --preset full --prepare \
+        --methods "BC-VLA" "Proposed Method" "Hold (no motion)" "Few-shot ridge (target data)"
 """
 
 from __future__ import annotations
@@ -32,6 +39,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--action-space", default="", help="tool, keypose or joint (empty: RAVLAConfig's default)")
     ap.add_argument("--no-curation-payoff", action="store_true", help="skip the curated-vs-mixed comparison")
+    ap.add_argument(
+        "--prepare", action="store_true", help="first generate, ingest and prepare the profile (module docstring)"
+    )
     args = ap.parse_args()
 
     import numpy as np
@@ -63,6 +73,8 @@ def main() -> None:
     cfg = {"seeds": list(range(args.seeds)), "epochs": args.epochs, "gate_label_pairs": args.gate_label_pairs}
     if args.methods:
         cfg["methods"] = args.methods
+    if args.prepare:
+        prepare(data, args.profile)
     t0 = time.perf_counter()
     with DagsterInstance.ephemeral() as instance:
         res = materialize(
@@ -98,6 +110,45 @@ def main() -> None:
             a = np.mean(list(full.get(m, {}).values()) or [np.nan])
             b = np.mean(list(rows.get(ref, {}).get(m, {}).values()) or [np.nan])
             print(f"  {m:12s} {a:.3f} vs {b:.3f} ({ref}): {(a - b) / abs(b):+.1%} | {paper:+.0%}")
+
+
+def prepare(data: Path, profile: str) -> None:
+    """The profile's recordings job (per robot partition) and the main job's assets upstream of ``policies`` but
+    the preset's own (``frame_features``, ``memory_bank``), in the demo's Dagster instance; raises if a run fails."""
+    from dagster import AssetSelection, DagsterInstance
+
+    from assets.generator.profiles import get_profile
+    from pipelines.app.demo import DEMO_EVALUATION, PROFILE_OPS, _generate, default_dagster_home, resource_config
+    from pipelines.definitions import MAIN_JOB, RECORDINGS_JOB, defs, robot_partitions
+    from pipelines.defs.policy import frame_features, memory_bank, policies
+
+    prof = get_profile(profile)
+    keys = [k for k in robot_partitions.get_partition_keys() if k in prof.robots]
+    t0 = time.perf_counter()
+    print(f"generated {profile} in {_generate(prof, data, keys):.0f} s")
+    run_config = {"resources": resource_config(data, profile)}
+    # frame_features and the memory bank follow the training preset: the benchmark materializes them below
+    upstream = AssetSelection.assets(policies).upstream(include_self=False) - AssetSelection.assets(
+        frame_features, memory_bank
+    )
+    main = defs.resolve_job_def(MAIN_JOB)
+    selection = upstream.resolve(defs.resolve_asset_graph()) & set(main.asset_layer.executable_asset_keys)
+    home = default_dagster_home(data)
+    home.mkdir(parents=True, exist_ok=True)
+    with DagsterInstance.from_config(str(home)) as instance:
+        for key in keys:
+            res = defs.resolve_job_def(RECORDINGS_JOB).execute_in_process(
+                partition_key=key, instance=instance, run_config=run_config, raise_on_error=True
+            )
+            print(f"recordings[{key}]: success={res.success} ({time.perf_counter() - t0:.0f} s)")
+        cfg = {
+            **run_config,
+            "ops": {"curation_evaluation": {"config": DEMO_EVALUATION}, **PROFILE_OPS.get(profile, {})},
+        }
+        res = main.execute_in_process(
+            instance=instance, run_config=cfg, asset_selection=sorted(selection), raise_on_error=True
+        )
+    print(f"prepared {profile} ({len(selection)} assets of the main job) in {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":
