@@ -48,8 +48,13 @@ def test_the_item_path_is_the_linear_map_of_the_fused_items_with_the_state_encod
         r_hand = (w_hand[..., None] * model.item_encoder(x)).sum(1)
     assert torch.allclose(g, g_hand, atol=1e-6) and torch.allclose(w, w_hand, atol=1e-6)
     assert torch.allclose(r_t, r_hand, atol=1e-5)
-    # the items' encodings carry no gradient: the state encoder learns from the query windows alone
-    assert not s_i.requires_grad and r_t.requires_grad
+    # the items' encodings carry no gradient: with the query's own encoding held fixed, r_t reaches the item
+    # encoder and the gate but not the state encoder
+    model.zero_grad()
+    r_items, _, _ = model.retrieve(batch, s_t.detach(), b.detach())
+    r_items.sum().backward()
+    assert model.item_encoder.weight.grad is not None and model.gate.weight.grad is not None
+    assert all(p.grad is None for p in model.state_encoder.parameters())
 
 
 def test_a_lagged_batch_gathers_the_items_tool_motion_and_indices_and_the_cache_their_encodings(data):
