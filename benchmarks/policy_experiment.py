@@ -118,14 +118,20 @@ def prepare(data: Path, profile: str) -> None:
     from dagster import AssetSelection, DagsterInstance
 
     from assets.generator.profiles import get_profile
-    from pipelines.app.demo import DEMO_EVALUATION, PROFILE_OPS, _generate, default_dagster_home, resource_config
+    from pipelines.app.demo import (
+        DEMO_EVALUATION,
+        PROFILE_OPS,
+        default_dagster_home,
+        generate_recordings,
+        resource_config,
+    )
     from pipelines.definitions import MAIN_JOB, RECORDINGS_JOB, defs, robot_partitions
     from pipelines.defs.policy import frame_features, memory_bank, policies
 
     prof = get_profile(profile)
     keys = [k for k in robot_partitions.get_partition_keys() if k in prof.robots]
     t0 = time.perf_counter()
-    print(f"generated {profile} in {_generate(prof, data, keys):.0f} s")
+    print(f"generated {profile} in {generate_recordings(prof, data, keys):.0f} s")
     run_config = {"resources": resource_config(data, profile)}
     # frame_features and the memory bank follow the training preset: the benchmark materializes them below
     upstream = AssetSelection.assets(policies).upstream(include_self=False) - AssetSelection.assets(

@@ -116,7 +116,7 @@ def resource_config(data: Path, profile: str) -> dict:
     }
 
 
-def _generate(prof, data: Path, keys: Sequence[str]) -> float:
+def generate_recordings(prof, data: Path, keys: Sequence[str]) -> float:
     """Generate the robots' recordings on up to 2 processes; returns the wall time in seconds."""
     from assets.generator.build import generate_profile
 
@@ -449,7 +449,7 @@ def execute_demo(
     t0 = time.perf_counter()
     # The robot partitions are independent: generate them on every core first (the same library call
     # the asset makes); the Dagster runs below then find them up to date, verify and record them.
-    report.generation_seconds = _generate(prof, data, keys)
+    report.generation_seconds = generate_recordings(prof, data, keys)
     loggers = {"console": {"config": {"log_level": "INFO"}}} if verbose else {"progress": {}}
     run_config = {"resources": resource_config(data, profile), "loggers": loggers}
     main_config = {
