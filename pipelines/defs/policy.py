@@ -246,6 +246,10 @@ def policies(
     if preset.curation_payoff:
         payoff_method(config.curation_method)  # a bad name fails before anything trains
     context.log.info(f"policies: preset {preset.summary()}")
+    if len(methods) < len(METHODS):  # the run config names a subset: the preset's cost line overstates it
+        context.log.info(
+            f"policies: this run trains {len(methods)} of the {len(METHODS)} methods: {', '.join(methods)}"
+        )
     data, p, log_model = experiment_inputs(
         project.prepared(),
         methods,
