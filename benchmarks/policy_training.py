@@ -329,12 +329,7 @@ def compare_items(data, rounds: int, steps: int) -> list[str]:
     """ms per step of BC and of the full method with each item encoding (``ITEMS``), interleaved, the lagged one's
     cache rebuild spread over an epoch's steps, and each one's median per-round ratio to BC."""
     runs = {"BC": Stepper(BC, data, False), **{name: Stepper(cfg, data, False) for name, cfg in ITEMS.items()}}
-    t = interleaved(runs, "cpu", rounds, steps)
-    lines = [
-        f"{name:<32} {1e3 * statistics.median(v):>8.2f} ms "
-        f"{statistics.median(a / b for a, b in zip(v, t['BC'])):>8.2f} x BC"
-        for name, v in t.items()
-    ]
+    lines = against_bc(interleaved(runs, "cpu", rounds, steps))
     lag = runs["full, lagged items"]
     lines.append(
         f"(the lagged cache: {len(data[1])} items rebuilt once an epoch of {lag.steps_per_epoch} steps, included above)"
@@ -344,7 +339,13 @@ def compare_items(data, rounds: int, steps: int) -> list[str]:
 
 def decompose(data, rounds: int, steps: int) -> list[str]:
     """ms per step (gather included) of each of ``PARTS``, interleaved, and its median per-round ratio to BC."""
-    t = interleaved({name: Stepper(cfg, data, False) for name, cfg in PARTS.items()}, "cpu", rounds, steps)
+    return against_bc(
+        interleaved({name: Stepper(cfg, data, False) for name, cfg in PARTS.items()}, "cpu", rounds, steps)
+    )
+
+
+def against_bc(t: dict[str, list[float]]) -> list[str]:
+    """A row per run of ``interleaved``'s timings: median ms per step and the median per-round ratio to ``t["BC"]``."""
     return [
         f"{name:<32} {1e3 * statistics.median(v):>8.2f} ms "
         f"{statistics.median(a / b for a, b in zip(v, t['BC'])):>8.2f} x BC"

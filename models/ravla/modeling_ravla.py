@@ -253,11 +253,7 @@ class RAVLAPolicy(nn.Module):
             -1,
         )
         h = encode_item(self.item_encoder, s_i, recorded, self.fast).view(B, k, -1)  # (B, k, d_item)
-        s_i, b_i = s_i.view(B, k, -1), b_i.view(B, k, -1)
-        if self.cfg.use_gate:
-            g = compatibility_gate(self.gate, s_t, s_i, b, b_i, self.fast)  # (B, k)
-        else:
-            g = torch.ones(B, k, dtype=s_t.dtype, device=s_t.device)
+        g = self.gate_items(s_t, s_i.view(B, k, -1), b, b_i.view(B, k, -1))
         r_t, w = fuse(g, batch["item_score"], h)
         return r_t, g, w
 
@@ -280,12 +276,15 @@ class RAVLAPolicy(nn.Module):
         recorded = [batch["item_motion"].reshape(B, k, -1)]
         if self.cfg.tool_like:
             recorded.append(batch["item_tool"].reshape(B, k, -1))
-        if self.cfg.use_gate:
-            g = compatibility_gate(self.gate, s_t, s_i, b, b_i, self.fast)  # (B, k)
-        else:
-            g = torch.ones(B, k, dtype=s_t.dtype, device=s_t.device)
+        g = self.gate_items(s_t, s_i, b, b_i)
         x_bar, w = fuse(g, batch["item_score"], torch.cat([s_i, *recorded], -1))
         return self.item_encoder(x_bar), g, w
+
+    def gate_items(self, s_t: Tensor, s_i: Tensor, b: Tensor, b_i: Tensor) -> Tensor:
+        """g (B, k): the compatibility gate of each item, or 1 for every item without a gate."""
+        if self.cfg.use_gate:
+            return compatibility_gate(self.gate, s_t, s_i, b, b_i, self.fast)
+        return torch.ones(s_i.shape[:2], dtype=s_t.dtype, device=s_t.device)
 
     def condition(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         if self.cfg.use_retrieval:
