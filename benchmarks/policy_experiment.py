@@ -38,6 +38,7 @@ def main() -> None:
     ap.add_argument("--gate-label-pairs", type=int, default=-1, help="< 0: the preset's")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--action-space", default="", help="tool, keypose or joint (empty: RAVLAConfig's default)")
+    ap.add_argument("--keypose-head", default="", help="direct or anchored (empty: RAVLAConfig's default)")
     ap.add_argument("--no-curation-payoff", action="store_true", help="skip the curated-vs-mixed comparison")
     ap.add_argument(
         "--prepare", action="store_true", help="first generate, ingest and prepare the profile (module docstring)"
@@ -67,6 +68,7 @@ def main() -> None:
     training = TrainingResource(
         preset=args.preset,
         **({"action_space": args.action_space} if args.action_space else {}),
+        **({"keypose_head": args.keypose_head} if args.keypose_head else {}),
         **({"curation_payoff": False} if args.no_curation_payoff else {}),
     )
     resources = resources_for(data, args.profile, training=training)

@@ -46,11 +46,13 @@ from models.ravla.configuration_ravla import (
     EE_DIM,
     IMAGE_DIM,
     MOTION_DIM,
+    PHASE_DIM,
     SCENE_DIM,
     TEXT_DIM,
     TOOL_DIM,
     RAVLAConfig,
 )
+from models.ravla.keypose import KEYPOSES
 from models.ravla.memory_bank import EpisodeStub, MemoryBank
 from models.ravla.modeling_ravla import RAVLAPolicy
 from models.ravla.training import (
@@ -113,11 +115,15 @@ def synthetic_windows(cfg: RAVLAConfig, seed: int = 0) -> tuple[WindowSet, Windo
         "residual": (rng.normal(0, 0.5, (N, W)) * a_cols).astype(np.float32),
         "disp": (rng.normal(0, 0.05, (N, C, 3)) * valid[:, :, None]).astype(np.float32),
         "jmap": (rng.normal(0, 1.0, (N, W, 3)) * a_cols[:, :, None]).astype(np.float32),
-        "tool": rng.normal(0, 0.05, (N, C, TOOL_DIM)).astype(np.float32),  # tool motion on the time grid
+        "tool": rng.normal(0, 0.05, (N, C, TOOL_DIM)).astype(np.float32),  # tool motion, or keyposes packed
         "scene": rng.normal(0, 0.3, (N, SCENE_DIM)).astype(np.float32),
         "motion_in": rng.normal(0, 0.3, (N, MOTION_DIM)).astype(np.float32),
+        "phase": rng.normal(0, 0.3, (N, PHASE_DIM)).astype(np.float32),  # the last rest (keyposes)
         "tool_mask": np.ones((N, C, TOOL_DIM), bool),  # every time of the grid is a target
     }
+    if cfg.action_space == "keypose":  # only the packed keyposes' entries (keypose.pack)
+        arrays["tool_mask"][:] = False
+        arrays["tool_mask"][:, :KEYPOSES, [0, 1, 2, 6]] = True
     arrays["actions"] = (rng.uniform(-1, 1, (N, C, W)) * arrays["action_mask"]).astype(np.float32)
     ws = WindowSet(ep, start, arrays, episodes)
     items = ws.subset(np.flatnonzero((robot >= N_TARGET) & (start % MEMORY_STRIDE == 0)))

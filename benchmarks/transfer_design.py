@@ -371,10 +371,12 @@ def ravla_on_pseudo_targets(
     keys=("frozen",),
     spaces=("tool",),
     items=("per_window",),
+    heads=("direct",),
 ) -> dict:
     """Target APE of the full model's methods (``METHODS`` rows) on each pseudo-target (``FEW_SHOT``: on the
     targets' few-shot share, also per robot), per learning rate, epochs, body clock (``RAVLAConfig.clock``),
-    retrieval keys, action space and item encoding (``RAVLAConfig.item_encoding``)."""
+    retrieval keys, action space, item encoding (``RAVLAConfig.item_encoding``) and keypose head (``keypose_head``; a
+    head other than "direct" only with keyposes)."""
     from dataclasses import replace
 
     from models.experiment.policy_experiment import METHODS, Budgets, prepare_experiment, run_learned
@@ -386,14 +388,21 @@ def ravla_on_pseudo_targets(
     out: dict = {}
     sampling = WindowSampling(feature_stride=2, train_stride=stride, memory_stride=max(stride, 4), eval_stride=8)
     grid = [
-        (lr, ep, c, k, a, i) for lr in lrs for ep in epochs for c in clocks for k in keys for a in spaces for i in items
+        (lr, ep, c, k, a, i, h)
+        for lr in lrs
+        for ep in epochs
+        for c in clocks
+        for k in keys
+        for a in spaces
+        for i in items
+        for h in (heads if a == "keypose" else ("direct",))  # the head places keyposes only
     ]
     for held in held_out:
         d = few_shot_data(pdata) if held == FEW_SHOT else pseudo_target_data(pdata, held)
-        for lr, ep, clock, key, space, item in grid:
+        for lr, ep, clock, key, space, item, head in grid:
             per = 1 if key == "shared" else 0  # the shared keys come with one item per episode
             base = replace(RAVLAConfig(), epochs=ep, lr=lr, clock=clock, retrieval_keys=key, items_per_episode=per,
-                           action_space=space, item_encoding=item)  # fmt: skip
+                           action_space=space, item_encoding=item, keypose_head=head)  # fmt: skip
             tensors = {e.uid: episode_tensors(e, d.info, d.stats, base) for e in d.memory}
             items = window_set(
                 [tensors[e.uid] for e in d.memory], sampling.memory_stride, feats, base, kinematic_map=False
@@ -409,7 +418,9 @@ def ravla_on_pseudo_targets(
                     run_learned(p, replace(base, **spec.overrides), s, Budgets(60, 3, 4), spec.fine_tune)
                     for s in range(seeds)
                 ]
-                name = f"{m} @ lr {lr:g}, {ep} epochs, {clock} clock, {key} keys, {space}, {item} items"
+                name = f"{m} @ lr {lr:g}, {ep} epochs, {clock} clock, {key} keys, {space}, {item} items" + (
+                    f", {head} keyposes" if space == "keypose" else ""
+                )
                 row = out.setdefault(held, {})
                 row[name] = float(np.mean([r.ape_target for r in runs]))
                 if held == FEW_SHOT:
@@ -420,6 +431,8 @@ def ravla_on_pseudo_targets(
 
 
 def main() -> None:
+    from models.ravla.configuration_ravla import RAVLAConfig
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="data")
     ap.add_argument("--profile", default="small")
@@ -449,13 +462,20 @@ def main() -> None:
     ap.add_argument("--ravla-clock", nargs="*", default=["body"], choices=["wall", "body"])
     ap.add_argument("--ravla-keys", nargs="*", default=["frozen"], choices=["frozen", "shared"])
     ap.add_argument("--ravla-methods", nargs="*", default=["BC-VLA", "Proposed Method"])
-    ap.add_argument("--ravla-space", nargs="*", default=["tool"], choices=["tool", "keypose"])
+    ap.add_argument("--ravla-space", nargs="*", default=[RAVLAConfig.action_space], choices=["tool", "keypose"])
     ap.add_argument(
         "--ravla-items",
         nargs="*",
         default=["per_window"],
         choices=["per_window", "lagged"],
         help="the full model's item encodings (RAVLAConfig.item_encoding)",
+    )
+    ap.add_argument(
+        "--ravla-heads",
+        nargs="*",
+        default=[RAVLAConfig.keypose_head],
+        choices=["direct", "anchored"],
+        help="the keypose head (RAVLAConfig.keypose_head; with --ravla-space keypose)",
     )
     ap.add_argument(
         "--ravla-epochs",
@@ -481,7 +501,6 @@ def main() -> None:
     from models.encoders.scene import ColourKeypoints
     from models.experiment.policy_experiment import policy_data
     from models.ravla.body_speed import SpeedModel, body_capability, moving_speed
-    from models.ravla.configuration_ravla import RAVLAConfig
     from models.ravla.features import FEATURES_FILE, dataset_groups, episode_keypoints, load_features
     from models.ravla.keypose import LAW_KEY, with_timing_law
     from models.ravla.windows import episode_tensors, window_set
@@ -528,6 +547,7 @@ def main() -> None:
             args.ravla_keys,
             args.ravla_space,
             args.ravla_items,
+            args.ravla_heads,
         )
         if args.out:
             Path(args.out).write_text(json.dumps(res, indent=1))

@@ -33,14 +33,19 @@ class RAVLAConfig:
     # "joint": the unified tensor of normalized joint actions (each body's own joint space);
     # "tool": the tool's motion in the base frame in units of reach at fixed times after the window's
     # start (models/ravla/tool_space.py), sampled at the body's ticks and decoded into its commands
-    # through its own kinematics (Drake IK). Chosen on the source robots (docs/policy.md);
-    # "keypose": where the tool comes to rest next (models/ravla/keypose.py), solved by the body's own IK
-    # and joined by joint-space motions timed by a law fitted on the sources' demonstrations; the policy
-    # also reads its last rest (where, how long ago). Not the default: the pseudo-targets preferred it once
-    # the colour keypoints left the robot's paint out (v3), but it needs more epochs than the demo's budget, and
-    # its top-down IK can turn a joint a body's demonstrations hold still (so101's wrist roll), which one
-    # window's APE then magnifies (docs/policy.md, *Keyposes on the targets' few-shot share*).
-    action_space: Literal["joint", "tool", "keypose"] = "tool"
+    # through its own kinematics (Drake IK);
+    # "keypose" (the default since 2026-12-25): where the tool comes to rest next (models/ravla/keypose.py),
+    # solved by the body's own IK and joined by joint-space motions timed by a law fitted on the sources'
+    # demonstrations; the policy also reads its last rest (where, how long ago). With the anchored head below,
+    # the pseudo-targets preferred it to the time grid on all five sources, at the demo's budget and the full
+    # one, for BC-VLA and the full method (docs/policy.md, *Anchored keyposes*).
+    action_space: Literal["joint", "tool", "keypose"] = "keypose"
+    # How a keypose policy places a rest: "direct" regresses each rest's displacement from the tool;
+    # "anchored" (the default) predicts, per rest, a softmax over where rests lie on every body (the tool
+    # itself, the instructed object, the plate, the last rest; in height the tool's, the table's, the last
+    # rest's) and adds a regressed residual: the model learns *which* place comes next, the scene says
+    # *where* it is (models/ravla/keypose_head.py). Read only with action_space "keypose".
+    keypose_head: Literal["direct", "anchored"] = "anchored"
     # "vla": frozen image and sentence features, the embodiment block, joint state and tool pose;
     # "shared": what means the same on every body: tool pose and last motion, the instructed object's
     # and plate's positions from the camera (models/ravla/scene_inputs.py). The embodiment block then
@@ -111,6 +116,11 @@ class RAVLAConfig:
         """The model's output is a (C, 7) tool-space tensor: tool motion, or keyposes packed in it."""
         return self.action_space in ("tool", "keypose")
 
+    @property
+    def anchored(self) -> bool:
+        """Keyposes placed by the anchored head (``keypose_head`` is read only with keyposes)."""
+        return self.action_space == "keypose" and self.keypose_head == "anchored"
+
     def __post_init__(self) -> None:
         if self.chunk_size < 1 or self.action_width < 1 or self.state_width < 1:
             raise ValueError(
@@ -127,6 +137,8 @@ class RAVLAConfig:
                 raise ValueError(f"top_k must be >= 1 when use_retrieval is set; got {self.top_k}")
         if self.action_space not in ("joint", "tool", "keypose"):
             raise ValueError(f"action_space must be 'joint', 'tool' or 'keypose'; got {self.action_space!r}")
+        if self.keypose_head not in ("direct", "anchored"):
+            raise ValueError(f"keypose_head must be 'direct' or 'anchored'; got {self.keypose_head!r}")
         if self.action_space == "keypose" and self.inputs != "shared":
             raise ValueError("action_space 'keypose' reads the shared inputs (inputs='shared')")
         if self.retrieval_keys not in ("frozen", "shared"):

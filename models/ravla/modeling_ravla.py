@@ -37,6 +37,7 @@ from models.ravla.configuration_ravla import (
     TOOL_DIM,
     RAVLAConfig,
 )
+from models.ravla.keypose_head import AnchoredKeyposes
 
 GATE_FLOOR = 1e-6  # keeps the fusion's denominator positive when every gate closes
 STATE_KEYS = ("image", "instruction", "e_vec", "e_prompt", "state", "state_mask", "ee")  # inputs = "vla"
@@ -198,6 +199,8 @@ class RAVLAPolicy(nn.Module):
             self.decoder = ChunkDecoder(cfg, d)
         else:  # velocity field v(x_tau, tau | z, b) of a conditional flow from noise to the chunk
             self.decoder = ChunkDecoder(cfg, d + flat + 1)
+        # keypose_head == "anchored": the rests' anchored displacements, which the decoder's output is added to
+        self.anchors = AnchoredKeyposes(d, C) if cfg.anchored else None
         # Speed only (``fast = False``: the plain formulas, the same values to float rounding;
         # benchmarks/policy_training.py and the tests check the two agree): the query windows and their
         # retrieved items go through the state encoder in one pass (B + B k rows), which halves its per-op
@@ -305,9 +308,14 @@ class RAVLAPolicy(nn.Module):
         B = x.shape[0]
         return self.decoder(torch.cat([z, x.reshape(B, -1), tau.reshape(B, 1)], -1), b)
 
-    def base(self, batch: dict[str, Tensor]) -> Tensor:
+    def base(self, batch: dict[str, Tensor], z: Tensor | None = None) -> Tensor:
         """What the decoder's output is added to: the current joint state for joint-position robots
-        (B, 1, W); nothing in tool space, whose chunk is already relative to the current tool pose."""
+        (B, 1, W); nothing in tool space, whose chunk is already relative to the current tool pose; with
+        anchored keyposes the anchors' weighted displacements (B, C, 7), from the conditioning ``z``."""
+        if self.anchors is not None:
+            if z is None:
+                raise ValueError("base: anchored keyposes need the conditioning z")
+            return self.anchors(z, batch)
         if self.cfg.tool_like:
             return batch["tool"].new_zeros(1, 1, TOOL_DIM)
         return batch["residual"][:, None, :]
@@ -325,7 +333,7 @@ class RAVLAPolicy(nn.Module):
         or tool motion (B, C, 7) for ``models.ravla.tool_space.decode_tool_chunks``; with the gate and
         fusion weights."""
         c = self.condition(batch)
-        base = self.base(batch)
+        base = self.base(batch, c["z"])
         if self.cfg.decoder == "mlp":
             actions = base + self.decoder(c["z"], c["b"])
         else:  # Euler integration of the flow from x_0 = 0 (the noise mean: deterministic decoding)
@@ -342,9 +350,9 @@ class RAVLAPolicy(nn.Module):
         """1.0 MSE (or flow matching) + 0.3 L_ret + 0.2 L_emb on one batch; each term is returned too."""
         cfg = self.cfg
         goal, mask = self.targets(batch)
-        base = self.base(batch)
-        target = goal - base  # what the decoder must produce: the change from the current state
         c = self.condition(batch)
+        base = self.base(batch, c["z"])
+        target = goal - base  # what the decoder must produce: the change from the current state (or the anchors)
         if cfg.decoder == "mlp":
             pred = self.decoder(c["z"], c["b"])
             mse = masked_mean((pred - target) ** 2, mask)

@@ -43,6 +43,11 @@ class TrainingResource(ConfigurableResource):
         description='what the policy predicts: "keypose" (where the tool rests next, through the body\'s IK and '
         'timing law), "tool" (tool motion on a time grid) or "joint" (normalized joint actions); docs/policy.md',
     )
+    keypose_head: str = Field(
+        RAVLAConfig.keypose_head,
+        description='how a keypose policy places a rest: "direct" (a regressed displacement) or "anchored" (a '
+        "choice among the tool, the object, the plate and the last rest, plus a residual); docs/policy.md",
+    )
     cache: str = Field("features", description="feature cache under the storage root (content-hash keyed)")
     curation_payoff: bool | None = Field(
         None,
@@ -64,7 +69,7 @@ class TrainingResource(ConfigurableResource):
             alpha=self.alpha,
             beta=self.beta,
             gamma=self.gamma,
-            **{"action_space": self.action_space, **overrides},
+            **{"action_space": self.action_space, "keypose_head": self.keypose_head, **overrides},
         )
 
 

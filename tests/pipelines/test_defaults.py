@@ -38,6 +38,8 @@ def test_training_resource_and_full_preset_are_the_dataclass_defaults():
     r = TrainingResource()
     assert r.image_px == DEFAULT_IMAGE_PX
     assert (r.alpha, r.beta, r.gamma) == (RAVLAConfig.alpha, RAVLAConfig.beta, RAVLAConfig.gamma)
+    assert (r.action_space, r.keypose_head) == (RAVLAConfig.action_space, RAVLAConfig.keypose_head)
+    assert r.base_config(PrepareResource()) == RAVLAConfig()
     full = PRESETS[PresetName.full]
     assert full.epochs == RAVLAConfig().epochs
     assert full.sampling == WindowSampling() and full.budgets == Budgets()

@@ -1,6 +1,7 @@
 """A keypose policy end to end on the synthetic episodes: it trains on keyposes packed in the tool layout
 (only their entries are targets), its chunks decode through each body's IK and the fitted timing law, and
-the logged MLflow model, given the robot's joint log, answers what the experiment decodes for the window."""
+the logged MLflow model, given the robot's joint log, answers what the experiment decodes for the window (with
+the anchored head: the served model finds the same anchors in its observation)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,10 @@ import pytest
 from models.ravla.configuration_ravla import RAVLAConfig
 from models.ravla.keypose import KEYPOSES, LAW_KEY
 
-CFG = RAVLAConfig(chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0, action_space="keypose")
+# the anchored head (the one the tables report; test_keypose_head.py covers the direct one's forward and loss)
+CFG = RAVLAConfig(
+    chunk_size=4, d_model=16, d_item=16, top_k=3, epochs=1, dropout=0.0, action_space="keypose", keypose_head="anchored"
+)
 LAW = {"scale": 3.1, "floor_s": 0.4, "dwell_s": 0.3}
 
 

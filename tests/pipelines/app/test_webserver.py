@@ -25,6 +25,7 @@ pytestmark = pytest.mark.slow  # servers and subprocesses: the whole suite, not 
 REPO = Path(__file__).resolve().parents[3]
 QUERY = "{ assetNodes { assetKey { path } partitionKeys } }"
 MARK = "XEMBODY_TEST_MARK"  # inherited by every process dagster dev starts, runs included
+CODE_SERVER_HEARTBEAT_S = 45  # the --heartbeat-timeout dagster dev starts its code server with
 
 
 def _free_port() -> int:
@@ -105,7 +106,9 @@ def dagster_dev(tmp_path_factory):
             proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
             pass
-        deadline = time.time() + 30
+        # dagster dev's code server stops on its own once the webserver's heartbeat is gone for
+        # --heartbeat-timeout (45 s) and its shutdown grace: it sometimes takes that long after SIGTERM (about 58 s seen)
+        deadline = time.time() + 2 * CODE_SERVER_HEARTBEAT_S
         while (left := processes_with_env(MARK, mark)) and time.time() < deadline:
             time.sleep(0.5)
         described = _cmdlines(left)  # before they are killed
@@ -114,7 +117,9 @@ def dagster_dev(tmp_path_factory):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=30)
         log.close()
-        assert not left, f"{len(left)} process(es) of dagster dev outlived SIGTERM by 30 s: {described}"
+        assert not left, (
+            f"{len(left)} process(es) of dagster dev outlived SIGTERM by {2 * CODE_SERVER_HEARTBEAT_S} s: {described}"
+        )
 
 
 def test_webserver_lists_assets(dagster_dev):
