@@ -23,6 +23,11 @@ MOTION_DIM = 7  # the tool's last velocity (3) and angular velocity (3), gripper
 PHASE_DIM = 5  # the last rest: its tool offset from the tool [reach] (3), seconds since; the gripper command (keypose)
 
 
+# What a config saved before a field existed was trained with (the field's default has changed since): a keypose
+# model logged before 2026-12-25 regressed its rests directly.
+SAVED_BEFORE = {"keypose_head": "direct"}
+
+
 @dataclass(frozen=True)
 class RAVLAConfig:
     # Input / output structure.
@@ -167,11 +172,12 @@ class RAVLAConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> RAVLAConfig:
+        """A saved config; a field it predates takes the value that reproduces how it was trained (``SAVED_BEFORE``)."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"RAVLAConfig: unknown field(s) {unknown}")
-        return cls(**d)
+        return cls(**{**SAVED_BEFORE, **d})
 
     def flat_params(self, prefix: str = "policy") -> dict[str, str]:
         """Flattened config for MLflow params (``policy.chunk_size`` ...)."""

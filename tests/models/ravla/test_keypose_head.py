@@ -153,3 +153,10 @@ def test_the_head_places_keyposes_only():
     assert RAVLAPolicy(replace(CFG, keypose_head="direct")).anchors is None
     with pytest.raises(ValueError, match="keypose_head must be"):
         RAVLAConfig(keypose_head="pointer")
+
+
+def test_a_keypose_model_saved_before_the_head_existed_loads_as_it_was_trained():
+    saved = {k: v for k, v in replace(CFG, keypose_head="direct").to_dict().items() if k != "keypose_head"}
+    old = RAVLAConfig.from_dict(saved)
+    assert old.keypose_head == "direct" and RAVLAPolicy(old).anchors is None
+    assert RAVLAConfig.from_dict(CFG.to_dict()).anchored  # a config that names its head keeps it
