@@ -51,15 +51,18 @@ class AnchoredKeyposes(nn.Module):
 
     def weights(self, z: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """(each keypose's weights over ANCHORS_XY (B, K, 4), over ANCHORS_Z (B, K, 3))."""
-        _, found, _ = keypose_anchors(batch)
+        return self.weights_given(z, keypose_anchors(batch)[1])
+
+    def weights_given(self, z: Tensor, found: Tensor) -> tuple[Tensor, Tensor]:
+        """``weights`` from the anchors' found flags (B, 4) already computed."""
         logits = self.logits(z).view(z.shape[0], KEYPOSES, -1)
         n = len(ANCHORS_XY)
         lxy = logits[..., :n].masked_fill(~found[:, None, :], MASKED_LOGIT)
         return torch.softmax(lxy, -1), torch.softmax(logits[..., n:], -1)
 
     def forward(self, z: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        xy, _, height = keypose_anchors(batch)
-        w_xy, w_z = self.weights(z, batch)
+        xy, found, height = keypose_anchors(batch)
+        w_xy, w_z = self.weights_given(z, found)
         p_xy = torch.einsum("bkj,bjd->bkd", w_xy, xy)
         p_z = torch.einsum("bkj,bj->bk", w_z, height)
         rows = torch.cat([p_xy, p_z[..., None], p_xy.new_zeros(*p_xy.shape[:2], 4)], -1)  # (B, K, 7)
