@@ -82,12 +82,29 @@ def compatibility_gate(gate: nn.Linear, s_t: Tensor, s_i: Tensor, b: Tensor, b_i
     return torch.sigmoid(query[:, None] + s_i @ w_i + b_i @ w_bi)
 
 
-def fuse(g: Tensor, S: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
+def fuse(g: Tensor, S: Tensor, h: Tensor, bmm: bool = True) -> tuple[Tensor, Tensor]:
     """r_t = sum_i g_i exp(S_i) h_i / sum_j g_j exp(S_j): g, S (B, k), h (B, k, d) -> (r_t (B, d), weights (B, k)).
 
-    Computed as a softmax of log g_i + S_i (the same weights, without overflow for large S)."""
+    Computed as a softmax of log g_i + S_i (the same weights, without overflow for large S). ``bmm`` (speed
+    only): the weighted sum as one batched product (B, 1, k) x (B, k, d), not a product and a sum."""
     w = torch.softmax(torch.log(g.clamp_min(GATE_FLOOR)) + S, -1)
+    if bmm:
+        return torch.bmm(w[:, None, :], h)[:, 0], w
     return (w[..., None] * h).sum(1), w
+
+
+def gate_bce(g: Tensor, y: Tensor, masked: bool = True) -> Tensor:
+    """The gate's binary cross-entropy against the labels ``y`` (B, k) that are known (finite), averaged over
+    them; 0 when none is. ``masked`` (speed only): every element's loss weighted by whether its label is known,
+    instead of selecting the known ones (no boolean indexing, no host-side check)."""
+    known = torch.isfinite(y)
+    if not masked:
+        if not known.any():
+            return g.new_zeros(())
+        return F.binary_cross_entropy(g[known].clamp(1e-6, 1 - 1e-6), y[known])
+    bce = F.binary_cross_entropy(g.clamp(1e-6, 1 - 1e-6), torch.where(known, y, 0.0), reduction="none")
+    k = known.to(g.dtype)
+    return (bce * k).sum() / k.sum().clamp_min(1.0)
 
 
 def per_distinct_row(f: nn.Module, x: Tensor) -> Tensor:
@@ -142,10 +159,15 @@ class StateEncoder(nn.Module):
             self.proprio = _mlp(2 * cfg.state_width + EE_DIM, d, d, 0.0)
             self.out_dim = 4 * d
 
-    def forward(self, x: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
-        """(s, b) from the inputs ``state_keys`` names (other keys of ``x`` are not read)."""
-        e = torch.cat([x["e_vec"], x["e_prompt"]], -1)
-        b = per_distinct_row(self.embodiment, e) if self.distinct_rows else self.embodiment(e)
+    def forward(self, x: dict[str, Tensor], embodiment: bool = True) -> tuple[Tensor, Tensor | None]:
+        """(s, b) from the inputs ``state_keys`` names (other keys of ``x`` are not read). ``embodiment=False``
+        (shared inputs only, where s does not contain b): b is not computed and None is returned for it."""
+        if not (embodiment or self.shared):
+            raise ValueError("StateEncoder: with inputs='vla' the embodiment block is part of s")
+        b = None
+        if embodiment:
+            e = torch.cat([x["e_vec"], x["e_prompt"]], -1)
+            b = per_distinct_row(self.embodiment, e) if self.distinct_rows else self.embodiment(e)
         if self.shared:
             extra = [x["phase"]] if "phase" in self.keys else []
             return self.proprio(torch.cat([x["ee"], x["scene"], x["motion_in"], *extra], -1)), b
@@ -216,22 +238,37 @@ class RAVLAPolicy(nn.Module):
     def fast(self, on: bool) -> None:
         self._fast = self.state_encoder.distinct_rows = bool(on)
 
-    # -- pieces ---------------------------------------------------------------------------
-    def encode_state(self, batch: dict[str, Tensor], prefix: str = "") -> tuple[Tensor, Tensor]:
-        return self.state_encoder({n: batch[prefix + n] for n in self.state_encoder.keys})
+    @property
+    def reads_embodiment(self) -> bool:
+        """Whether anything reads b = F_e(e): the state s (inputs "vla"), the FiLM decoder or the gate."""
+        cfg = self.cfg
+        return cfg.inputs != "shared" or cfg.embodiment_decoder or (cfg.use_retrieval and cfg.use_gate)
 
-    def encode_with_items(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, tuple[Tensor, Tensor]]:
+    # -- pieces ---------------------------------------------------------------------------
+    def encode_state(self, batch: dict[str, Tensor], prefix: str = "") -> tuple[Tensor, Tensor | None]:
+        """(s, b) of the windows (``prefix="item_"``: of their items); b is None where nothing reads it and
+        ``fast`` is on (speed only)."""
+        x = {n: batch[prefix + n] for n in self.state_encoder.keys}
+        return self.state_encoder(x, embodiment=self.reads_embodiment or not self.fast)
+
+    def encode_with_items(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, tuple[Tensor, Tensor | None]]:
         """(s_t, b) of the query windows and (s_i, b_i) (B k rows) of their items, in one state-encoder pass."""
         B, k = batch["item_score"].shape
         x = {
             n: torch.cat([batch[n], batch["item_" + n].reshape(B * k, *batch[n].shape[1:])])
             for n in self.state_encoder.keys
         }
-        s, b = self.state_encoder(x)
+        s, b = self.state_encoder(x, embodiment=self.reads_embodiment or not self.fast)
+        if b is None:
+            return s[:B], None, (s[B:], None)
         return s[:B], b[:B], (s[B:], b[B:])
 
     def retrieve(
-        self, batch: dict[str, Tensor], s_t: Tensor, b: Tensor, items: tuple[Tensor, Tensor] | None = None
+        self,
+        batch: dict[str, Tensor],
+        s_t: Tensor,
+        b: Tensor | None,
+        items: tuple[Tensor, Tensor | None] | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """(r_t (B, d_item), gate g (B, k), fusion weights (B, k)) from the retrieved items; ``items``: their
         (s_i, b_i) as ``encode_with_items`` returns them (None: encoded here)."""
@@ -256,8 +293,8 @@ class RAVLAPolicy(nn.Module):
             -1,
         )
         h = encode_item(self.item_encoder, s_i, recorded, self.fast).view(B, k, -1)  # (B, k, d_item)
-        g = self.gate_items(s_t, s_i.view(B, k, -1), b, b_i.view(B, k, -1))
-        r_t, w = fuse(g, batch["item_score"], h)
+        g = self.gate_items(s_t, s_i.view(B, k, -1), b, None if b_i is None else b_i.view(B, k, -1))
+        r_t, w = fuse(g, batch["item_score"], h, self.fast)
         return r_t, g, w
 
     def retrieve_lagged(self, batch: dict[str, Tensor], s_t: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -280,10 +317,10 @@ class RAVLAPolicy(nn.Module):
         if self.cfg.tool_like:
             recorded.append(batch["item_tool"].reshape(B, k, -1))
         g = self.gate_items(s_t, s_i, b, b_i)
-        x_bar, w = fuse(g, batch["item_score"], torch.cat([s_i, *recorded], -1))
+        x_bar, w = fuse(g, batch["item_score"], torch.cat([s_i, *recorded], -1), self.fast)
         return self.item_encoder(x_bar), g, w
 
-    def gate_items(self, s_t: Tensor, s_i: Tensor, b: Tensor, b_i: Tensor) -> Tensor:
+    def gate_items(self, s_t: Tensor, s_i: Tensor, b: Tensor | None, b_i: Tensor | None) -> Tensor:
         """g (B, k): the compatibility gate of each item, or 1 for every item without a gate."""
         if self.cfg.use_gate:
             return compatibility_gate(self.gate, s_t, s_i, b, b_i, self.fast)
@@ -374,9 +411,6 @@ class RAVLAPolicy(nn.Module):
             emb = masked_mean(over, mask) + masked_mean(pred**2, ~mask)
         ret = target.new_zeros(())
         if cfg.use_retrieval and cfg.use_gate and "item_label" in batch:
-            y = batch["item_label"]
-            known = torch.isfinite(y)
-            if known.any():
-                ret = F.binary_cross_entropy(c["gate"][known].clamp(1e-6, 1 - 1e-6), y[known])
+            ret = gate_bce(c["gate"], batch["item_label"], self.fast)
         total = cfg.w_mse * mse + cfg.w_ret * ret + cfg.w_emb * emb
         return {"loss": total, "mse": mse, "ret": ret, "emb": emb}

@@ -12,6 +12,7 @@ from models.ravla.configuration_ravla import (
     EE_DIM,
     IMAGE_DIM,
     MOTION_DIM,
+    PHASE_DIM,
     SCENE_DIM,
     TEXT_DIM,
     TOOL_DIM,
@@ -22,6 +23,7 @@ from models.ravla.modeling_ravla import (
     compatibility_gate,
     encode_item,
     fuse,
+    gate_bce,
     masked_mean,
     per_distinct_row,
 )
@@ -70,6 +72,8 @@ def _batch(cfg: RAVLAConfig, B: int = 6, seed: int = 0, dof: int = 5) -> dict[st
         "tool": r(B, C, TOOL_DIM) * 0.1,
         "scene": r(B, SCENE_DIM),
         "motion_in": r(B, MOTION_DIM),
+        "phase": r(B, PHASE_DIM),
+        "tool_mask": torch.rand(B, C, TOOL_DIM, generator=g) < 0.5,
     }
     for n, t in list(q.items()):
         q["item_" + n] = torch.stack([t.roll(j + 1, 0) for j in range(k)], 1)
@@ -304,8 +308,10 @@ def test_per_distinct_row_runs_once_per_distinct_row_and_gives_every_rows_value(
         replace(TOOL, use_gate=False),
         replace(SMALL, item_encoding="lagged"),
         replace(TOOL, item_encoding="lagged"),
+        replace(TOOL, action_space="keypose", keypose_head="anchored"),
+        replace(TOOL, action_space="keypose", use_retrieval=False, embodiment_decoder=False),  # BC-VLA: no b read
     ],
-    ids=["vla", "tool", "tool-no-gate", "vla-lagged", "tool-lagged"],
+    ids=["vla", "tool", "tool-no-gate", "vla-lagged", "tool-lagged", "keypose-anchored", "keypose-bc"],
 )
 def test_the_fast_model_computes_what_the_plain_formulas_compute(cfg):
     torch.manual_seed(0)
@@ -325,6 +331,7 @@ def test_the_fast_model_computes_what_the_plain_formulas_compute(cfg):
             out = model(batch)
         runs.append((loss, out, {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
     (l0, o0, g0), (l1, o1, g1) = runs
+    assert l0["ret"].item() > 0 or not (cfg.use_retrieval and cfg.use_gate)  # the gate's labels were read
     assert all(torch.allclose(l0[n], l1[n], atol=1e-6) for n in l0)
     assert all(torch.allclose(o0[n], o1[n], atol=1e-5) for n in o0)
     assert g0.keys() == g1.keys() and all(torch.allclose(g0[n], g1[n], atol=1e-5) for n in g0)
@@ -339,3 +346,60 @@ def test_per_distinct_row_goes_the_plain_way_when_the_grouping_does_not_hold():
     y = per_distinct_row(f, x)
     assert seen == [4]
     assert torch.equal(y[[0, 2, 3]], f(torch.ones(3, 3)).detach()) and torch.isnan(y[1]).all()
+
+
+def test_the_embodiment_encoder_runs_only_where_something_reads_its_output():
+    seen = []
+    for cfg, reads in (
+        (replace(TOOL, use_retrieval=False, embodiment_decoder=False), False),  # BC-VLA on the shared inputs
+        (replace(TOOL, use_retrieval=False), True),  # the FiLM decoder reads b
+        (replace(TOOL, embodiment_decoder=False), True),  # the gate reads b and b_i
+        (replace(TOOL, embodiment_decoder=False, use_gate=False), False),  # retrieval without gate nor FiLM
+        (replace(SMALL, use_retrieval=False, embodiment_decoder=False), True),  # "vla" inputs: b is part of s
+    ):
+        torch.manual_seed(0)
+        model = RAVLAPolicy(cfg).train()
+        assert model.reads_embodiment is reads
+        calls = []
+        model.state_encoder.embodiment.register_forward_hook(lambda *_, calls=calls: calls.append(1))
+        model.loss(_batch(cfg))
+        seen.append(bool(calls))
+        model.fast = False  # the plain formulas compute it either way
+        calls.clear()
+        model.loss(_batch(cfg))
+        assert calls
+    assert seen == [False, True, True, False, True]
+    with pytest.raises(ValueError, match="part of s"):
+        RAVLAPolicy(SMALL).state_encoder(_batch(SMALL), embodiment=False)
+
+
+def test_masked_gate_loss_equals_the_mean_over_known_labels_and_is_zero_without_any():
+    torch.manual_seed(0)
+    g = torch.rand(4, 3).clamp(0.05, 0.95)
+    y = torch.tensor([[1.0, 0.0, math.nan]] * 4)
+    y[0, 1] = math.nan
+    for masked in (False, True):
+        gg = g.clone().requires_grad_()
+        loss = gate_bce(gg, y, masked)
+        known = torch.isfinite(y)
+        by_hand = -(y[known] * g[known].log() + (1 - y[known]) * (1 - g[known]).log()).mean()
+        assert loss.item() == pytest.approx(by_hand.item(), rel=1e-6)
+        loss.backward()
+        assert torch.all(gg.grad[~known] == 0) and torch.all(gg.grad[known] != 0)
+        none = gg.detach().clone().requires_grad_()
+        zero = gate_bce(none, torch.full_like(y, math.nan), masked)  # no label known: nothing to learn
+        assert zero.item() == 0.0
+        if zero.requires_grad:
+            zero.backward()
+            assert torch.all(none.grad == 0)
+    one = torch.full_like(y, math.nan)
+    one[2, 2] = 1.0  # exactly one known label: the loss is that element's own
+    assert gate_bce(g, one).item() == pytest.approx(-math.log(g[2, 2].item()), rel=1e-6)
+
+
+def test_fusion_as_a_batched_product_equals_the_weighted_sum():
+    torch.manual_seed(0)
+    g, S, h = torch.rand(5, 4), torch.randn(5, 4), torch.randn(5, 4, 6, requires_grad=True)
+    (r0, w0), (r1, w1) = fuse(g, S, h, bmm=False), fuse(g, S, h, bmm=True)
+    assert torch.equal(w0, w1) and torch.allclose(r0, r1, atol=1e-6)
+    assert torch.allclose(*(torch.autograd.grad(r.square().sum(), h)[0] for r in (r0, r1)), atol=1e-6)
