@@ -82,29 +82,23 @@ def compatibility_gate(gate: nn.Linear, s_t: Tensor, s_i: Tensor, b: Tensor, b_i
     return torch.sigmoid(query[:, None] + s_i @ w_i + b_i @ w_bi)
 
 
-def fuse(g: Tensor, S: Tensor, h: Tensor, bmm: bool = True) -> tuple[Tensor, Tensor]:
+def fuse(g: Tensor, S: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
     """r_t = sum_i g_i exp(S_i) h_i / sum_j g_j exp(S_j): g, S (B, k), h (B, k, d) -> (r_t (B, d), weights (B, k)).
 
-    Computed as a softmax of log g_i + S_i (the same weights, without overflow for large S). ``bmm`` (speed
-    only): the weighted sum as one batched product (B, 1, k) x (B, k, d), not a product and a sum."""
+    Computed as a softmax of log g_i + S_i (the same weights, without overflow for large S). The weighted sum stays a
+    product and a sum: as one batched product (the same sum in another order, 0.05 ms faster a step) it moved the full
+    method's target APE at the full budget by up to 0.04 on a seed (docs/policy.md, *Rounding*)."""
     w = torch.softmax(torch.log(g.clamp_min(GATE_FLOOR)) + S, -1)
-    if bmm:
-        return torch.bmm(w[:, None, :], h)[:, 0], w
     return (w[..., None] * h).sum(1), w
 
 
-def gate_bce(g: Tensor, y: Tensor, masked: bool = True) -> Tensor:
+def gate_bce(g: Tensor, y: Tensor) -> Tensor:
     """The gate's binary cross-entropy against the labels ``y`` (B, k) that are known (finite), averaged over
-    them; 0 when none is. ``masked`` (speed only): every element's loss weighted by whether its label is known,
-    instead of selecting the known ones (no boolean indexing, no host-side check)."""
+    them; 0 (no gradient) when none is."""
     known = torch.isfinite(y)
-    if not masked:
-        if not known.any():
-            return g.new_zeros(())
-        return F.binary_cross_entropy(g[known].clamp(1e-6, 1 - 1e-6), y[known])
-    bce = F.binary_cross_entropy(g.clamp(1e-6, 1 - 1e-6), torch.where(known, y, 0.0), reduction="none")
-    k = known.to(g.dtype)
-    return (bce * k).sum() / k.sum().clamp_min(1.0)
+    if not known.any():
+        return g.new_zeros(())
+    return F.binary_cross_entropy(g[known].clamp(1e-6, 1 - 1e-6), y[known])
 
 
 def per_distinct_row(f: nn.Module, x: Tensor) -> Tensor:
@@ -294,7 +288,7 @@ class RAVLAPolicy(nn.Module):
         )
         h = encode_item(self.item_encoder, s_i, recorded, self.fast).view(B, k, -1)  # (B, k, d_item)
         g = self.gate_items(s_t, s_i.view(B, k, -1), b, None if b_i is None else b_i.view(B, k, -1))
-        r_t, w = fuse(g, batch["item_score"], h, self.fast)
+        r_t, w = fuse(g, batch["item_score"], h)
         return r_t, g, w
 
     def retrieve_lagged(self, batch: dict[str, Tensor], s_t: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -317,7 +311,7 @@ class RAVLAPolicy(nn.Module):
         if self.cfg.tool_like:
             recorded.append(batch["item_tool"].reshape(B, k, -1))
         g = self.gate_items(s_t, s_i, b, b_i)
-        x_bar, w = fuse(g, batch["item_score"], torch.cat([s_i, *recorded], -1), self.fast)
+        x_bar, w = fuse(g, batch["item_score"], torch.cat([s_i, *recorded], -1))
         return self.item_encoder(x_bar), g, w
 
     def gate_items(self, s_t: Tensor, s_i: Tensor, b: Tensor | None, b_i: Tensor | None) -> Tensor:
@@ -411,6 +405,6 @@ class RAVLAPolicy(nn.Module):
             emb = masked_mean(over, mask) + masked_mean(pred**2, ~mask)
         ret = target.new_zeros(())
         if cfg.use_retrieval and cfg.use_gate and "item_label" in batch:
-            ret = gate_bce(c["gate"], batch["item_label"], self.fast)
+            ret = gate_bce(c["gate"], batch["item_label"])
         total = cfg.w_mse * mse + cfg.w_ret * ret + cfg.w_emb * emb
         return {"loss": total, "mse": mse, "ret": ret, "emb": emb}

@@ -373,33 +373,19 @@ def test_the_embodiment_encoder_runs_only_where_something_reads_its_output():
         RAVLAPolicy(SMALL).state_encoder(_batch(SMALL), embodiment=False)
 
 
-def test_masked_gate_loss_equals_the_mean_over_known_labels_and_is_zero_without_any():
+def test_gate_loss_is_the_mean_over_known_labels_and_zero_without_any():
     torch.manual_seed(0)
-    g = torch.rand(4, 3).clamp(0.05, 0.95)
+    g = torch.rand(4, 3).clamp(0.05, 0.95).requires_grad_()
     y = torch.tensor([[1.0, 0.0, math.nan]] * 4)
     y[0, 1] = math.nan
-    for masked in (False, True):
-        gg = g.clone().requires_grad_()
-        loss = gate_bce(gg, y, masked)
-        known = torch.isfinite(y)
-        by_hand = -(y[known] * g[known].log() + (1 - y[known]) * (1 - g[known]).log()).mean()
-        assert loss.item() == pytest.approx(by_hand.item(), rel=1e-6)
-        loss.backward()
-        assert torch.all(gg.grad[~known] == 0) and torch.all(gg.grad[known] != 0)
-        none = gg.detach().clone().requires_grad_()
-        zero = gate_bce(none, torch.full_like(y, math.nan), masked)  # no label known: nothing to learn
-        assert zero.item() == 0.0
-        if zero.requires_grad:
-            zero.backward()
-            assert torch.all(none.grad == 0)
+    known = torch.isfinite(y)
+    loss = gate_bce(g, y)
+    gk = g.detach()[known]
+    by_hand = -(y[known] * gk.log() + (1 - y[known]) * (1 - gk).log()).mean()
+    assert loss.item() == pytest.approx(by_hand.item(), rel=1e-6)
+    loss.backward()
+    assert torch.all(g.grad[~known] == 0) and torch.all(g.grad[known] != 0)
+    assert gate_bce(g, torch.full_like(y, math.nan)).item() == 0.0  # no label known: nothing to learn
     one = torch.full_like(y, math.nan)
     one[2, 2] = 1.0  # exactly one known label: the loss is that element's own
     assert gate_bce(g, one).item() == pytest.approx(-math.log(g[2, 2].item()), rel=1e-6)
-
-
-def test_fusion_as_a_batched_product_equals_the_weighted_sum():
-    torch.manual_seed(0)
-    g, S, h = torch.rand(5, 4), torch.randn(5, 4), torch.randn(5, 4, 6, requires_grad=True)
-    (r0, w0), (r1, w1) = fuse(g, S, h, bmm=False), fuse(g, S, h, bmm=True)
-    assert torch.equal(w0, w1) and torch.allclose(r0, r1, atol=1e-6)
-    assert torch.allclose(*(torch.autograd.grad(r.square().sum(), h)[0] for r in (r0, r1)), atol=1e-6)
