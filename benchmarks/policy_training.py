@@ -16,7 +16,8 @@ It prints, all measured in this process:
 
 * a check that the step computes what the step before the speed work computed (``Stepper`` with
   ``reference=True``: the model's plain formulas (``RAVLAPolicy.fast = False``: two state-encoder passes,
-  the embodiment encoder on every row, the gate and item encoder on concatenated inputs), per-parameter AdamW
+  the embodiment encoder on every row and even where nothing reads its output (BC-VLA), the gate and item encoder
+  on concatenated inputs), per-parameter AdamW
   and clipping, the einsum gather),
   from the same initialization on the same batches and dropout masks (``check_equal``);
 * per device setting (CPU at torch's default thread count, CPU on one thread, CUDA when available:

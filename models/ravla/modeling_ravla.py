@@ -86,8 +86,8 @@ def fuse(g: Tensor, S: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
     """r_t = sum_i g_i exp(S_i) h_i / sum_j g_j exp(S_j): g, S (B, k), h (B, k, d) -> (r_t (B, d), weights (B, k)).
 
     Computed as a softmax of log g_i + S_i (the same weights, without overflow for large S). The weighted sum stays a
-    product and a sum: as one batched product (the same sum in another order, 0.05 ms faster a step) it moved the full
-    method's target APE at the full budget by up to 0.04 on a seed (docs/policy.md, *Rounding*)."""
+    product and a sum: as one batched product (the same sum in another order) it moved the full method's target APE
+    at the full budget by up to 0.04 on a seed (docs/policy.md, *The training step, ..., and rounding*)."""
     w = torch.softmax(torch.log(g.clamp_min(GATE_FLOOR)) + S, -1)
     return (w[..., None] * h).sum(1), w
 
