@@ -111,7 +111,8 @@ class RAVLAConfig:
     lr: float = 1e-3  # 1e-4 left the tool-space policy undertrained at the demo's budget (docs/policy.md)
     weight_decay: float = 1e-4
     batch_size: int = 32
-    epochs: int = 30
+    # 60 (30 until 2026-12-25): the pseudo-targets preferred it for BC-VLA with anchored keyposes (docs/policy.md)
+    epochs: int = 60
     train_fraction: float = 0.9  # each seed trains on its own random 90 % of the training windows
     grad_clip: float = 1.0
     fine_tune_epochs: int = 0  # > 0: after training, fine-tune on the target robots' few-shot share
