@@ -238,12 +238,16 @@ class RAVLAPolicy(nn.Module):
         cfg = self.cfg
         return cfg.inputs != "shared" or cfg.embodiment_decoder or (cfg.use_retrieval and cfg.use_gate)
 
+    @property
+    def computes_embodiment(self) -> bool:
+        """Whether the state encoder computes b: where something reads it, and always with the plain formulas."""
+        return self.reads_embodiment or not self.fast
+
     # -- pieces ---------------------------------------------------------------------------
     def encode_state(self, batch: dict[str, Tensor], prefix: str = "") -> tuple[Tensor, Tensor | None]:
-        """(s, b) of the windows (``prefix="item_"``: of their items); b is None where nothing reads it and
-        ``fast`` is on (speed only)."""
+        """(s, b) of the windows (``prefix="item_"``: of their items); b is None unless ``computes_embodiment``."""
         x = {n: batch[prefix + n] for n in self.state_encoder.keys}
-        return self.state_encoder(x, embodiment=self.reads_embodiment or not self.fast)
+        return self.state_encoder(x, embodiment=self.computes_embodiment)
 
     def encode_with_items(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor | None, tuple[Tensor, Tensor | None]]:
         """(s_t, b) of the query windows and (s_i, b_i) (B k rows) of their items, in one state-encoder pass."""
@@ -252,7 +256,7 @@ class RAVLAPolicy(nn.Module):
             n: torch.cat([batch[n], batch["item_" + n].reshape(B * k, *batch[n].shape[1:])])
             for n in self.state_encoder.keys
         }
-        s, b = self.state_encoder(x, embodiment=self.reads_embodiment or not self.fast)
+        s, b = self.state_encoder(x, embodiment=self.computes_embodiment)
         if b is None:
             return s[:B], None, (s[B:], None)
         return s[:B], b[:B], (s[B:], b[B:])
